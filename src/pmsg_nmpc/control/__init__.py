@@ -1,0 +1,1 @@
+"""Controllers: static optimum, inner current loop, NMPC, baselines."""

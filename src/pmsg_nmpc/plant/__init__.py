@@ -1,0 +1,1 @@
+"""Plant models: machine (dq), converter (averaged), DC bus and loads."""

@@ -1,0 +1,78 @@
+"""Averaged plant: machine + sine-PWM bridge averaged over a carrier period + DC bus.
+
+State x = (v_dc, i_d, i_q) in (V, A, A); input u = (d_d, d_q), the dq modulation indices
+(v_dq = d_dq v_dc / 2, eq. 3); ω_r (rad/s) and the load current i_L (A) are exogenous.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from pmsg_nmpc.params import BusParams, MachineParams
+from pmsg_nmpc.plant.bus import averaged_bridge_current, bus_voltage_derivative
+from pmsg_nmpc.plant.machine import current_derivative
+
+
+def averaged_derivative(
+    x, d_dq, omega_r: float, i_load: float, machine: MachineParams, bus: BusParams
+) -> np.ndarray:
+    """State derivative dx/dt of the averaged plant (V/s, A/s, A/s)."""
+    v_dc, i_d, i_q = x
+    d_d, d_q = d_dq
+    di_d, di_q = current_derivative(
+        i_d, i_q, 0.5 * d_d * v_dc, 0.5 * d_q * v_dc, omega_r, machine
+    )
+    dv = bus_voltage_derivative(v_dc, averaged_bridge_current(d_d, d_q, i_d, i_q), i_load, bus)
+    return np.array([dv, di_d, di_q])
+
+
+def rk4(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, substeps: int):
+    """Integrate dx/dt = f(x) over dt with classical RK4 on ``substeps`` equal steps."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+class AveragedPlant:
+    """The averaged plant advanced over one control interval with held duties.
+
+    The load current is evaluated from the load (a function of v_dc) inside the
+    integrator, so constant-power and resistive loads are exact within RK4 accuracy.
+    RK4 with 2 substeps per 25 µs: the fastest dynamics are the rotation, ω_r T ≤ 0.18
+    rad per interval at 11400 rpm, giving a local error ~ (0.09)^5/120 ≈ 5e-8 relative.
+    """
+
+    substeps = 2
+
+    def __init__(self, machine: MachineParams, bus: BusParams) -> None:
+        self.machine = machine
+        self.bus = bus
+
+    def advance(
+        self,
+        x: np.ndarray,
+        d_dq: tuple[float, float],
+        theta: float,
+        omega_r: float,
+        load_current: Callable[[float], float],
+        dt: float,
+    ) -> np.ndarray:
+        """State after dt (s) with duties d_dq held; load_current(v_dc) gives i_L (A).
+
+        ``theta`` (electrical rotor angle at the start of the interval, rad) is part of
+        every plant's face; the averaged model, written in the rotor frame, ignores it.
+        """
+
+        def f(s: np.ndarray) -> np.ndarray:
+            return averaged_derivative(
+                s, d_dq, omega_r, load_current(s[0]), self.machine, self.bus
+            )
+
+        return rk4(f, np.asarray(x, dtype=float), dt, self.substeps)

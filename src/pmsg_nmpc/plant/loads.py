@@ -1,0 +1,130 @@
+"""DC-side loads and their time profiles.
+
+A load gives the current it draws from the bus, i_L (A), as a function of v_dc (V).
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+
+from pmsg_nmpc.params import ParameterError
+
+
+@dataclass(frozen=True)
+class ResistiveLoad:
+    """Resistor across the bus.
+
+    Parameters
+    ----------
+    resistance : float
+        Load resistance (Ω).
+    """
+
+    resistance: float
+
+    def __post_init__(self) -> None:
+        if not self.resistance > 0:
+            raise ParameterError(f"resistance = {self.resistance!r}: must be positive (Ω)")
+
+    def current(self, v_dc: float) -> float:
+        """Load current (A) at bus voltage v_dc (V)."""
+        return v_dc / self.resistance
+
+
+@dataclass(frozen=True)
+class ConstantCurrentLoad:
+    """Current sink independent of the bus voltage.
+
+    Parameters
+    ----------
+    current_A : float
+        Load current (A).
+    """
+
+    current_A: float
+
+    def current(self, v_dc: float) -> float:
+        """Load current (A); independent of v_dc."""
+        return self.current_A
+
+
+@dataclass(frozen=True)
+class ConstantPowerLoad:
+    """Constant-power load (a tightly regulated converter), i_L = P / v_dc.
+
+    Low-voltage rule: below ``v_knee`` the load behaves as the resistor that draws the
+    same current at v_knee (i_L = P v_dc / v_knee²), so i_L stays finite and goes to zero
+    as v_dc → 0, the way a real converter's undervoltage lock-out sheds its load.
+    Inside the bus bounds (420–670 V by default) the rule never acts.
+
+    Parameters
+    ----------
+    power : float
+        Power drawn (W).
+    v_knee : float
+        Voltage (V) below which the load turns resistive.
+    """
+
+    power: float
+    v_knee: float = 200.0
+
+    def __post_init__(self) -> None:
+        if not self.v_knee > 0:
+            raise ParameterError(f"v_knee = {self.v_knee!r}: must be positive (V)")
+
+    def current(self, v_dc: float) -> float:
+        """Load current (A) at bus voltage v_dc (V)."""
+        if v_dc >= self.v_knee:
+            return self.power / v_dc
+        return self.power * v_dc / self.v_knee**2
+
+
+Load = ResistiveLoad | ConstantCurrentLoad | ConstantPowerLoad
+
+
+@dataclass(frozen=True)
+class LoadProfile:
+    """Piecewise-constant load schedule: ``segments[k] = (t_start_s, load)``.
+
+    The load at time t is that of the last segment that started at or before t; the
+    first segment must start at t = 0. Steps, pulses and any piecewise profile are
+    special cases.
+    """
+
+    segments: tuple[tuple[float, Load], ...]
+
+    def __post_init__(self) -> None:
+        if not self.segments:
+            raise ParameterError("load profile: needs at least one segment")
+        times = [t for t, _ in self.segments]
+        if times[0] != 0.0:
+            raise ParameterError(f"load profile: first segment starts at {times[0]!r}, not 0")
+        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+            raise ParameterError(f"load profile: start times {times} must increase")
+
+    @classmethod
+    def constant(cls, load: Load) -> LoadProfile:
+        return cls(((0.0, load),))
+
+    @classmethod
+    def step(cls, before: Load, after: Load, t_step: float) -> LoadProfile:
+        return cls(((0.0, before), (t_step, after)))
+
+    @classmethod
+    def pulse(cls, base: Load, pulse: Load, t_on: float, t_off: float) -> LoadProfile:
+        return cls(((0.0, base), (t_on, pulse), (t_off, base)))
+
+    @property
+    def event_times(self) -> tuple[float, ...]:
+        """Times (s) at which the load changes."""
+        return tuple(t for t, _ in self.segments[1:])
+
+    def at(self, t: float) -> Load:
+        """The load in force at time t (s)."""
+        k = bisect.bisect_right([s for s, _ in self.segments], t) - 1
+        return self.segments[max(k, 0)][1]
+
+    def current(self, t: float, v_dc: float) -> float:
+        """Load current (A) at time t (s) and bus voltage v_dc (V)."""
+        return self.at(t).current(v_dc)
