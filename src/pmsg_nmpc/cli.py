@@ -50,6 +50,102 @@ def print_json(obj: object) -> None:
     typer.echo(json.dumps(obj, indent=2))
 
 
+@app.command()
+def optimal(
+    speed_rpm: Annotated[float, typer.Option("--speed-rpm", help="Mechanical speed (rpm).")],
+    power_kw: Annotated[
+        float, typer.Option("--power-kw", help="Positive power delivered to the DC bus (kW).")
+    ],
+    vdc: Annotated[float, typer.Option("--vdc", help="Bus voltage (V).")] = 540.0,
+    include_rs: Annotated[
+        bool, typer.Option("--include-rs", help="Deliver the power after copper loss.")
+    ] = False,
+    machine: MachineOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Minimum-current operating point (eq. optstatic), solved globally."""
+    from pmsg_nmpc.control.optimal import InfeasibleOperatingPoint, optimal_currents
+
+    m = machine_from_option(machine)
+    if not speed_rpm > 0 or not vdc > 0 or not power_kw > 0:
+        fail(
+            f"need --speed-rpm > 0, --power-kw > 0 and --vdc > 0 (got {speed_rpm}, "
+            f"{power_kw}, {vdc})"
+        )
+    try:
+        o = optimal_currents(m, speed_rpm, power_kw * 1e3, vdc, include_rs)
+    except InfeasibleOperatingPoint as exc:
+        fail(str(exc))
+    result = {
+        "speed_rpm": speed_rpm,
+        "power_kW": power_kw,
+        "v_dc_V": vdc,
+        "include_rs": include_rs,
+        "i_d_A": o.i_d,
+        "i_q_A": o.i_q,
+        "i_abs_A": o.i_abs,
+        "v_abs_V": o.v_abs,
+        "v_limit_V": vdc / 2,
+        "binding": o.binding,
+    }
+    if as_json:
+        print_json(result)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"Static optimum at {speed_rpm:g} rpm, {power_kw:g} kW, {vdc:g} V")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    for name, unit in (("i_d", "A"), ("i_q", "A"), ("i_abs", "A"), ("v_abs", "V")):
+        table.add_row(f"{name} ({unit})", f"{result[f'{name}_{unit}']:.2f}")
+    table.add_row("v_dc/2 (V)", f"{vdc / 2:.2f}")
+    table.add_row("binding limit", o.binding)
+    Console().print(table)
+
+
+@app.command("map")
+def map_command(
+    speed_rpm_range: Annotated[
+        tuple[float, float], typer.Option("--speed-rpm-range", help="Speed range (rpm).")
+    ] = (1000.0, 11400.0),
+    power_kw_range: Annotated[
+        tuple[float, float], typer.Option("--power-kw-range", help="Power range (kW).")
+    ] = (5.0, 125.0),
+    points: Annotated[int, typer.Option("--points", help="Grid points per axis.")] = 25,
+    vdc: Annotated[float, typer.Option("--vdc", help="Bus voltage (V).")] = 540.0,
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("results/map"),
+    machine: MachineOption = None,
+) -> None:
+    """Optimum over a speed × power grid: map.csv and map.png (|i|, binding, infeasible)."""
+    import numpy as np
+    from rich.progress import Progress
+
+    from pmsg_nmpc.operating_map import operating_map, power_limit_curve, write_map_csv
+    from pmsg_nmpc.plots import plot_operating_map
+
+    m = machine_from_option(machine)
+    (s0, s1), (p0, p1) = speed_rpm_range, power_kw_range
+    if not (0 < s0 < s1 and 0 < p0 < p1 and points >= 2):
+        fail("need 0 < A < B for both ranges and --points >= 2")
+    out.mkdir(parents=True, exist_ok=True)
+    speeds, powers = np.linspace(s0, s1, points), np.linspace(p0, p1, points)
+    with Progress(transient=True) as bar:
+        task = bar.add_task("static optimum", total=points * points)
+        grid = operating_map(m, speeds, powers, vdc, progress=lambda: bar.advance(task))
+    write_map_csv(grid, out / "map.csv")
+    limit_speeds = np.linspace(s0, s1, 200)
+    limit_kw = power_limit_curve(m, limit_speeds, vdc)
+    plot_operating_map(
+        grid,
+        limit_speeds,
+        limit_kw,
+        out / "map.png",
+        f"Minimum-current operating map, v_dc = {vdc:g} V",
+    )
+    typer.echo(f"wrote {out / 'map.csv'} and {out / 'map.png'}")
+
+
 # --- commands of other modules above this line ---
 
 

@@ -31,6 +31,4 @@ def dq0_to_abc(x_dq0: ArrayLike, theta: ArrayLike) -> NDArray[np.float64]:
     """Apply K(θ)⁻¹: dq0 (last axis, 3) → abc (last axis, 3)."""
     x = np.asarray(x_dq0, dtype=float)
     angle = np.asarray(theta, dtype=float)[..., None] + _SHIFTS
-    return (
-        np.cos(angle) * x[..., 0:1] - np.sin(angle) * x[..., 1:2] + x[..., 2:3]
-    )
+    return np.cos(angle) * x[..., 0:1] - np.sin(angle) * x[..., 1:2] + x[..., 2:3]

@@ -21,9 +21,7 @@ def averaged_derivative(
     """State derivative dx/dt of the averaged plant (V/s, A/s, A/s)."""
     v_dc, i_d, i_q = x
     d_d, d_q = d_dq
-    di_d, di_q = current_derivative(
-        i_d, i_q, 0.5 * d_d * v_dc, 0.5 * d_q * v_dc, omega_r, machine
-    )
+    di_d, di_q = current_derivative(i_d, i_q, 0.5 * d_d * v_dc, 0.5 * d_q * v_dc, omega_r, machine)
     dv = bus_voltage_derivative(v_dc, averaged_bridge_current(d_d, d_q, i_d, i_q), i_load, bus)
     return np.array([dv, di_d, di_q])
 
@@ -71,8 +69,6 @@ class AveragedPlant:
         """
 
         def f(s: np.ndarray) -> np.ndarray:
-            return averaged_derivative(
-                s, d_dq, omega_r, load_current(s[0]), self.machine, self.bus
-            )
+            return averaged_derivative(s, d_dq, omega_r, load_current(s[0]), self.machine, self.bus)
 
         return rk4(f, np.asarray(x, dtype=float), dt, self.substeps)

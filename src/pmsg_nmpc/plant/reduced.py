@@ -20,9 +20,7 @@ from pmsg_nmpc.plant.loads import LoadProfile
 from pmsg_nmpc.plant.machine import copper_loss, electrical_power
 
 
-def reduced_bus_derivative(
-    v_dc, i_d, i_q, omega_r, i_load, machine: MachineParams, bus: BusParams
-):
+def reduced_bus_derivative(v_dc, i_d, i_q, omega_r, i_load, machine: MachineParams, bus: BusParams):
     """dv_dc/dt (V/s) of the reduced model."""
     p_to_bus = -electrical_power(i_d, i_q, omega_r, machine) - copper_loss(i_d, i_q, machine)
     return (p_to_bus / v_dc - v_dc / bus.R - i_load) / bus.C

@@ -1,0 +1,338 @@
+"""Baseline outer loops: a PI on the stored bus energy with two current allocations.
+
+Both baselines share one loop and differ only in how a power reference becomes dq current
+references, so that a comparison measures the allocation (and the NMPC's prediction), not
+two differently tuned regulators:
+
+- ``pi-id0``: i_d* = 0 and i_q* from the power balance — the conventional scheme;
+- ``pi-mtpa``: the static optimum of eq. (optstatic) (MTPA inside the limits, the
+  voltage-limited optimum beyond), from :func:`optimal_currents` with the copper loss.
+
+The loop regulates the stored energy W = ½ C v_dc², whose dynamics are linear in the
+delivered power whatever the operating point, dW/dt = P - v_dc²/R - v_dc i_L, including a
+constant-power load (a negative resistance for v_dc, a constant for W). With the power
+tracked instantly the closed loop of the PI P = K_p e_W + K_i ∫ e_W dt is
+s² + K_p s + K_i, so the tuning rule from a bandwidth ω_b and a damping ζ is
+
+    K_p = 2 ζ ω_b  (1/s),    K_i = ω_b²  (1/s²),
+
+valid while ω_b T_s ≪ 1 (the sampling adds about half a sample of delay). The measured
+load power v_dc i_L and the bleeder's v_dc²/R may be fed forward (on by default for both).
+
+Limits: the power reference lies in [0, P_max]. 0 because the rectifier only generates
+(an overvoltage is discharged by the load and the bleeder); P_max is what the allocation
+can deliver — the current circle for ``pi-id0``, the circle and the voltage ellipse for
+``pi-mtpa``. Anti-windup: while the output is saturated the integrator only moves in the
+direction that leaves the limit (conditional integration), and its share of the output is
+clamped to the limit, so that no wound-up integral is left when the demand returns.
+
+Motor sign convention: generating means i_q < 0; "power" is the positive power delivered
+to the DC node.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Protocol
+
+from pmsg_nmpc.control.optimal import InfeasibleOperatingPoint, optimal_currents
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+
+BASELINE_NAMES = ("pi-id0", "pi-mtpa")
+
+
+@dataclass(frozen=True)
+class PiParams:
+    """Tuning of the baselines' energy PI.
+
+    Parameters
+    ----------
+    bandwidth : float
+        Closed-loop natural frequency ω_b of the energy loop (rad/s); K_i = ω_b².
+    damping : float
+        Closed-loop damping ζ (-); K_p = 2 ζ ω_b.
+    load_feedforward : bool
+        Feed the measured load power v_dc i_L and the bleeder's v_dc²/R forward.
+    anti_windup : bool
+        Conditional integration and clamping while saturated. Off only to show windup.
+    """
+
+    bandwidth: float = 300.0
+    damping: float = 1.0
+    load_feedforward: bool = True
+    anti_windup: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("bandwidth", "damping"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ParameterError(f"{name} = {value!r}: must be a positive number")
+
+    @property
+    def k_p(self) -> float:
+        """Proportional gain on the energy error (W/J = 1/s)."""
+        return 2.0 * self.damping * self.bandwidth
+
+    @property
+    def k_i(self) -> float:
+        """Integral gain on the integrated energy error (W/(J·s) = 1/s²)."""
+        return self.bandwidth**2
+
+
+@dataclass(frozen=True)
+class BaselineStats:
+    """What one outer step of a baseline did (the NmpcSolveStats face).
+
+    Attributes
+    ----------
+    solve_time_us : float
+        Wall time of the step (µs).
+    iterations : int
+        Calls of the static-optimum solver (0 for ``pi-id0``).
+    status : str
+        "ok"; "saturated" when the power reference was limited; "beyond-voltage-limit"
+        when ``pi-id0``'s references need more than v_dc/2 of stator voltage.
+    power_ref : float
+        Power reference after the limits (W).
+    fallback : bool
+        Always False (no fallback path).
+    """
+
+    solve_time_us: float
+    iterations: int
+    status: str
+    power_ref: float
+    fallback: bool = False
+
+
+@dataclass(frozen=True)
+class CurrentAllocation:
+    """dq current references for a power, and the power they deliver.
+
+    Attributes
+    ----------
+    i_d, i_q : float
+        Current references (A), motor convention.
+    power : float
+        Power delivered to the DC node by them (W); below the request when limited.
+    limited : bool
+        True if the requested power was cut to the deliverable maximum.
+    beyond_voltage_limit : bool
+        True if the currents need a stator voltage above v_dc/2 (ellipse, r_s neglected).
+    solves : int
+        Static-optimum solves spent.
+    """
+
+    i_d: float
+    i_q: float
+    power: float
+    limited: bool
+    beyond_voltage_limit: bool = False
+    solves: int = 0
+
+
+class PowerToCurrents(Protocol):
+    """Turns a power reference (W) into dq current references at v_dc (V) and ω_r (rad/s)."""
+
+    def currents(self, power: float, v_dc: float, omega_r: float) -> CurrentAllocation: ...
+
+
+def _voltage_abs(machine: MachineParams, omega_r: float, i_d: float, i_q: float) -> float:
+    """Steady-state stator-voltage magnitude (V), r_s neglected (the paper's ellipse)."""
+    m = machine
+    return omega_r * math.hypot(m.L_q * i_q, m.L_d * i_d + m.lambda_m)
+
+
+def id0_power(machine: MachineParams, omega_r: float, i_q: float) -> float:
+    """Power (W) delivered to the DC node with i_d = 0: -P_e minus the copper loss."""
+    m = machine
+    return -1.5 * omega_r * m.lambda_m * i_q - 1.5 * m.r_s * i_q**2
+
+
+def id0_current(machine: MachineParams, omega_r: float, power: float) -> float:
+    """i_q (A) that delivers ``power`` (W) to the DC node with i_d = 0.
+
+    The smaller root of 1.5 r_s i_q² + 1.5 ω_r λ_m i_q + power = 0, written so that it
+    holds for r_s = 0 too.
+    """
+    a = 1.5 * machine.r_s
+    b = 1.5 * omega_r * machine.lambda_m
+    disc = b * b - 4.0 * a * power
+    if disc < 0:
+        raise ValueError(f"{power} W is beyond the i_d = 0 maximum at ω_r = {omega_r} rad/s")
+    return -2.0 * power / (b + math.sqrt(disc))
+
+
+def id0_deliverable_power(
+    machine: MachineParams, speed_rpm: float, v_dc: float
+) -> tuple[float, str]:
+    """Largest power (W) deliverable to the DC node with i_d = 0, and the binding limit.
+
+    With i_d = 0 the voltage ellipse (ω_r L_q i_q)² + (ω_r λ_m)² ≤ (v_dc/2)² bounds
+    |i_q| ≤ √((v_dc/2)² - (ω_r λ_m)²) / (ω_r L_q), and the circle bounds |i_q| ≤ I_peak;
+    the power grows with |i_q| (up to ω_r λ_m / (2 r_s), far beyond both). Returns
+    (power, "voltage" | "current"); (0, "voltage") if the back-emf alone exceeds v_dc/2.
+    """
+    m = machine
+    w = m.omega_r(speed_rpm)
+    headroom = (0.5 * v_dc) ** 2 - (w * m.lambda_m) ** 2
+    if headroom <= 0:
+        return 0.0, "voltage"
+    i_q_voltage = math.sqrt(headroom) / (w * m.L_q)
+    if i_q_voltage < m.i_peak:
+        return id0_power(m, w, -i_q_voltage), "voltage"
+    return id0_power(m, w, -m.i_peak), "current"
+
+
+@dataclass(frozen=True)
+class Id0Allocation:
+    """i_d* = 0, i_q* from the power balance, within the current circle |i_q| ≤ I_peak."""
+
+    machine: MachineParams
+
+    def currents(self, power: float, v_dc: float, omega_r: float) -> CurrentAllocation:
+        m = self.machine
+        p_max = id0_power(m, omega_r, -m.i_peak)
+        limited = power > p_max
+        power = min(power, p_max)
+        i_q = -m.i_peak if limited else id0_current(m, omega_r, power)
+        beyond = _voltage_abs(m, omega_r, 0.0, i_q) > 0.5 * v_dc
+        return CurrentAllocation(0.0, i_q, power, limited, beyond)
+
+
+@lru_cache(maxsize=4096)
+def _optimum(machine: MachineParams, speed_rpm: float, power: float, v_dc: float, rs: bool):
+    # A steady state asks the same point every sample; the solve costs milliseconds.
+    return optimal_currents(machine, speed_rpm, power, v_dc, include_rs=rs)
+
+
+@dataclass(frozen=True)
+class MtpaAllocation:
+    """The static optimum (eq. optstatic, copper loss included) at the measured v_dc.
+
+    Beyond the deliverable maximum the power is cut to it: :class:`InfeasibleOperatingPoint`
+    states the maximum, and the optimum is taken just below it (the feasible arc of the
+    power curve shrinks to a point there, which the solver's grid may miss).
+    """
+
+    machine: MachineParams
+    include_rs: bool = True
+
+    def currents(self, power: float, v_dc: float, omega_r: float) -> CurrentAllocation:
+        m = self.machine
+        if power <= 0.0:
+            return CurrentAllocation(0.0, 0.0, 0.0, power < 0.0)
+        speed_rpm = omega_r / m.pole_pairs * 60.0 / (2.0 * math.pi)
+        solves = 1
+        try:
+            point = _optimum(m, speed_rpm, power, v_dc, self.include_rs)
+            return CurrentAllocation(point.i_d, point.i_q, power, False, solves=solves)
+        except InfeasibleOperatingPoint as exc:
+            p_max = exc.max_power
+        for backoff in (1e-9, 1e-7, 1e-5, 1e-3):
+            target = p_max * (1.0 - backoff)
+            solves += 1
+            try:
+                point = _optimum(m, speed_rpm, target, v_dc, self.include_rs)
+            except InfeasibleOperatingPoint:
+                continue
+            return CurrentAllocation(point.i_d, point.i_q, target, True, solves=solves)
+        # Nothing deliverable (e.g. v_dc collapsed below the back-emf): no current.
+        return CurrentAllocation(0.0, 0.0, 0.0, True, solves=solves)
+
+
+class PiBaseline:
+    """PI on the stored bus energy, with a power-to-currents allocation.
+
+    Outer-loop face: ``step(v_dc, e_int, i_L, omega_r) -> (i_d_ref, i_q_ref, stats)``,
+    called every ``T_s``; ``e_int`` (the simulator's integral) is ignored, the controller
+    keeps its own integral so that it can stop it while saturated.
+
+    Parameters
+    ----------
+    name : str
+        Label ("pi-id0", "pi-mtpa").
+    allocation : PowerToCurrents
+        Power-to-currents map; its limits set the saturation.
+    bus : BusParams
+        Bus (C (F), R (Ω), v_ref (V)).
+    params : PiParams
+        Tuning.
+    T_s : float
+        Sampling period (s).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        allocation: PowerToCurrents,
+        bus: BusParams,
+        params: PiParams | None = None,
+        T_s: float = 0.5e-3,
+    ) -> None:
+        if not T_s > 0:
+            raise ParameterError(f"T_s = {T_s!r}: must be positive (s)")
+        self.name = name
+        self.allocation = allocation
+        self.bus = bus
+        self.params = PiParams() if params is None else params
+        self.T_s = T_s
+        self.reset()
+
+    def reset(self, *args, **kwargs) -> None:
+        """Zero the integral (any arguments are accepted and ignored)."""
+        self._integral = 0.0  # ∫ e_W dt (J·s)
+
+    def step(
+        self, v_dc: float, e_int: float, i_L: float, omega_r: float
+    ) -> tuple[float, float, BaselineStats]:
+        """References (A) for the next sample from v_dc (V), i_L (A) and ω_r (rad/s)."""
+        t0 = time.perf_counter()
+        bus, p = self.bus, self.params
+        e_energy = 0.5 * bus.C * (bus.v_ref**2 - v_dc**2)  # J
+        p_ff = v_dc * i_L + v_dc**2 / bus.R if p.load_feedforward else 0.0
+        p_request = p_ff + p.k_p * e_energy + p.k_i * self._integral
+        alloc = self.allocation.currents(max(p_request, 0.0), v_dc, omega_r)
+        high = alloc.limited and p_request > 0.0
+        low = p_request < 0.0
+        if not p.anti_windup or not (high and e_energy > 0 or low and e_energy < 0):
+            self._integral += self.T_s * e_energy
+        # The integral alone may not ask beyond the limit; it is not pushed past zero,
+        # though, when the feed-forward alone is beyond it (it would undershoot later).
+        if p.anti_windup and high:
+            self._integral = min(self._integral, max((alloc.power - p_ff) / p.k_i, 0.0))
+        elif p.anti_windup and low:
+            self._integral = max(self._integral, min(-p_ff / p.k_i, 0.0))
+        if alloc.beyond_voltage_limit:
+            status = "beyond-voltage-limit"
+        elif alloc.limited or low:
+            status = "saturated"
+        else:
+            status = "ok"
+        stats = BaselineStats(
+            solve_time_us=(time.perf_counter() - t0) * 1e6,
+            iterations=alloc.solves,
+            status=status,
+            power_ref=alloc.power,
+        )
+        return alloc.i_d, alloc.i_q, stats
+
+
+def make_baseline(
+    name: str,
+    machine: MachineParams,
+    bus: BusParams,
+    params: PiParams | None = None,
+    T_s: float = 0.5e-3,
+) -> PiBaseline:
+    """The baseline called ``name`` ("pi-id0" or "pi-mtpa")."""
+    if name == "pi-id0":
+        return PiBaseline(name, Id0Allocation(machine), bus, params, T_s)
+    if name == "pi-mtpa":
+        return PiBaseline(name, MtpaAllocation(machine), bus, params, T_s)
+    raise ParameterError(
+        f"controller {name!r}: unknown baseline; known: {', '.join(BASELINE_NAMES)}"
+    )

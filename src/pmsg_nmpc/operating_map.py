@@ -1,0 +1,73 @@
+"""The static optimum over a speed × power grid (the ``map`` command's data)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pmsg_nmpc.control.optimal import (
+    InfeasibleOperatingPoint,
+    max_deliverable_power,
+    optimal_currents,
+)
+from pmsg_nmpc.params import MachineParams
+
+
+@dataclass(frozen=True)
+class MapPoint:
+    """One grid point; currents NaN and binding "infeasible" where the power can't be had."""
+
+    speed_rpm: float
+    power_kw: float
+    i_d_A: float
+    i_q_A: float
+    i_abs_A: float
+    v_abs_V: float
+    binding: str
+
+
+def operating_map(
+    machine: MachineParams,
+    speeds_rpm: np.ndarray,
+    powers_kw: np.ndarray,
+    v_dc: float,
+    include_rs: bool = False,
+    progress=None,
+) -> list[MapPoint]:
+    """Static optimum at every (speed, power) pair; ``progress()`` is called per point."""
+    points = []
+    for n in speeds_rpm:
+        for p_kw in powers_kw:
+            try:
+                o = optimal_currents(machine, float(n), float(p_kw) * 1e3, v_dc, include_rs)
+                points.append(
+                    MapPoint(float(n), float(p_kw), o.i_d, o.i_q, o.i_abs, o.v_abs, o.binding)
+                )
+            except InfeasibleOperatingPoint:
+                nan = math.nan
+                points.append(MapPoint(float(n), float(p_kw), nan, nan, nan, nan, "infeasible"))
+            if progress is not None:
+                progress()
+    return points
+
+
+def write_map_csv(points: list[MapPoint], path: Path) -> None:
+    """Write the map as CSV, one row per grid point."""
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(asdict(points[0])))
+        writer.writeheader()
+        for p in points:
+            writer.writerow(asdict(p))
+
+
+def power_limit_curve(
+    machine: MachineParams, speeds_rpm: np.ndarray, v_dc: float, include_rs: bool = False
+) -> np.ndarray:
+    """Largest deliverable power (kW) at each speed: the edge of the feasible region."""
+    return np.array(
+        [max_deliverable_power(machine, float(n), v_dc, include_rs) / 1e3 for n in speeds_rpm]
+    )

@@ -1,0 +1,580 @@
+"""Switching plant: two-level three-phase bridge with sine PWM + machine (dq) + DC bus.
+
+One call of :meth:`SwitchingPlant.advance` covers one carrier period T = 1/f_sw that starts
+and ends at a peak of the symmetric triangular carrier (the sample instants). Inside it:
+
+* the dq duty is turned into abc at the angle of the middle of the period,
+  d_abc = K⁻¹(θ + ω_r T/2) (d_d, d_q, 0): the usual one-half-period delay compensation, since
+  the volt-seconds of a centred symmetric pulse act, to first order in ω_r T, at mid-period;
+* leg x is high (+v_dc/2 against the DC midpoint) while d_x > carrier, i.e. during
+  [(1 - d_x) T/4, T - (1 - d_x) T/4]; |d_x| ≥ 1 holds the leg for the whole period;
+* the switching instants are computed exactly from the duties (no time grid); between them
+  the switch states s_x ∈ {0, 1} are constant, the stator voltage is a fixed space vector in
+  the stationary frame, and the state (v_dc, i_d, i_q) is integrated with classical RK4 in the
+  rotor frame with the angle advancing as θ + ω_r t (step ≤ T/4, see below);
+* the bridge draws Σ s_x i_x = (3/4)(S_d i_d + S_q i_q) from the DC node (S_x = 2 s_x - 1,
+  S_dq = K(θ) S_abc), i.e. it delivers i_bridge = -Σ s_x i_x into the capacitor, with i_x in
+  motor convention; the machine sees v_dq = (v_dc/2) S_dq. Replacing S_dq by d_dq gives the
+  averaged model exactly, and the instantaneous bridge power v_dc Σ s_x i_x equals the
+  terminal power (3/2)(v_d i_d + v_q i_q): the bridge is lossless.
+
+Integration error: within a switching interval the right-hand side is smooth and its
+fastest rates are the rotation ω_r ≤ 7.2e3 rad/s (11400 rpm) and the L–C exchange
+(≈ 3e3 rad/s with 1 mF); with steps h ≤ T/4 = 6.25 µs, λh ≤ 0.045 and RK4's local error is
+≈ (λh)^5/120 ≈ 1.5e-9 relative. tests/test_switching.py checks this against halved steps and
+against an adaptive reference (scipy, rtol 1e-10).
+
+Optional dead time t_d: at a commanded edge the complementary switch turns on t_d later;
+during the gap the phase current picks the diode, so a rising edge is delayed when the
+phase current (motor convention) is positive and a falling edge when it is negative. The
+current sign is taken at the commanded edge; a delayed edge that would fall past the end of
+the period is dropped (only for pulses within t_d of the period edge, |d_x| → 1), and
+current clamping at zero during the gap (discontinuous conduction) is not modelled.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+
+_SQRT3_2 = math.sqrt(3.0) / 2.0
+_INV_SQRT3 = 1.0 / math.sqrt(3.0)
+
+
+@dataclass(frozen=True)
+class SwitchingWaveform:
+    """Every switching interval of a recording window, one row per interval start.
+
+    Row k holds the state at time ``t[k]`` and the switch states in force from ``t[k]``
+    to ``t[k+1]``; the last row closes the record (state at the end of the window, switch
+    states repeated from the previous row). Between rows the switch states are constant.
+
+    Attributes
+    ----------
+    t : ndarray
+        Time (s).
+    theta : ndarray
+        Electrical rotor angle (rad).
+    v_dc : ndarray
+        Bus voltage (V).
+    i_a, i_b, i_c : ndarray
+        Phase currents, motor convention (A).
+    i_d, i_q : ndarray
+        dq currents (A).
+    s_a, s_b, s_c : ndarray of int
+        Switch states: 1 when the leg is at +v_dc/2 (upper switch or diode conducting),
+        0 when at -v_dc/2.
+    """
+
+    t: np.ndarray
+    theta: np.ndarray
+    v_dc: np.ndarray
+    i_a: np.ndarray
+    i_b: np.ndarray
+    i_c: np.ndarray
+    i_d: np.ndarray
+    i_q: np.ndarray
+    s_a: np.ndarray
+    s_b: np.ndarray
+    s_c: np.ndarray
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Columns for a CSV file, names with units."""
+        return {
+            "t_s": self.t,
+            "i_a_A": self.i_a,
+            "i_b_A": self.i_b,
+            "i_c_A": self.i_c,
+            "v_dc_V": self.v_dc,
+            "s_a": self.s_a,
+            "s_b": self.s_b,
+            "s_c": self.s_c,
+            "i_d_A": self.i_d,
+            "i_q_A": self.i_q,
+            "theta_rad": self.theta,
+        }
+
+
+@dataclass(frozen=True)
+class PeriodRipple:
+    """Peak-to-peak of the dq currents inside each carrier period of a recording window.
+
+    The extremes are taken over the switching instants (the currents are nearly linear
+    between them, so the true extremes lie there to within the curvature of the
+    back-EMF, ≈ 0.1 A).
+
+    Attributes
+    ----------
+    t : ndarray
+        Start time of each carrier period (s).
+    i_d_pp, i_q_pp : ndarray
+        Peak-to-peak of i_d and i_q within the period (A).
+    """
+
+    t: np.ndarray
+    i_d_pp: np.ndarray
+    i_q_pp: np.ndarray
+
+
+@dataclass(frozen=True)
+class SwitchingRecord:
+    """What :meth:`SwitchingPlant.stop_recording` returns: waveform and ripple data."""
+
+    waveform: SwitchingWaveform
+    ripple: PeriodRipple
+
+
+class SwitchingPlant:
+    """Two-level bridge with sine PWM (symmetric triangular carrier), machine and DC bus.
+
+    Parameters
+    ----------
+    machine : MachineParams
+        The machine.
+    bus : BusParams
+        The DC bus.
+    f_sw : float
+        Switching (carrier) frequency (Hz); one :meth:`advance` covers one period 1/f_sw.
+    dead_time : float
+        Dead time between complementary switches (s), 0 ≤ t_d < 1/(4 f_sw).
+    max_step : float or None
+        Largest RK4 step inside a switching interval (s); default a quarter period.
+    """
+
+    def __init__(
+        self,
+        machine: MachineParams,
+        bus: BusParams,
+        f_sw: float = 40e3,
+        dead_time: float = 0.0,
+        *,
+        max_step: float | None = None,
+    ) -> None:
+        if not (isinstance(f_sw, int | float) and math.isfinite(f_sw) and f_sw > 0):
+            raise ParameterError(f"f_sw = {f_sw!r}: must be a positive number (Hz)")
+        period = 1.0 / f_sw
+        if not (
+            isinstance(dead_time, int | float)
+            and math.isfinite(dead_time)
+            and 0.0 <= dead_time < 0.25 * period
+        ):
+            raise ParameterError(
+                f"dead_time = {dead_time!r}: must be in [0, {0.25 * period:g}) s"
+                " (a quarter carrier period)"
+            )
+        if max_step is None:
+            max_step = 0.25 * period
+        if not (isinstance(max_step, int | float) and math.isfinite(max_step) and max_step > 0):
+            raise ParameterError(f"max_step = {max_step!r}: must be a positive number (s)")
+        self.machine = machine
+        self.bus = bus
+        self.f_sw = float(f_sw)
+        self.period = period
+        self.dead_time = float(dead_time)
+        self.max_step = float(max_step)
+        # Precomputed constants of the derivative (plain floats: the loop is pure Python).
+        self._inv_L_d = 1.0 / machine.L_d
+        self._inv_L_q = 1.0 / machine.L_q
+        self._L_d = machine.L_d
+        self._L_q = machine.L_q
+        self._r_s = machine.r_s
+        self._lambda_m = machine.lambda_m
+        self._inv_C = 1.0 / bus.C
+        self._inv_R = 1.0 / bus.R
+        self._recording: _Recorder | None = None
+
+    # ----------------------------------------------------------------- recording
+    @property
+    def recording(self) -> bool:
+        """True between :meth:`start_recording` and :meth:`stop_recording`."""
+        return self._recording is not None
+
+    def start_recording(self, t_start: float) -> None:
+        """Keep every switching interval from now on; ``t_start`` (s) is the current time.
+
+        The plant's clock then advances by one period per :meth:`advance`.
+        """
+        self._recording = _Recorder(float(t_start))
+
+    def stop_recording(self) -> SwitchingRecord:
+        """End the recording window and return its waveform and per-period ripple."""
+        if self._recording is None:
+            raise RuntimeError("stop_recording: recording was not started")
+        rec, self._recording = self._recording, None
+        return rec.result()
+
+    # ------------------------------------------------------------------- advance
+    def advance(
+        self,
+        x: np.ndarray,
+        d_dq: tuple[float, float],
+        theta: float,
+        omega_r: float,
+        load_current: Callable[[float], float],
+        dt: float,
+    ) -> np.ndarray:
+        """State (v_dc, i_d, i_q) at the end of one carrier period.
+
+        Parameters
+        ----------
+        x : array_like
+            (v_dc, i_d, i_q) at the carrier peak that starts the period (V, A, A).
+        d_dq : (float, float)
+            dq modulation indices applied during the period.
+        theta : float
+            Electrical rotor angle at the start of the period (rad).
+        omega_r : float
+            Electrical speed (rad/s), constant over the period.
+        load_current : callable
+            i_L (A) as a function of v_dc (V).
+        dt : float
+            Must be one carrier period 1/f_sw (s).
+        """
+        T = self.period
+        if abs(dt - T) > 1e-9 * T:
+            raise ParameterError(
+                f"dt = {dt!r}: the switching plant advances one carrier period, 1/f_sw = {T!r} s"
+            )
+        v = float(x[0])
+        i_d = float(x[1])
+        i_q = float(x[2])
+        d_d = float(d_dq[0])
+        d_q = float(d_dq[1])
+        theta = float(theta)
+        omega = float(omega_r)
+
+        # d_abc = K⁻¹(θ_mid)(d_d, d_q, 0), written out on scalars (same as frames.dq0_to_abc).
+        theta_mid = theta + 0.5 * omega * T
+        c = math.cos(theta_mid)
+        s = math.sin(theta_mid)
+        c_b = -0.5 * c + _SQRT3_2 * s  # cos(θ - 2π/3)
+        s_b = -0.5 * s - _SQRT3_2 * c  # sin(θ - 2π/3)
+        c_c = -0.5 * c - _SQRT3_2 * s  # cos(θ + 2π/3)
+        s_c = -0.5 * s + _SQRT3_2 * c  # sin(θ + 2π/3)
+        duties = (d_d * c - d_q * s, d_d * c_b - d_q * s_b, d_d * c_c - d_q * s_c)
+
+        # Leg states S_x = ±1 at the period start and the commanded edges (time, leg, S).
+        legs = [-1, -1, -1]
+        edges = []
+        quarter = 0.25 * T
+        for k in range(3):
+            dk = duties[k]
+            if dk >= 1.0:
+                legs[k] = 1
+            elif dk > -1.0:
+                t_on = (1.0 - dk) * quarter
+                edges.append((t_on, k, 1))
+                edges.append((T - t_on, k, -1))
+        edges.sort()
+
+        rec = self._recording
+        if rec is not None:
+            rec.begin_period(theta, omega, v, i_d, i_q, legs)
+
+        dead = self.dead_time
+        delayed: list[tuple[float, int, int]] = []  # (time, leg, S) edges held by dead time
+        t = 0.0
+        n_edges = len(edges)
+        j = 0
+        while True:
+            # Next event: the earlier of the next commanded edge and the next delayed one.
+            if j < n_edges:
+                t_next, leg, target = edges[j]
+                from_delayed = False
+            else:
+                t_next, leg, target = T, -1, 0
+                from_delayed = False
+            if delayed and delayed[0][0] < t_next:
+                t_next, leg, target = delayed[0]
+                from_delayed = True
+            if t_next >= T:
+                t_next = T
+                leg = -1
+            if t_next > t:
+                S_a, S_b, S_c = legs
+                S_alpha = (2.0 * S_a - S_b - S_c) / 3.0
+                S_beta = (S_b - S_c) * _INV_SQRT3
+                v, i_d, i_q = self._integrate(
+                    v, i_d, i_q, theta, omega, t, t_next, S_alpha, S_beta, load_current
+                )
+                t = t_next
+            if leg < 0:
+                break
+            if from_delayed:
+                delayed.pop(0)
+                legs[leg] = target
+            else:
+                j += 1
+                if dead > 0.0:
+                    # A newer command supersedes an edge still held by the dead time.
+                    delayed = [e for e in delayed if e[1] != leg]
+                    i_x = _phase_current(i_d, i_q, theta + omega * t, leg)
+                    against_current = (target > 0 and i_x > 0.0) or (target < 0 and i_x < 0.0)
+                    if against_current:
+                        if t + dead < T:
+                            delayed.append((t + dead, leg, target))
+                            delayed.sort()
+                        continue
+                legs[leg] = target
+            if rec is not None:
+                rec.add(t, theta + omega * t, v, i_d, i_q, legs)
+        if rec is not None:
+            rec.end_period(T, theta + omega * T, v, i_d, i_q)
+        return np.array([v, i_d, i_q])
+
+    def _integrate(
+        self,
+        v: float,
+        i_d: float,
+        i_q: float,
+        theta0: float,
+        omega: float,
+        t0: float,
+        t1: float,
+        S_alpha: float,
+        S_beta: float,
+        load_current: Callable[[float], float],
+    ) -> tuple[float, float, float]:
+        """RK4 over [t0, t1] with the stationary-frame switch vector (S_alpha, S_beta) held.
+
+        S_dq(t) = R(-θ(t)) S_αβ: v_dq = (v_dc/2) S_dq, the bridge draws (3/4) S_dq·i_dq.
+        """
+        inv_L_d = self._inv_L_d
+        inv_L_q = self._inv_L_q
+        r_s = self._r_s
+        wLq = omega * self._L_q
+        wLd = omega * self._L_d
+        w_lam = omega * self._lambda_m
+        inv_C = self._inv_C
+        inv_R = self._inv_R
+        span = t1 - t0
+        n = max(1, math.ceil(span / self.max_step - 1e-9))
+        h = span / n
+        half = 0.5 * h
+        sixth = h / 6.0
+        active = S_alpha != 0.0 or S_beta != 0.0
+        if not active:
+            # Zero vector: no stator voltage and no DC current; same RK4 without trig.
+            for _ in range(n):
+                k1v = -(v * inv_R + load_current(v)) * inv_C
+                k1d = (-r_s * i_d + wLq * i_q) * inv_L_d
+                k1q = (-r_s * i_q - wLd * i_d - w_lam) * inv_L_q
+                v2 = v + half * k1v
+                d2 = i_d + half * k1d
+                q2 = i_q + half * k1q
+                k2v = -(v2 * inv_R + load_current(v2)) * inv_C
+                k2d = (-r_s * d2 + wLq * q2) * inv_L_d
+                k2q = (-r_s * q2 - wLd * d2 - w_lam) * inv_L_q
+                v3 = v + half * k2v
+                d3 = i_d + half * k2d
+                q3 = i_q + half * k2q
+                k3v = -(v3 * inv_R + load_current(v3)) * inv_C
+                k3d = (-r_s * d3 + wLq * q3) * inv_L_d
+                k3q = (-r_s * q3 - wLd * d3 - w_lam) * inv_L_q
+                v4 = v + h * k3v
+                d4 = i_d + h * k3d
+                q4 = i_q + h * k3q
+                k4v = -(v4 * inv_R + load_current(v4)) * inv_C
+                k4d = (-r_s * d4 + wLq * q4) * inv_L_d
+                k4q = (-r_s * q4 - wLd * d4 - w_lam) * inv_L_q
+                v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
+                i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d)
+                i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q)
+            return v, i_d, i_q
+
+        cos = math.cos
+        sin = math.sin
+        angle = theta0 + omega * t0
+        c0 = cos(angle)
+        s0 = sin(angle)
+        for _ in range(n):
+            cm = cos(angle + omega * half)
+            sm = sin(angle + omega * half)
+            angle += omega * h
+            c1 = cos(angle)
+            s1 = sin(angle)
+            # S_dq at the start, middle and end of the step.
+            Sd0 = S_alpha * c0 + S_beta * s0
+            Sq0 = S_beta * c0 - S_alpha * s0
+            Sdm = S_alpha * cm + S_beta * sm
+            Sqm = S_beta * cm - S_alpha * sm
+            Sd1 = S_alpha * c1 + S_beta * s1
+            Sq1 = S_beta * c1 - S_alpha * s1
+
+            k1v = (-0.75 * (Sd0 * i_d + Sq0 * i_q) - v * inv_R - load_current(v)) * inv_C
+            k1d = (-r_s * i_d + wLq * i_q + 0.5 * v * Sd0) * inv_L_d
+            k1q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * Sq0) * inv_L_q
+            v2 = v + half * k1v
+            d2 = i_d + half * k1d
+            q2 = i_q + half * k1q
+            k2v = (-0.75 * (Sdm * d2 + Sqm * q2) - v2 * inv_R - load_current(v2)) * inv_C
+            k2d = (-r_s * d2 + wLq * q2 + 0.5 * v2 * Sdm) * inv_L_d
+            k2q = (-r_s * q2 - wLd * d2 - w_lam + 0.5 * v2 * Sqm) * inv_L_q
+            v3 = v + half * k2v
+            d3 = i_d + half * k2d
+            q3 = i_q + half * k2q
+            k3v = (-0.75 * (Sdm * d3 + Sqm * q3) - v3 * inv_R - load_current(v3)) * inv_C
+            k3d = (-r_s * d3 + wLq * q3 + 0.5 * v3 * Sdm) * inv_L_d
+            k3q = (-r_s * q3 - wLd * d3 - w_lam + 0.5 * v3 * Sqm) * inv_L_q
+            v4 = v + h * k3v
+            d4 = i_d + h * k3d
+            q4 = i_q + h * k3q
+            k4v = (-0.75 * (Sd1 * d4 + Sq1 * q4) - v4 * inv_R - load_current(v4)) * inv_C
+            k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1) * inv_L_d
+            k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1) * inv_L_q
+            v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
+            i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d)
+            i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q)
+            c0 = c1
+            s0 = s1
+        return v, i_d, i_q
+
+
+def _phase_current(i_d: float, i_q: float, angle: float, leg: int) -> float:
+    """Phase current i_x = i_d cos θ_x - i_q sin θ_x (A) of leg 0, 1, 2 = a, b, c."""
+    shifted = angle - leg * (2.0 * math.pi / 3.0) if leg < 2 else angle + 2.0 * math.pi / 3.0
+    return i_d * math.cos(shifted) - i_q * math.sin(shifted)
+
+
+class _Recorder:
+    """Collects switching intervals and per-period dq extremes while recording is on."""
+
+    def __init__(self, t_start: float) -> None:
+        self.t_period = t_start
+        self.rows: list[tuple[float, float, float, float, float, int, int, int]] = []
+        self.period_t: list[float] = []
+        self.d_pp: list[float] = []
+        self.q_pp: list[float] = []
+        self._d: list[float] = []
+        self._q: list[float] = []
+        self._last_legs = (0, 0, 0)
+
+    def begin_period(self, theta, omega, v, i_d, i_q, legs) -> None:
+        self._d = [i_d]
+        self._q = [i_q]
+        self.add(0.0, theta, v, i_d, i_q, legs, extremes=False)
+
+    def add(self, t, theta, v, i_d, i_q, legs, extremes=True) -> None:
+        s = ((legs[0] + 1) // 2, (legs[1] + 1) // 2, (legs[2] + 1) // 2)
+        row = (self.t_period + t, theta, v, i_d, i_q, *s)
+        if self.rows and self.rows[-1][0] == row[0]:
+            self.rows[-1] = row  # legs switching at the same instant: one interval
+        else:
+            self.rows.append(row)
+        self._last_legs = s
+        if extremes:
+            self._d.append(i_d)
+            self._q.append(i_q)
+
+    def end_period(self, T, theta, v, i_d, i_q) -> None:
+        self._d.append(i_d)
+        self._q.append(i_q)
+        self.period_t.append(self.t_period)
+        self.d_pp.append(max(self._d) - min(self._d))
+        self.q_pp.append(max(self._q) - min(self._q))
+        self.t_period += T
+        self._end = (self.t_period, theta, v, i_d, i_q, *self._last_legs)
+
+    def result(self) -> SwitchingRecord:
+        rows = list(self.rows)
+        if self.period_t:
+            rows.append(self._end)
+        data = np.array(rows, dtype=float).reshape(-1, 8)
+        t, theta, v, i_d, i_q = data[:, :5].T
+        i_abc_a = i_d * np.cos(theta) - i_q * np.sin(theta)
+        i_abc_b = i_d * np.cos(theta - 2 * np.pi / 3) - i_q * np.sin(theta - 2 * np.pi / 3)
+        i_abc_c = -i_abc_a - i_abc_b
+        switches = data[:, 5:].astype(int)
+        waveform = SwitchingWaveform(
+            t=t,
+            theta=theta,
+            v_dc=v,
+            i_a=i_abc_a,
+            i_b=i_abc_b,
+            i_c=i_abc_c,
+            i_d=i_d,
+            i_q=i_q,
+            s_a=switches[:, 0],
+            s_b=switches[:, 1],
+            s_c=switches[:, 2],
+        )
+        ripple = PeriodRipple(
+            t=np.array(self.period_t), i_d_pp=np.array(self.d_pp), i_q_pp=np.array(self.q_pp)
+        )
+        return SwitchingRecord(waveform=waveform, ripple=ripple)
+
+
+# ------------------------------------------------------------------- metrics
+
+
+def current_ripple_pp(i_d_pp: np.ndarray, i_q_pp: np.ndarray) -> tuple[float, float]:
+    """``i_ripple_pp_A`` (d, q): mean over carrier periods of the peak-to-peak of i_d, i_q (A).
+
+    Pass the arrays of :class:`PeriodRipple` for the periods of interest (e.g. a steady
+    state window).
+    """
+    i_d_pp = np.asarray(i_d_pp, dtype=float)
+    i_q_pp = np.asarray(i_q_pp, dtype=float)
+    if i_d_pp.size == 0 or i_q_pp.size == 0:
+        raise ValueError("current_ripple_pp: no periods")
+    return float(np.mean(i_d_pp)), float(np.mean(i_q_pp))
+
+
+def phase_current_thd(t: np.ndarray, i_phase: np.ndarray, f_fundamental: float) -> float:
+    """Total harmonic distortion of a phase current (ratio, not %).
+
+    THD = sqrt(I_rms² - I_0² - I_1²) / I_1 over the largest whole number of fundamental
+    periods from t[0], with I_0 the mean and I_1 the rms of the fundamental. The samples
+    (e.g. a :class:`SwitchingWaveform`, one per switching instant) are joined by straight
+    lines and every integral is exact for that piecewise-linear curve, so all harmonics are
+    counted, up to any order, without resampling.
+
+    Parameters
+    ----------
+    t : ndarray
+        Sample times (s), increasing.
+    i_phase : ndarray
+        Phase current (A).
+    f_fundamental : float
+        Fundamental (electrical) frequency (Hz), ω_r / 2π.
+    """
+    t = np.asarray(t, dtype=float)
+    i = np.asarray(i_phase, dtype=float)
+    if t.shape != i.shape or t.ndim != 1 or t.size < 2:
+        raise ValueError("phase_current_thd: t and i_phase must be 1-D arrays of equal length")
+    if not f_fundamental > 0:
+        raise ValueError(f"f_fundamental = {f_fundamental!r}: must be positive (Hz)")
+    if np.any(np.diff(t) < 0):
+        raise ValueError("phase_current_thd: t must be non-decreasing")
+    n_periods = math.floor((t[-1] - t[0]) * f_fundamental + 1e-9)
+    if n_periods < 1:
+        raise ValueError("phase_current_thd: the record is shorter than one fundamental period")
+    t_end = t[0] + n_periods / f_fundamental
+    keep = t < t_end
+    t_w = np.append(t[keep], t_end)
+    i_w = np.append(i[keep], np.interp(t_end, t, i))
+    # Drop zero-length segments (simultaneous samples).
+    step = np.diff(t_w)
+    ok = np.append(step > 0, True)
+    t_w, i_w = t_w[ok], i_w[ok]
+    a, b = i_w[:-1], i_w[1:]
+    dt = np.diff(t_w)
+    duration = t_end - t[0]
+    mean = np.sum(0.5 * (a + b) * dt) / duration
+    mean_square = np.sum((a * a + a * b + b * b) / 3.0 * dt) / duration
+    # Fundamental phasor: (2/T) ∫ i e^{-jωt} dt, exact for straight segments.
+    w = 2.0 * np.pi * f_fundamental
+    e0 = np.exp(-1j * w * (t_w[:-1] - t[0]))
+    e1 = np.exp(-1j * w * (t_w[1:] - t[0]))
+    # ∫_0^Δ (a + (b-a) τ/Δ) e^{-jω(t0+τ)} dτ
+    jw = 1j * w
+    integral = (a * e0 - b * e1) / jw + (b - a) / dt * (e0 - e1) / (jw * jw)
+    phasor = 2.0 / duration * np.sum(integral)
+    fundamental_ms = 0.5 * abs(phasor) ** 2
+    harmonic_ms = max(mean_square - mean * mean - fundamental_ms, 0.0)
+    return math.sqrt(harmonic_ms / fundamental_ms)

@@ -1,0 +1,50 @@
+"""Figures (PNG, matplotlib's Agg backend: no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pmsg_nmpc.operating_map import MapPoint  # noqa: E402
+
+
+def plot_operating_map(
+    points: list[MapPoint], limit_speeds: np.ndarray, limit_kw: np.ndarray, path: Path, title: str
+) -> None:
+    """Contours of the optimal |i| over speed × power, binding regions and infeasible area.
+
+    The infeasible area is drawn above the largest deliverable power (limit_kw at
+    limit_speeds), the exact edge, rather than from the coarse grid.
+    """
+    speeds = np.unique([p.speed_rpm for p in points])
+    powers = np.unique([p.power_kw for p in points])
+    index = {(p.speed_rpm, p.power_kw): p for p in points}
+    i_abs = np.array([[index[(s, w)].i_abs_A for s in speeds] for w in powers])
+    code = {"none": 0, "current": 1, "voltage": 2, "infeasible": 3}
+    region = np.array([[code[index[(s, w)].binding] for s in speeds] for w in powers])
+
+    fig, ax = plt.subplots(figsize=(7.5, 5.0), constrained_layout=True)
+    cs = ax.contourf(speeds, powers, i_abs, levels=20, cmap="viridis")
+    fig.colorbar(cs, ax=ax, label="optimal |i| (A, peak)")
+    for value, hatch, label in ((1, "//", "current limit binds"), (2, "..", "voltage limit binds")):
+        mask = np.where(region == value, 1.0, np.nan)
+        if np.isfinite(mask).any():
+            ax.contourf(speeds, powers, mask, levels=[0.5, 1.5], colors="none", hatches=[hatch])
+            ax.plot([], [], " ", label=f"{hatch}  {label}")
+    top = max(powers.max(), limit_kw.max())
+    ax.fill_between(
+        limit_speeds, np.minimum(limit_kw, top), top, color="0.75", zorder=3, label="infeasible"
+    )
+    ax.plot(limit_speeds, limit_kw, "k-", lw=1.2, zorder=4, label="largest deliverable power")
+    ax.set_ylim(powers.min(), powers.max())
+    ax.set_xlabel("speed (rpm)")
+    ax.set_ylabel("power delivered to the bus (kW)")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

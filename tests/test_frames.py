@@ -1,0 +1,35 @@
+"""Park transform of the paper's appendix: round trip and balanced sets."""
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from pmsg_nmpc.frames import abc_to_dq0, dq0_to_abc
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+angle = st.floats(-20.0, 20.0, allow_nan=False)
+
+
+@given(st.tuples(finite, finite, finite), angle)
+def test_round_trip(x, theta):
+    x = np.array(x)
+    back = abc_to_dq0(dq0_to_abc(x, theta), theta)
+    assert np.allclose(back, x, atol=1e-9 * (1 + np.abs(x).max()))
+    assert np.allclose(dq0_to_abc(abc_to_dq0(x, theta), theta), x, atol=1e-9 * (1 + abs(x).max()))
+
+
+@given(st.floats(0.0, 500.0), st.floats(-np.pi, np.pi), angle)
+def test_balanced_set_maps_to_constant_dq(amplitude, phase, theta0):
+    # a cos(θ + φ - k 2π/3) with θ sweeping an electrical turn: amplitude invariant K
+    theta = theta0 + np.linspace(0.0, 2 * np.pi, 50)
+    shifts = np.array([0.0, -2 * np.pi / 3, 2 * np.pi / 3])
+    abc = amplitude * np.cos(theta[:, None] + phase + shifts)
+    dq0 = abc_to_dq0(abc, theta)
+    expected = [amplitude * np.cos(phase), amplitude * np.sin(phase), 0.0]
+    assert np.allclose(dq0, expected, atol=1e-9 * (1 + amplitude))
+
+
+def test_vectorised_over_arrays():
+    theta = np.linspace(0, 1, 7).reshape(7, 1)
+    x = np.ones((7, 4, 3))
+    assert abc_to_dq0(x, theta * np.ones((7, 4))).shape == (7, 4, 3)
