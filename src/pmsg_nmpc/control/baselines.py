@@ -93,8 +93,9 @@ class BaselineStats:
     iterations : int
         Calls of the static-optimum solver (0 for ``pi-id0``).
     status : str
-        "ok"; "saturated" when the power reference was limited; "beyond-voltage-limit"
-        when ``pi-id0``'s references need more than v_dc/2 of stator voltage.
+        "ok"; "saturated" when the power reference was limited; else
+        "beyond-voltage-limit" when ``pi-id0``'s references need more than v_dc/2 of
+        stator voltage (the inner loop cannot track them).
     power_ref : float
         Power reference after the limits (W).
     fallback : bool
@@ -306,10 +307,10 @@ class PiBaseline:
             self._integral = min(self._integral, max((alloc.power - p_ff) / p.k_i, 0.0))
         elif p.anti_windup and low:
             self._integral = max(self._integral, min(-p_ff / p.k_i, 0.0))
-        if alloc.beyond_voltage_limit:
-            status = "beyond-voltage-limit"
-        elif alloc.limited or low:
+        if alloc.limited or low:
             status = "saturated"
+        elif alloc.beyond_voltage_limit:
+            status = "beyond-voltage-limit"
         else:
             status = "ok"
         stats = BaselineStats(
