@@ -146,6 +146,32 @@ def map_command(
     typer.echo(f"wrote {out / 'map.csv'} and {out / 'map.png'}")
 
 
+@app.command()
+def simulate(
+    scenario: Annotated[
+        str, typer.Argument(help="A shipped scenario (case1, case2) or a scenario TOML file.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("results"),
+    model: Annotated[
+        str | None, typer.Option("--model", help="Plant model: averaged or switching.")
+    ] = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="Simulated time (s).")
+    ] = None,
+    no_plots: Annotated[bool, typer.Option("--no-plots", help="Skip the figures.")] = False,
+) -> None:
+    """Closed-loop simulation: timeseries.csv/.mat, metrics.json and the paper's figures."""
+    from pmsg_nmpc.run_files import run_and_write
+    from pmsg_nmpc.scenario import load_scenario
+
+    try:
+        sc = load_scenario(scenario).with_options(model=model, duration=duration)
+    except ParameterError as exc:
+        fail(str(exc))
+    out_dir = out / sc.name if out == Path("results") else out
+    run_and_write(sc, out_dir, plots=not no_plots)
+
+
 # --- commands of other modules above this line ---
 
 

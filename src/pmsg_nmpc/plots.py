@@ -48,3 +48,50 @@ def plot_operating_map(
     ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_dq_and_bus(result, bus, path: Path, title: str) -> None:
+    """Fig. 4a/5a: dq currents with their references (top), v_dc with its bounds (bottom)."""
+    t_ms = 1e3 * result["t"]
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    top.plot(t_ms, result["i_d"], color="C0", lw=1.2, label="$i_d$")
+    top.plot(t_ms, result["i_d_ref"], "--", color="C0", lw=1.0, label="$i_d^*$")
+    top.plot(t_ms, result["i_q"], color="C1", lw=1.2, label="$i_q$")
+    top.plot(t_ms, result["i_q_ref"], "--", color="C1", lw=1.0, label="$i_q^*$")
+    top.set_ylabel("dq currents (A)")
+    top.legend(ncol=4, fontsize=8, loc="best")
+    top.grid(alpha=0.3)
+    bottom.plot(t_ms, result["v_dc"], color="k", lw=1.2, label="$v_{dc}$")
+    bottom.axhline(bus.v_ref, ls="--", color="C2", lw=1.0, label="$v^*$")
+    bottom.axhline(bus.v_min, ls="--", color="C3", lw=1.0, label="bounds")
+    bottom.axhline(bus.v_max, ls="--", color="C3", lw=1.0)
+    bottom.fill_between(
+        t_ms, 0.99 * bus.v_ref, 1.01 * bus.v_ref, color="C2", alpha=0.15, label="±1 %"
+    )
+    bottom.set_ylabel("bus voltage (V)")
+    bottom.set_xlabel("time (ms)")
+    bottom.legend(ncol=4, fontsize=8, loc="best")
+    bottom.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_phase(t, i_abc, d_abc, path: Path, title: str) -> None:
+    """Fig. 4b/5b: phase currents (top) and abc modulation indices (bottom)."""
+    t_ms = 1e3 * np.asarray(t)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    for k, name in enumerate("abc"):
+        top.plot(t_ms, i_abc[:, k], lw=0.8, label=f"$i_{name}$")
+        bottom.plot(t_ms, d_abc[:, k], lw=0.8, label=f"$d_{name}$")
+    top.set_ylabel("phase currents (A)")
+    bottom.axhline(1.0, ls="--", color="C3", lw=0.8)
+    bottom.axhline(-1.0, ls="--", color="C3", lw=0.8)
+    bottom.set_ylabel("modulation index (-)")
+    bottom.set_xlabel("time (ms)")
+    for ax in (top, bottom):
+        ax.legend(ncol=3, fontsize=8, loc="upper right")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

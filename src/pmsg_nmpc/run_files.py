@@ -1,0 +1,100 @@
+"""Run a scenario with a progress bar and write its result files and metrics table."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from pmsg_nmpc.metrics import compute_metrics, phase_quantities
+from pmsg_nmpc.results import json_writer, timeseries_writers, write_atomically
+from pmsg_nmpc.scenario import Scenario
+from pmsg_nmpc.sim import SimResult
+from pmsg_nmpc.system import run_scenario
+
+
+def run_with_progress(scenario: Scenario, console: Console) -> SimResult:
+    """Run the scenario; a progress bar appears once the run has taken over a second."""
+    with Progress(
+        TextColumn(f"[bold]{scenario.name}[/] ({scenario.model})"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f} %"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+        auto_refresh=False,
+    ) as bar:
+        task = bar.add_task("run", total=1.0, visible=False)
+        start = time.perf_counter()
+
+        def progress(fraction: float) -> None:
+            if time.perf_counter() - start > 1.0:
+                bar.update(task, completed=fraction, visible=True)
+                bar.refresh()
+
+        return run_scenario(scenario, progress=progress)
+
+
+def figure_writers(result: SimResult, scenario: Scenario) -> dict:
+    """Writers of the paper's figures (Fig. 4a/5a and 4b/5b)."""
+    from pmsg_nmpc.plots import plot_dq_and_bus, plot_phase
+
+    label = f"{scenario.name}: {scenario.description}"
+    i_abc, d_abc = phase_quantities(result)
+    return {
+        "dq_currents_vdc.png": lambda p: plot_dq_and_bus(result, scenario.bus, p, label),
+        "phase_currents_duties.png": lambda p: plot_phase(result["t"], i_abc, d_abc, p, label),
+    }
+
+
+def print_metrics(metrics: dict, console: Console) -> None:
+    table = Table(title="metrics")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    rows = [
+        ("v_dc min / max (V)", f"{metrics['v_dc_min_V']:.2f} / {metrics['v_dc_max_V']:.2f}"),
+        *[
+            (
+                f"event at {e['t_s'] * 1e3:g} ms: extreme (V), settling ±1 % (ms)",
+                f"{e['v_dc_extreme_V']:.2f}, {e['settling_time_ms']:.2f}",
+            )
+            for e in metrics["events"]
+        ],
+        ("final i_d, i_q (A)", f"{metrics['i_d_final_A']:.2f}, {metrics['i_q_final_A']:.2f}"),
+        ("max |d_dq|", f"{metrics['d_abs_max']:.4f}"),
+        ("phase current rms (A)", f"{metrics['i_rms_A']:.2f}"),
+        ("copper loss (J)", f"{metrics['copper_loss_J']:.3f}"),
+        (
+            "outer solve median / p99 / max (µs)",
+            "{median:.0f} / {p99:.0f} / {max:.0f}".format(**metrics["nmpc_solve_us"]),
+        ),
+        ("outer fallbacks", str(metrics["nmpc_fallbacks"])),
+        ("regulation lost", str(metrics["regulation_lost"])),
+        ("wall time (s)", f"{metrics['wall_time_s']:.2f}"),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    console.print(table)
+
+
+def run_and_write(scenario: Scenario, out_dir: Path, plots: bool = True) -> dict:
+    """Run, write timeseries.csv/.mat, metrics.json (and figures) atomically, print table."""
+    console = Console(stderr=False)
+    wall0 = time.perf_counter()
+    result = run_with_progress(scenario, console)
+    metrics = compute_metrics(result, scenario.machine, scenario.bus)
+    metrics["wall_time_s"] = time.perf_counter() - wall0  # whole run: design, build, sim
+    metrics["scenario"] = scenario.name
+    metrics["model"] = scenario.model
+    metrics["controller"] = scenario.controller
+    writers = timeseries_writers(result)
+    if plots:
+        writers |= figure_writers(result, scenario)
+    writers["metrics.json"] = json_writer(metrics)
+    files = write_atomically(out_dir, writers)
+    print_metrics(metrics, console)
+    console.print(f"wrote {', '.join(str(f) for f in files)}")
+    return metrics

@@ -1,0 +1,229 @@
+"""Scenarios: machine, bus, speed profile, loads, controller choice and tuning, duration.
+
+A scenario is a TOML file (see ``scenarios/case1.toml``):
+
+- top level: ``name``, ``description``, ``duration_s``, ``model`` ("averaged" or
+  "switching"), ``controller`` ("nmpc", "pi-id0" or "pi-mtpa");
+- ``[machine]`` (all MachineParams fields) and ``[bus]`` (BusParams, defaults where absent);
+- ``[speed]``: ``speed_rpm = N`` (constant) or ``points = [[t_s, rpm], ...]``
+  (piecewise linear, held after the last point);
+- ``[[load]]`` segments, each with ``t_s`` (start) and ``type``: "constant_power"
+  (``power_kw``, the load's own power, or ``bus_power_kw``, the total DC power at v_ref
+  with the bleeder included), "resistive" (``resistance_ohm``) or "constant_current"
+  (``current_A``);
+- optional tuning tables ``[nmpc]``, ``[current_loop]``, ``[pi]`` with the fields of
+  NmpcParams, CurrentLoopParams and PiParams.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pmsg_nmpc.control.baselines import PiParams
+from pmsg_nmpc.control.current_loop import CurrentLoopParams
+from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, from_table, read_toml
+from pmsg_nmpc.plant.loads import (
+    ConstantCurrentLoad,
+    ConstantPowerLoad,
+    Load,
+    LoadProfile,
+    ResistiveLoad,
+)
+
+MODELS = ("averaged", "switching")
+CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa")
+SHIPPED = ("case1", "case2")
+
+
+@dataclass(frozen=True)
+class SpeedProfile:
+    """Mechanical speed, piecewise linear through ``points`` = ((t_s, speed_rpm), ...)."""
+
+    points: tuple[tuple[float, float], ...]
+
+    def __post_init__(self) -> None:
+        times = [t for t, _ in self.points]
+        if not self.points or times[0] != 0.0:
+            raise ParameterError("[speed] points: must start at t_s = 0")
+        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+            raise ParameterError(f"[speed] points: times {times} must increase")
+        if any(not n > 0 for _, n in self.points):
+            raise ParameterError("[speed] speed_rpm: must be positive (generating)")
+
+    def rpm(self, t: float) -> float:
+        """Speed (rpm) at time t (s)."""
+        times = [p[0] for p in self.points]
+        k = bisect.bisect_right(times, t) - 1
+        if k >= len(self.points) - 1:
+            return self.points[-1][1]
+        (t0, n0), (t1, n1) = self.points[k], self.points[k + 1]
+        return n0 + (n1 - n0) * (t - t0) / (t1 - t0)
+
+    @property
+    def is_constant(self) -> bool:
+        return len({n for _, n in self.points}) == 1
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a closed-loop run needs (SI units; duration in s)."""
+
+    name: str
+    machine: MachineParams
+    bus: BusParams
+    speed: SpeedProfile
+    load: LoadProfile
+    duration: float
+    model: str = "averaged"
+    controller: str = "nmpc"
+    description: str = ""
+    nmpc: NmpcParams = field(default_factory=NmpcParams)
+    current_loop: CurrentLoopParams = field(default_factory=CurrentLoopParams)
+    pi: PiParams = field(default_factory=PiParams)
+
+    def __post_init__(self) -> None:
+        if not self.duration > 0:
+            raise ParameterError(f"duration_s = {self.duration!r}: must be positive")
+        if self.model not in MODELS:
+            raise ParameterError(f"model = {self.model!r}: must be one of {', '.join(MODELS)}")
+        if self.controller not in CONTROLLERS:
+            raise ParameterError(
+                f"controller = {self.controller!r}: must be one of {', '.join(CONTROLLERS)}"
+            )
+
+    def with_options(self, **changes: Any) -> Scenario:
+        """A copy with some fields changed (e.g. model, duration, controller)."""
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+def _load_segment(entry: Any, bus: BusParams, where: str) -> tuple[float, Load]:
+    if not isinstance(entry, dict):
+        raise ParameterError(f"{where}: must be a table")
+    entry = dict(entry)
+    t = entry.pop("t_s", None)
+    kind = entry.pop("type", None)
+    if not isinstance(t, int | float) or isinstance(t, bool):
+        raise ParameterError(f"{where}: t_s = {t!r}: must be a number (s)")
+    allowed = {
+        "constant_power": {"power_kw", "bus_power_kw", "v_knee_V"},
+        "resistive": {"resistance_ohm"},
+        "constant_current": {"current_A"},
+    }
+    if kind not in allowed:
+        raise ParameterError(f"{where}: type = {kind!r}: must be one of {', '.join(allowed)}")
+    unknown = sorted(set(entry) - allowed[kind])
+    if unknown:
+        raise ParameterError(f"{where}: unknown key(s) {', '.join(unknown)} for type {kind}")
+    for key, value in entry.items():
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ParameterError(f"{where}: {key} = {value!r}: must be a number")
+    if kind == "resistive":
+        if "resistance_ohm" not in entry:
+            raise ParameterError(f"{where}: missing key resistance_ohm")
+        return float(t), ResistiveLoad(float(entry["resistance_ohm"]))
+    if kind == "constant_current":
+        if "current_A" not in entry:
+            raise ParameterError(f"{where}: missing key current_A")
+        return float(t), ConstantCurrentLoad(float(entry["current_A"]))
+    if ("power_kw" in entry) == ("bus_power_kw" in entry):
+        raise ParameterError(f"{where}: give exactly one of power_kw, bus_power_kw")
+    if "power_kw" in entry:
+        power = 1e3 * entry["power_kw"]
+    else:  # total DC power at v_ref: the bleeder takes its share
+        power = 1e3 * entry["bus_power_kw"] - bus.v_ref**2 / bus.R
+    knee = {"v_knee": float(entry["v_knee_V"])} if "v_knee_V" in entry else {}
+    return float(t), ConstantPowerLoad(power, **knee)
+
+
+def _speed(table: Any, where: str) -> SpeedProfile:
+    if not isinstance(table, dict) or len(table) != 1 or not {"speed_rpm", "points"} & set(table):
+        raise ParameterError(f"{where}: give either speed_rpm = N or points = [[t_s, rpm], ...]")
+    if "speed_rpm" in table:
+        n = table["speed_rpm"]
+        if not isinstance(n, int | float) or isinstance(n, bool):
+            raise ParameterError(f"{where}: speed_rpm = {n!r}: must be a number")
+        return SpeedProfile(((0.0, float(n)),))
+    pts = table["points"]
+    try:
+        return SpeedProfile(tuple((float(t), float(n)) for t, n in pts))
+    except (TypeError, ValueError):
+        raise ParameterError(f"{where}: points = {pts!r}: must be [[t_s, rpm], ...]") from None
+
+
+def _tuning(cls: type, data: dict, key: str, where: str) -> Any:
+    table = data.get(key, {})
+    if isinstance(table, dict):  # TOML arrays arrive as lists; parameter fields are tuples
+        table = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    return from_table(cls, table, f"{where} [{key}]")
+
+
+def load_scenario(source: str | Path) -> Scenario:
+    """A shipped scenario by name ("case1", "case2") or a scenario TOML file."""
+    if str(source) in SHIPPED:
+        text_file = resources.files("pmsg_nmpc.scenarios") / f"{source}.toml"
+        with resources.as_file(text_file) as path:
+            return _scenario_from(read_toml(path), str(source))
+    path = Path(source)
+    if path.suffix != ".toml" and not path.exists():
+        raise ParameterError(
+            f"scenario {source!r}: not a shipped scenario ({', '.join(SHIPPED)}) nor a file"
+        )
+    return _scenario_from(read_toml(path), str(path))
+
+
+def _scenario_from(data: dict, where: str) -> Scenario:
+    known = {
+        "name", "description", "duration_s", "model", "controller",
+        "machine", "bus", "speed", "load", "nmpc", "current_loop", "pi",
+    }  # fmt: skip
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ParameterError(f"{where}: unknown key(s) {', '.join(unknown)}")
+    for key in ("machine", "speed", "load", "duration_s"):
+        if key not in data:
+            raise ParameterError(
+                f"{where}: missing [{key}]"
+                if key != "duration_s"
+                else f"{where}: missing duration_s"
+            )
+    machine = from_table(MachineParams, data["machine"], f"{where} [machine]")
+    bus = from_table(BusParams, data.get("bus", {}), f"{where} [bus]")
+    loads = data["load"]
+    if not isinstance(loads, list) or not loads:
+        raise ParameterError(f"{where}: [[load]] must be one or more tables")
+    segments = tuple(
+        _load_segment(e, bus, f"{where} [[load]] #{k + 1}") for k, e in enumerate(loads)
+    )
+    try:
+        load = LoadProfile(segments)
+    except ParameterError as exc:
+        raise ParameterError(f"{where}: {exc}") from None
+    duration = data["duration_s"]
+    if not isinstance(duration, int | float) or isinstance(duration, bool):
+        raise ParameterError(f"{where}: duration_s = {duration!r}: must be a number (s)")
+    for key in ("name", "description", "model", "controller"):
+        if key in data and not isinstance(data[key], str):
+            raise ParameterError(f"{where}: {key} = {data[key]!r}: must be a string")
+    try:
+        return Scenario(
+            name=data.get("name", Path(where).stem),
+            description=data.get("description", ""),
+            machine=machine,
+            bus=bus,
+            speed=_speed(data["speed"], f"{where} [speed]"),
+            load=load,
+            duration=float(duration),
+            model=data.get("model", "averaged"),
+            controller=data.get("controller", "nmpc"),
+            nmpc=_tuning(NmpcParams, data, "nmpc", where),
+            current_loop=_tuning(CurrentLoopParams, data, "current_loop", where),
+            pi=_tuning(PiParams, data, "pi", where),
+        )
+    except ParameterError as exc:
+        msg = str(exc)
+        raise ParameterError(msg if msg.startswith(where) else f"{where}: {msg}") from None
