@@ -408,3 +408,59 @@ def test_bad_arguments_are_parameter_errors():
         SwitchingPlant(MACHINE, BusParams(), dead_time=10e-6)
     with pytest.raises(RuntimeError):
         plant.stop_recording()
+
+
+# ------------------------------------------------------------ closed loop (issue 6 targets)
+
+
+@cache
+def closed_loop_runs(case):
+    """The shipped scenario run on the switching and on the averaged model."""
+    from pmsg_nmpc.scenario import load_scenario
+    from pmsg_nmpc.system import run_scenario
+
+    scenario = load_scenario(case)
+    return scenario, {
+        model: run_scenario(scenario.with_options(model=model))
+        for model in ("switching", "averaged")
+    }
+
+
+@pytest.mark.parametrize("case", ["case1", "case2"])
+def test_closed_loop_on_switching_model_meets_the_targets(case):
+    # Same targets as on the averaged model: v_dc inside [v_min, v_max] throughout and
+    # back within ±1 % of v_ref within 10 ms of every load event; at the end of each load
+    # level (last 10 ms, every sample) the currents within 0.5 A of the static optimum
+    # (with r_s, which the NMPC's model includes) and within 0.5 A / 0.5 V of the averaged
+    # run; |d| ≥ 0.99 at 81 kW (case 2: the voltage limit binds).
+    from pmsg_nmpc.control.optimal import optimal_currents
+    from pmsg_nmpc.metrics import compute_metrics, level_windows
+
+    scenario, runs = closed_loop_runs(case)
+    sw, av = runs["switching"], runs["averaged"]
+    bus = scenario.bus
+    assert not sw.ended_early and sw.regulation_lost_at is None
+    v = sw["v_dc"]
+    assert bus.v_min <= v.min() and v.max() <= bus.v_max
+    metrics = compute_metrics(sw, scenario.machine, bus)
+    assert len(metrics["events"]) == len(scenario.load.event_times) >= 1
+    for event in metrics["events"]:
+        assert event["settling_time_ms"] <= 10.0
+
+    t = sw["t"]
+    np.testing.assert_array_equal(t, av["t"])
+    speed = scenario.speed.rpm(0.0)
+    for start, end in level_windows(sw):
+        load = scenario.load.at(start)
+        p_bus = load.power + bus.v_ref**2 / bus.R  # constant-power load + bleeder
+        opt = optimal_currents(scenario.machine, speed, p_bus, bus.v_ref, include_rs=True)
+        window = (t >= end - 0.01) & (t < end)
+        assert np.abs(sw["i_d"][window] - opt.i_d).max() < 0.5
+        assert np.abs(sw["i_q"][window] - opt.i_q).max() < 0.5
+        assert np.abs(sw["i_d"][window] - av["i_d"][window]).max() < 0.5
+        assert np.abs(sw["i_q"][window] - av["i_q"][window]).max() < 0.5
+        assert np.abs(sw["v_dc"][window] - av["v_dc"][window]).max() < 0.5
+        if abs(p_bus - 81e3) < 1.0:
+            d_abs = np.hypot(sw["d_d"][window], sw["d_q"][window])
+            assert d_abs.max() >= 0.99
+            assert opt.binding == "voltage"
