@@ -1,0 +1,201 @@
+"""Closed loop on the averaged plant: the paper's case studies (Section V) and the files."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.io import loadmat
+from typer.testing import CliRunner
+
+from pmsg_nmpc.cli import app
+from pmsg_nmpc.control.optimal import optimal_currents
+from pmsg_nmpc.metrics import compute_metrics
+from pmsg_nmpc.results import TIMESERIES_COLUMNS, write_atomically
+from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.system import run_scenario
+
+
+@pytest.fixture(scope="module", params=["case1", "case2"])
+def case(request):
+    sc = load_scenario(request.param)
+    result = run_scenario(sc)
+    return sc, result, compute_metrics(result, sc.machine, sc.bus)
+
+
+def test_voltage_within_bounds_and_settles_within_10_ms(case):
+    sc, _, m = case
+    assert sc.bus.v_min <= m["v_dc_min_V"] and m["v_dc_max_V"] <= sc.bus.v_max
+    assert len(m["events"]) == len(sc.load.event_times)
+    for event in m["events"]:
+        assert event["settling_time_ms"] <= 10.0  # the paper's claim, ±1 % of 540 V
+    assert not m["regulation_lost"] and m["nmpc_fallbacks"] == 0
+
+
+def test_starts_in_steady_state(case):
+    """Before the first event v_dc and the currents are flat (the pre-roll worked)."""
+    sc, r, _ = case
+    before = r["t"] < sc.load.event_times[0]
+    assert np.ptp(r["v_dc"][before]) < 0.05  # V
+    assert np.ptp(r["i_d"][before]) < 0.05 and np.ptp(r["i_q"][before]) < 0.05  # A
+
+
+def test_steady_state_currents_are_the_static_optimum(case):
+    """At the end of each load level, (i_d, i_q) = optimum with r_s at the simulated v_dc.
+
+    The power is what the load and the bleeder draw at that v_dc. Tolerance 0.5 A (the
+    issue's); the residual is the NMPC's slow tail, not a model difference.
+    """
+    sc, _, m = case
+    for level in m["levels"]:
+        v = level["v_dc_end_V"]
+        seg = sc.load.at(level["t_end_s"])
+        power = v * seg.current(v) + v**2 / sc.bus.R
+        o = optimal_currents(sc.machine, sc.speed.rpm(0.0), power, v, include_rs=True)
+        assert abs(level["i_d_end_A"] - o.i_d) < 0.5
+        assert abs(level["i_q_end_A"] - o.i_q) < 0.5
+
+
+def test_inner_loop_tracks_much_faster_than_the_nmpc_period(case):
+    """Within 10 inner samples (0.25 ms, half the NMPC period) of each reference update the
+    currents are within 1 A of the references, wherever the modulator is not saturated
+    (saturated, the voltage to track does not exist: case 2 at 81 kW)."""
+    _, r, _ = case
+    k = np.arange(len(r["t"]))
+    period = k // 20
+    d_abs = np.hypot(r["d_d"], r["d_q"])
+    saturated = np.zeros(period.max() + 1, bool)
+    np.logical_or.at(saturated, period, d_abs > 0.99)
+    err = np.hypot(r["i_d"] - r["i_d_ref"], r["i_q"] - r["i_q_ref"])
+    check = (k % 20 >= 10) & ~saturated[period]
+    assert check.sum() > len(k) / 4
+    assert err[check].max() < 1.0
+
+
+def test_case2_voltage_limit_binds_at_81kW_only(case):
+    sc, _, m = case
+    if sc.name != "case2":
+        pytest.skip("case 2 only")
+    low, high, back = m["levels"]
+    assert high["d_abs_max"] >= 0.99  # the paper: modulation indices reach ±1
+    assert low["d_abs_max"] < 0.99
+    # the final 34 kW level: after the transient the modulation returns inside
+    assert optimal_currents(sc.machine, 8000, 34e3, 540.0).binding == "none"
+    assert optimal_currents(sc.machine, 8000, 81e3, 540.0).binding == "voltage"
+
+
+def test_simulate_cli_writes_every_file(tmp_path):
+    res = CliRunner().invoke(
+        app, ["simulate", "case1", "--out", str(tmp_path), "--duration", "0.05"]
+    )
+    assert res.exit_code == 0, res.output
+    header = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header) == TIMESERIES_COLUMNS
+    data = np.loadtxt(tmp_path / "timeseries.csv", delimiter=",", skiprows=1)
+    assert data.shape == (2000, len(TIMESERIES_COLUMNS))
+    assert np.allclose(np.diff(data[:, 0]), 25e-6)
+    mat = loadmat(tmp_path / "timeseries.mat")
+    assert np.allclose(mat["v_dc_V"].ravel(), data[:, 1])
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    for key in (
+        "v_dc_min_V",
+        "v_dc_max_V",
+        "events",
+        "i_d_final_A",
+        "i_q_final_A",
+        "d_abs_max",
+        "i_rms_A",
+        "copper_loss_J",
+        "nmpc_solve_us",
+        "nmpc_fallbacks",
+        "wall_time_s",
+    ):
+        assert key in m
+    assert set(m["nmpc_solve_us"]) == {"median", "p99", "max"}
+    assert {"t_s", "v_dc_extreme_V", "settling_time_ms"} <= set(m["events"][0])
+    # phase currents are the inverse Park transform of the dq currents (peak-valued)
+    amp = np.hypot(data[:, 3], data[:, 4])
+    assert np.allclose(np.max(np.abs(data[:, 9:12]), axis=1) <= amp + 1e-9, True)
+    assert (tmp_path / "dq_currents_vdc.png").stat().st_size > 10_000
+    assert (tmp_path / "phase_currents_duties.png").stat().st_size > 10_000
+    assert not list(tmp_path.glob(".partial-*"))
+
+
+def test_failed_write_leaves_nothing(tmp_path):
+    def broken(path):
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        write_atomically(tmp_path, {"a.csv": lambda p: p.write_text("x"), "b.json": broken})
+    assert list(tmp_path.iterdir()) == []
+
+
+BAD = [
+    ("duration_s = 0.1\n", "missing [machine]"),
+    ("", "missing [machine]"),
+    ("sped = 3\n", "unknown key(s) sped"),
+    ('[[load]]\nt_s = 0.0\ntype = "magic"\n', "type = 'magic'"),
+    ('[[load]]\nt_s = 0.0\ntype = "constant_power"\n', "exactly one of power_kw, bus_power_kw"),
+    ('[[load]]\nt_s = 0.0\ntype = "resistive"\nresistance_ohm = -1.0\n', "resistance"),
+    ('[[load]]\nt_s = 0.01\ntype = "constant_current"\ncurrent_A = 5.0\n', "first segment"),
+    (
+        '[[load]]\nt_s = 0.0\ntype = "constant_current"\ncurrent_A = 5.0\nwatts = 1\n',
+        "unknown key(s) watts",
+    ),
+]
+
+
+@pytest.mark.parametrize(("extra", "words"), BAD)
+def test_bad_scenario_files(tmp_path, extra, words):
+    text = load_scenario_text().replace(
+        '[[load]]\nt_s = 0.04\ntype = "constant_power"\nbus_power_kw = 62.25\n', ""
+    )
+    if extra.startswith("[[load]]"):
+        head, _, _ = text.partition("[[load]]")
+        text = head + extra
+    elif extra.startswith("sped ="):
+        text = extra + text
+    elif extra.startswith("duration_s"):
+        text = extra + "[speed]\nspeed_rpm = 7000.0\n"
+    else:
+        text = extra
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    res = CliRunner().invoke(app, ["simulate", str(f), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.output
+    assert len(res.stderr.strip().splitlines()) == 1 and words in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_unknown_scenario_name():
+    res = CliRunner().invoke(app, ["simulate", "case9"])
+    assert res.exit_code == 2 and "not a shipped scenario" in res.stderr
+
+
+def test_users_own_scenario_runs(tmp_path):
+    """A user's file (resistive load step, speed ramp, other tuning) runs the same way."""
+    text = load_scenario_text()
+    head, _, _ = text.partition("[speed]")
+    head = head.replace('name = "case1"', 'name = "mine"').replace(
+        "duration_s = 0.1", "duration_s = 0.03"
+    )
+    f = tmp_path / "mine.toml"
+    f.write_text(
+        head
+        + "[speed]\npoints = [[0.0, 6000.0], [0.03, 6500.0]]\n"
+        + '[[load]]\nt_s = 0.0\ntype = "resistive"\nresistance_ohm = 10.0\n'
+        + '[[load]]\nt_s = 0.01\ntype = "resistive"\nresistance_ohm = 6.0\n'
+        + "[nmpc]\nN = 8\n"
+    )
+    sc = load_scenario(f)
+    assert sc.nmpc.N == 8 and sc.speed.rpm(0.015) == pytest.approx(6250.0)
+    r = run_scenario(sc)
+    m = compute_metrics(r, sc.machine, sc.bus)
+    assert not m["regulation_lost"] and math.isfinite(m["events"][0]["settling_time_ms"])
+    assert r["speed_rpm"][-1] == pytest.approx(6500.0, abs=1.0)
+
+
+def load_scenario_text():
+    from importlib import resources
+
+    return (resources.files("pmsg_nmpc.scenarios") / "case1.toml").read_text()
