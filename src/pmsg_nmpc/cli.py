@@ -172,6 +172,41 @@ def simulate(
     run_and_write(sc, out_dir, plots=not no_plots)
 
 
+@app.command()
+def compare(
+    scenario: Annotated[
+        str, typer.Argument(help="A shipped scenario (case1, case2) or a scenario TOML file.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("results/compare"),
+    model: Annotated[
+        str | None,
+        typer.Option("--model", help="Plant model: averaged or switching (default: scenario's)."),
+    ] = None,
+    controllers: Annotated[
+        str, typer.Option("--controllers", help="Comma-separated outer controllers to compare.")
+    ] = "nmpc,pi-id0,pi-mtpa",
+) -> None:
+    """Run outer controllers side by side: comparison.csv/.json, overlay figures, a table."""
+    from rich.console import Console
+
+    from pmsg_nmpc.compare import comparison_table, parse_controllers, run_comparison, write_outputs
+    from pmsg_nmpc.scenario import load_scenario
+
+    try:
+        names = parse_controllers(controllers)
+        sc = load_scenario(scenario).with_options(model=model)
+    except ParameterError as exc:
+        fail(str(exc))
+    out_dir = out / f"{sc.name}_{sc.model}" if out == Path("results/compare") else out
+    status = Console(stderr=True)
+    comparison = run_comparison(
+        sc, names, on_start=lambda name: status.print(f"running {name} on the {sc.model} model")
+    )
+    paths = write_outputs(comparison, out_dir)
+    Console().print(comparison_table(comparison))
+    status.print("wrote " + ", ".join(str(p) for p in paths))
+
+
 # --- commands of other modules above this line ---
 
 
