@@ -207,6 +207,69 @@ def compare(
     status.print("wrote " + ", ".join(str(p) for p in paths))
 
 
+@app.command("tune-current")
+def tune_current(
+    speed_rpm: Annotated[
+        float, typer.Option("--speed-rpm", help="Mechanical speed of the step test (rpm).")
+    ] = 7000.0,
+    integral: Annotated[
+        bool, typer.Option("--integral", help="Add the integral (disturbance) action.")
+    ] = False,
+    machine: MachineOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Design the 25 µs current loop (SDP gains) and step-test it on the averaged plant at 540 V."""
+    from pmsg_nmpc.control.current_loop import CurrentLoopParams, tuning_report
+
+    m = machine_from_option(machine)
+    if not 0 <= speed_rpm <= m.n_max_rpm:
+        fail(f"--speed-rpm = {speed_rpm}: must be in [0, {m.n_max_rpm:g}] rpm")
+    report = tuning_report(m, speed_rpm, CurrentLoopParams(integral_action=integral))
+    if as_json:
+        print_json(report)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    def poles(pairs: list[list[float]]) -> str:
+        return ", ".join(f"{re:.3f}{im:+.3f}j" for re, im in pairs)
+
+    table = Table(title=f"Current loop, T_s = 25 µs, delay 1, step test at {speed_rpm:g} rpm")
+    table.add_column("quantity")
+    table.add_column("d axis", justify="right")
+    table.add_column("q axis", justify="right")
+    k_d, k_q = report["K_d"], report["K_q"]
+    table.add_row(
+        "K (V/A, V/V)", ", ".join(f"{k:.4g}" for k in k_d), ", ".join(f"{k:.4g}" for k in k_q)
+    )
+    table.add_row("T (V/A)", f"{report['T_d']:.4g}", f"{report['T_q']:.4g}")
+    table.add_row("closed-loop poles", poles(report["poles_d"]), poles(report["poles_q"]))
+    table.add_row(
+        "observer gain", f"{report['observer_gain_d']:.3f}", f"{report['observer_gain_q']:.3f}"
+    )
+    table.add_row(
+        "settling, 2 % (samples)",
+        str(report["settling_samples_d"]),
+        str(report["settling_samples_q"]),
+    )
+    table.add_row(
+        "overshoot (%)", f"{report['overshoot_pct_d']:.2f}", f"{report['overshoot_pct_q']:.2f}"
+    )
+    table.add_row(
+        "cross-coupling (%)",
+        f"{report['cross_coupling_pct_d']:.2f}",
+        f"{report['cross_coupling_pct_q']:.2f}",
+    )
+    console = Console()
+    console.print(table)
+    a, b = report["step_point_a_A"], report["step_point_b_A"]
+    console.print(
+        f"spectral radius {report['spectral_radius']:.4f}; steps between "
+        f"({a[0]:.1f}, {a[1]:.1f}) A and ({b[0]:.1f}, {b[1]:.1f}) A, "
+        f"peak |d| {report['peak_duty']:.3f}"
+    )
+
+
 # --- commands of other modules above this line ---
 
 

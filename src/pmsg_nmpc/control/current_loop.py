@@ -755,3 +755,50 @@ def step_test_suite(
         cross_coupling_pct_q=max(r.cross_coupling_pct for r in by_axis["q"]),
         responses=responses,
     )
+
+
+def _complex_list(values) -> list[list[float]]:
+    return [[float(np.real(z)), float(np.imag(z))] for z in values]
+
+
+def tuning_report(
+    machine: MachineParams,
+    speed_rpm: float,
+    params: CurrentLoopParams | None = None,
+    v_dc: float = 540.0,
+) -> dict:
+    """Design the loop and step-test it at ``speed_rpm``; a JSON-ready summary (SI units).
+
+    Gains are physical: K_d, K_q = [k_i (V/A), k_u (V/V)] with delay 1; poles are
+    [real, imag] pairs. The step test is ``step_test_suite`` at fixed v_dc.
+    """
+    design = design_current_loop(machine, params)
+    summary = step_test_suite(CurrentController(design), speed_rpm, v_dc=v_dc)
+    return {
+        "speed_rpm": float(speed_rpm),
+        "v_dc_V": float(v_dc),
+        "T_s_s": design.params.T_s,
+        "delay_samples": design.params.delay,
+        "decoupling": design.params.decoupling,
+        "integral_action": design.params.integral_action,
+        "pole_region": {"center": design.params.pole_center, "radius": design.params.pole_radius},
+        "K_d": design.d.K[0].tolist(),
+        "K_q": design.q.K[0].tolist(),
+        "T_d": design.d.T,
+        "T_q": design.q.T,
+        "poles_d": _complex_list(design.d.closed_loop_poles),
+        "poles_q": _complex_list(design.q.closed_loop_poles),
+        "spectral_radius": design.spectral_radius,
+        "observer_gain_d": design.d.observer_gain,
+        "observer_gain_q": design.q.observer_gain,
+        "regulator_residual": max(design.d.regulator.residual, design.q.regulator.residual),
+        "step_point_a_A": list(summary.point_a),
+        "step_point_b_A": list(summary.point_b),
+        "settling_samples_d": summary.settling_samples_d,
+        "settling_samples_q": summary.settling_samples_q,
+        "overshoot_pct_d": summary.overshoot_pct_d,
+        "overshoot_pct_q": summary.overshoot_pct_q,
+        "cross_coupling_pct_d": summary.cross_coupling_pct_d,
+        "cross_coupling_pct_q": summary.cross_coupling_pct_q,
+        "peak_duty": max(r.peak_duty for r in summary.responses),
+    }
