@@ -203,7 +203,10 @@ def compare(
         sc, names, on_start=lambda name: status.print(f"running {name} on the {sc.model} model")
     )
     paths = write_outputs(comparison, out_dir)
-    Console().print(comparison_table(comparison))
+    table_console = Console()
+    if not table_console.is_terminal:  # piped: do not squeeze the table into 80 columns
+        table_console = Console(width=160)
+    table_console.print(comparison_table(comparison))
     status.print("wrote " + ", ".join(str(p) for p in paths))
 
 
