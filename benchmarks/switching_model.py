@@ -14,7 +14,7 @@ Measures, on this machine:
    instants), on the same operating point, if motulator can be imported. On Python 3.11
    pip only offers motulator 0.5 (≥ 0.6 needs 3.12), whose API this script uses; run it
    from an environment that has it, e.g. a venv with ``pip install motulator==0.5.0``.
-   It also prints both models' end states: with ``--peer-rtol 1e-10`` they agree to ~1e-6.
+   It also prints both models' end states and their largest difference.
 
 Times are the best of R repeats (the machine is shared).
 """
@@ -186,6 +186,7 @@ def main() -> None:
         print(f"motulator 0.5 carrier comparison: {1e6 * wall:7.1f} µs per 25 µs sample")
         print(f"  end state (v_dc, i_d, i_q): motulator {np.round(theirs, 3)}")
         print(f"                              ours      {np.round(ours, 3)}")
+        print(f"  largest difference: {np.abs(theirs - ours).max():.1e} (V or A)")
 
 
 if __name__ == "__main__":
