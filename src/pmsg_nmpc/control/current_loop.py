@@ -431,12 +431,21 @@ class CurrentController:
         v_limit = self._d_max * half_vdc
         alpha = _step_fraction_within_circle(h0, h1, g0, g1, v_limit)
         self.saturated = alpha < 1.0
-        v_d = h0 + alpha * g0
-        v_q = h1 + alpha * g1
-        magnitude = math.hypot(v_d, v_q)
-        if magnitude > v_limit:  # even holding is beyond the circle: shorten radially
-            v_d *= v_limit / magnitude
-            v_q *= v_limit / magnitude
+        if alpha > 0.0:
+            v_d = h0 + alpha * g0
+            v_q = h1 + alpha * g1
+        else:
+            # Even holding needs the whole circle (the reference, or where an infeasible
+            # one led, is beyond the voltage limit): apply the whole command shortened
+            # radially, the nearest voltage to it. The outer loop must keep references
+            # inside the voltage ellipse; here the currents cannot be held.
+            v_d = h0 + g0
+            v_q = h1 + g1
+            magnitude = math.hypot(v_d, v_q)
+            self.saturated = magnitude > v_limit
+            if self.saturated:
+                v_d *= v_limit / magnitude
+                v_q *= v_limit / magnitude
         d_d = v_d / half_vdc
         d_q = v_q / half_vdc
 
@@ -448,7 +457,7 @@ class CurrentController:
 
 
 def _step_fraction_within_circle(h0: float, h1: float, g0: float, g1: float, radius: float):
-    """Largest α in [0, 1] with |h + α g| ≤ radius (0 if h itself is outside)."""
+    """Largest α in [0, 1] with |h + α g| ≤ radius (0 if h itself is on or outside it)."""
     hh = h0 * h0 + h1 * h1
     r2 = radius * radius
     if hh >= r2:
