@@ -1,0 +1,230 @@
+"""C code generation of the SQP solver, compiled once and cached on disk, called via ctypes.
+
+CasADi generates the whole sqpmethod + qrqp solver as one C file. We add four exported
+variables that the generated code does not give back (iteration count, last primal and
+dual infeasibility, QP failures) by patching a few exactly-matched lines of it; if the
+lines are not found (another CasADi version) the build fails with ``CodegenError`` and
+the controller falls back to the ``sqp`` backend.
+
+The shared library is compiled with the system C compiler (``$CC``, else ``cc``, else
+``gcc``; ``-O3 -fPIC -shared``) into the cache directory ``$PMSG_NMPC_CACHE``, else
+``$XDG_CACHE_HOME/pmsg-nmpc``, else ``~/.cache/pmsg-nmpc``, under a SHA-256 of the problem
+data, the CasADi version, the compiler command and the source of this package's
+formulation and generator, so a change of any of these builds a new library and an
+unchanged problem is never compiled twice. Writes are atomic (temporary file, rename).
+
+Calls go through ctypes on buffers allocated once: no numpy → DM conversion per call.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+FUNCTION_NAME = "pmsg_nmpc_sqp"
+CFLAGS = ("-O3", "-fPIC", "-shared")
+
+_EXPORTS = """
+CASADI_SYMBOL_EXPORT casadi_int pmsg_nmpc_iterations = 0;
+CASADI_SYMBOL_EXPORT casadi_int pmsg_nmpc_qp_failures = 0;
+CASADI_SYMBOL_EXPORT casadi_real pmsg_nmpc_pr_inf = 0;
+CASADI_SYMBOL_EXPORT casadi_real pmsg_nmpc_du_inf = 0;
+"""
+
+# (pattern, replacement) applied once each to the generated source; each must match once.
+_PATCHES = (
+    (
+        r"(static int casadi_f\d+\([^)]*\) \{\n  casadi_int iter_count=0[^;]*;\n)",
+        r"\1  pmsg_nmpc_iterations = 0; pmsg_nmpc_qp_failures = 0;\n",
+    ),
+    (
+        r"(    du_inf = casadi_norm_inf\(\d+, d->gLag\);\n)",
+        r"\1    pmsg_nmpc_pr_inf = pr_inf; pmsg_nmpc_du_inf = du_inf;\n",
+    ),
+    (r"(    iter_count\+\+;\n)", r"\1    pmsg_nmpc_iterations = iter_count;\n"),
+    (
+        r"(    ret = casadi_f\d+\(d->arg, d->res, d->iw, d->w, 0\);\n)",
+        r"\1    if (ret) pmsg_nmpc_qp_failures++;\n",
+    ),
+)
+
+
+class CodegenError(RuntimeError):
+    """The solver could not be generated, compiled or loaded."""
+
+
+def find_compiler() -> str | None:
+    """Path of the system C compiler ($CC, cc or gcc), or None."""
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name:
+            path = shutil.which(name)
+            if path:
+                return path
+    return None
+
+
+def cache_dir() -> Path:
+    """Directory of the compiled solvers (see the module docstring for the order)."""
+    env = os.environ.get("PMSG_NMPC_CACHE")
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
+    return base / "pmsg-nmpc"
+
+
+def cache_key(problem_data: dict, solver_options: dict, compiler: str) -> str:
+    """SHA-256 (hex) of everything that determines the compiled library."""
+    here = Path(__file__).parent
+    sources = [(here / name).read_bytes() for name in ("formulation.py", "codegen.py")]
+    payload = json.dumps(
+        {
+            "problem": problem_data,
+            "options": solver_options,
+            "casadi": ca.__version__,
+            "compiler": [compiler, *CFLAGS],
+        },
+        sort_keys=True,
+        default=repr,
+    ).encode()
+    digest = hashlib.sha256(payload)
+    for src in sources:
+        digest.update(hashlib.sha256(src).digest())
+    return digest.hexdigest()
+
+
+def patch_source(source: str) -> str:
+    """Add the exported statistics to CasADi's generated sqpmethod source."""
+    for pattern, replacement in _PATCHES:
+        source, count = re.subn(pattern, replacement, source)
+        if count != 1:
+            raise CodegenError(
+                f"generated solver source has {count} matches of {pattern!r} (expected 1); "
+                f"this CasADi version ({ca.__version__}) is not supported by the generator"
+            )
+    first = re.search(r"static int casadi_f\d+\(", source)
+    assert first is not None  # the first patch matched it
+    return source[: first.start()] + _EXPORTS + source[first.start() :]
+
+
+def compiled_library(build_solver: Callable[[], ca.Function], key: str, compiler: str) -> Path:
+    """Path of the cached shared library for ``key``; generate and compile it if absent.
+
+    ``build_solver`` makes the CasADi sqpmethod Function named FUNCTION_NAME; it is called
+    only on a cache miss.
+    """
+    directory = cache_dir()
+    target = directory / f"nmpc_{key[:32]}.so"
+    if target.exists():
+        return target
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=directory) as tmp:
+            cg = ca.CodeGenerator(f"{FUNCTION_NAME}.c", {"with_header": False})
+            cg.add(build_solver())
+            cg.generate(tmp + os.sep)
+            c_file = Path(tmp) / f"{FUNCTION_NAME}.c"
+            c_file.write_text(patch_source(c_file.read_text()))
+            so_tmp = Path(tmp) / "solver.so"
+            proc = subprocess.run(
+                [compiler, *CFLAGS, str(c_file), "-o", str(so_tmp), "-lm"],
+                capture_output=True,
+                text=True,
+                check=False,
+            )
+            if proc.returncode != 0:
+                raise CodegenError(f"{compiler} failed: {proc.stderr.strip()[:2000]}")
+            os.replace(so_tmp, target)  # atomic: a concurrent build leaves one good file
+    except OSError as exc:
+        raise CodegenError(f"cannot build the solver in {directory}: {exc}") from exc
+    return target
+
+
+class CompiledSolver:
+    """The generated sqpmethod solver, loaded with ctypes, with buffers allocated once.
+
+    ``inputs`` are the solver's arguments (x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0),
+    ``outputs`` its results (x, f, g, lam_x, lam_g, lam_p), as numpy arrays the C code
+    reads and writes in place. The bound buffers are filled once at construction.
+
+    The generated code keeps a static per-process memory slot; calls must not overlap
+    (one step at a time per process), which is how a controller is used.
+    """
+
+    def __init__(self, library: Path, n_w: int, n_g: int, n_p: int, bounds: tuple) -> None:
+        try:
+            lib = ctypes.CDLL(str(library))
+            fn = getattr(lib, FUNCTION_NAME)
+            work = getattr(lib, f"{FUNCTION_NAME}_work")
+        except (OSError, AttributeError) as exc:
+            raise CodegenError(f"cannot load {library}: {exc}") from exc
+        self.library = library
+        c_int = ctypes.c_longlong  # casadi_int of the generated code
+        sizes = [c_int() for _ in range(4)]
+        work(*[ctypes.byref(s) for s in sizes])
+        n_arg, n_res, n_iw, n_wk = (s.value for s in sizes)
+        lbw, ubw, lbg, ubg = bounds
+        self.inputs = [
+            np.zeros(n_w),
+            np.zeros(n_p),
+            np.array(lbw, dtype=float),
+            np.array(ubw, dtype=float),
+            np.array(lbg, dtype=float),
+            np.array(ubg, dtype=float),
+            np.zeros(n_w),
+            np.zeros(n_g),
+        ]
+        self.outputs = [np.zeros(n_w), np.zeros(1), np.zeros(n_g), np.zeros(n_w)]
+        self.outputs += [np.zeros(n_g), np.zeros(n_p)]
+        ptr = ctypes.c_void_p
+        self._arg = (ptr * n_arg)(*[a.ctypes.data for a in self.inputs])
+        self._res = (ptr * n_res)(*[a.ctypes.data for a in self.outputs])
+        self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
+        self._wk = np.zeros(max(n_wk, 1))
+        self._iw_ptr = ptr(self._iw.ctypes.data)
+        self._wk_ptr = ptr(self._wk.ctypes.data)
+        fn.argtypes = [ptr, ptr, ptr, ptr, ctypes.c_int]
+        fn.restype = ctypes.c_int
+        self._fn = fn
+        checkout = getattr(lib, f"{FUNCTION_NAME}_checkout", None)
+        self._mem = checkout() if checkout is not None else 0
+        if self._mem < 0:  # every memory slot taken: the slots hold no state between calls
+            self._mem = 0
+        self._iterations = c_int.in_dll(lib, "pmsg_nmpc_iterations")
+        self._qp_failures = c_int.in_dll(lib, "pmsg_nmpc_qp_failures")
+        self._pr_inf = ctypes.c_double.in_dll(lib, "pmsg_nmpc_pr_inf")
+        self._du_inf = ctypes.c_double.in_dll(lib, "pmsg_nmpc_du_inf")
+
+    def __call__(self) -> tuple[int, float]:
+        """Run the solver on the current input buffers: (return code, wall time in µs)."""
+        t0 = time.perf_counter_ns()
+        rc = self._fn(self._arg, self._res, self._iw_ptr, self._wk_ptr, self._mem)
+        t1 = time.perf_counter_ns()
+        return rc, (t1 - t0) * 1e-3
+
+    @property
+    def iterations(self) -> int:
+        """SQP iterations of the last call."""
+        return int(self._iterations.value)
+
+    @property
+    def qp_failures(self) -> int:
+        """QP subproblems that did not succeed in the last call."""
+        return int(self._qp_failures.value)
+
+    @property
+    def infeasibility(self) -> tuple[float, float]:
+        """(primal, dual) infeasibility at the returned iterate of the last call."""
+        return float(self._pr_inf.value), float(self._du_inf.value)

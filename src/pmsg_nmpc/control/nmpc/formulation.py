@@ -1,0 +1,291 @@
+"""The NMPC of Section IV (eq. NMPCprob) as one CasADi NLP shared by every backend.
+
+State x = (v_dc, e_int), input u = (i_d*, i_q*), disturbance d = i_L held over the
+horizon, electrical speed ω_r measured. Prediction model: the reduced model eq. (overalldc)
+with the energy-consistent DC side of DESIGN.md (``reduced_bus_derivative``, the same
+function the reduced plant integrates), discretised by forward Euler at T_s:
+
+    v_{k+1} = v_k + T_s f_v(v_k, u_k, i_L, ω_r),   e_{k+1} = e_k + T_s (v* - v_k).
+
+Cost: Σ_{k<N} (x_k - x_ref)ᵀ Q (x_k - x_ref) + u_kᵀ R u_k + (x_N - x_ref)ᵀ Q (x_N - x_ref)
+plus the slack penalty; x_ref = (v*, 0).
+
+Constraints, k = 0..N-1: current circle |u_k|² ≤ I_peak² and voltage ellipse
+(ω L_q u_2)² + (ω (L_d u_1 + λ_m))² ≤ (x_{1,k}/2)² (the paper's, r_s neglected; at k = 0
+x_{1,0} is the measured v_dc). The bus bounds V_min ≤ x_{1,k} ≤ V_max, k = 1..N (the
+terminal state included), are soft: x_{1,k} + s_k ≥ V_min, x_{1,k} - s_k ≤ V_max, s_k ≥ 0,
+with the exact (linear) plus quadratic penalty ρ₁ s_k + ρ₂ s_k², so the NLP is feasible
+from any measured state.
+
+Multiple shooting, variables ordered stage by stage (x_0 u_0 | s_1 x_1 u_1 | ... | s_N x_N),
+constraints likewise, so the KKT matrices are banded and the shift of a solution by one
+stage is a fixed permutation. x_0 is a variable tied to the measurement by an equality,
+so only the parameter vector p = (v_dc, e_int, i_L, ω_r) changes from call to call.
+The circle and the ellipse are scaled to be O(1) (divided by I_peak² and (v*/2)²).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import casadi as ca
+import numpy as np
+
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+from pmsg_nmpc.plant.reduced import reduced_bus_derivative
+
+BACKENDS = ("codegen", "sqp", "ipopt")
+WARM_STARTS = ("shift", "previous")
+
+
+@dataclass(frozen=True)
+class NmpcParams:
+    """Tuning of the NMPC outer loop; defaults are the paper's (Table II).
+
+    The bus bounds V_dc-min, V_dc-max and the reference v* come from ``BusParams``, the
+    current limit and the machine data from ``MachineParams``.
+
+    Parameters
+    ----------
+    T_s : float
+        Sampling and discretisation period T_s-o (s).
+    N : int
+        Prediction horizon (steps).
+    Q_diag : tuple of float
+        State weights (Q_v in 1/V², Q_e in 1/(V·s)²): Q = diag(Q_v, Q_e).
+    R_diag : tuple of float
+        Input weights (1/A²): R = diag(R_d, R_q). Proposition 3 needs R_d = R_q.
+    slack_linear : float
+        Linear (exact) penalty ρ₁ on the bus-bound slacks (1/V).
+    slack_quadratic : float
+        Quadratic penalty ρ₂ on the bus-bound slacks (1/V²).
+    backend : str
+        "codegen" (generated C, the default; falls back to "sqp" with a warning where no
+        C compiler is found), "sqp" (CasADi sqpmethod + qrqp) or "ipopt" (reference).
+    warm_start : str
+        Starting point (primal and dual) of each solve: the previous solution either
+        "previous" (as it is) or "shift" (moved one stage earlier, the last stage
+        repeated); both replace x_0 by the measurement. "previous" is the default: the
+        plan's tail (no terminal cost) is not stationary, so the unshifted solution is
+        the closer guess and saves one SQP iteration (docs/nmpc.md).
+    time_budget : float or None
+        Wall time (s) a solve may take; a solve that takes longer is treated as failed
+        and the fallback is applied. None: no budget.
+    max_iter : int
+        Iteration limit of the SQP backends.
+    tol : float
+        Primal and dual infeasibility tolerance of the SQP backends (unscaled KKT
+        residuals of the NLP above); 1e-6 leaves u within ~1e-5 A of IPOPT's.
+    ipopt_tol : float
+        IPOPT's tolerance (the reference is solved tightly).
+    """
+
+    T_s: float = 0.5e-3
+    N: int = 10
+    Q_diag: tuple[float, float] = (0.1, 9000.0)
+    R_diag: tuple[float, float] = (0.1, 0.1)
+    slack_linear: float = 1e4
+    slack_quadratic: float = 1e2
+    backend: str = "codegen"
+    warm_start: str = "previous"
+    time_budget: float | None = None
+    max_iter: int = 20
+    tol: float = 1e-6
+    ipopt_tol: float = 1e-10
+
+    def __post_init__(self) -> None:
+        def bad(name: str, rule: str) -> ParameterError:
+            return ParameterError(f"{name} = {getattr(self, name)!r}: must be {rule}")
+
+        def positive(x: object) -> bool:
+            ok = isinstance(x, int | float) and not isinstance(x, bool)
+            return ok and math.isfinite(x) and x > 0  # type: ignore[arg-type,operator]
+
+        for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol"):
+            if not positive(getattr(self, name)):
+                raise bad(name, "a positive number")
+        for name in ("N", "max_iter"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise bad(name, "an integer ≥ 1")
+        for name in ("Q_diag", "R_diag"):
+            value = getattr(self, name)
+            if not (isinstance(value, tuple) and len(value) == 2 and all(map(positive, value))):
+                raise bad(name, "a pair of positive numbers")
+        if self.backend not in BACKENDS:
+            raise bad("backend", f"one of {', '.join(BACKENDS)}")
+        if self.warm_start not in WARM_STARTS:
+            raise bad("warm_start", f"one of {', '.join(WARM_STARTS)}")
+        if self.time_budget is not None and not positive(self.time_budget):
+            raise bad("time_budget", "None or a positive number (s)")
+
+
+@dataclass(frozen=True)
+class NmpcProblem:
+    """The NLP of the NMPC, its bounds and its layout.
+
+    Attributes
+    ----------
+    nlp : dict
+        CasADi NLP {"x", "p", "f", "g"} (SX); p = (v_dc, e_int, i_L, ω_r).
+    lbw, ubw, lbg, ubg : numpy.ndarray
+        Variable and constraint bounds (constant: only p changes between calls).
+    idx_x : numpy.ndarray
+        (N+1, 2) indices of x_k = (v_dc, e_int) in the variable vector.
+    idx_u : numpy.ndarray
+        (N, 2) indices of u_k = (i_d, i_q).
+    idx_s : numpy.ndarray
+        (N,) indices of the slacks s_1..s_N.
+    shift_w, shift_g : numpy.ndarray
+        Permutations that shift a solution (or its multipliers) by one stage, the last
+        stage repeated: ``w_next_guess = w[shift_w]``.
+    data : dict
+        The problem data (machine, bus, tuning) the NLP was built from; it keys caches.
+    """
+
+    nlp: dict
+    lbw: np.ndarray
+    ubw: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    idx_x: np.ndarray
+    idx_u: np.ndarray
+    idx_s: np.ndarray
+    shift_w: np.ndarray
+    shift_g: np.ndarray
+    data: dict
+
+    @property
+    def n_w(self) -> int:
+        return self.lbw.size
+
+    @property
+    def n_g(self) -> int:
+        return self.lbg.size
+
+    def initial_guess(self, v_dc: float, e_int: float, u: tuple[float, float]) -> np.ndarray:
+        """Cold-start variables: the measured state at every stage, u at every stage."""
+        w = np.zeros(self.n_w)
+        w[self.idx_x[:, 0]] = v_dc
+        w[self.idx_x[:, 1]] = e_int
+        w[self.idx_u[:, 0]] = u[0]
+        w[self.idx_u[:, 1]] = u[1]
+        return w
+
+
+def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) -> NmpcProblem:
+    """Build the NLP of eq. (NMPCprob) for a machine, a bus and a tuning."""
+    m, N, T_s = machine, params.N, params.T_s
+    q_v, q_e = params.Q_diag
+    r_d, r_q = params.R_diag
+    p = ca.SX.sym("p", 4)
+    v_meas, e_meas, i_load, omega_r = p[0], p[1], p[2], p[3]
+
+    w: list[ca.SX] = []
+    lbw: list[float] = []
+    ubw: list[float] = []
+    g: list[ca.SX] = []
+    lbg: list[float] = []
+    ubg: list[float] = []
+    idx_x, idx_u, idx_s = [], [], []
+    # constraint indices by kind, one entry per stage, for the shift
+    g_kinds: dict[str, list[list[int]]] = {k: [] for k in ("circle", "ellipse", "dyn", "lo", "hi")}
+
+    def add_var(sym: ca.SX, lo: float, hi: float) -> list[int]:
+        start = sum(v.numel() for v in w)
+        w.append(sym)
+        lbw.extend([lo] * sym.numel())
+        ubw.extend([hi] * sym.numel())
+        return list(range(start, start + sym.numel()))
+
+    def add_con(expr: ca.SX, lo: float, hi: float) -> list[int]:
+        start = len(lbg)
+        g.append(expr)
+        lbg.extend([lo] * expr.numel())
+        ubg.extend([hi] * expr.numel())
+        return list(range(start, start + expr.numel()))
+
+    def stage_cost(x: ca.SX) -> ca.SX:
+        return q_v * (x[0] - bus.v_ref) ** 2 + q_e * x[1] ** 2
+
+    inf = math.inf
+    circle_scale = 1.0 / m.i_peak**2
+    ellipse_scale = 1.0 / (0.5 * bus.v_ref) ** 2
+    cost = 0
+    x = ca.SX.sym("x_0", 2)
+    iw = add_var(x, -inf, inf)
+    idx_x.append(iw)
+    g_init = add_con(x - ca.vertcat(v_meas, e_meas), 0.0, 0.0)
+    for k in range(N):
+        u = ca.SX.sym(f"u_{k}", 2)
+        iu = add_var(u, -inf, inf)
+        idx_u.append(iu)
+        cost += stage_cost(x) + r_d * u[0] ** 2 + r_q * u[1] ** 2
+        circle = (u[0] ** 2 + u[1] ** 2) * circle_scale
+        ellipse = (
+            (omega_r * m.L_q * u[1]) ** 2
+            + (omega_r * (m.L_d * u[0] + m.lambda_m)) ** 2
+            - (0.5 * x[0]) ** 2
+        ) * ellipse_scale
+        ic = add_con(circle, -inf, 1.0)
+        ie = add_con(ellipse, -inf, 0.0)
+        dv = reduced_bus_derivative(x[0], u[0], u[1], omega_r, i_load, m, bus)
+        x_next = ca.vertcat(x[0] + T_s * dv, x[1] + T_s * (bus.v_ref - x[0]))
+
+        s = ca.SX.sym(f"s_{k + 1}")
+        i_s = add_var(s, 0.0, inf)
+        x = ca.SX.sym(f"x_{k + 1}", 2)
+        ix = add_var(x, -inf, inf)
+        idx_s.extend(i_s)
+        idx_x.append(ix)
+        i_dyn = add_con(x - x_next, 0.0, 0.0)
+        i_lo = add_con(x[0] + s, bus.v_min, inf)
+        i_hi = add_con(x[0] - s, -inf, bus.v_max)
+        for kind, rows in zip(g_kinds, (ic, ie, i_dyn, i_lo, i_hi), strict=True):
+            g_kinds[kind].append(rows)
+        cost += params.slack_linear * s + params.slack_quadratic * s**2
+    cost += stage_cost(x)
+
+    nlp = {"x": ca.vertcat(*w), "p": p, "f": cost, "g": ca.vertcat(*g)}
+    data = {
+        "machine": asdict(machine),
+        "bus": asdict(bus),
+        "nmpc": {f.name: getattr(params, f.name) for f in fields(params)},
+    }
+    return NmpcProblem(
+        nlp=nlp,
+        lbw=np.array(lbw, dtype=float),
+        ubw=np.array(ubw, dtype=float),
+        lbg=np.array(lbg, dtype=float),
+        ubg=np.array(ubg, dtype=float),
+        idx_x=np.array(idx_x, dtype=np.intp),
+        idx_u=np.array(idx_u, dtype=np.intp),
+        idx_s=np.array(idx_s, dtype=np.intp),
+        shift_w=_shift_permutation(len(lbw), [idx_x, idx_u, [[i] for i in idx_s]]),
+        shift_g=_shift_g(len(lbg), g_init, g_kinds),
+        data=data,
+    )
+
+
+def _shift_permutation(n: int, kinds: list[list[list[int]]]) -> np.ndarray:
+    """Indices that move every block of each kind one stage earlier, the last repeated.
+
+    ``kinds`` holds, per kind, the index lists of its blocks stage by stage.
+    """
+    perm = np.arange(n)
+    for blocks in kinds:
+        for cur, nxt in zip(blocks[:-1], blocks[1:], strict=False):
+            perm[cur] = nxt
+    return perm
+
+
+def _shift_g(n: int, g_init: list[int], g_kinds: dict[str, list[list[int]]]) -> np.ndarray:
+    """Shift of the constraint multipliers.
+
+    The multiplier of x_0 = x_meas is the costate of x_0; after the shift x_0 is the old
+    x_1, whose costate was the multiplier of the old dynamics row x_1 = f(x_0, u_0).
+    """
+    perm = _shift_permutation(n, list(g_kinds.values()))
+    perm[g_init] = g_kinds["dyn"][0]
+    return perm
