@@ -199,3 +199,39 @@ def load_scenario_text():
     from importlib import resources
 
     return (resources.files("pmsg_nmpc.scenarios") / "case1.toml").read_text()
+
+
+def test_switching_waveform_files_and_metrics(tmp_path):
+    """--waveform writes every switching interval of the window; ripple and THD metrics."""
+    res = CliRunner().invoke(
+        app,
+        [
+            "simulate",
+            "case1",
+            "--model",
+            "switching",
+            "--duration",
+            "0.01",
+            "--out",
+            str(tmp_path),
+            "--waveform-window",
+            "0.004",
+            "0.006",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    wf = np.genfromtxt(tmp_path / "waveform.csv", delimiter=",", names=True)
+    assert {"t_s", "i_a_A", "i_b_A", "i_c_A", "v_dc_V", "s_a", "s_b", "s_c"} <= set(wf.dtype.names)
+    assert 0.004 <= wf["t_s"].min() and wf["t_s"].max() <= 0.006
+    # 80 carrier periods, each leg switching twice per period: about 6 intervals each
+    assert 6 * 80 * 0.9 <= len(wf) <= 7 * 80 + 2
+    assert set(np.unique(wf["s_a"])) == {0.0, 1.0}
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["i_ripple_pp_A"]["d"] > 1.0 and m["i_ripple_pp_A"]["q"] > 0.5  # real PWM ripple
+    assert 0.1 < m["i_thd_pct"] < 10.0
+    assert (tmp_path / "phase_currents_pwm.png").exists()
+
+
+def test_waveform_needs_switching_model(tmp_path):
+    res = CliRunner().invoke(app, ["simulate", "case1", "--waveform", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "switching" in res.stderr

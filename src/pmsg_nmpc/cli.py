@@ -159,17 +159,32 @@ def simulate(
         float | None, typer.Option("--duration", help="Simulated time (s).")
     ] = None,
     no_plots: Annotated[bool, typer.Option("--no-plots", help="Skip the figures.")] = False,
+    waveform: Annotated[
+        bool,
+        typer.Option("--waveform", help="Switching model: also write waveform.csv (PWM)."),
+    ] = False,
+    waveform_window: Annotated[
+        tuple[float, float] | None,
+        typer.Option("--waveform-window", help="Window of waveform.csv (s s); implies --waveform."),
+    ] = None,
 ) -> None:
     """Closed-loop simulation: timeseries.csv/.mat, metrics.json and the paper's figures."""
-    from pmsg_nmpc.run_files import run_and_write
+    from pmsg_nmpc.run_files import default_waveform_window, run_and_write
     from pmsg_nmpc.scenario import load_scenario
 
     try:
         sc = load_scenario(scenario).with_options(model=model, duration=duration)
     except ParameterError as exc:
         fail(str(exc))
+    window = None
+    if waveform or waveform_window is not None:
+        if sc.model != "switching":
+            fail("--waveform needs the switching model (--model switching)")
+        window = waveform_window or default_waveform_window(sc)
+        if not 0 <= window[0] < window[1]:
+            fail(f"--waveform-window {window[0]} {window[1]}: need 0 <= A < B")
     out_dir = out / sc.name if out == Path("results") else out
-    run_and_write(sc, out_dir, plots=not no_plots)
+    run_and_write(sc, out_dir, plots=not no_plots, waveform_window=window)
 
 
 @app.command()

@@ -12,6 +12,7 @@ from pmsg_nmpc.plant.machine import copper_loss
 from pmsg_nmpc.sim import SimResult
 
 SETTLING_BAND = 0.01  # ±1 % of v_ref, the paper's "regulated within 10 ms"
+RIPPLE_WINDOW_S = 5e-3  # ripple and THD over the last 5 ms of a level: its steady state
 
 
 def phase_quantities(result: SimResult) -> tuple[np.ndarray, np.ndarray]:
@@ -41,6 +42,22 @@ def level_windows(result: SimResult) -> list[tuple[float, float]]:
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
+def switching_metrics(record, start: float, end: float, machine: MachineParams) -> dict:
+    """PWM ripple (peak-to-peak of i_d, i_q per carrier period, mean) and phase-current
+    THD over the last ``RIPPLE_WINDOW_S`` of [start, end), from the switching record."""
+    from pmsg_nmpc.plant.switching import current_ripple_pp, phase_current_thd
+
+    lo = max(start, end - RIPPLE_WINDOW_S)
+    rip = record.ripple
+    per = (rip.t >= lo) & (rip.t < end)
+    wf = record.waveform
+    win = (wf.t >= lo) & (wf.t < end)
+    d_pp, q_pp = current_ripple_pp(rip.i_d_pp[per], rip.i_q_pp[per])
+    f_e = float(np.mean(np.gradient(np.unwrap(wf.theta[win]), wf.t[win]))) / (2 * math.pi)
+    thd = phase_current_thd(wf.t[win], wf.i_a[win], f_e)
+    return {"i_ripple_pp_A": {"d": d_pp, "q": q_pp}, "i_thd_pct": 100.0 * thd}
+
+
 def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -> dict:
     """The run's metrics (SI units; names carry the unit)."""
     t, v = result["t"], result["v_dc"]
@@ -68,8 +85,13 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
                 "d_abs_max": float(d_abs[(t >= start) & (t < end)].max()),
             }
         )
+        if result.switching is not None:
+            levels[-1] |= switching_metrics(result.switching, start, end, machine)
     solve_us = np.array([s.solve_time_us for s in result.outer_stats], dtype=float)
-    return {
+    extra = {}
+    if result.switching is not None:  # the last level's steady state
+        extra = {k: levels[-1][k] for k in ("i_ripple_pp_A", "i_thd_pct")}
+    return extra | {
         "v_dc_min_V": float(v.min()),
         "v_dc_max_V": float(v.max()),
         "events": events,

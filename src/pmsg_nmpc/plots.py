@@ -95,3 +95,27 @@ def plot_phase(t, i_abc, d_abc, path: Path, title: str) -> None:
     fig.suptitle(title)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_pwm_phase_currents(result, waveform: dict, path: Path, title: str) -> None:
+    """Phase currents with their PWM ripple (every switching interval) over a window,
+    beside the sampled (ripple-free) currents of the controller."""
+    from pmsg_nmpc.metrics import phase_quantities
+
+    t_w = 1e3 * waveform["t_s"]
+    i_abc, _ = phase_quantities(result)
+    t = 1e3 * result["t"]
+    inside = (t >= t_w[0]) & (t <= t_w[-1])
+    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    for k, name in enumerate("abc"):
+        ax.plot(t_w, waveform[f"i_{name}_A"], lw=0.7, color=f"C{k}", label=f"$i_{name}$ (PWM)")
+        ax.plot(
+            t[inside], i_abc[inside, k], ".", ms=2.5, color="k", label="samples" if k == 0 else None
+        )
+    ax.set_xlabel("time (ms)")
+    ax.set_ylabel("phase currents (A)")
+    ax.legend(ncol=4, fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
@@ -65,6 +66,17 @@ def print_metrics(metrics: dict, console: Console) -> None:
         ],
         ("final i_d, i_q (A)", f"{metrics['i_d_final_A']:.2f}, {metrics['i_q_final_A']:.2f}"),
         ("max |d_dq|", f"{metrics['d_abs_max']:.4f}"),
+        *(
+            [
+                (
+                    "PWM ripple p-p d / q, last 5 ms (A)",
+                    "{d:.2f} / {q:.2f}".format(**metrics["i_ripple_pp_A"]),
+                ),
+                ("phase-current THD, last 5 ms (%)", f"{metrics['i_thd_pct']:.2f}"),
+            ]
+            if "i_ripple_pp_A" in metrics
+            else []
+        ),
         ("phase current rms (A)", f"{metrics['i_rms_A']:.2f}"),
         ("copper loss (J)", f"{metrics['copper_loss_J']:.3f}"),
         (
@@ -80,8 +92,45 @@ def print_metrics(metrics: dict, console: Console) -> None:
     console.print(table)
 
 
-def run_and_write(scenario: Scenario, out_dir: Path, plots: bool = True) -> dict:
-    """Run, write timeseries.csv/.mat, metrics.json (and figures) atomically, print table."""
+def default_waveform_window(scenario: Scenario) -> tuple[float, float]:
+    """2 ms around the first load event, or the last 2 ms of a run without events."""
+    events = [t for t in scenario.load.event_times if t < scenario.duration]
+    if events:
+        return max(events[0] - 1e-3, 0.0), min(events[0] + 1e-3, scenario.duration)
+    return max(scenario.duration - 2e-3, 0.0), scenario.duration
+
+
+def waveform_writers(result: SimResult, window: tuple[float, float], plots: bool) -> dict:
+    """waveform.csv (every switching interval inside the window) and its PWM figure."""
+    wf = result.switching.waveform
+    keep = (wf.t >= window[0]) & (wf.t <= window[1])
+    cols = {name: values[keep] for name, values in wf.columns().items()}
+    table = np.column_stack(list(cols.values()))
+
+    def csv(path: Path) -> None:
+        np.savetxt(path, table, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+
+    writers = {"waveform.csv": csv}
+    if plots:
+        from pmsg_nmpc.plots import plot_pwm_phase_currents
+
+        writers["phase_currents_pwm.png"] = lambda p: plot_pwm_phase_currents(
+            result, cols, p, f"PWM phase currents, {1e3 * window[0]:g}–{1e3 * window[1]:g} ms"
+        )
+    return writers
+
+
+def run_and_write(
+    scenario: Scenario,
+    out_dir: Path,
+    plots: bool = True,
+    waveform_window: tuple[float, float] | None = None,
+) -> dict:
+    """Run, write timeseries.csv/.mat, metrics.json (and figures) atomically, print table.
+
+    With ``waveform_window`` (s, s) and the switching model also waveform.csv and the
+    PWM phase-current figure of that window.
+    """
     console = Console(stderr=False)
     wall0 = time.perf_counter()
     result = run_with_progress(scenario, console)
@@ -93,6 +142,8 @@ def run_and_write(scenario: Scenario, out_dir: Path, plots: bool = True) -> dict
     writers = timeseries_writers(result)
     if plots:
         writers |= figure_writers(result, scenario)
+    if waveform_window is not None and result.switching is not None:
+        writers |= waveform_writers(result, waveform_window, plots)
     writers["metrics.json"] = json_writer(metrics)
     files = write_atomically(out_dir, writers)
     print_metrics(metrics, console)

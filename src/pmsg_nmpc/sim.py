@@ -79,6 +79,8 @@ class SimResult:
     e_int (V·s), currents and references (A), the duties applied over the interval that
     starts at the sample, the electrical angle (rad), the load current (A) and the speed
     (rpm). ``outer_stats`` holds the outer controller's stats of every call.
+    ``switching`` is the plant's record of every switching interval over the run, for a
+    plant that keeps one (``start_recording``/``stop_recording``), else None.
     """
 
     data: np.ndarray
@@ -89,6 +91,7 @@ class SimResult:
     regulation_lost_at: float | None
     ended_early: bool
     wall_time_s: float
+    switching: object | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, COLUMNS.index(name)]
@@ -165,6 +168,8 @@ def simulate(
             d_apply, d_pending = d_pending, d_new
         else:
             d_apply = d_new
+        if k == 0 and hasattr(plant, "start_recording"):
+            plant.start_recording(0.0)
         if k >= 0:
             data[k] = (
                 t, v_dc, e_int, x[1], x[2], i_ref[0], i_ref[1], d_apply[0], d_apply[1],
@@ -176,6 +181,7 @@ def simulate(
         theta = (theta + omega * T_s_inner) % (2.0 * math.pi)
     if progress is not None:
         progress(1.0)
+    record = plant.stop_recording() if getattr(plant, "recording", False) else None
     kept = data[: int(np.sum(np.isfinite(data[:, 0])))]
     return SimResult(
         data=kept,
@@ -186,4 +192,5 @@ def simulate(
         regulation_lost_at=lost_at,
         ended_early=ended_early,
         wall_time_s=time.perf_counter() - wall0,
+        switching=record,
     )
