@@ -7,7 +7,12 @@ i_d_ref, i_q_ref, stats = nmpc.step(v_dc, e_int, i_L, omega_r)
 
 from pmsg_nmpc.control.nmpc.backends import SolveOutcome, WarmStart, make_backend
 from pmsg_nmpc.control.nmpc.codegen import CodegenError, cache_dir, find_compiler
-from pmsg_nmpc.control.nmpc.controller import Nmpc, NmpcBackendWarning, NmpcSolveStats
+from pmsg_nmpc.control.nmpc.controller import (
+    Nmpc,
+    NmpcBackendWarning,
+    NmpcPlan,
+    NmpcSolveStats,
+)
 from pmsg_nmpc.control.nmpc.formulation import BACKENDS, NmpcParams, NmpcProblem, build_problem
 
 __all__ = [
@@ -16,6 +21,7 @@ __all__ = [
     "Nmpc",
     "NmpcBackendWarning",
     "NmpcParams",
+    "NmpcPlan",
     "NmpcProblem",
     "NmpcSolveStats",
     "SolveOutcome",

@@ -69,6 +69,28 @@ class NmpcSolveStats:
     applied: str = "solution"
 
 
+@dataclass(frozen=True)
+class NmpcPlan:
+    """The predicted trajectory of the last successful solve.
+
+    Attributes
+    ----------
+    x : numpy.ndarray
+        (N+1, 2) predicted states (v_dc in V, e_int in V·s), x[0] the measurement.
+    u : numpy.ndarray
+        (N, 2) planned current references (i_d, i_q) in A.
+    slack : numpy.ndarray
+        (N,) bus-bound slacks s_1..s_N (V): how far the plan leaves [v_min, v_max].
+    age : int
+        Steps since the plan was computed (> 0 while fallbacks consume it).
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    slack: np.ndarray
+    age: int
+
+
 class Nmpc:
     """NMPC of the DC-bus voltage choosing the current references (i_d*, i_q*).
 
@@ -133,6 +155,14 @@ class Nmpc:
             return self._apply(float(u[0]), float(u[1]), outcome, outcome.status, "solution")
         self.fallback_count += 1
         return self._fallback(p, outcome, failure)
+
+    @property
+    def plan(self) -> NmpcPlan | None:
+        """The last successful plan (shifted by ``age`` stages), or None."""
+        if self._start is None:
+            return None
+        pb, w = self.problem, self._start.w
+        return NmpcPlan(w[pb.idx_x].copy(), w[pb.idx_u].copy(), w[pb.idx_s].copy(), self._plan_age)
 
     # --- internals ---
 

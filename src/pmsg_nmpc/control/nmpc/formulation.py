@@ -27,7 +27,7 @@ The circle and the ellipse are scaled to be O(1) (divided by I_peak² and (v*/2)
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import casadi as ca
 import numpy as np
@@ -36,6 +36,8 @@ from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 from pmsg_nmpc.plant.reduced import reduced_bus_derivative
 
 BACKENDS = ("codegen", "sqp", "ipopt")
+# The tuning fields that shape the NLP (the others choose how and how long it is solved).
+_NLP_FIELDS = ("T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic")
 WARM_STARTS = ("shift", "previous")
 
 
@@ -141,7 +143,8 @@ class NmpcProblem:
         Permutations that shift a solution (or its multipliers) by one stage, the last
         stage repeated: ``w_next_guess = w[shift_w]``.
     data : dict
-        The problem data (machine, bus, tuning) the NLP was built from; it keys caches.
+        The problem data the NLP was built from (machine, bus and the tuning fields that
+        shape the NLP); with the solver options it keys the compiled-solver cache.
     """
 
     nlp: dict
@@ -251,7 +254,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     data = {
         "machine": asdict(machine),
         "bus": asdict(bus),
-        "nmpc": {f.name: getattr(params, f.name) for f in fields(params)},
+        "nmpc": {name: getattr(params, name) for name in _NLP_FIELDS},
     }
     return NmpcProblem(
         nlp=nlp,
