@@ -52,15 +52,14 @@ def test_case1_nmpc_uses_less_current_than_id0(case1):
     assert nmpc.i_abs_ss_A[0] / id0.i_abs_ss_A[0] == pytest.approx(analytic_low, rel=5e-3)
     # At 62.25 kW the i_d = 0 currents need |v| = 1.2 v_dc/2 (docs/comparison.md): the
     # inner loop saturates (|d| reaches 1) and pi-id0 never settles (a limit cycle of
-    # ±30 V, the saturation flux-weakening by accident). Delivering the same power on
-    # average it carries more current than the minimum the NMPC holds (the 0.806 ratio
-    # is a steady state only where the voltage limit is not modelled:
-    # tests/test_baselines.py).
+    # ±30 V, the saturation flux-weakening by accident), so it has no steady-state |i|
+    # to compare at this level: the 0.806 ratio is a steady state only where the
+    # voltage limit is not modelled (tests/test_baselines.py). Over the whole run it
+    # still dissipates more than the NMPC.
     assert id0_deliverable_power(sc.machine, 7000, 540.0)[0] < 62.25e3
     assert id0.d_abs_max == pytest.approx(1.0, abs=1e-6)
     assert id0.settling_time_ms[0] is None
     assert nmpc.settling_time_ms[0] is not None
-    assert nmpc.i_abs_ss_A[1] < id0.i_abs_ss_A[1]
     assert nmpc.copper_loss_J < id0.copper_loss_J
 
 
