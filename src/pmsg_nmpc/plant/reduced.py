@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pmsg_nmpc.params import BusParams, MachineParams
+from pmsg_nmpc.plant.averaged import rk4
 from pmsg_nmpc.plant.loads import LoadProfile
 from pmsg_nmpc.plant.machine import copper_loss, electrical_power
 
@@ -67,7 +68,6 @@ def run_reduced_loop(
     e_int = 0.0
     rows = np.zeros((n, 6))
     stats = []
-    h = T_s / substeps
     for k in range(n):
         t = k * T_s
         seg = load.at(t)
@@ -80,10 +80,5 @@ def run_reduced_loop(
             return reduced_bus_derivative(x, i_d, i_q, omega_r, seg.current(x), machine, bus)
 
         e_int += T_s * (bus.v_ref - v)
-        for _ in range(substeps):
-            k1 = f(v)
-            k2 = f(v + 0.5 * h * k1)
-            k3 = f(v + 0.5 * h * k2)
-            k4 = f(v + h * k3)
-            v = v + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        v = rk4(f, v, T_s, substeps)
     return ReducedLoopResult(*rows.T, stats=tuple(stats))
