@@ -113,6 +113,9 @@ class NmpcParams:
                 raise bad(name, "an integer ≥ 1")
         for name in ("Q_diag", "R_diag"):
             value = getattr(self, name)
+            if isinstance(value, list):  # from TOML; stored as a tuple (hashable, frozen)
+                value = tuple(value)
+                object.__setattr__(self, name, value)
             if not (isinstance(value, tuple) and len(value) == 2 and all(map(positive, value))):
                 raise bad(name, "a pair of positive numbers")
         if self.backend not in BACKENDS:
