@@ -288,6 +288,56 @@ def tune_current(
     )
 
 
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks of the controllers' solvers.")
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("nmpc")
+def bench_nmpc(
+    steps: Annotated[
+        int, typer.Option("--steps", help="Outer steps of the closed loop (0.5 ms each).")
+    ] = 40,
+    as_json: Annotated[
+        bool,
+        typer.Option("--json", help="Print a JSON list (backend, median_us, p99_us, ...)."),
+    ] = False,
+) -> None:
+    """Time the NMPC backends (and do-mpc + IPOPT if installed) on one closed loop.
+
+    Reduced model as plant, 7000 rpm, a 43.5 kW load (DC power to the bus) stepping to
+    62.25 kW halfway; every backend solves the same measurements. Reports median, p99 and
+    max solve time (µs), iterations and the largest |Δu| from IPOPT (A).
+    """
+    if steps < 2:
+        fail(f"--steps = {steps}: must be at least 2")
+    from pmsg_nmpc.control.nmpc.benchmark import benchmark_nmpc, median_ratio
+
+    results = benchmark_nmpc(steps=steps)
+    if as_json:
+        print_json([r.__dict__ for r in results])
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"NMPC solvers, closed loop of {steps} steps (7000 rpm, 43.5 → 62.25 kW)")
+    for col in ("backend", "median µs", "p99 µs", "max µs", "iterations", "max |Δu| (A)"):
+        table.add_column(col, justify="left" if col == "backend" else "right")
+    for r in results:
+        table.add_row(
+            r.backend,
+            f"{r.median_us:.1f}",
+            f"{r.p99_us:.1f}",
+            f"{r.max_us:.1f}",
+            f"{r.iterations_median:g} (max {r.iterations_max})",
+            f"{r.max_du_A:.2e}",
+        )
+    console = Console()
+    console.print(table)
+    ratio = median_ratio(results, "do-mpc", "codegen")
+    if ratio == ratio:  # not NaN: both were run
+        console.print(f"do-mpc / codegen median ratio: {ratio:.1f}")
+
+
 # --- commands of other modules above this line ---
 
 
