@@ -1,5 +1,6 @@
 """Closed loop on the averaged plant: the paper's case studies (Section V) and the files."""
 
+import functools
 import json
 import math
 
@@ -16,11 +17,16 @@ from pmsg_nmpc.scenario import load_scenario
 from pmsg_nmpc.system import run_scenario
 
 
-@pytest.fixture(scope="module", params=["case1", "case2"])
-def case(request):
-    sc = load_scenario(request.param)
+@functools.cache
+def run_case(name):
+    sc = load_scenario(name)
     result = run_scenario(sc)
     return sc, result, compute_metrics(result, sc.machine, sc.bus)
+
+
+@pytest.fixture(params=["case1", "case2"])
+def case(request):
+    return run_case(request.param)
 
 
 def test_voltage_within_bounds_and_settles_within_10_ms(case):
@@ -72,10 +78,8 @@ def test_inner_loop_tracks_much_faster_than_the_nmpc_period(case):
     assert err[check].max() < 1.0
 
 
-def test_case2_voltage_limit_binds_at_81kW_only(case):
-    sc, _, m = case
-    if sc.name != "case2":
-        pytest.skip("case 2 only")
+def test_case2_voltage_limit_binds_at_81kW_only():
+    sc, _, m = run_case("case2")
     low, high, back = m["levels"]
     assert high["d_abs_max"] >= 0.99  # the paper: modulation indices reach ±1
     assert low["d_abs_max"] < 0.99
@@ -222,7 +226,7 @@ def test_switching_waveform_files_and_metrics(tmp_path):
     assert res.exit_code == 0, res.output
     wf = np.genfromtxt(tmp_path / "waveform.csv", delimiter=",", names=True)
     assert {"t_s", "i_a_A", "i_b_A", "i_c_A", "v_dc_V", "s_a", "s_b", "s_c"} <= set(wf.dtype.names)
-    assert 0.004 <= wf["t_s"].min() and wf["t_s"].max() <= 0.006
+    assert wf["t_s"].min() >= 0.004 and wf["t_s"].max() <= 0.006
     # 80 carrier periods, each leg switching twice per period: about 6 intervals each
     assert 6 * 80 * 0.9 <= len(wf) <= 7 * 80 + 2
     assert set(np.unique(wf["s_a"])) == {0.0, 1.0}
