@@ -291,7 +291,7 @@ OPERATING_POINTS = [
 def test_proposition_3_steady_state_is_the_static_optimum(nmpc, speed, power, binding):
     # Proposition 3 with r_s: the closed loop (reduced model as plant) settles where the
     # NMPC's u equals the minimum-current point delivering P after copper loss. 0.05 A is
-    # 13 W at 7000 rpm; the loss (≈ 1 A of difference) must be visible, the solver error
+    # 13 W at 7000 rpm; the loss (0.26–1.25 A of difference) must be visible, the solver error
     # (≈ 1e-6 A) not. 150 ms is 3× the slowest settling time (≈ 50 ms to 0.01 V).
     nmpc.reset()
     res = run_reduced_loop(nmpc, MACHINE, BUS, speed, LoadProfile.constant(cpl(power)), 0.15)
