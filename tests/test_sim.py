@@ -239,3 +239,18 @@ def test_switching_waveform_files_and_metrics(tmp_path):
 def test_waveform_needs_switching_model(tmp_path):
     res = CliRunner().invoke(app, ["simulate", "case1", "--waveform", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "switching" in res.stderr
+
+
+def test_dead_time_from_the_scenario_file(tmp_path):
+    from pmsg_nmpc.params import ParameterError
+    from pmsg_nmpc.system import make_plant
+
+    f = tmp_path / "dt.toml"
+    f.write_text(
+        'dead_time_s = 5e-7\nmodel = "switching"\n'
+        + load_scenario_text().replace('model = "averaged"\n', "")
+    )
+    assert make_plant(load_scenario(f)).dead_time == 5e-7
+    f.write_text("dead_time_s = 1e-5\n" + load_scenario_text())
+    with pytest.raises(ParameterError, match="dead_time_s"):
+        load_scenario(f)

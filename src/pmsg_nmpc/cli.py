@@ -338,9 +338,6 @@ def bench_nmpc(
         console.print(f"do-mpc / codegen median ratio: {ratio:.1f}")
 
 
-# --- commands of other modules above this line ---
-
-
 def main() -> None:
     """Console-script entry point."""
     try:

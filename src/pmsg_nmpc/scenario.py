@@ -3,7 +3,8 @@
 A scenario is a TOML file (see ``scenarios/case1.toml``):
 
 - top level: ``name``, ``description``, ``duration_s``, ``model`` ("averaged" or
-  "switching"), ``controller`` ("nmpc", "pi-id0" or "pi-mtpa");
+  "switching"), ``controller`` ("nmpc", "pi-id0" or "pi-mtpa"), ``dead_time_s`` (the
+  switching model's dead time, default 0);
 - ``[machine]`` (all MachineParams fields) and ``[bus]`` (BusParams, defaults where absent);
 - ``[speed]``: ``speed_rpm = N`` (constant) or ``points = [[t_s, rpm], ...]``
   (piecewise linear, held after the last point);
@@ -82,6 +83,7 @@ class Scenario:
     model: str = "averaged"
     controller: str = "nmpc"
     description: str = ""
+    dead_time: float = 0.0
     nmpc: NmpcParams = field(default_factory=NmpcParams)
     current_loop: CurrentLoopParams = field(default_factory=CurrentLoopParams)
     pi: PiParams = field(default_factory=PiParams)
@@ -91,6 +93,8 @@ class Scenario:
             raise ParameterError(f"duration_s = {self.duration!r}: must be positive")
         if self.model not in MODELS:
             raise ParameterError(f"model = {self.model!r}: must be one of {', '.join(MODELS)}")
+        if not 0.0 <= self.dead_time < 0.25 * self.current_loop.T_s:
+            raise ParameterError(f"dead_time_s = {self.dead_time!r}: must be in [0, T_s/4) (s)")
         if self.controller not in CONTROLLERS:
             raise ParameterError(
                 f"controller = {self.controller!r}: must be one of {', '.join(CONTROLLERS)}"
@@ -155,6 +159,12 @@ def _speed(table: Any, where: str) -> SpeedProfile:
         raise ParameterError(f"{where}: points = {pts!r}: must be [[t_s, rpm], ...]") from None
 
 
+def _number(value: Any, key: str, where: str) -> float:
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        raise ParameterError(f"{where}: {key} = {value!r}: must be a number")
+    return float(value)
+
+
 def _tuning(cls: type, data: dict, key: str, where: str) -> Any:
     table = data.get(key, {})
     if isinstance(table, dict):  # TOML arrays arrive as lists; parameter fields are tuples
@@ -178,7 +188,7 @@ def load_scenario(source: str | Path) -> Scenario:
 
 def _scenario_from(data: dict, where: str) -> Scenario:
     known = {
-        "name", "description", "duration_s", "model", "controller",
+        "name", "description", "duration_s", "model", "controller", "dead_time_s",
         "machine", "bus", "speed", "load", "nmpc", "current_loop", "pi",
     }  # fmt: skip
     unknown = sorted(set(data) - known)
@@ -220,6 +230,7 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             duration=float(duration),
             model=data.get("model", "averaged"),
             controller=data.get("controller", "nmpc"),
+            dead_time=_number(data.get("dead_time_s", 0.0), "dead_time_s", where),
             nmpc=_tuning(NmpcParams, data, "nmpc", where),
             current_loop=_tuning(CurrentLoopParams, data, "current_loop", where),
             pi=_tuning(PiParams, data, "pi", where),

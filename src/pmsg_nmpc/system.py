@@ -15,7 +15,12 @@ def make_plant(scenario: Scenario):
     if scenario.model == "switching":
         from pmsg_nmpc.plant.switching import SwitchingPlant
 
-        return SwitchingPlant(scenario.machine, scenario.bus, f_sw=1.0 / scenario.current_loop.T_s)
+        return SwitchingPlant(
+            scenario.machine,
+            scenario.bus,
+            f_sw=1.0 / scenario.current_loop.T_s,
+            dead_time=scenario.dead_time,
+        )
     return AveragedPlant(scenario.machine, scenario.bus)
 
 
