@@ -7,7 +7,8 @@ lines are not found (another CasADi version) the build fails with ``CodegenError
 the controller falls back to the ``sqp`` backend.
 
 The shared library is compiled with the system C compiler (``$CC``, else ``cc``, else
-``gcc``; ``-O3 -fPIC -shared``) into the cache directory ``$PMSG_NMPC_CACHE``, else
+``gcc``; ``-O3 -fPIC -shared -fno-semantic-interposition``, without the last flag if
+the compiler rejects it) into the cache directory ``$PMSG_NMPC_CACHE``, else
 ``$XDG_CACHE_HOME/pmsg-nmpc``, else ``~/.cache/pmsg-nmpc``, under a SHA-256 of the problem
 data, the CasADi version, the compiler command and the source of this package's
 formulation and generator, so a change of any of these builds a new library and an
@@ -35,6 +36,10 @@ import numpy as np
 
 FUNCTION_NAME = "pmsg_nmpc_sqp"
 CFLAGS = ("-O3", "-fPIC", "-shared")
+# Without it, -fPIC makes every call between the generated code's many small helper
+# functions (casadi_fmax, casadi_copy, ...) go through the PLT, uninlined: -12 % per
+# solve (measured). Compilers that reject the flag build with CFLAGS alone.
+OPTIONAL_CFLAGS = ("-fno-semantic-interposition",)
 
 _EXPORTS = """
 CASADI_SYMBOL_EXPORT casadi_int pmsg_nmpc_iterations = 0;
@@ -94,7 +99,7 @@ def cache_key(problem_data: dict, solver_options: dict, compiler: str) -> str:
             "problem": problem_data,
             "options": solver_options,
             "casadi": ca.__version__,
-            "compiler": [compiler, *CFLAGS],
+            "compiler": [compiler, *CFLAGS, *OPTIONAL_CFLAGS],
         },
         sort_keys=True,
         default=repr,
@@ -138,12 +143,15 @@ def compiled_library(build_solver: Callable[[], ca.Function], key: str, compiler
             c_file = Path(tmp) / f"{FUNCTION_NAME}.c"
             c_file.write_text(patch_source(c_file.read_text()))
             so_tmp = Path(tmp) / "solver.so"
-            proc = subprocess.run(
-                [compiler, *CFLAGS, str(c_file), "-o", str(so_tmp), "-lm"],
-                capture_output=True,
-                text=True,
-                check=False,
-            )
+            for flags in ((*CFLAGS, *OPTIONAL_CFLAGS), CFLAGS):
+                proc = subprocess.run(
+                    [compiler, *flags, str(c_file), "-o", str(so_tmp), "-lm"],
+                    capture_output=True,
+                    text=True,
+                    check=False,
+                )
+                if proc.returncode == 0:
+                    break
             if proc.returncode != 0:
                 raise CodegenError(f"{compiler} failed: {proc.stderr.strip()[:2000]}")
             os.replace(so_tmp, target)  # atomic: a concurrent build leaves one good file
