@@ -257,6 +257,13 @@ def test_compiled_solver_is_cached_not_rebuilt(nmpc, monkeypatch):
     assert again.backend.library == nmpc.backend.library
 
 
+def test_patching_an_unknown_generated_source_fails_cleanly():
+    # Another CasADi version may generate different code: the patches (statistics, KKT
+    # reuse) must then refuse to build rather than compile a solver they did not patch.
+    with pytest.raises(codegen_module.CodegenError, match="not supported"):
+        codegen_module.patch_source("int main(void) { return 0; }\n")
+
+
 def test_cache_dir_is_overridable(monkeypatch, tmp_path):
     monkeypatch.setenv("PMSG_NMPC_CACHE", str(tmp_path))
     assert cache_dir() == tmp_path

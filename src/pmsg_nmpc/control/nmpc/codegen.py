@@ -1,10 +1,17 @@
 """C code generation of the SQP solver, compiled once and cached on disk, called via ctypes.
 
-CasADi generates the whole sqpmethod + qrqp solver as one C file. We add four exported
-variables that the generated code does not give back (iteration count, last primal and
-dual infeasibility, QP failures) by patching a few exactly-matched lines of it; if the
-lines are not found (another CasADi version) the build fails with ``CodegenError`` and
-the controller falls back to the ``sqp`` backend.
+CasADi generates the whole sqpmethod + qrqp solver as one C file. We patch a few
+exactly-matched lines of it; if a line is not found (another CasADi version) the build
+fails with ``CodegenError`` and the controller falls back to the ``sqp`` backend:
+
+- four exported variables the generated code does not give back (iteration count, last
+  primal and dual infeasibility, QP failures);
+- qrqp re-forms and re-factorises its KKT matrix at every QP iteration, including the
+  final one that only confirms convergence after a full step with an unchanged active
+  set. The KKT matrix depends only on the QP data (fixed during one QP solve) and on
+  which multipliers are zero, so the patch keeps the factorisation when that pattern is
+  the one last factorised in the same QP solve (and the factorisation was regular). The
+  iterates are unchanged; it saves one sparse QR per QP, ≈ 30 % of a solve (measured).
 
 The shared library is compiled with the system C compiler (``$CC``, else ``cc``, else
 ``gcc``; ``-O3 -fPIC -shared -fno-semantic-interposition``, without the last flag if
@@ -48,6 +55,24 @@ CASADI_SYMBOL_EXPORT casadi_real pmsg_nmpc_pr_inf = 0;
 CASADI_SYMBOL_EXPORT casadi_real pmsg_nmpc_du_inf = 0;
 """
 
+# Inserted before qrqp_reset. The KKT row of z_i is that of an inactive (lam_i == 0) or
+# an active bound/constraint; pmsg_nmpc_kkt_inactive records the pattern factorised.
+_KKT_CACHE = r"""#define PMSG_NMPC_KKT_MAX 4096
+static int pmsg_nmpc_kkt_valid = 0;
+static char pmsg_nmpc_kkt_inactive[PMSG_NMPC_KKT_MAX];
+static int pmsg_nmpc_kkt_same(const struct casadi_qrqp_data* d) {
+  casadi_int i, nz = d->prob->qp->nz;
+  if (!pmsg_nmpc_kkt_valid) return 0;
+  for (i=0; i<nz; ++i) if ((d->lam[i]==0) != pmsg_nmpc_kkt_inactive[i]) return 0;
+  return 1;
+}
+static void pmsg_nmpc_kkt_store(const struct casadi_qrqp_data* d) {
+  casadi_int i, nz = d->prob->qp->nz;
+  pmsg_nmpc_kkt_valid = !d->sing && nz <= PMSG_NMPC_KKT_MAX;
+  if (pmsg_nmpc_kkt_valid) for (i=0; i<nz; ++i) pmsg_nmpc_kkt_inactive[i] = d->lam[i]==0;
+}
+"""
+
 # (pattern, replacement) applied once each to the generated source; each must match once.
 _PATCHES = (
     (
@@ -62,6 +87,27 @@ _PATCHES = (
     (
         r"(    ret = casadi_f\d+\(d->arg, d->res, d->iw, d->w, 0\);\n)",
         r"\1    if (ret) pmsg_nmpc_qp_failures++;\n",
+    ),
+    # --- qrqp: keep the KKT factorisation while the active set is unchanged ---
+    (
+        r"(int casadi_qrqp_reset\(struct casadi_qrqp_data\* d\) \{\n"
+        r"(?:  [^\n]*;\n)*?  d->msg = 0;\n)",
+        _KKT_CACHE + r"\1  pmsg_nmpc_kkt_valid = 0;\n",
+    ),
+    (
+        # singular_step overwrites the factorisation (it factorises the transpose)
+        r"(int casadi_qrqp_singular_step\(struct casadi_qrqp_data\* d\) \{\n"
+        r"(?:  [^\n]*;\n)*?  const struct casadi_qrqp_prob\* p = d->prob;\n)",
+        r"\1  pmsg_nmpc_kkt_valid = 0;\n",
+    ),
+    (
+        r"(void casadi_qrqp_factorize\(struct casadi_qrqp_data\* d\) \{\n"
+        r"  const struct casadi_qrqp_prob\* p = d->prob;\n"
+        r"  if \(d->has_search_dir\) \{\n    d->sing = 1;\n    return;\n  \}\n)"
+        r"(  casadi_qrqp_kkt\(d\);\n  casadi_qr\([^;]*;\n"
+        r"  d->sing = casadi_qr_singular\([^;]*;\n)\}",
+        r"\1  if (pmsg_nmpc_kkt_same(d)) { d->sing = 0; return; }\n"
+        r"\2  pmsg_nmpc_kkt_store(d);\n}",
     ),
 )
 
@@ -111,7 +157,7 @@ def cache_key(problem_data: dict, solver_options: dict, compiler: str) -> str:
 
 
 def patch_source(source: str) -> str:
-    """Add the exported statistics to CasADi's generated sqpmethod source."""
+    """Add the exported statistics and the KKT reuse to CasADi's generated source."""
     for pattern, replacement in _PATCHES:
         source, count = re.subn(pattern, replacement, source)
         if count != 1:
