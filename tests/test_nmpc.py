@@ -152,15 +152,19 @@ def test_plan_respects_current_circle_and_voltage_ellipse(nmpc):
 def test_soft_bounds_keep_an_unreachable_bound_feasible(nmpc):
     # From 250 V, v_1 ≥ v_min = 420 V would need ≈ 100 kW more than the machine can give
     # within the ellipse (v_dc/2 = 125 V): hard bounds would make the NLP infeasible.
-    # Softened, it solves, and the slacks measure the violation exactly (exact penalty:
-    # s_k = max(0, v_min - v_k)); 1e-4 V is the SQP tolerance scale.
+    # Softened, it solves, and the slacks are tight on the violation δ_k (exact penalty:
+    # zero where the plan is inside, s_k = δ_k + δ_k²/(v_max - v_min) where it is not);
+    # 1e-4 V is the SQP tolerance scale.
     nmpc.reset()
     v = 250.0
     _, _, st = nmpc.step(v, 0.0, 60e3 / v, MACHINE.omega_r(8000.0))
     assert not st.fallback and st.status == "Solve_Succeeded"
     plan = nmpc.plan
     assert plan.x[1, 0] < BUS.v_min - 100.0
-    np.testing.assert_allclose(plan.slack, np.maximum(0.0, BUS.v_min - plan.x[1:, 0]), atol=1e-4)
+    violation = np.maximum(0.0, BUS.v_min - plan.x[1:, 0])
+    assert violation[-1] == 0.0  # the plan gets back inside: both cases are checked
+    expected = violation + violation**2 / (BUS.v_max - BUS.v_min)
+    np.testing.assert_allclose(plan.slack, expected, atol=1e-4)
 
 
 # --- always an answer ---

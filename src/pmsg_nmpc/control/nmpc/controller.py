@@ -1,7 +1,7 @@
 """The NMPC outer voltage loop: ``Nmpc.step(v_dc, e_int, i_L, omega_r)``.
 
 Every step solves the NLP of ``formulation.py`` from the measured state, warm-started
-with the previous solution shifted by one stage (cold start: the measured state and the
+with the previous solution (``NmpcParams.warm_start``; cold start: the measured state and the
 static optimum at every stage), and applies the first input u_0.
 
 Always an answer. A solve counts as failed when the solver does not report convergence,
@@ -80,7 +80,8 @@ class NmpcPlan:
     u : numpy.ndarray
         (N, 2) planned current references (i_d, i_q) in A.
     slack : numpy.ndarray
-        (N,) bus-bound slacks s_1..s_N (V): how far the plan leaves [v_min, v_max].
+        (N,) bus-bound slacks s_1..s_N (V), zero inside [v_min, v_max]; for a plan
+        that leaves the bounds by δ_k, s_k = δ_k + δ_k²/(v_max - v_min) ≈ δ_k.
     age : int
         Steps since the plan was computed (> 0 while fallbacks consume it).
     """
@@ -128,6 +129,7 @@ class Nmpc:
     def reset(self) -> None:
         """Forget the warm start, the plan, the last references and the fallback count."""
         self._start: WarmStart | None = None
+        self._plan_x0 = np.zeros(2)  # the state x_0 the plan in self._start starts from
         self._plan_age = 0  # steps since the plan in self._start was computed
         self._last_u: tuple[float, float] = (0.0, 0.0)
         self.fallback_count = 0
@@ -150,6 +152,7 @@ class Nmpc:
         if failure is None:
             assert outcome is not None
             self._start = WarmStart(outcome.w, outcome.lam_w, outcome.lam_g)
+            self._plan_x0 = p[:2].copy()
             self._plan_age = 0
             u = outcome.w[self.problem.idx_u[0]]
             return self._apply(float(u[0]), float(u[1]), outcome, outcome.status, "solution")
@@ -162,7 +165,8 @@ class Nmpc:
         if self._start is None:
             return None
         pb, w = self.problem, self._start.w
-        return NmpcPlan(w[pb.idx_x].copy(), w[pb.idx_u].copy(), w[pb.idx_s].copy(), self._plan_age)
+        x = np.vstack([self._plan_x0, w[pb.idx_x]])
+        return NmpcPlan(x, w[pb.idx_u].copy(), w[pb.idx_s].copy(), self._plan_age)
 
     # --- internals ---
 
@@ -176,8 +180,7 @@ class Nmpc:
         if self.params.warm_start == "shift":
             w, lam_w, lam_g = s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g]
         else:
-            w, lam_w, lam_g = s.w.copy(), s.lam_w, s.lam_g
-        w[pb.idx_x[0]] = p[:2]  # x_0 is the measurement
+            w, lam_w, lam_g = s.w, s.lam_w, s.lam_g
         return WarmStart(w, lam_w, lam_g)
 
     def _failure(self, out: SolveOutcome) -> str | None:
@@ -197,6 +200,7 @@ class Nmpc:
         if self._start is not None and self._plan_age + 1 < self.params.N:
             # Age the stored plan by one stage: its u_0 is now the old plan's u_{age}.
             s = self._start
+            self._plan_x0 = s.w[pb.idx_x[0]].copy()  # the predicted x_1 is now x_0
             self._start = WarmStart(s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g])
             self._plan_age += 1
             u = self._start.w[pb.idx_u[0]]

@@ -13,15 +13,20 @@ plus the slack penalty; x_ref = (v*, 0).
 Constraints, k = 0..N-1: current circle |u_k|² ≤ I_peak² and voltage ellipse
 (ω L_q u_2)² + (ω (L_d u_1 + λ_m))² ≤ (x_{1,k}/2)² (the paper's, r_s neglected; at k = 0
 x_{1,0} is the measured v_dc). The bus bounds V_min ≤ x_{1,k} ≤ V_max, k = 1..N (the
-terminal state included), are soft: x_{1,k} + s_k ≥ V_min, x_{1,k} - s_k ≤ V_max, s_k ≥ 0,
-with the exact (linear) plus quadratic penalty ρ₁ s_k + ρ₂ s_k², so the NLP is feasible
-from any measured state.
+terminal state included), are soft, with one row per stage: with the band's centre
+c = (V_min + V_max)/2 and half-width h = (V_max - V_min)/2, the bounds are
+(x_{1,k} - c)² ≤ h², softened to ((x_{1,k} - c)² - h²) / (2h) ≤ s_k, s_k ≥ 0, with the
+exact (linear) plus quadratic penalty ρ₁ s_k + ρ₂ s_k². The row's gradient is ±1 at the
+bounds, so for a violation δ_k the tight slack is s_k = δ_k + δ_k²/(2h) ≈ δ_k. The NLP
+is feasible from any measured state, and whenever the hard-bounded problem is feasible
+(with bound multipliers below ρ₁) its solution is unchanged, s = 0.
 
-Multiple shooting, variables ordered stage by stage (x_0 u_0 | s_1 x_1 u_1 | ... | s_N x_N),
+Multiple shooting, variables ordered stage by stage (u_0 | s_1 x_1 u_1 | ... | s_N x_N),
 constraints likewise, so the KKT matrices are banded and the shift of a solution by one
-stage is a fixed permutation. x_0 is a variable tied to the measurement by an equality,
-so only the parameter vector p = (v_dc, e_int, i_L, ω_r) changes from call to call.
-The circle and the ellipse are scaled to be O(1) (divided by I_peak² and (v*/2)²).
+stage is a fixed permutation. x_0 is not a variable: the measured state enters through
+the parameter vector p = (v_dc, e_int, i_L, ω_r), the only thing that changes from call
+to call. The circle and the ellipse are scaled to be O(1) (divided by I_peak² and
+(v*/2)²).
 """
 
 from __future__ import annotations
@@ -137,7 +142,8 @@ class NmpcProblem:
     lbw, ubw, lbg, ubg : numpy.ndarray
         Variable and constraint bounds (constant: only p changes between calls).
     idx_x : numpy.ndarray
-        (N+1, 2) indices of x_k = (v_dc, e_int) in the variable vector.
+        (N, 2) indices of x_1..x_N = (v_dc, e_int) in the variable vector (x_0 is the
+        measurement, not a variable).
     idx_u : numpy.ndarray
         (N, 2) indices of u_k = (i_d, i_q).
     idx_s : numpy.ndarray
@@ -196,7 +202,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     ubg: list[float] = []
     idx_x, idx_u, idx_s = [], [], []
     # constraint indices by kind, one entry per stage, for the shift
-    g_kinds: dict[str, list[list[int]]] = {k: [] for k in ("circle", "ellipse", "dyn", "lo", "hi")}
+    g_kinds: dict[str, list[list[int]]] = {k: [] for k in ("circle", "ellipse", "dyn", "bus")}
 
     def add_var(sym: ca.SX, lo: float, hi: float) -> list[int]:
         start = sum(v.numel() for v in w)
@@ -218,11 +224,9 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     inf = math.inf
     circle_scale = 1.0 / m.i_peak**2
     ellipse_scale = 1.0 / (0.5 * bus.v_ref) ** 2
+    centre, half_width = 0.5 * (bus.v_min + bus.v_max), 0.5 * (bus.v_max - bus.v_min)
     cost = 0
-    x = ca.SX.sym("x_0", 2)
-    iw = add_var(x, -inf, inf)
-    idx_x.append(iw)
-    g_init = add_con(x - ca.vertcat(v_meas, e_meas), 0.0, 0.0)
+    x = ca.vertcat(v_meas, e_meas)  # x_0: the measurement
     for k in range(N):
         u = ca.SX.sym(f"u_{k}", 2)
         iu = add_var(u, -inf, inf)
@@ -246,9 +250,10 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         idx_s.extend(i_s)
         idx_x.append(ix)
         i_dyn = add_con(x - x_next, 0.0, 0.0)
-        i_lo = add_con(x[0] + s, bus.v_min, inf)
-        i_hi = add_con(x[0] - s, -inf, bus.v_max)
-        for kind, rows in zip(g_kinds, (ic, ie, i_dyn, i_lo, i_hi), strict=True):
+        # one row for both bounds (see the module docstring), in V like the violation
+        outside = ((x[0] - centre) ** 2 - half_width**2) / (2.0 * half_width)
+        i_bus = add_con(outside - s, -inf, 0.0)
+        for kind, rows in zip(g_kinds, (ic, ie, i_dyn, i_bus), strict=True):
             g_kinds[kind].append(rows)
         cost += params.slack_linear * s + params.slack_quadratic * s**2
     cost += stage_cost(x)
@@ -269,7 +274,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         idx_u=np.array(idx_u, dtype=np.intp),
         idx_s=np.array(idx_s, dtype=np.intp),
         shift_w=_shift_permutation(len(lbw), [idx_x, idx_u, [[i] for i in idx_s]]),
-        shift_g=_shift_g(len(lbg), g_init, g_kinds),
+        shift_g=_shift_permutation(len(lbg), list(g_kinds.values())),
         data=data,
     )
 
@@ -283,15 +288,4 @@ def _shift_permutation(n: int, kinds: list[list[list[int]]]) -> np.ndarray:
     for blocks in kinds:
         for cur, nxt in zip(blocks[:-1], blocks[1:], strict=False):
             perm[cur] = nxt
-    return perm
-
-
-def _shift_g(n: int, g_init: list[int], g_kinds: dict[str, list[list[int]]]) -> np.ndarray:
-    """Shift of the constraint multipliers.
-
-    The multiplier of x_0 = x_meas is the costate of x_0; after the shift x_0 is the old
-    x_1, whose costate was the multiplier of the old dynamics row x_1 = f(x_0, u_0).
-    """
-    perm = _shift_permutation(n, list(g_kinds.values()))
-    perm[g_init] = g_kinds["dyn"][0]
     return perm
