@@ -10,8 +10,8 @@ IPOPT is the solver difference.
 do-mpc (optional extra ``[bench]``) gets the same discrete model, cost and constraints.
 Its v_dc bounds are hard (do-mpc's soft constraints are formulated differently); they are
 set on the stages and, since do-mpc does not apply ``bounds`` to the terminal state, as
-terminal bounds too. In this loop v_dc stays far inside 420–670 V, so the slacks of our
-formulation are zero and both problems have the same solution.
+terminal bounds too. In this loop the plans' tails reach V_min; the exact penalty of our
+formulation keeps the slacks at zero there, so both problems have the same solution.
 """
 
 from __future__ import annotations
