@@ -254,3 +254,23 @@ def test_dead_time_from_the_scenario_file(tmp_path):
     f.write_text("dead_time_s = 1e-5\n" + load_scenario_text())
     with pytest.raises(ParameterError, match="dead_time_s"):
         load_scenario(f)
+
+
+def test_losing_regulation_ends_the_run_cleanly(tmp_path):
+    """A baseline named in the scenario, an overload it cannot carry: the bus collapses,
+    the run ends at the floor before the later event, and the files say so."""
+    text = load_scenario_text().replace('controller = "nmpc"', 'controller = "pi-id0"')
+    text = text.replace("bus_power_kw = 62.25", "bus_power_kw = 300.0").replace(
+        "t_s = 0.04", "t_s = 0.02"
+    )
+    text += '\n[[load]]\nt_s = 0.08\ntype = "constant_power"\nbus_power_kw = 43.5\n'
+    f = tmp_path / "overload.toml"
+    f.write_text(text)
+    res = CliRunner().invoke(app, ["simulate", str(f), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["regulation_lost"] and m["ended_early"]
+    assert 0.02 < m["regulation_lost_at_s"] < 0.08
+    assert m["v_dc_min_V"] < 0.5 * 420.0 + 5.0  # ended at the floor (0.5 V_dc-min)
+    assert m["simulated_s"] < 0.08 and len(m["events"]) == 1  # the 0.08 s event never came
+    assert m["events"][0]["settling_time_ms"] is None  # strict JSON: null, not NaN

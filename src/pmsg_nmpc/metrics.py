@@ -36,9 +36,9 @@ def settling_time(t: np.ndarray, v: np.ndarray, t_event: float, v_ref: float) ->
 
 
 def level_windows(result: SimResult) -> list[tuple[float, float]]:
-    """(start, end) of each load level over the recorded run."""
+    """(start, end) of each load level; a run that ended early leaves later ones empty."""
     t = result["t"]
-    edges = [0.0, *result.event_times, float(t[-1]) + result.T_s_inner]
+    edges = [0.0, *result.event_times, max(float(t[-1]) + result.T_s_inner, *result.event_times)]
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
@@ -67,13 +67,18 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
     events = []
     for (start, end), t_e in zip(level_windows(result)[1:], result.event_times, strict=False):
         window = (t >= start) & (t < end)
+        if not window.any():  # the run ended (regulation lost) before this event
+            continue
         dev = v[window] - bus.v_ref
         extreme = float(v[window][np.argmax(np.abs(dev))])
         ts = settling_time(t[window], v[window], t_e, bus.v_ref)
         events.append({"t_s": t_e, "v_dc_extreme_V": extreme, "settling_time_ms": 1e3 * ts})
     levels = []
     for start, end in level_windows(result):
-        last = np.flatnonzero((t >= start) & (t < end))[-1]
+        inside = np.flatnonzero((t >= start) & (t < end))
+        if inside.size == 0:  # not reached
+            continue
+        last = inside[-1]
         levels.append(
             {
                 "t_start_s": start,
@@ -99,6 +104,7 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
         "i_d_final_A": float(i_d[-1]),
         "i_q_final_A": float(i_q[-1]),
         "d_abs_max": float(d_abs.max()),
+        "i_abs_max_A": float(np.hypot(i_d, i_q).max()),
         "i_rms_A": float(np.sqrt(np.mean(i_abc**2))),
         "copper_loss_J": float(np.sum(copper_loss(i_d, i_q, machine)) * result.T_s_inner),
         "nmpc_solve_us": {

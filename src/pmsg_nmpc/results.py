@@ -8,6 +8,7 @@ half-written result files.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -71,8 +72,21 @@ def timeseries_writers(result: SimResult) -> dict[str, Callable[[Path], None]]:
     return {"timeseries.csv": csv, "timeseries.mat": mat}
 
 
+def json_safe(obj: object) -> object:
+    """The object with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def json_writer(obj: object) -> Callable[[Path], None]:
+    """Writer of strict JSON (NaN and infinities as null)."""
+
     def write(path: Path) -> None:
-        path.write_text(json.dumps(obj, indent=2, allow_nan=True) + "\n")
+        path.write_text(json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
 
     return write

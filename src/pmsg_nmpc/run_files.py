@@ -65,7 +65,7 @@ def print_metrics(metrics: dict, console: Console) -> None:
             for e in metrics["events"]
         ],
         ("final i_d, i_q (A)", f"{metrics['i_d_final_A']:.2f}, {metrics['i_q_final_A']:.2f}"),
-        ("max |d_dq|", f"{metrics['d_abs_max']:.4f}"),
+        ("max |d_dq|, max |i_dq| (A)", f"{metrics['d_abs_max']:.4f}, {metrics['i_abs_max_A']:.1f}"),
         *(
             [
                 (
@@ -84,7 +84,13 @@ def print_metrics(metrics: dict, console: Console) -> None:
             "{median:.0f} / {p99:.0f} / {max:.0f}".format(**metrics["nmpc_solve_us"]),
         ),
         ("outer fallbacks", str(metrics["nmpc_fallbacks"])),
-        ("regulation lost", str(metrics["regulation_lost"])),
+        (
+            "regulation lost",
+            "no"
+            if not metrics["regulation_lost"]
+            else f"at {1e3 * metrics['regulation_lost_at_s']:.2f} ms"
+            + (" (run ended at the floor)" if metrics["ended_early"] else ""),
+        ),
         ("wall time (s)", f"{metrics['wall_time_s']:.2f}"),
     ]
     for name, value in rows:
