@@ -38,7 +38,7 @@ def settling_time(t: np.ndarray, v: np.ndarray, t_event: float, v_ref: float) ->
 def level_windows(result: SimResult) -> list[tuple[float, float]]:
     """(start, end) of each load level; a run that ended early leaves later ones empty."""
     t = result["t"]
-    edges = [0.0, *result.event_times, max(float(t[-1]) + result.T_s_inner, *result.event_times)]
+    edges = [0.0, *result.event_times, max((float(t[-1]) + result.T_s_inner, *result.event_times))]
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
