@@ -135,6 +135,7 @@ def test_failed_write_leaves_nothing(tmp_path):
 
 
 BAD = [
+    ("[speed]\nspeed_rpm = 12000.0\n", "above the machine's n_max_rpm"),
     ("duration_s = 0.1\n", "missing [machine]"),
     ("", "missing [machine]"),
     ("sped = 3\n", "unknown key(s) sped"),
@@ -159,6 +160,8 @@ def test_bad_scenario_files(tmp_path, extra, words):
         text = head + extra
     elif extra.startswith("sped ="):
         text = extra + text
+    elif extra.startswith("[speed]"):
+        text = text.replace("[speed]\nspeed_rpm = 7000.0\n", extra)
     elif extra.startswith("duration_s"):
         text = extra + "[speed]\nspeed_rpm = 7000.0\n"
     else:

@@ -95,6 +95,11 @@ class Scenario:
             raise ParameterError(f"model = {self.model!r}: must be one of {', '.join(MODELS)}")
         if not 0.0 <= self.dead_time < 0.25 * self.current_loop.T_s:
             raise ParameterError(f"dead_time_s = {self.dead_time!r}: must be in [0, T_s/4) (s)")
+        top = max(n for _, n in self.speed.points)
+        if top > self.machine.n_max_rpm:
+            raise ParameterError(
+                f"[speed] {top:g} rpm: above the machine's n_max_rpm = {self.machine.n_max_rpm:g}"
+            )
         if self.controller not in CONTROLLERS:
             raise ParameterError(
                 f"controller = {self.controller!r}: must be one of {', '.join(CONTROLLERS)}"
