@@ -13,8 +13,8 @@ only through their faces:
   its references are used from the same sample on. e_int is integrated here by forward
   Euler, e_int += T_s (v_ref - v_dc), as in the NMPC's model.
 
-Timing conventions: all measurements are taken at the sample instants; the speed is held
-over each inner interval; the load in force over an interval is the one at its midpoint
+Timing conventions: all measurements are taken at the sample instants; the speed is
+sampled once per outer period and held (it is mechanical, slow); the load in force over an interval is the one at its midpoint
 (so an event at t = 0.04 s acts from the sample at 0.04 s on).
 
 Start-up: a run starts in the closed-loop steady state of its initial load. The outer
@@ -145,8 +145,9 @@ def simulate(
     report_every = max(n_run // 100, 1)
     for k in range(-n_pre, n_run):
         t = k * T_s_inner
-        rpm = speed_rpm(max(t, 0.0))
-        omega = machine.omega_r(rpm)
+        if k % ratio == 0:  # speed is mechanical, slow: sampled once per outer period
+            rpm = speed_rpm(max(t, 0.0))
+            omega = machine.omega_r(rpm)
         seg = load.at(max(t + 0.5 * T_s_inner, 0.0)) if k >= 0 else first_load.at(0.0)
         v_dc = float(x[0])
         if not (math.isfinite(v_dc) and v_low <= v_dc <= v_high):
