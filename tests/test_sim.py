@@ -199,7 +199,9 @@ def test_users_own_scenario_runs(tmp_path):
     r = run_scenario(sc)
     m = compute_metrics(r, sc.machine, sc.bus)
     assert not m["regulation_lost"] and math.isfinite(m["events"][0]["settling_time_ms"])
-    assert r["speed_rpm"][-1] == pytest.approx(6500.0, abs=1.0)
+    # speed sampled once per outer period (0.5 ms) and held: the last period starts at 29.5 ms
+    assert r["speed_rpm"][-1] == pytest.approx(sc.speed.rpm(0.0295), rel=1e-12)
+    assert np.ptp(r["speed_rpm"][-20:]) == 0.0
 
 
 def load_scenario_text():
