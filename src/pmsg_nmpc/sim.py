@@ -15,7 +15,8 @@ only through their faces:
 
 Timing conventions: all measurements are taken at the sample instants; the speed is
 sampled once per outer period and held (it is mechanical, slow); the load in force over
-an interval is the one at its midpoint (so an event at t = 0.04 s acts from the sample at 0.04 s on).
+an interval is the one at its midpoint (so an event at t = 0.04 s acts from the sample
+at 0.04 s on).
 
 Start-up: a run starts in the closed-loop steady state of its initial load. The outer
 controller is first run on the reduced model for ``PREROLL_REDUCED_S`` (its slow
