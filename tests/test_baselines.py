@@ -16,12 +16,12 @@ from pmsg_nmpc.control.baselines import (
     MtpaAllocation,
     PiParams,
     id0_deliverable_power,
-    make_baseline,
 )
 from pmsg_nmpc.control.optimal import max_deliverable_power, optimal_currents
+from pmsg_nmpc.control.outer import make_outer_controller
 from pmsg_nmpc.params import BusParams, ParameterError, bmw_i3
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, LoadProfile
-from pmsg_nmpc.plant.reduced import run_reduced_loop
+from pmsg_nmpc.sim import run_reduced_loop
 
 MACHINE = bmw_i3()
 BUS = BusParams()
@@ -73,7 +73,9 @@ def id0_current_for_power(speed_rpm: float, power: float) -> float:
 def case1_runs():
     """Both baselines on case 1 with the default tuning (feed-forward on)."""
     return {
-        name: run_reduced_loop(make_baseline(name, MACHINE, BUS), MACHINE, BUS, 7000, case1(), 0.1)
+        name: run_reduced_loop(
+            make_outer_controller(name, MACHINE, BUS), MACHINE, BUS, 7000, case1(), 0.1
+        )
         for name in ("pi-id0", "pi-mtpa")
     }
 
@@ -82,7 +84,7 @@ def case1_runs():
 @pytest.mark.parametrize("name", ["pi-id0", "pi-mtpa"])
 def test_regulates_after_load_step(name, feedforward):
     params = PiParams(load_feedforward=feedforward)
-    ctrl = make_baseline(name, MACHINE, BUS, params)
+    ctrl = make_outer_controller(name, MACHINE, BUS, pi=params)
     res = run_reduced_loop(ctrl, MACHINE, BUS, 7000, case1(), 0.1)
     after = res.t >= 0.04
     deviation = np.abs(res.v_dc[after] - BUS.v_ref)
@@ -138,7 +140,7 @@ def test_energy_loop_follows_the_tuning_rule():
     # simulated energy error must follow this second-order loop with K_p = 2 ζ ω_b,
     # K_i = ω_b²: its peak and its time within 1 %.
     params = PiParams(bandwidth=300.0, damping=1.0, load_feedforward=False)
-    ctrl = make_baseline("pi-id0", MACHINE, BUS, params)
+    ctrl = make_outer_controller("pi-id0", MACHINE, BUS, pi=params)
     res = run_reduced_loop(ctrl, MACHINE, BUS, 7000, case1(), 0.08)
     k0 = int(round(0.04 / T_S))
     e_sim = 0.5 * BUS.C * (BUS.v_ref**2 - res.v_dc[k0:] ** 2)
@@ -168,7 +170,7 @@ def test_anti_windup_leaves_no_overshoot_after_overload(feedforward):
     overshoot = {}
     for anti_windup in (True, False):
         params = PiParams(load_feedforward=feedforward, anti_windup=anti_windup)
-        ctrl = make_baseline("pi-id0", MACHINE, BUS, params)
+        ctrl = make_outer_controller("pi-id0", MACHINE, BUS, pi=params)
         res = run_reduced_loop(ctrl, MACHINE, BUS, 7000, profile, 0.12)
         after = res.t > 0.045
         overshoot[anti_windup] = res.v_dc[after].max() - BUS.v_ref
@@ -215,19 +217,19 @@ def test_id0_cannot_deliver_case2_power_within_the_voltage_limit():
 
 
 def test_pi_id0_reports_references_beyond_the_voltage_limit():
-    ctrl = make_baseline("pi-id0", MACHINE, BUS)
+    ctrl = make_outer_controller("pi-id0", MACHINE, BUS)
     i_load = 81e3 / BUS.v_ref - BUS.v_ref / BUS.R
-    _, i_q, stats = ctrl.step(BUS.v_ref, 0.0, i_load, MACHINE.omega_r(8000))
+    _, i_q, stats = ctrl.step(BUS.v_ref, i_load, MACHINE.omega_r(8000))
     assert stats.status == "beyond-voltage-limit"
     assert stats.power_ref == pytest.approx(81e3, rel=1e-9)
     assert stats.fallback is False
-    _, _, stats = ctrl.step(BUS.v_ref, 0.0, 34e3 / BUS.v_ref, MACHINE.omega_r(8000))
+    _, _, stats = ctrl.step(BUS.v_ref, 34e3 / BUS.v_ref, MACHINE.omega_r(8000))
     assert stats.status == "ok"
 
 
 def test_bad_names_and_tunings_are_errors():
     with pytest.raises(ParameterError, match="pi-mtpa"):
-        make_baseline("pi-foo", MACHINE, BUS)
+        make_outer_controller("pi-foo", MACHINE, BUS)
     with pytest.raises(ParameterError, match="bandwidth"):
         PiParams(bandwidth=0.0)
     with pytest.raises(ParameterError, match="damping"):

@@ -15,25 +15,27 @@ from typer.testing import CliRunner
 
 from pmsg_nmpc.cli import app
 from pmsg_nmpc.control.current_loop import (
-    PAPER_STEP_POINTS,
     CurrentController,
     CurrentLoopParams,
     coupled_zoh_model,
     decoupling_matrices,
     design_current_loop,
-    simulate_current_loop,
-    steady_state_error,
-    step_test_points,
-    step_test_suite,
 )
-from pmsg_nmpc.control.output_regulation import regulator_residual
-from pmsg_nmpc.control.sdp_tuning import (
+from pmsg_nmpc.control.current_loop.output_regulation import regulator_residual
+from pmsg_nmpc.control.current_loop.sdp_tuning import (
     GainSynthesisError,
     certificate_margin,
     disk_pole_placement,
 )
 from pmsg_nmpc.params import ParameterError, bmw_i3
 from pmsg_nmpc.plant.machine import steady_state_voltage
+from pmsg_nmpc.step_response import (
+    PAPER_STEP_POINTS,
+    simulate_current_loop,
+    steady_state_error,
+    step_test_points,
+    step_test_suite,
+)
 
 V_DC = 540.0
 SPEEDS = (0.0, 7000.0, 11400.0)

@@ -19,7 +19,6 @@ from pmsg_nmpc.control.nmpc import (
     Nmpc,
     NmpcBackendWarning,
     NmpcParams,
-    NmpcSolveStats,
     SolveOutcome,
     build_problem,
     cache_dir,
@@ -28,9 +27,10 @@ from pmsg_nmpc.control.nmpc import (
 from pmsg_nmpc.control.nmpc import backends as backends_module
 from pmsg_nmpc.control.nmpc import codegen as codegen_module
 from pmsg_nmpc.control.optimal import optimal_currents
+from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.params import BusParams, ParameterError, bmw_i3
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, LoadProfile
-from pmsg_nmpc.plant.reduced import run_reduced_loop
+from pmsg_nmpc.sim import run_reduced_loop
 
 BUS = BusParams()
 MACHINE = bmw_i3()
@@ -127,8 +127,9 @@ def test_backends_agree_with_ipopt_within_1mA(speed, power):
     answers = {}
     for name in ("ipopt", "sqp", FAST):
         ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=name))
-        i_d, i_q, st = ctrl.step(v, e, i_load, w)
-        assert isinstance(st, NmpcSolveStats)
+        ctrl.reset(e_int=e)
+        i_d, i_q, st = ctrl.step(v, i_load, w)
+        assert isinstance(st, OuterStats)
         assert st.status == "Solve_Succeeded" and not st.fallback and st.iterations >= 1
         answers[name] = (i_d, i_q)
     for name, (i_d, i_q) in answers.items():
@@ -141,7 +142,7 @@ def test_plan_respects_current_circle_and_voltage_ellipse(nmpc):
     # tolerance (1e-6 on the scaled constraints) in V and A.
     nmpc.reset()
     w = MACHINE.omega_r(8000.0)
-    nmpc.step(BUS.v_ref, 0.0, load_current(81e3, BUS.v_ref), w)
+    nmpc.step(BUS.v_ref, load_current(81e3, BUS.v_ref), w)
     plan = nmpc.plan
     i_d, i_q = plan.u[:, 0], plan.u[:, 1]
     assert np.all(np.hypot(i_d, i_q) <= MACHINE.i_peak * (1 + 1e-6))
@@ -157,7 +158,7 @@ def test_soft_bounds_keep_an_unreachable_bound_feasible(nmpc):
     # 1e-4 V is the SQP tolerance scale.
     nmpc.reset()
     v = 250.0
-    _, _, st = nmpc.step(v, 0.0, 60e3 / v, MACHINE.omega_r(8000.0))
+    _, _, st = nmpc.step(v, 60e3 / v, MACHINE.omega_r(8000.0))
     assert not st.fallback and st.status == "Solve_Succeeded"
     plan = nmpc.plan
     assert plan.x[1, 0] < BUS.v_min - 100.0
@@ -176,7 +177,7 @@ def test_first_step_without_plan_falls_back_to_the_static_optimum():
     ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, time_budget=1e-12))
     v, speed = 535.0, 7000.0
     i_load = 40e3 / v
-    i_d, i_q, st = ctrl.step(v, 0.0, i_load, MACHINE.omega_r(speed))
+    i_d, i_q, st = ctrl.step(v, i_load, MACHINE.omega_r(speed))
     opt = optimal_currents(MACHINE, speed, v * i_load + v**2 / BUS.R, v, include_rs=True)
     assert st.fallback and st.applied == "static_optimum" and "time budget" in st.status
     assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-9)
@@ -186,7 +187,7 @@ def test_first_step_without_plan_falls_back_to_the_static_optimum():
 def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypatch):
     ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
     speed, power = 7000.0, 43.5e3
-    meas = (BUS.v_ref, 0.0, load_current(power, BUS.v_ref), MACHINE.omega_r(speed))
+    meas = (BUS.v_ref, load_current(power, BUS.v_ref), MACHINE.omega_r(speed))
     ctrl.step(*meas)
     planned_u = ctrl.plan.u.copy()
 
@@ -208,38 +209,39 @@ def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypa
 def test_no_exception_escapes_step(monkeypatch):
     ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
     w = MACHINE.omega_r(7000.0)
-    ctrl.step(BUS.v_ref, 0.0, 80.0, w)
+    ctrl.step(BUS.v_ref, 80.0, w)
 
     def raising(start, p):
         raise RuntimeError("solver crashed")
 
     monkeypatch.setattr(ctrl.backend, "solve", raising)
-    _, _, st = ctrl.step(BUS.v_ref, 0.0, 80.0, w)
+    _, _, st = ctrl.step(BUS.v_ref, 80.0, w)
     assert st.fallback and "solver crashed" in st.status
     monkeypatch.undo()
     # A non-finite measurement with a plan: the plan goes on.
-    i_d, i_q, st = ctrl.step(math.nan, 0.0, 80.0, w)
+    i_d, i_q, st = ctrl.step(math.nan, 80.0, w)
     assert st.applied == "shifted_plan" and math.isfinite(i_d) and math.isfinite(i_q)
     assert ctrl.fallback_count == 2
     # Without a plan nothing can be computed: zero currents (no references applied yet).
     ctrl.reset()
-    assert ctrl.step(math.nan, 0.0, 80.0, w)[:2] == (0.0, 0.0)
+    assert ctrl.step(math.nan, 80.0, w)[:2] == (0.0, 0.0)
     # Plan exhausted by failures, then a non-finite measurement: the last references
     # (here the static optimum of the previous step) are held.
-    ctrl.step(BUS.v_ref, 0.0, 80.0, w)
+    ctrl.step(BUS.v_ref, 80.0, w)
     monkeypatch.setattr(ctrl.backend, "solve", raising)
     for _ in range(ctrl.params.N):
-        i_d, i_q, st = ctrl.step(BUS.v_ref, 0.0, 80.0, w)
+        i_d, i_q, st = ctrl.step(BUS.v_ref, 80.0, w)
     assert st.applied == "static_optimum"
-    i_d2, i_q2, st = ctrl.step(BUS.v_ref, math.inf, 80.0, w)
+    i_d2, i_q2, st = ctrl.step(BUS.v_ref, math.inf, w)
     assert st.applied == "hold" and (i_d2, i_q2) == (i_d, i_q)
 
 
 def test_reset_forgets_the_warm_start(nmpc):
-    meas = (BUS.v_ref, 0.0, load_current(43.5e3, BUS.v_ref), MACHINE.omega_r(7000.0))
+    meas = (BUS.v_ref, load_current(43.5e3, BUS.v_ref), MACHINE.omega_r(7000.0))
     nmpc.reset()
     first = nmpc.step(*meas)[:2]
-    nmpc.step(530.0, 0.02, *meas[2:])
+    nmpc.reset(e_int=0.02)
+    nmpc.step(530.0, *meas[1:])
     nmpc.reset()
     assert nmpc.plan is None and nmpc.fallback_count == 0
     assert nmpc.step(*meas)[:2] == pytest.approx(first, abs=1e-9)
@@ -284,7 +286,7 @@ def test_without_compiler_codegen_falls_back_to_sqp_with_one_warning(monkeypatch
     ours = [w for w in caught if issubclass(w.category, NmpcBackendWarning)]
     assert len(ours) == 1 and "sqp" in str(ours[0].message)
     assert ctrl.backend_name == "sqp"
-    _, _, st = ctrl.step(BUS.v_ref, 0.0, 80.0, MACHINE.omega_r(7000.0))
+    _, _, st = ctrl.step(BUS.v_ref, 80.0, MACHINE.omega_r(7000.0))
     assert not st.fallback
 
 

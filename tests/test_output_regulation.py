@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pmsg_nmpc.control.output_regulation import (
+from pmsg_nmpc.control.current_loop.output_regulation import (
     RegulatorEquationsError,
     regulator_residual,
     solve_regulator_equations,

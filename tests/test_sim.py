@@ -35,7 +35,7 @@ def test_voltage_within_bounds_and_settles_within_10_ms(case):
     assert len(m["events"]) == len(sc.load.event_times)
     for event in m["events"]:
         assert event["settling_time_ms"] <= 10.0  # the paper's claim, ±1 % of 540 V
-    assert not m["regulation_lost"] and m["nmpc_fallbacks"] == 0
+    assert not m["regulation_lost"] and m["outer_fallbacks"] == 0
 
 
 def test_starts_in_steady_state(case):
@@ -110,12 +110,12 @@ def test_simulate_cli_writes_every_file(tmp_path):
         "d_abs_max",
         "i_rms_A",
         "copper_loss_J",
-        "nmpc_solve_us",
-        "nmpc_fallbacks",
+        "outer_solve_us",
+        "outer_fallbacks",
         "wall_time_s",
     ):
         assert key in m
-    assert set(m["nmpc_solve_us"]) == {"median", "p99", "max"}
+    assert set(m["outer_solve_us"]) == {"median", "p99", "max"}
     assert {"t_s", "v_dc_extreme_V", "settling_time_ms"} <= set(m["events"][0])
     # phase currents are the inverse Park transform of the dq currents (peak-valued)
     amp = np.hypot(data[:, 3], data[:, 4])

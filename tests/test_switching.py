@@ -10,15 +10,12 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from pmsg_nmpc.frames import abc_to_dq0, dq0_to_abc
+from pmsg_nmpc.metrics import current_ripple_pp, phase_current_thd
 from pmsg_nmpc.params import BusParams, ParameterError, bmw_i3
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.plant.bus import averaged_bridge_current
 from pmsg_nmpc.plant.machine import copper_loss, electrical_power, steady_state_voltage
-from pmsg_nmpc.plant.switching import (
-    SwitchingPlant,
-    current_ripple_pp,
-    phase_current_thd,
-)
+from pmsg_nmpc.plant.switching import SwitchingPlant
 
 MACHINE = bmw_i3()
 SPEED_RPM = 7000.0

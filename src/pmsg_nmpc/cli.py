@@ -9,11 +9,16 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 
 from pmsg_nmpc.params import MachineParams, ParameterError, bmw_i3, load_machine
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from pmsg_nmpc.compare import Comparison
 
 app = typer.Typer(
     add_completion=False,
@@ -204,7 +209,7 @@ def compare(
     """Run outer controllers side by side: comparison.csv/.json, overlay figures, a table."""
     from rich.console import Console
 
-    from pmsg_nmpc.compare import comparison_table, parse_controllers, run_comparison, write_outputs
+    from pmsg_nmpc.compare import parse_controllers, run_comparison, write_outputs
     from pmsg_nmpc.scenario import load_scenario
 
     try:
@@ -237,7 +242,8 @@ def tune_current(
     as_json: JsonOption = False,
 ) -> None:
     """Design the 25 µs current loop (SDP gains) and step-test it on the averaged plant at 540 V."""
-    from pmsg_nmpc.control.current_loop import CurrentLoopParams, tuning_report
+    from pmsg_nmpc.control.current_loop import CurrentLoopParams
+    from pmsg_nmpc.step_response import tuning_report
 
     m = machine_from_option(machine)
     if not 0 <= speed_rpm <= m.n_max_rpm:
@@ -288,6 +294,50 @@ def tune_current(
     )
 
 
+def _fmt(value: object, spec: str = ".1f") -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return format(value, spec)
+
+
+def comparison_table(comparison: Comparison) -> Table:
+    """A rich Table of the comparison's main metrics, one row per controller."""
+    from rich.table import Table
+
+    table = Table(title=f"{comparison.scenario} on the {comparison.model} model")
+    table.add_column("controller", no_wrap=True)
+    for power_kw in comparison.level_power_kW:
+        table.add_column(f"|i| ss (A)\n{power_kw:g} kW", justify="right")
+    table.add_column("i_rms\n(A)", justify="right")
+    table.add_column("Cu loss\n(J)", justify="right")
+    table.add_column("v_dc min\n(V)", justify="right")
+    table.add_column("v_dc max\n(V)", justify="right")
+    for t in comparison.event_times_s:
+        table.add_column(f"settle (ms)\n@{t:g} s", justify="right")
+    table.add_column("|d|\nmax", justify="right")
+    table.add_column("regulation\nlost")
+    for r in comparison.rows:
+        lost = _fmt(r.regulation_lost)
+        if r.regulation_lost and r.regulation_lost_at_s is not None:
+            lost = f"at {r.regulation_lost_at_s * 1e3:.1f} ms"
+        if r.error:
+            lost = f"error: {r.error}"
+        table.add_row(
+            r.controller,
+            *(_fmt(x) for x in r.i_abs_ss_A),
+            _fmt(r.i_rms_A),
+            _fmt(r.copper_loss_J, ".2f"),
+            _fmt(r.v_dc_min_V),
+            _fmt(r.v_dc_max_V),
+            *(_fmt(x, ".2f") for x in r.settling_time_ms),
+            _fmt(r.d_abs_max, ".3f"),
+            lost,
+        )
+    return table
+
+
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks of the controllers' solvers.")
 app.add_typer(bench_app, name="bench")
 
@@ -310,7 +360,7 @@ def bench_nmpc(
     """
     if steps < 2:
         fail(f"--steps = {steps}: must be at least 2")
-    from pmsg_nmpc.control.nmpc.benchmark import benchmark_nmpc, median_ratio
+    from pmsg_nmpc.solver_benchmark import benchmark_nmpc, median_ratio
 
     results = benchmark_nmpc(steps=steps)
     if as_json:

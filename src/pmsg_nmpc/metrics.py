@@ -1,4 +1,24 @@
-"""Metrics of a closed-loop run (what ``metrics.json`` holds)."""
+"""Metrics of a closed-loop run: the one engine behind ``metrics.json`` and ``compare``.
+
+Every quantity is computed on the recorded run (SI units; names carry the unit):
+
+- bus: ``v_dc_min_V``, ``v_dc_max_V``; per load event (``events``, those the run
+  reached): ``v_dc_extreme_V`` (the sample farthest from v_ref until the next event),
+  ``v_dc_dev_max_V`` (its distance from v_ref) and ``settling_time_ms`` (time from the
+  event until v_dc enters and stays within v_ref ± ``SETTLING_BAND`` up to the next event;
+  null if it does not, or if the run ended before the next event);
+- per load level (``levels``, those the run reached): the currents and v_dc at its last
+  sample (``*_end_*``), ``i_abs_ss_A`` (the mean |i_dq| over the last ``STEADY_WINDOW_S``
+  of the level: its steady state; null if the run ended before the level did), the
+  largest modulation index ``d_abs_max``; on the switching model also the PWM ripple
+  ``i_ripple_pp_A`` and the phase-current THD ``i_thd_pct`` over the same steady window;
+- currents over the run: ``i_rms_A`` (phase-current RMS, √(mean(i_d² + i_q²)/2)),
+  ``i_abs_max_A``, ``copper_loss_J`` (∫ (3/2) r_s |i|² dt), ``d_abs_max``;
+- outer controller: ``outer_solve_us`` (median, p99, max of the step computation time),
+  ``outer_fallbacks`` (steps whose references were not the controller's regular answer);
+- the run: ``regulation_lost``, ``regulation_lost_at_s``, ``ended_early``,
+  ``simulated_s``, ``wall_time_s``.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +32,7 @@ from pmsg_nmpc.plant.machine import copper_loss
 from pmsg_nmpc.sim import SimResult
 
 SETTLING_BAND = 0.01  # ±1 % of v_ref, the paper's "regulated within 10 ms"
-RIPPLE_WINDOW_S = 5e-3  # ripple and THD over the last 5 ms of a level: its steady state
+STEADY_WINDOW_S = 5e-3  # the last 5 ms of a load level: its steady state
 
 
 def phase_quantities(result: SimResult) -> tuple[np.ndarray, np.ndarray]:
@@ -36,18 +56,103 @@ def settling_time(t: np.ndarray, v: np.ndarray, t_event: float, v_ref: float) ->
 
 
 def level_windows(result: SimResult) -> list[tuple[float, float]]:
-    """(start, end) of each load level; a run that ended early leaves later ones empty."""
-    t = result["t"]
-    edges = [0.0, *result.event_times, max((float(t[-1]) + result.T_s_inner, *result.event_times))]
+    """(start, end) (s) of each load level of the run asked for, the last ending at its
+    duration; a run that ended early leaves the later ones without samples."""
+    edges = [0.0, *result.event_times, result.duration]
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
-def switching_metrics(record, start: float, end: float, machine: MachineParams) -> dict:
-    """PWM ripple (peak-to-peak of i_d, i_q per carrier period, mean) and phase-current
-    THD over the last ``RIPPLE_WINDOW_S`` of [start, end), from the switching record."""
-    from pmsg_nmpc.plant.switching import current_ripple_pp, phase_current_thd
+def _reached(result: SimResult, end: float) -> bool:
+    """True if the run's samples cover [.., end) (it did not end before ``end``)."""
+    t, dt = result["t"], result.T_s_inner
+    return len(t) > 0 and float(t[-1]) + dt >= end - 0.5 * dt
 
-    lo = max(start, end - RIPPLE_WINDOW_S)
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -> dict:
+    """Every metric of the run (see the module docstring); strict-JSON ready."""
+    t, v = result["t"], result["v_dc"]
+    i_d, i_q = result["i_d"], result["i_q"]
+    i_abs = np.hypot(i_d, i_q)
+    d_abs = np.hypot(result["d_d"], result["d_q"])
+    windows = level_windows(result)
+    events = []
+    for (start, end), t_e in zip(windows[1:], result.event_times, strict=True):
+        window = (t >= start) & (t < end)
+        if not window.any():  # the run ended (regulation lost) before this event
+            continue
+        dev = v[window] - bus.v_ref
+        k = int(np.argmax(np.abs(dev)))
+        ts = settling_time(t[window], v[window], t_e, bus.v_ref)
+        settled = _reached(result, end) and math.isfinite(ts)
+        events.append(
+            {
+                "t_s": t_e,
+                "v_dc_extreme_V": float(v[window][k]),
+                "v_dc_dev_max_V": float(abs(dev[k])),
+                "settling_time_ms": 1e3 * ts if settled else None,
+            }
+        )
+    levels = []
+    for start, end in windows:
+        inside = np.flatnonzero((t >= start) & (t < end))
+        if inside.size == 0:  # not reached
+            continue
+        last = inside[-1]
+        steady = (t >= max(start, end - STEADY_WINDOW_S)) & (t < end)
+        level = {
+            "t_start_s": start,
+            "t_end_s": float(t[last]),
+            "i_d_end_A": float(i_d[last]),
+            "i_q_end_A": float(i_q[last]),
+            "i_abs_end_A": float(math.hypot(i_d[last], i_q[last])),
+            "v_dc_end_V": float(v[last]),
+            "i_abs_ss_A": float(np.mean(i_abs[steady])) if _reached(result, end) else None,
+            "d_abs_max": float(d_abs[inside].max()),
+        }
+        if result.switching is not None:
+            level |= switching_metrics(result.switching, start, end)
+        levels.append(level)
+    solve_us = np.array([s.solve_time_us for s in result.outer_stats], dtype=float)
+    extra = {}
+    if result.switching is not None and levels:  # the last level's steady state
+        extra = {k: levels[-1][k] for k in ("i_ripple_pp_A", "i_thd_pct")}
+    return extra | {
+        "v_dc_min_V": float(v.min()),
+        "v_dc_max_V": float(v.max()),
+        "events": events,
+        "levels": levels,
+        "i_d_final_A": float(i_d[-1]),
+        "i_q_final_A": float(i_q[-1]),
+        "d_abs_max": float(d_abs.max()),
+        "i_abs_max_A": float(i_abs.max()),
+        "i_rms_A": _finite_or_none(math.sqrt(np.mean(i_abs**2) / 2.0)),
+        "copper_loss_J": float(np.sum(copper_loss(i_d, i_q, machine)) * result.T_s_inner),
+        "outer_solve_us": {
+            "median": float(np.median(solve_us)),
+            "p99": float(np.percentile(solve_us, 99)),
+            "max": float(solve_us.max()),
+        },
+        "outer_fallbacks": int(sum(s.fallback for s in result.outer_stats)),
+        "regulation_lost": result.regulation_lost_at is not None,
+        "regulation_lost_at_s": result.regulation_lost_at,
+        "ended_early": result.ended_early,
+        "simulated_s": float(t[-1] + result.T_s_inner),
+        "wall_time_s": result.wall_time_s,
+    }
+
+
+def switching_metrics(record, start: float, end: float) -> dict:
+    """PWM ripple and phase-current THD over the last ``STEADY_WINDOW_S`` of [start, end).
+
+    ``i_ripple_pp_A`` (d, q): the mean over the carrier periods of the peak-to-peak of
+    i_d and i_q inside each period (A); ``i_thd_pct``: THD of phase a (%), from the
+    switching record of the run.
+    """
+    lo = max(start, end - STEADY_WINDOW_S)
     rip = record.ripple
     per = (rip.t >= lo) & (rip.t < end)
     wf = record.waveform
@@ -58,64 +163,69 @@ def switching_metrics(record, start: float, end: float, machine: MachineParams) 
     return {"i_ripple_pp_A": {"d": d_pp, "q": q_pp}, "i_thd_pct": 100.0 * thd}
 
 
-def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -> dict:
-    """The run's metrics (SI units; names carry the unit)."""
-    t, v = result["t"], result["v_dc"]
-    i_d, i_q = result["i_d"], result["i_q"]
-    d_abs = np.hypot(result["d_d"], result["d_q"])
-    i_abc, _ = phase_quantities(result)
-    events = []
-    for (start, end), t_e in zip(level_windows(result)[1:], result.event_times, strict=False):
-        window = (t >= start) & (t < end)
-        if not window.any():  # the run ended (regulation lost) before this event
-            continue
-        dev = v[window] - bus.v_ref
-        extreme = float(v[window][np.argmax(np.abs(dev))])
-        ts = settling_time(t[window], v[window], t_e, bus.v_ref)
-        events.append({"t_s": t_e, "v_dc_extreme_V": extreme, "settling_time_ms": 1e3 * ts})
-    levels = []
-    for start, end in level_windows(result):
-        inside = np.flatnonzero((t >= start) & (t < end))
-        if inside.size == 0:  # not reached
-            continue
-        last = inside[-1]
-        levels.append(
-            {
-                "t_start_s": start,
-                "t_end_s": float(t[last]),
-                "i_d_end_A": float(i_d[last]),
-                "i_q_end_A": float(i_q[last]),
-                "i_abs_end_A": float(math.hypot(i_d[last], i_q[last])),
-                "v_dc_end_V": float(v[last]),
-                "d_abs_max": float(d_abs[(t >= start) & (t < end)].max()),
-            }
-        )
-        if result.switching is not None:
-            levels[-1] |= switching_metrics(result.switching, start, end, machine)
-    solve_us = np.array([s.solve_time_us for s in result.outer_stats], dtype=float)
-    extra = {}
-    if result.switching is not None:  # the last level's steady state
-        extra = {k: levels[-1][k] for k in ("i_ripple_pp_A", "i_thd_pct")}
-    return extra | {
-        "v_dc_min_V": float(v.min()),
-        "v_dc_max_V": float(v.max()),
-        "events": events,
-        "levels": levels,
-        "i_d_final_A": float(i_d[-1]),
-        "i_q_final_A": float(i_q[-1]),
-        "d_abs_max": float(d_abs.max()),
-        "i_abs_max_A": float(np.hypot(i_d, i_q).max()),
-        "i_rms_A": float(np.sqrt(np.mean(i_abc**2))),
-        "copper_loss_J": float(np.sum(copper_loss(i_d, i_q, machine)) * result.T_s_inner),
-        "nmpc_solve_us": {
-            "median": float(np.median(solve_us)),
-            "p99": float(np.percentile(solve_us, 99)),
-            "max": float(solve_us.max()),
-        },
-        "nmpc_fallbacks": int(sum(bool(getattr(s, "fallback", False)) for s in result.outer_stats)),
-        "regulation_lost": result.regulation_lost_at is not None,
-        "regulation_lost_at_s": result.regulation_lost_at,
-        "ended_early": result.ended_early,
-        "simulated_s": float(t[-1] + result.T_s_inner),
-        "wall_time_s": result.wall_time_s,
-    }
+def current_ripple_pp(i_d_pp: np.ndarray, i_q_pp: np.ndarray) -> tuple[float, float]:
+    """``i_ripple_pp_A`` (d, q): mean over carrier periods of the peak-to-peak of i_d, i_q (A).
+
+    Pass the arrays of :class:`PeriodRipple` for the periods of interest (e.g. a steady
+    state window).
+    """
+    i_d_pp = np.asarray(i_d_pp, dtype=float)
+    i_q_pp = np.asarray(i_q_pp, dtype=float)
+    if i_d_pp.size == 0 or i_q_pp.size == 0:
+        raise ValueError("current_ripple_pp: no periods")
+    return float(np.mean(i_d_pp)), float(np.mean(i_q_pp))
+
+
+def phase_current_thd(t: np.ndarray, i_phase: np.ndarray, f_fundamental: float) -> float:
+    """Total harmonic distortion of a phase current (ratio, not %).
+
+    THD = sqrt(I_rms² - I_0² - I_1²) / I_1 over the largest whole number of fundamental
+    periods from t[0], with I_0 the mean and I_1 the rms of the fundamental. The samples
+    (e.g. a :class:`SwitchingWaveform`, one per switching instant) are joined by straight
+    lines and every integral is exact for that piecewise-linear curve, so all harmonics are
+    counted, up to any order, without resampling.
+
+    Parameters
+    ----------
+    t : ndarray
+        Sample times (s), increasing.
+    i_phase : ndarray
+        Phase current (A).
+    f_fundamental : float
+        Fundamental (electrical) frequency (Hz), ω_r / 2π.
+    """
+    t = np.asarray(t, dtype=float)
+    i = np.asarray(i_phase, dtype=float)
+    if t.shape != i.shape or t.ndim != 1 or t.size < 2:
+        raise ValueError("phase_current_thd: t and i_phase must be 1-D arrays of equal length")
+    if not f_fundamental > 0:
+        raise ValueError(f"f_fundamental = {f_fundamental!r}: must be positive (Hz)")
+    if np.any(np.diff(t) < 0):
+        raise ValueError("phase_current_thd: t must be non-decreasing")
+    n_periods = math.floor((t[-1] - t[0]) * f_fundamental + 1e-9)
+    if n_periods < 1:
+        raise ValueError("phase_current_thd: the record is shorter than one fundamental period")
+    t_end = t[0] + n_periods / f_fundamental
+    keep = t < t_end
+    t_w = np.append(t[keep], t_end)
+    i_w = np.append(i[keep], np.interp(t_end, t, i))
+    # Drop zero-length segments (simultaneous samples).
+    step = np.diff(t_w)
+    ok = np.append(step > 0, True)
+    t_w, i_w = t_w[ok], i_w[ok]
+    a, b = i_w[:-1], i_w[1:]
+    dt = np.diff(t_w)
+    duration = t_end - t[0]
+    mean = np.sum(0.5 * (a + b) * dt) / duration
+    mean_square = np.sum((a * a + a * b + b * b) / 3.0 * dt) / duration
+    # Fundamental phasor: (2/T) ∫ i e^{-jωt} dt, exact for straight segments.
+    w = 2.0 * np.pi * f_fundamental
+    e0 = np.exp(-1j * w * (t_w[:-1] - t[0]))
+    e1 = np.exp(-1j * w * (t_w[1:] - t[0]))
+    # ∫_0^Δ (a + (b-a) τ/Δ) e^{-jω(t0+τ)} dτ
+    jw = 1j * w
+    integral = (a * e0 - b * e1) / jw + (b - a) / dt * (e0 - e1) / (jw * jw)
+    phasor = 2.0 / duration * np.sum(integral)
+    fundamental_ms = 0.5 * abs(phasor) ** 2
+    harmonic_ms = max(mean_square - mean * mean - fundamental_ms, 0.0)
+    return math.sqrt(harmonic_ms / fundamental_ms)

@@ -89,6 +89,10 @@ class MachineParams:
         """Electrical angular speed (rad/s) at a mechanical speed (rpm)."""
         return speed_rpm * 2.0 * math.pi / 60.0 * self.pole_pairs
 
+    def speed_rpm(self, omega_r: float) -> float:
+        """Mechanical speed (rpm) at an electrical angular speed (rad/s)."""
+        return omega_r / self.pole_pairs * 60.0 / (2.0 * math.pi)
+
 
 @dataclass(frozen=True)
 class BusParams:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -11,6 +12,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pmsg_nmpc.operating_map import MapPoint  # noqa: E402
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.compare import Comparison
+    from pmsg_nmpc.sim import SimResult
 
 
 def plot_operating_map(
@@ -117,5 +122,52 @@ def plot_pwm_phase_currents(result, waveform: dict, path: Path, title: str) -> N
     ax.legend(ncol=4, fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     ax.set_title(title)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _compared_runs(comparison: Comparison) -> dict[str, SimResult]:
+    return {k: r for k, r in comparison.results.items() if r is not None and len(r["t"])}
+
+
+def _comparison_title(comparison: Comparison) -> str:
+    return f"{comparison.scenario} ({comparison.model} model)"
+
+
+def plot_comparison_v_dc(comparison: Comparison, path: Path) -> None:
+    """v_dc of every compared controller overlaid, with the load events and the instant
+    each lost regulation."""
+    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    for k, (name, r) in enumerate(_compared_runs(comparison).items()):
+        ax.plot(r["t"] * 1e3, r["v_dc"], color=f"C{k}", lw=1.0, label=name)
+        if r.regulation_lost_at is not None:
+            ax.axvline(r.regulation_lost_at * 1e3, color=f"C{k}", ls=":", lw=0.8)
+    for t in comparison.event_times_s:
+        ax.axvline(t * 1e3, ls="--", lw=0.6, color="0.6")
+    ax.set_xlabel("t (ms)")
+    ax.set_ylabel("v_dc (V)")
+    ax.set_title(
+        f"{_comparison_title(comparison)}: bus voltage (dashed: load events; dotted: "
+        "regulation lost)"
+    )
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_comparison_currents(comparison: Comparison, path: Path) -> None:
+    """dq currents (solid) and references (dashed) of every compared controller."""
+    fig, (ax_d, ax_q) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    for k, (name, r) in enumerate(_compared_runs(comparison).items()):
+        color = f"C{k}"
+        ax_d.plot(r["t"] * 1e3, r["i_d"], color=color, lw=1.0, label=name)
+        ax_d.plot(r["t"] * 1e3, r["i_d_ref"], color=color, lw=0.8, ls="--")
+        ax_q.plot(r["t"] * 1e3, r["i_q"], color=color, lw=1.0, label=name)
+        ax_q.plot(r["t"] * 1e3, r["i_q_ref"], color=color, lw=0.8, ls="--")
+    ax_d.set_ylabel("i_d (A)")
+    ax_q.set_ylabel("i_q (A)")
+    ax_q.set_xlabel("t (ms)")
+    ax_d.set_title(f"{_comparison_title(comparison)}: dq currents (solid) and references (dashed)")
+    ax_d.legend(fontsize=8)
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -51,6 +51,10 @@ def figure_writers(result: SimResult, scenario: Scenario) -> dict:
     }
 
 
+def _settling_text(settling_ms: float | None) -> str:
+    return "not settled" if settling_ms is None else f"{settling_ms:.2f}"
+
+
 def print_metrics(metrics: dict, console: Console) -> None:
     table = Table(title="metrics")
     table.add_column("quantity")
@@ -60,7 +64,7 @@ def print_metrics(metrics: dict, console: Console) -> None:
         *[
             (
                 f"event at {e['t_s'] * 1e3:g} ms: extreme (V), settling ±1 % (ms)",
-                f"{e['v_dc_extreme_V']:.2f}, {e['settling_time_ms']:.2f}",
+                f"{e['v_dc_extreme_V']:.2f}, {_settling_text(e['settling_time_ms'])}",
             )
             for e in metrics["events"]
         ],
@@ -81,9 +85,9 @@ def print_metrics(metrics: dict, console: Console) -> None:
         ("copper loss (J)", f"{metrics['copper_loss_J']:.3f}"),
         (
             "outer solve median / p99 / max (µs)",
-            "{median:.0f} / {p99:.0f} / {max:.0f}".format(**metrics["nmpc_solve_us"]),
+            "{median:.0f} / {p99:.0f} / {max:.0f}".format(**metrics["outer_solve_us"]),
         ),
-        ("outer fallbacks", str(metrics["nmpc_fallbacks"])),
+        ("outer fallbacks", str(metrics["outer_fallbacks"])),
         (
             "regulation lost",
             "no"

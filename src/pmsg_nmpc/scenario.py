@@ -27,6 +27,7 @@ from typing import Any
 from pmsg_nmpc.control.baselines import PiParams
 from pmsg_nmpc.control.current_loop import CurrentLoopParams
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+from pmsg_nmpc.control.outer import OUTER_CONTROLLERS
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, from_table, read_toml
 from pmsg_nmpc.plant.loads import (
     ConstantCurrentLoad,
@@ -37,7 +38,6 @@ from pmsg_nmpc.plant.loads import (
 )
 
 MODELS = ("averaged", "switching")
-CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa")
 SHIPPED = ("case1", "case2")
 
 
@@ -100,9 +100,9 @@ class Scenario:
             raise ParameterError(
                 f"[speed] {top:g} rpm: above the machine's n_max_rpm = {self.machine.n_max_rpm:g}"
             )
-        if self.controller not in CONTROLLERS:
+        if self.controller not in OUTER_CONTROLLERS:
             raise ParameterError(
-                f"controller = {self.controller!r}: must be one of {', '.join(CONTROLLERS)}"
+                f"controller = {self.controller!r}: must be one of {', '.join(OUTER_CONTROLLERS)}"
             )
 
     def with_options(self, **changes: Any) -> Scenario:
@@ -114,10 +114,8 @@ def _load_segment(entry: Any, bus: BusParams, where: str) -> tuple[float, Load]:
     if not isinstance(entry, dict):
         raise ParameterError(f"{where}: must be a table")
     entry = dict(entry)
-    t = entry.pop("t_s", None)
+    t = _number(entry.pop("t_s", None), "t_s", where, "(s)")
     kind = entry.pop("type", None)
-    if not isinstance(t, int | float) or isinstance(t, bool):
-        raise ParameterError(f"{where}: t_s = {t!r}: must be a number (s)")
     allowed = {
         "constant_power": {"power_kw", "bus_power_kw", "v_knee_V"},
         "resistive": {"resistance_ohm"},
@@ -128,35 +126,28 @@ def _load_segment(entry: Any, bus: BusParams, where: str) -> tuple[float, Load]:
     unknown = sorted(set(entry) - allowed[kind])
     if unknown:
         raise ParameterError(f"{where}: unknown key(s) {', '.join(unknown)} for type {kind}")
-    for key, value in entry.items():
-        if not isinstance(value, int | float) or isinstance(value, bool):
-            raise ParameterError(f"{where}: {key} = {value!r}: must be a number")
+    values = {key: _number(value, key, where) for key, value in entry.items()}
     if kind == "resistive":
-        if "resistance_ohm" not in entry:
+        if "resistance_ohm" not in values:
             raise ParameterError(f"{where}: missing key resistance_ohm")
-        return float(t), ResistiveLoad(float(entry["resistance_ohm"]))
+        return t, ResistiveLoad(values["resistance_ohm"])
     if kind == "constant_current":
-        if "current_A" not in entry:
+        if "current_A" not in values:
             raise ParameterError(f"{where}: missing key current_A")
-        return float(t), ConstantCurrentLoad(float(entry["current_A"]))
-    if ("power_kw" in entry) == ("bus_power_kw" in entry):
+        return t, ConstantCurrentLoad(values["current_A"])
+    if ("power_kw" in values) == ("bus_power_kw" in values):
         raise ParameterError(f"{where}: give exactly one of power_kw, bus_power_kw")
-    if "power_kw" in entry:
-        power = 1e3 * entry["power_kw"]
-    else:  # total DC power at v_ref: the bleeder takes its share
-        power = 1e3 * entry["bus_power_kw"] - bus.v_ref**2 / bus.R
-    knee = {"v_knee": float(entry["v_knee_V"])} if "v_knee_V" in entry else {}
-    return float(t), ConstantPowerLoad(power, **knee)
+    knee = {"v_knee": values["v_knee_V"]} if "v_knee_V" in values else {}
+    if "power_kw" in values:
+        return t, ConstantPowerLoad(1e3 * values["power_kw"], **knee)
+    return t, ConstantPowerLoad.from_bus_power(1e3 * values["bus_power_kw"], bus, **knee)
 
 
 def _speed(table: Any, where: str) -> SpeedProfile:
     if not isinstance(table, dict) or len(table) != 1 or not {"speed_rpm", "points"} & set(table):
         raise ParameterError(f"{where}: give either speed_rpm = N or points = [[t_s, rpm], ...]")
     if "speed_rpm" in table:
-        n = table["speed_rpm"]
-        if not isinstance(n, int | float) or isinstance(n, bool):
-            raise ParameterError(f"{where}: speed_rpm = {n!r}: must be a number")
-        return SpeedProfile(((0.0, float(n)),))
+        return SpeedProfile(((0.0, _number(table["speed_rpm"], "speed_rpm", where)),))
     pts = table["points"]
     try:
         return SpeedProfile(tuple((float(t), float(n)) for t, n in pts))
@@ -164,9 +155,10 @@ def _speed(table: Any, where: str) -> SpeedProfile:
         raise ParameterError(f"{where}: points = {pts!r}: must be [[t_s, rpm], ...]") from None
 
 
-def _number(value: Any, key: str, where: str) -> float:
+def _number(value: Any, key: str, where: str, unit: str = "") -> float:
+    """``value`` as a float; anything but an int or a float (bools included) is an error."""
     if not isinstance(value, int | float) or isinstance(value, bool):
-        raise ParameterError(f"{where}: {key} = {value!r}: must be a number")
+        raise ParameterError(f"{where}: {key} = {value!r}: must be a number{unit and ' ' + unit}")
     return float(value)
 
 
@@ -218,9 +210,7 @@ def _scenario_from(data: dict, where: str) -> Scenario:
         load = LoadProfile(segments)
     except ParameterError as exc:
         raise ParameterError(f"{where}: {exc}") from None
-    duration = data["duration_s"]
-    if not isinstance(duration, int | float) or isinstance(duration, bool):
-        raise ParameterError(f"{where}: duration_s = {duration!r}: must be a number (s)")
+    duration = _number(data["duration_s"], "duration_s", where, "(s)")
     for key in ("name", "description", "model", "controller"):
         if key in data and not isinstance(data[key], str):
             raise ParameterError(f"{where}: {key} = {data[key]!r}: must be a string")
@@ -232,7 +222,7 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             bus=bus,
             speed=_speed(data["speed"], f"{where} [speed]"),
             load=load,
-            duration=float(duration),
+            duration=duration,
             model=data.get("model", "averaged"),
             controller=data.get("controller", "nmpc"),
             dead_time=_number(data.get("dead_time_s", 0.0), "dead_time_s", where),

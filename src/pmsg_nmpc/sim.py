@@ -6,12 +6,13 @@ baseline) every ``outer.T_s`` (0.5 ms: 20 inner samples). The simulator knows th
 only through their faces:
 
 - plant: ``advance(x, d_dq, theta, omega_r, load_current, dt) -> x`` with x = (v_dc, i_d, i_q);
-- current loop: ``step(i_dq, v_dc, omega_r, i_dq_ref) -> (d_d, d_q)`` and ``delay`` (0 or 1:
-  with 1, the duty computed from the samples at t_k is applied during [t_{k+1}, t_{k+2}),
-  the one-sample computational delay of a real controller);
-- outer loop: ``step(v_dc, e_int, i_L, omega_r) -> (i_d_ref, i_q_ref, stats)`` and ``T_s``;
-  its references are used from the same sample on. e_int is integrated here by forward
-  Euler, e_int += T_s (v_ref - v_dc), as in the NMPC's model.
+- current loop: ``step(i_dq, v_dc, omega_r, i_dq_ref) -> (d_d, d_q)``, ``reset(i_dq, d_dq)``
+  and ``delay`` (0 or 1: with 1, the duty computed from the samples at t_k is applied
+  during [t_{k+1}, t_{k+2}), the one-sample computational delay of a real controller);
+- outer controller (``pmsg_nmpc.control.outer``): ``step(v_dc, i_L, omega_r) -> (i_d_ref,
+  i_q_ref, stats)``, ``reset()`` and ``T_s``; its references are used from the same
+  sample on. It owns its state (the NMPC its integral e_int); the simulator owns only
+  time and the plant's state.
 
 Timing conventions: all measurements are taken at the sample instants; the speed is
 sampled once per outer period and held (it is mechanical, slow); the load in force over
@@ -19,9 +20,11 @@ an interval is the one at its midpoint (so an event at t = 0.04 s acts from the 
 at 0.04 s on).
 
 Start-up: a run starts in the closed-loop steady state of its initial load. The outer
-controller is first run on the reduced model for ``PREROLL_REDUCED_S`` (its slow
-integral state settles), then the whole loop on the real plant for ``PREROLL_FULL_S``;
-both pre-rolls are discarded and the recorded run starts at t = 0.
+controller is reset and first run on the reduced model (``run_reduced_loop``) for
+``PREROLL_REDUCED_S`` (its slow integral state settles); the plant then starts from the
+reduced loop's last bus voltage with the currents at the last references and the duty
+that holds them (``steady_state_duty``), and the whole loop runs on it for
+``PREROLL_FULL_S``. Both pre-rolls are discarded and the recorded run starts at t = 0.
 
 Regulation lost: when v_dc leaves [v_min, v_max] the time is recorded; when it falls below
 the floor ``V_FLOOR_FRACTION · v_min`` or rises above ``V_CEILING_FRACTION · v_max`` (or is
@@ -34,14 +37,19 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol, cast
 
 import numpy as np
 
+from pmsg_nmpc.control.outer import OuterController, OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams
+from pmsg_nmpc.plant.bus import reduced_bus_derivative
 from pmsg_nmpc.plant.loads import LoadProfile
-from pmsg_nmpc.plant.machine import steady_state_voltage
-from pmsg_nmpc.plant.reduced import run_reduced_loop
+from pmsg_nmpc.plant.machine import steady_state_duty
+from pmsg_nmpc.plant.rk4 import rk4
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.plant.switching import SwitchingRecord
 
 PREROLL_REDUCED_S = 0.2
 PREROLL_FULL_S = 0.01
@@ -50,19 +58,43 @@ V_CEILING_FRACTION = 1.25
 
 
 class Plant(Protocol):
-    def advance(self, x, d_dq, theta, omega_r, load_current, dt) -> np.ndarray: ...
+    """A plant model advanced over one inner interval with the duties held."""
+
+    def advance(
+        self,
+        x: np.ndarray,
+        d_dq: tuple[float, float],
+        theta: float,
+        omega_r: float,
+        load_current: Callable[[float], float],
+        dt: float,
+    ) -> np.ndarray: ...
+
+
+class RecordingPlant(Plant, Protocol):
+    """A plant that can keep every switching interval of a window (the switching model)."""
+
+    def start_recording(self, t_start: float) -> None: ...
+
+    def stop_recording(self) -> SwitchingRecord: ...
 
 
 class CurrentLoop(Protocol):
+    """The inner dq current controller, called every inner sample."""
+
     delay: int
 
-    def step(self, i_dq, v_dc, omega_r, i_dq_ref) -> tuple[float, float]: ...
+    def reset(
+        self, i_dq: tuple[float, float] = (0.0, 0.0), d_dq: tuple[float, float] = (0.0, 0.0)
+    ) -> None: ...
 
-
-class OuterLoop(Protocol):
-    T_s: float
-
-    def step(self, v_dc, e_int, i_L, omega_r) -> tuple[float, float, object]: ...
+    def step(
+        self,
+        i_dq: tuple[float, float],
+        v_dc: float,
+        omega_r: float,
+        i_dq_ref: tuple[float, float],
+    ) -> tuple[float, float]: ...
 
 
 # Columns of the recorded trajectory, one row per inner sample (SI units).
@@ -77,22 +109,25 @@ class SimResult:
     """A closed-loop run.
 
     ``data`` has one row per inner sample and the columns ``COLUMNS``: time (s), v_dc (V),
-    e_int (V·s), currents and references (A), the duties applied over the interval that
-    starts at the sample, the electrical angle (rad), the load current (A) and the speed
-    (rpm). ``outer_stats`` holds the outer controller's stats of every call.
-    ``switching`` is the plant's record of every switching interval over the run, for a
-    plant that keeps one (``start_recording``/``stop_recording``), else None.
+    the outer controller's integral state e_int (V·s, NaN for a controller without one),
+    currents and references (A), the duties applied over the interval that starts at the
+    sample, the electrical angle (rad), the load current (A) and the speed (rpm).
+    ``outer_stats`` holds the outer controller's stats of every call. ``duration`` is
+    the run asked for (s); the data end earlier when the run ``ended_early``.
+    ``switching`` is the plant's record of every switching interval over the run when
+    it was asked for, else None.
     """
 
     data: np.ndarray
-    outer_stats: tuple
+    outer_stats: tuple[OuterStats, ...]
     T_s_inner: float
     T_s_outer: float
+    duration: float
     event_times: tuple[float, ...]
     regulation_lost_at: float | None
     ended_early: bool
     wall_time_s: float
-    switching: object | None = None
+    switching: SwitchingRecord | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, COLUMNS.index(name)]
@@ -101,7 +136,7 @@ class SimResult:
 def simulate(
     plant: Plant,
     current_loop: CurrentLoop,
-    outer: OuterLoop,
+    outer: OuterController,
     machine: MachineParams,
     bus: BusParams,
     speed_rpm: Callable[[float], float],
@@ -109,11 +144,13 @@ def simulate(
     duration: float,
     T_s_inner: float = 25e-6,
     progress: Callable[[float], None] | None = None,
+    record_switching: bool = False,
 ) -> SimResult:
     """Run the closed loop for ``duration`` (s) after the discarded pre-rolls.
 
     ``speed_rpm(t)`` gives the mechanical speed (rpm); ``progress(fraction)`` is called
-    now and then with the fraction of the run done.
+    now and then with the fraction of the run done. With ``record_switching`` the plant
+    (then a ``RecordingPlant``) keeps every switching interval of the run.
     """
     wall0 = time.perf_counter()
     ratio = round(outer.T_s / T_s_inner)
@@ -123,18 +160,16 @@ def simulate(
     n_run = round(duration / T_s_inner)
     v_low, v_high = V_FLOOR_FRACTION * bus.v_min, V_CEILING_FRACTION * bus.v_max
 
-    # Pre-roll 1: the outer loop on the reduced model, at the initial load and speed.
+    # Pre-roll 1: the outer controller on the reduced model, at the initial load and speed.
     first_load = LoadProfile.constant(load.at(0.0))
-    pre = run_reduced_loop(
-        outer, machine, bus, speed_rpm(0.0), first_load, PREROLL_REDUCED_S, outer.T_s
-    )
-    v_dc, e_int = float(pre.v_dc[-1]), float(pre.e_int[-1])
+    outer.reset()
+    pre = run_reduced_loop(outer, machine, bus, speed_rpm(0.0), first_load, PREROLL_REDUCED_S)
+    v_dc = pre.v_dc_end
     i_ref = (float(pre.i_d_ref[-1]), float(pre.i_q_ref[-1]))
+    e_int = float(pre.stats[-1].e_int)
     omega = machine.omega_r(speed_rpm(0.0))
-    v_d, v_q = steady_state_voltage(i_ref[0], i_ref[1], omega, machine)
-    d_pending = (2.0 * v_d / v_dc, 2.0 * v_q / v_dc)
-    if hasattr(current_loop, "reset"):
-        current_loop.reset(i_dq=i_ref, d_dq=d_pending)
+    d_pending = steady_state_duty(i_ref[0], i_ref[1], omega, v_dc, machine)
+    current_loop.reset(i_dq=i_ref, d_dq=d_pending)
     x = np.array([v_dc, i_ref[0], i_ref[1]])
 
     data = np.full((n_run, len(COLUMNS)), np.nan)
@@ -142,7 +177,6 @@ def simulate(
     theta = 0.0
     lost_at = None
     ended_early = False
-    delay = int(getattr(current_loop, "delay", 0))
     report_every = max(n_run // 100, 1)
     for k in range(-n_pre, n_run):
         t = k * T_s_inner
@@ -160,18 +194,18 @@ def simulate(
             lost_at = t
         i_load = seg.current(v_dc)
         if k % ratio == 0:
-            i_d_ref, i_q_ref, st = outer.step(v_dc, e_int, i_load, omega)
+            i_d_ref, i_q_ref, st = outer.step(v_dc, i_load, omega)
             i_ref = (i_d_ref, i_q_ref)
+            e_int = st.e_int
             if k >= 0:
                 stats.append(st)
-            e_int += outer.T_s * (bus.v_ref - v_dc)
         d_new = current_loop.step((float(x[1]), float(x[2])), v_dc, omega, i_ref)
-        if delay:
+        if current_loop.delay:
             d_apply, d_pending = d_pending, d_new
         else:
             d_apply = d_new
-        if k == 0 and hasattr(plant, "start_recording"):
-            plant.start_recording(0.0)
+        if k == 0 and record_switching:
+            cast(RecordingPlant, plant).start_recording(0.0)
         if k >= 0:
             data[k] = (
                 t, v_dc, e_int, x[1], x[2], i_ref[0], i_ref[1], d_apply[0], d_apply[1],
@@ -183,16 +217,73 @@ def simulate(
         theta = (theta + omega * T_s_inner) % (2.0 * math.pi)
     if progress is not None:
         progress(1.0)
-    record = plant.stop_recording() if getattr(plant, "recording", False) else None
+    started = record_switching and len(stats) > 0
+    record = cast(RecordingPlant, plant).stop_recording() if started else None
     kept = data[: int(np.sum(np.isfinite(data[:, 0])))]
     return SimResult(
         data=kept,
         outer_stats=tuple(stats),
         T_s_inner=T_s_inner,
         T_s_outer=outer.T_s,
+        duration=duration,
         event_times=tuple(t for t in load.event_times if t < duration),
         regulation_lost_at=lost_at,
         ended_early=ended_early,
         wall_time_s=time.perf_counter() - wall0,
         switching=record,
     )
+
+
+@dataclass(frozen=True)
+class ReducedLoopResult:
+    """Trajectory of an outer controller on the reduced model, one row per outer sample.
+
+    t (s), v_dc (V), i_d_ref and i_q_ref (A), i_load (A) at each sample, the
+    controller's stats of every step, and the bus voltage after the last step, v_dc_end (V).
+    """
+
+    t: np.ndarray
+    v_dc: np.ndarray
+    i_d_ref: np.ndarray
+    i_q_ref: np.ndarray
+    i_load: np.ndarray
+    stats: tuple[OuterStats, ...]
+    v_dc_end: float
+
+
+def run_reduced_loop(
+    controller: OuterController,
+    machine: MachineParams,
+    bus: BusParams,
+    speed_rpm: float,
+    load: LoadProfile,
+    duration: float,
+    v_dc0: float | None = None,
+    substeps: int = 20,
+) -> ReducedLoopResult:
+    """Close the loop of an outer controller around the reduced model (eq. vdcsimp).
+
+    The controller is called every ``controller.T_s`` (s) from the state it is in; its
+    references are applied at once (the inner loop is taken as instantaneous) and held
+    while the bus is integrated with ``substeps`` RK4 steps. The bus starts at ``v_dc0``
+    (V, default v_ref).
+    """
+    T_s = controller.T_s
+    omega_r = machine.omega_r(speed_rpm)
+    n = int(round(duration / T_s))
+    v = bus.v_ref if v_dc0 is None else v_dc0
+    rows = np.zeros((n, 5))
+    stats = []
+    for k in range(n):
+        t = k * T_s
+        seg = load.at(t)
+        i_load = seg.current(v)
+        i_d, i_q, st = controller.step(v, i_load, omega_r)
+        rows[k] = (t, v, i_d, i_q, i_load)
+        stats.append(st)
+
+        def f(x, i_d=i_d, i_q=i_q, seg=seg):
+            return reduced_bus_derivative(x, i_d, i_q, omega_r, seg.current(x), machine, bus)
+
+        v = rk4(f, v, T_s, substeps)
+    return ReducedLoopResult(*rows.T, stats=tuple(stats), v_dc_end=float(v))

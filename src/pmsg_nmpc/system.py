@@ -5,12 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from pmsg_nmpc.control.current_loop import CurrentController, design_current_loop
+from pmsg_nmpc.control.outer import OuterController, make_outer_controller
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.scenario import Scenario
-from pmsg_nmpc.sim import SimResult, simulate
+from pmsg_nmpc.sim import Plant, SimResult, simulate
 
 
-def make_plant(scenario: Scenario):
+def make_plant(scenario: Scenario) -> Plant:
     """The plant model the scenario names ("averaged" or "switching")."""
     if scenario.model == "switching":
         from pmsg_nmpc.plant.switching import SwitchingPlant
@@ -31,27 +32,28 @@ def make_current_loop(scenario: Scenario) -> CurrentController:
     )
 
 
-def make_outer_loop(scenario: Scenario, controller: str | None = None):
+def make_outer_loop(scenario: Scenario, controller: str | None = None) -> OuterController:
     """The outer controller ("nmpc", "pi-id0" or "pi-mtpa"; default: the scenario's)."""
-    name = controller or scenario.controller
-    if name == "nmpc":
-        from pmsg_nmpc.control.nmpc import Nmpc
-
-        return Nmpc(scenario.machine, scenario.bus, scenario.nmpc)
-    from pmsg_nmpc.control.baselines import make_baseline
-
-    return make_baseline(name, scenario.machine, scenario.bus, scenario.pi, scenario.nmpc.T_s)
+    return make_outer_controller(
+        controller or scenario.controller,
+        scenario.machine,
+        scenario.bus,
+        nmpc=scenario.nmpc,
+        pi=scenario.pi,
+    )
 
 
 def run_scenario(
     scenario: Scenario,
     controller: str | None = None,
     progress: Callable[[float], None] | None = None,
-    plant=None,
 ) -> SimResult:
-    """Simulate the scenario in closed loop (``plant`` overrides the scenario's model)."""
+    """Simulate the scenario in closed loop.
+
+    On the switching model every switching interval is recorded (``SimResult.switching``).
+    """
     return simulate(
-        plant if plant is not None else make_plant(scenario),
+        make_plant(scenario),
         make_current_loop(scenario),
         make_outer_loop(scenario, controller),
         scenario.machine,
@@ -61,4 +63,5 @@ def run_scenario(
         scenario.duration,
         T_s_inner=scenario.current_loop.T_s,
         progress=progress,
+        record_switching=scenario.model == "switching",
     )

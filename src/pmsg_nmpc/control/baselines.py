@@ -38,10 +38,10 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Protocol
 
-from pmsg_nmpc.control.optimal import InfeasibleOperatingPoint, optimal_currents
+from pmsg_nmpc.control.optimal import deliverable_optimum
+from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
-
-BASELINE_NAMES = ("pi-id0", "pi-mtpa")
+from pmsg_nmpc.plant.machine import voltage_magnitude
 
 
 @dataclass(frozen=True)
@@ -83,33 +83,6 @@ class PiParams:
 
 
 @dataclass(frozen=True)
-class BaselineStats:
-    """What one outer step of a baseline did (the NmpcSolveStats face).
-
-    Attributes
-    ----------
-    solve_time_us : float
-        Wall time of the step (µs).
-    iterations : int
-        Calls of the static-optimum solver (0 for ``pi-id0``).
-    status : str
-        "ok"; "saturated" when the power reference was limited; else
-        "beyond-voltage-limit" when ``pi-id0``'s references need more than v_dc/2 of
-        stator voltage (the inner loop cannot track them).
-    power_ref : float
-        Power reference after the limits (W).
-    fallback : bool
-        Always False (no fallback path).
-    """
-
-    solve_time_us: float
-    iterations: int
-    status: str
-    power_ref: float
-    fallback: bool = False
-
-
-@dataclass(frozen=True)
 class CurrentAllocation:
     """dq current references for a power, and the power they deliver.
 
@@ -139,12 +112,6 @@ class PowerToCurrents(Protocol):
     """Turns a power reference (W) into dq current references at v_dc (V) and ω_r (rad/s)."""
 
     def currents(self, power: float, v_dc: float, omega_r: float) -> CurrentAllocation: ...
-
-
-def _voltage_abs(machine: MachineParams, omega_r: float, i_d: float, i_q: float) -> float:
-    """Steady-state stator-voltage magnitude (V), r_s neglected (the paper's ellipse)."""
-    m = machine
-    return omega_r * math.hypot(m.L_q * i_q, m.L_d * i_d + m.lambda_m)
 
 
 def id0_power(machine: MachineParams, omega_r: float, i_q: float) -> float:
@@ -200,23 +167,24 @@ class Id0Allocation:
         limited = power > p_max
         power = min(power, p_max)
         i_q = -m.i_peak if limited else id0_current(m, omega_r, power)
-        beyond = _voltage_abs(m, omega_r, 0.0, i_q) > 0.5 * v_dc
+        beyond = voltage_magnitude(0.0, i_q, omega_r, m) > 0.5 * v_dc
         return CurrentAllocation(0.0, i_q, power, limited, beyond)
 
 
 @lru_cache(maxsize=4096)
-def _optimum(machine: MachineParams, speed_rpm: float, power: float, v_dc: float, rs: bool):
+def _deliverable_optimum(
+    machine: MachineParams, speed_rpm: float, power: float, v_dc: float, include_rs: bool
+):
     # A steady state asks the same point every sample; the solve costs milliseconds.
-    return optimal_currents(machine, speed_rpm, power, v_dc, include_rs=rs)
+    return deliverable_optimum(machine, speed_rpm, power, v_dc, include_rs)
 
 
 @dataclass(frozen=True)
 class MtpaAllocation:
     """The static optimum (eq. optstatic, copper loss included) at the measured v_dc.
 
-    Beyond the deliverable maximum the power is cut to it: :class:`InfeasibleOperatingPoint`
-    states the maximum, and the optimum is taken just below it (the feasible arc of the
-    power curve shrinks to a point there, which the solver's grid may miss).
+    Beyond the deliverable maximum the power is cut to just below it
+    (:func:`deliverable_optimum`).
     """
 
     machine: MachineParams
@@ -226,31 +194,19 @@ class MtpaAllocation:
         m = self.machine
         if power <= 0.0:
             return CurrentAllocation(0.0, 0.0, 0.0, power < 0.0)
-        speed_rpm = omega_r / m.pole_pairs * 60.0 / (2.0 * math.pi)
-        solves = 1
-        try:
-            point = _optimum(m, speed_rpm, power, v_dc, self.include_rs)
-            return CurrentAllocation(point.i_d, point.i_q, power, False, solves=solves)
-        except InfeasibleOperatingPoint as exc:
-            p_max = exc.max_power
-        for backoff in (1e-9, 1e-7, 1e-5, 1e-3):
-            target = p_max * (1.0 - backoff)
-            solves += 1
-            try:
-                point = _optimum(m, speed_rpm, target, v_dc, self.include_rs)
-            except InfeasibleOperatingPoint:
-                continue
-            return CurrentAllocation(point.i_d, point.i_q, target, True, solves=solves)
-        # Nothing deliverable (e.g. v_dc collapsed below the back-emf): no current.
-        return CurrentAllocation(0.0, 0.0, 0.0, True, solves=solves)
+        found = _deliverable_optimum(m, m.speed_rpm(omega_r), power, v_dc, self.include_rs)
+        if found is None:  # nothing deliverable (e.g. v_dc collapsed below the back-emf)
+            return CurrentAllocation(0.0, 0.0, 0.0, True, solves=1)
+        point, delivered = found
+        return CurrentAllocation(point.i_d, point.i_q, delivered, delivered != power, solves=1)
 
 
 class PiBaseline:
     """PI on the stored bus energy, with a power-to-currents allocation.
 
-    Outer-loop face: ``step(v_dc, e_int, i_L, omega_r) -> (i_d_ref, i_q_ref, stats)``,
-    called every ``T_s``; ``e_int`` (the simulator's integral) is ignored, the controller
-    keeps its own integral so that it can stop it while saturated.
+    Outer-controller face: ``step(v_dc, i_L, omega_r) -> (i_d_ref, i_q_ref, stats)``,
+    called every ``T_s``. The controller owns its integral of the energy error, so that it
+    can stop it while saturated.
 
     Parameters
     ----------
@@ -283,57 +239,38 @@ class PiBaseline:
         self.T_s = T_s
         self.reset()
 
-    def reset(self, *args, **kwargs) -> None:
-        """Zero the integral (any arguments are accepted and ignored)."""
+    def reset(self) -> None:
+        """Zero the integral."""
         self._integral = 0.0  # ∫ e_W dt (J·s)
 
-    def step(
-        self, v_dc: float, e_int: float, i_L: float, omega_r: float
-    ) -> tuple[float, float, BaselineStats]:
+    def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
         """References (A) for the next sample from v_dc (V), i_L (A) and ω_r (rad/s)."""
         t0 = time.perf_counter()
-        bus, p = self.bus, self.params
+        bus, pi = self.bus, self.params
         e_energy = 0.5 * bus.C * (bus.v_ref**2 - v_dc**2)  # J
-        p_ff = v_dc * i_L + v_dc**2 / bus.R if p.load_feedforward else 0.0
-        p_request = p_ff + p.k_p * e_energy + p.k_i * self._integral
+        p_ff = v_dc * i_L + v_dc**2 / bus.R if pi.load_feedforward else 0.0
+        p_request = p_ff + pi.k_p * e_energy + pi.k_i * self._integral
         alloc = self.allocation.currents(max(p_request, 0.0), v_dc, omega_r)
         high = alloc.limited and p_request > 0.0
         low = p_request < 0.0
-        if not p.anti_windup or not (high and e_energy > 0 or low and e_energy < 0):
+        if not pi.anti_windup or not (high and e_energy > 0 or low and e_energy < 0):
             self._integral += self.T_s * e_energy
         # The integral alone may not ask beyond the limit; it is not pushed past zero,
         # though, when the feed-forward alone is beyond it (it would undershoot later).
-        if p.anti_windup and high:
-            self._integral = min(self._integral, max((alloc.power - p_ff) / p.k_i, 0.0))
-        elif p.anti_windup and low:
-            self._integral = max(self._integral, min(-p_ff / p.k_i, 0.0))
+        if pi.anti_windup and high:
+            self._integral = min(self._integral, max((alloc.power - p_ff) / pi.k_i, 0.0))
+        elif pi.anti_windup and low:
+            self._integral = max(self._integral, min(-p_ff / pi.k_i, 0.0))
         if alloc.limited or low:
             status = "saturated"
         elif alloc.beyond_voltage_limit:
             status = "beyond-voltage-limit"
         else:
             status = "ok"
-        stats = BaselineStats(
+        stats = OuterStats(
             solve_time_us=(time.perf_counter() - t0) * 1e6,
             iterations=alloc.solves,
             status=status,
             power_ref=alloc.power,
         )
         return alloc.i_d, alloc.i_q, stats
-
-
-def make_baseline(
-    name: str,
-    machine: MachineParams,
-    bus: BusParams,
-    params: PiParams | None = None,
-    T_s: float = 0.5e-3,
-) -> PiBaseline:
-    """The baseline called ``name`` ("pi-id0" or "pi-mtpa")."""
-    if name == "pi-id0":
-        return PiBaseline(name, Id0Allocation(machine), bus, params, T_s)
-    if name == "pi-mtpa":
-        return PiBaseline(name, MtpaAllocation(machine), bus, params, T_s)
-    raise ParameterError(
-        f"controller {name!r}: unknown baseline; known: {', '.join(BASELINE_NAMES)}"
-    )

@@ -29,6 +29,7 @@ import numpy as np
 from scipy.optimize import brentq, minimize, minimize_scalar
 
 from pmsg_nmpc.params import MachineParams
+from pmsg_nmpc.plant.machine import voltage_magnitude
 
 _GRID = 4001  # i_d grid points over [-I_peak, I_peak]: step I_peak/2000 (0.2 A for 400 A)
 _TOL = 1e-6  # relative slack (of the limit) under which a constraint counts as binding
@@ -115,20 +116,16 @@ class _Problem:
         )
 
 
-def _voltage_abs(m: MachineParams, omega_r: float, i_d: float, i_q: float) -> float:
-    return omega_r * math.hypot(m.L_q * i_q, m.L_d * i_d + m.lambda_m)
-
-
-def _candidates(p: _Problem, grid: np.ndarray) -> list[tuple[float, float]]:
+def _candidates(problem: _Problem, grid: np.ndarray) -> list[tuple[float, float]]:
     """All local minima of |i|² on the feasible part of every branch over an i_d grid."""
     found: list[tuple[float, float]] = []
-    for branch, i_q in enumerate(p.i_q_branches(grid)):
+    for branch, i_q in enumerate(problem.i_q_branches(grid)):
         obj = grid**2 + i_q**2
-        feasible = (p.current_slack(grid, i_q) >= 0) & (p.voltage_slack(grid, i_q) >= 0)
+        feasible = (problem.current_slack(grid, i_q) >= 0) & (problem.voltage_slack(grid, i_q) >= 0)
         feasible &= np.isfinite(i_q)
 
         def iq(x: float, branch: int = branch) -> float:
-            return p.i_q_on(branch, x)
+            return problem.i_q_on(branch, x)
 
         for j in np.flatnonzero(feasible):
             left_ok = j > 0 and feasible[j - 1]
@@ -147,7 +144,7 @@ def _candidates(p: _Problem, grid: np.ndarray) -> list[tuple[float, float]]:
                 if ok or not 0 <= k < len(grid) or not np.isfinite(i_q[k]):
                     found.append((float(grid[j]), float(i_q[j])))
                     continue
-                for slack in (p.current_slack, p.voltage_slack):
+                for slack in (problem.current_slack, problem.voltage_slack):
                     if slack(grid[k], i_q[k]) < 0:
                         x = brentq(
                             lambda s, slack=slack: slack(s, iq(s)),
@@ -157,7 +154,10 @@ def _candidates(p: _Problem, grid: np.ndarray) -> list[tuple[float, float]]:
                         )
                         y = iq(x)
                         # Keep only if the other constraint holds there too.
-                        if p.current_slack(x, y) >= -1e-6 and p.voltage_slack(x, y) >= -1e-3:
+                        if (
+                            problem.current_slack(x, y) >= -1e-6
+                            and problem.voltage_slack(x, y) >= -1e-3
+                        ):
                             found.append((float(x), float(y)))
     return found
 
@@ -185,14 +185,14 @@ def _max_power_point(
     angle = np.linspace(-np.pi, np.pi, 1441)[None, :]
     i_d = radius * np.cos(angle)
     i_q = radius * np.sin(angle)
-    p = _Problem(m, w, 0.0, v_dc, include_rs)
+    problem = _Problem(m, w, 0.0, v_dc, include_rs)
 
     def delivered(i_d, i_q):
         return -1.5 * w * (m.lambda_m * i_q + (m.L_d - m.L_q) * i_d * i_q) - 1.5 * r * (
             i_d**2 + i_q**2
         )
 
-    ok = (p.voltage_slack(i_d, i_q) >= 0) & (p.current_slack(i_d, i_q) >= -1e-9)
+    ok = (problem.voltage_slack(i_d, i_q) >= 0) & (problem.current_slack(i_d, i_q) >= -1e-9)
     if not ok.any():
         return 0.0, 0.0, 0.0
     values = np.where(ok, delivered(i_d, i_q), -np.inf)
@@ -204,13 +204,13 @@ def _max_power_point(
         x0=[float(i_d[j]), float(i_q[j])],
         method="SLSQP",
         constraints=[
-            {"type": "ineq", "fun": lambda z: p.current_slack(z[0], z[1]) / m.i_peak**2},
-            {"type": "ineq", "fun": lambda z: p.voltage_slack(z[0], z[1]) / v_dc**2},
+            {"type": "ineq", "fun": lambda z: problem.current_slack(z[0], z[1]) / m.i_peak**2},
+            {"type": "ineq", "fun": lambda z: problem.voltage_slack(z[0], z[1]) / v_dc**2},
         ],
         options={"ftol": 1e-12, "maxiter": 200},
     )
     z = res.x
-    if p.current_slack(*z) >= -1e-6 and p.voltage_slack(*z) >= -1e-3:
+    if problem.current_slack(*z) >= -1e-6 and problem.voltage_slack(*z) >= -1e-3:
         best = max(best, (float(delivered(*z)), float(z[0]), float(z[1])))
     return best
 
@@ -249,21 +249,21 @@ def optimal_currents(
         )
     m = machine
     w = m.omega_r(speed_rpm)
-    p = _Problem(m, w, float(power), float(v_dc), include_rs)
-    found = _candidates(p, np.linspace(-m.i_peak, m.i_peak, _GRID))
+    problem = _Problem(m, w, float(power), float(v_dc), include_rs)
+    found = _candidates(problem, np.linspace(-m.i_peak, m.i_peak, _GRID))
     if not found:
         # Just below the largest power the feasible arc can be narrower than the grid
         # step: search again finely around the point where that maximum is reached.
         p_max, i_d_max, _ = _max_power_point(m, speed_rpm, v_dc, include_rs)
         if power <= p_max:
             step = 2 * m.i_peak / (_GRID - 1)
-            found = _candidates(p, np.linspace(i_d_max - 2 * step, i_d_max + 2 * step, _GRID))
+            found = _candidates(problem, np.linspace(i_d_max - 2 * step, i_d_max + 2 * step, _GRID))
     if not found:
         raise InfeasibleOperatingPoint(speed_rpm, power, v_dc, p_max)
     i_d, i_q = min(found, key=lambda c: c[0] ** 2 + c[1] ** 2)
-    if p.voltage_slack(i_d, i_q) <= _TOL * (0.5 * v_dc) ** 2:
+    if problem.voltage_slack(i_d, i_q) <= _TOL * (0.5 * v_dc) ** 2:
         binding = "voltage"
-    elif p.current_slack(i_d, i_q) <= _TOL * m.i_peak**2:
+    elif problem.current_slack(i_d, i_q) <= _TOL * m.i_peak**2:
         binding = "current"
     else:
         binding = "none"
@@ -271,6 +271,38 @@ def optimal_currents(
         i_d=i_d,
         i_q=i_q,
         i_abs=math.hypot(i_d, i_q),
-        v_abs=_voltage_abs(m, w, i_d, i_q),
+        v_abs=float(voltage_magnitude(i_d, i_q, w, m)),
         binding=binding,
     )
+
+
+# Relative back-offs from the largest deliverable power, tried in turn: just below it
+# the feasible arc of the power curve shrinks to a point the solver's grid may miss.
+_BACKOFFS = (1e-9, 1e-7, 1e-5, 1e-3)
+
+
+def deliverable_optimum(
+    machine: MachineParams,
+    speed_rpm: float,
+    power: float,
+    v_dc: float,
+    include_rs: bool = True,
+) -> tuple[OptimalPoint, float] | None:
+    """The optimum for ``power`` (W), or just below the largest deliverable power.
+
+    Returns (point, delivered power (W)): the power itself when it can be delivered,
+    else the largest deliverable power backed off by 1e-9 relative (more if needed).
+    None when nothing is deliverable (e.g. v_dc below the back-emf). The one policy of
+    the NMPC's static-optimum fallback and the ``pi-mtpa`` allocation.
+    """
+    try:
+        return optimal_currents(machine, speed_rpm, power, v_dc, include_rs), power
+    except InfeasibleOperatingPoint as exc:
+        p_max = exc.max_power
+    for backoff in _BACKOFFS:
+        target = p_max * (1.0 - backoff)
+        try:
+            return optimal_currents(machine, speed_rpm, target, v_dc, include_rs), target
+        except InfeasibleOperatingPoint:
+            continue
+    return None

@@ -13,6 +13,7 @@ import numpy as np
 from pmsg_nmpc.params import BusParams, MachineParams
 from pmsg_nmpc.plant.bus import averaged_bridge_current, bus_voltage_derivative
 from pmsg_nmpc.plant.machine import current_derivative
+from pmsg_nmpc.plant.rk4 import rk4
 
 
 def averaged_derivative(
@@ -24,18 +25,6 @@ def averaged_derivative(
     di_d, di_q = current_derivative(i_d, i_q, 0.5 * d_d * v_dc, 0.5 * d_q * v_dc, omega_r, machine)
     dv = bus_voltage_derivative(v_dc, averaged_bridge_current(d_d, d_q, i_d, i_q), i_load, bus)
     return np.array([dv, di_d, di_q])
-
-
-def rk4(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, substeps: int):
-    """Integrate dx/dt = f(x) over dt with classical RK4 on ``substeps`` equal steps."""
-    h = dt / substeps
-    for _ in range(substeps):
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x
 
 
 class AveragedPlant:

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from pmsg_nmpc.params import BusParams
+from pmsg_nmpc.params import BusParams, MachineParams
+from pmsg_nmpc.plant.machine import copper_loss, electrical_power
 
 
 def bus_voltage_derivative(v_dc, i_bridge, i_load, bus: BusParams):
@@ -25,6 +26,23 @@ def averaged_bridge_current(d_d, d_q, i_d, i_q):
 
     Power balance of the lossless bridge: v_dc i_bridge = -(3/2)(v_d i_d + v_q i_q) with
     v_dq = d_dq v_dc / 2, so i_bridge = -(3/4)(d_d i_d + d_q i_q). This is the
-    energy-consistent form of the paper's eq. (1) (DESIGN.md: sign resolved).
+    energy-consistent form of the paper's eq. (1), whose printed sign is a slip
+    (docs/model.md).
     """
     return -0.75 * (d_d * i_d + d_q * i_q)
+
+
+def reduced_bus_derivative(v_dc, i_d, i_q, omega_r, i_load, machine: MachineParams, bus: BusParams):
+    """dv_dc/dt (V/s) of the reduced model: the bus with the currents at their references.
+
+    With the fast currents at steady state the bridge delivers -P_e - copper loss to the
+    DC node, so (eq. vdcsimp, with the energy-consistent sign of docs/model.md)
+
+        C dv_dc/dt = -v_dc/R - i_L + 3/(2 v_dc) (-r_s (i_d² + i_q²)
+                                                  + ω_r (L_q - L_d) i_q i_d - ω_r λ_m i_q)
+
+    It is the NMPC's prediction model and the plant of the outer-loop closed loop
+    (``pmsg_nmpc.sim.run_reduced_loop``).
+    """
+    p_to_bus = -electrical_power(i_d, i_q, omega_r, machine) - copper_loss(i_d, i_q, machine)
+    return (p_to_bus / v_dc - v_dc / bus.R - i_load) / bus.C

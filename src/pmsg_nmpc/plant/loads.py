@@ -8,7 +8,7 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass
 
-from pmsg_nmpc.params import ParameterError
+from pmsg_nmpc.params import BusParams, ParameterError
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,14 @@ class ConstantPowerLoad:
     def __post_init__(self) -> None:
         if not self.v_knee > 0:
             raise ParameterError(f"v_knee = {self.v_knee!r}: must be positive (V)")
+
+    @classmethod
+    def from_bus_power(cls, bus_power: float, bus: BusParams, **kwargs: float) -> ConstantPowerLoad:
+        """The load that makes the total DC power at v_ref ``bus_power`` (W).
+
+        The bleeder R takes v_ref²/R of it; the load draws the rest.
+        """
+        return cls(bus_power - bus.v_ref**2 / bus.R, **kwargs)
 
     def current(self, v_dc: float) -> float:
         """Load current (A) at bus voltage v_dc (V)."""

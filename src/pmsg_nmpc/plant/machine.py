@@ -5,6 +5,8 @@ Pure functions of scalars or arrays. ω_r is the electrical speed (rad/s).
 
 from __future__ import annotations
 
+import numpy as np
+
 from pmsg_nmpc.params import MachineParams
 
 
@@ -28,6 +30,23 @@ def steady_state_voltage(i_d, i_q, omega_r, m: MachineParams):
     v_d = m.r_s * i_d - omega_r * m.L_q * i_q
     v_q = m.r_s * i_q + omega_r * m.L_d * i_d + omega_r * m.lambda_m
     return v_d, v_q
+
+
+def steady_state_duty(i_d, i_q, omega_r, v_dc, m: MachineParams):
+    """Duty (d_d, d_q) that holds (i_d, i_q) (A) at ω_r (rad/s) on a bus at v_dc (V).
+
+    Sine PWM: v_dq = d_dq v_dc / 2.
+    """
+    v_d, v_q = steady_state_voltage(i_d, i_q, omega_r, m)
+    return 2.0 * v_d / v_dc, 2.0 * v_q / v_dc
+
+
+def voltage_magnitude(i_d, i_q, omega_r, m: MachineParams):
+    """Steady-state stator-voltage magnitude |v_dq| (V) with r_s neglected.
+
+    The left side of the paper's voltage ellipse, ω_r √((L_q i_q)² + (L_d i_d + λ_m)²).
+    """
+    return omega_r * np.hypot(m.L_q * i_q, m.L_d * i_d + m.lambda_m)
 
 
 def electrical_power(i_d, i_q, omega_r, m: MachineParams):

@@ -2,7 +2,7 @@
 
 from pmsg_nmpc.control.nmpc import Nmpc, NmpcParams
 nmpc = Nmpc(machine, bus, NmpcParams())          # backend "codegen" by default
-i_d_ref, i_q_ref, stats = nmpc.step(v_dc, e_int, i_L, omega_r)
+i_d_ref, i_q_ref, stats = nmpc.step(v_dc, i_L, omega_r)  # every T_s; owns e_int
 """
 
 from pmsg_nmpc.control.nmpc.backends import SolveOutcome, WarmStart, make_backend
@@ -11,7 +11,6 @@ from pmsg_nmpc.control.nmpc.controller import (
     Nmpc,
     NmpcBackendWarning,
     NmpcPlan,
-    NmpcSolveStats,
 )
 from pmsg_nmpc.control.nmpc.formulation import BACKENDS, NmpcParams, NmpcProblem, build_problem
 
@@ -23,7 +22,6 @@ __all__ = [
     "NmpcParams",
     "NmpcPlan",
     "NmpcProblem",
-    "NmpcSolveStats",
     "SolveOutcome",
     "WarmStart",
     "build_problem",

@@ -1,6 +1,8 @@
-"""The NMPC outer voltage loop: ``Nmpc.step(v_dc, e_int, i_L, omega_r)``.
+"""The NMPC outer voltage loop: ``Nmpc.step(v_dc, i_L, omega_r)``.
 
-Every step solves the NLP of ``formulation.py`` from the measured state, warm-started
+The controller owns its integral state e_int, integrated after each step by forward
+Euler, e_int += T_s (v* - v_dc), as in its prediction model. Every step solves the NLP of
+``formulation.py`` from the measured v_dc and that e_int, warm-started
 with the previous solution (``NmpcParams.warm_start``; cold start: the measured state and the
 static optimum at every stage), and applies the first input u_0.
 
@@ -12,8 +14,8 @@ controller applies, in this order (and counts a fallback):
    (u_j, j steps after that plan, while j < N);
 2. else the static optimum (eq. optstatic with r_s, ``optimal_currents(...,
    include_rs=True)``) for the measured load P = v_dc i_L + v_dc²/R and the measured
-   v_dc; if that power is not deliverable, the optimum at 99.9 % of the largest
-   deliverable power;
+   v_dc; if that power is not deliverable, the optimum just below the largest
+   deliverable power (``deliverable_optimum``);
 3. else (inputs not finite, speed not positive) the last applied references, or zero
    currents before any were applied.
 
@@ -36,37 +38,13 @@ from pmsg_nmpc.control.nmpc.backends import (
 )
 from pmsg_nmpc.control.nmpc.codegen import CodegenError
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem, build_problem
-from pmsg_nmpc.control.optimal import InfeasibleOperatingPoint, optimal_currents
+from pmsg_nmpc.control.optimal import deliverable_optimum
+from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams
 
 
 class NmpcBackendWarning(RuntimeWarning):
     """The requested backend is not available; another one is used."""
-
-
-@dataclass(frozen=True)
-class NmpcSolveStats:
-    """Statistics of one NMPC step.
-
-    Attributes
-    ----------
-    solve_time_us : float
-        Wall time of the solver call only (µs); 0 when no solve ran.
-    iterations : int
-        Solver iterations (-1 when no solve ran).
-    status : str
-        Solver return status ("Solve_Succeeded" on success), or why the step failed.
-    fallback : bool
-        True when the applied references are not the solver's u_0.
-    applied : str
-        What was applied: "solution", "shifted_plan", "static_optimum" or "hold".
-    """
-
-    solve_time_us: float
-    iterations: int
-    status: str
-    fallback: bool
-    applied: str = "solution"
 
 
 @dataclass(frozen=True)
@@ -110,6 +88,8 @@ class Nmpc:
         Sampling period (s) at which ``step`` must be called.
     backend_name : str
         The backend in use ("codegen" falls back to "sqp" without a C compiler).
+    e_int : float
+        Integral state ∫(v* - v_dc) dt (V·s) the next step starts from.
     fallback_count : int
         Steps since construction (or ``reset``) whose references were not a solution.
     """
@@ -126,38 +106,53 @@ class Nmpc:
         self.backend_name = self.backend.name
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the warm start, the plan, the last references and the fallback count."""
+    def reset(self, e_int: float = 0.0) -> None:
+        """Start again from the integral state ``e_int`` (V·s): forget the warm start, the
+        plan, the last references and the fallback count."""
+        self.e_int = float(e_int)
         self._start: WarmStart | None = None
         self._plan_x0 = np.zeros(2)  # the state x_0 the plan in self._start starts from
         self._plan_age = 0  # steps since the plan in self._start was computed
         self._last_u: tuple[float, float] = (0.0, 0.0)
         self.fallback_count = 0
 
-    def step(
-        self, v_dc: float, e_int: float, i_L: float, omega_r: float
-    ) -> tuple[float, float, NmpcSolveStats]:
-        """Current references (A) for the measured bus voltage v_dc (V), integral state
-        e_int (V·s), load current i_L (A) and electrical speed omega_r (rad/s)."""
-        p = np.array([v_dc, e_int, i_L, omega_r], dtype=float)
+    def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
+        """Current references (A) for the measured bus voltage v_dc (V), load current
+        i_L (A) and electrical speed omega_r (rad/s); then e_int is integrated."""
+        meas = np.array([v_dc, self.e_int, i_L, omega_r], dtype=float)  # the NLP's p
+        i_d, i_q, outcome, status, applied = self._solve(meas)
+        if math.isfinite(v_dc):  # a bad sample must not poison the integral state
+            self.e_int += self.T_s * (self.bus.v_ref - v_dc)
+        self._last_u = (i_d, i_q)
+        stats = OuterStats(
+            solve_time_us=outcome.solve_time_us if outcome is not None else 0.0,
+            iterations=outcome.iterations if outcome is not None else -1,
+            status=status,
+            fallback=applied != "solution",
+            applied=applied,
+            e_int=self.e_int,
+        )
+        return i_d, i_q, stats
+
+    def _solve(self, meas: np.ndarray) -> _Answer:
         outcome: SolveOutcome | None = None
         try:
-            if not np.isfinite(p).all():
-                raise ValueError(f"measurement not finite: {p.tolist()}")
-            start = self._warm_start(p)
-            outcome = self.backend.solve(start, p)
+            if not np.isfinite(meas).all():
+                raise ValueError(f"measurement not finite: {meas.tolist()}")
+            start = self._warm_start(meas)
+            outcome = self.backend.solve(start, meas)
             failure = self._failure(outcome)
         except (ArithmeticError, ValueError, RuntimeError) as exc:
             failure = f"{type(exc).__name__}: {exc}"
         if failure is None:
             assert outcome is not None
             self._start = WarmStart(outcome.w, outcome.lam_w, outcome.lam_g)
-            self._plan_x0 = p[:2].copy()
+            self._plan_x0 = meas[:2].copy()
             self._plan_age = 0
             u = outcome.w[self.problem.idx_u[0]]
-            return self._apply(float(u[0]), float(u[1]), outcome, outcome.status, "solution")
+            return float(u[0]), float(u[1]), outcome, outcome.status, "solution"
         self.fallback_count += 1
-        return self._fallback(p, outcome, failure)
+        return self._fallback(meas, outcome, failure)
 
     @property
     def plan(self) -> NmpcPlan | None:
@@ -170,11 +165,11 @@ class Nmpc:
 
     # --- internals ---
 
-    def _warm_start(self, p: np.ndarray) -> WarmStart:
+    def _warm_start(self, meas: np.ndarray) -> WarmStart:
         pb = self.problem
         if self._start is None or self._plan_age >= self.params.N:
-            u = self._static_optimum(p) or self._last_u
-            w = pb.initial_guess(p[0], p[1], u)
+            u = self._static_optimum(meas) or self._last_u
+            w = pb.initial_guess(meas[0], meas[1], u)
             return WarmStart(w, np.zeros(pb.n_w), np.zeros(pb.n_g))
         s = self._start
         if self.params.warm_start == "shift":
@@ -193,9 +188,7 @@ class Nmpc:
             return f"time budget exceeded ({out.solve_time_us:.1f} µs > {budget * 1e6:g} µs)"
         return None
 
-    def _fallback(
-        self, p: np.ndarray, outcome: SolveOutcome | None, failure: str
-    ) -> tuple[float, float, NmpcSolveStats]:
+    def _fallback(self, meas: np.ndarray, outcome: SolveOutcome | None, failure: str) -> _Answer:
         pb = self.problem
         if self._start is not None and self._plan_age + 1 < self.params.N:
             # Age the stored plan by one stage: its u_0 is now the old plan's u_{age}.
@@ -204,46 +197,31 @@ class Nmpc:
             self._start = WarmStart(s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g])
             self._plan_age += 1
             u = self._start.w[pb.idx_u[0]]
-            return self._apply(float(u[0]), float(u[1]), outcome, failure, "shifted_plan")
+            return float(u[0]), float(u[1]), outcome, failure, "shifted_plan"
         self._start = None  # the plan is exhausted: cold start next time
-        optimum = self._static_optimum(p)
+        optimum = self._static_optimum(meas)
         if optimum is not None:
-            return self._apply(*optimum, outcome, failure, "static_optimum")
-        return self._apply(*self._last_u, outcome, failure, "hold")
+            return *optimum, outcome, failure, "static_optimum"
+        return *self._last_u, outcome, failure, "hold"
 
-    def _static_optimum(self, p: np.ndarray) -> tuple[float, float] | None:
-        v_dc, _, i_load, omega_r = (float(x) for x in p)
-        if not (np.isfinite(p).all() and omega_r > 0 and v_dc > 0):
+    def _static_optimum(self, meas: np.ndarray) -> tuple[float, float] | None:
+        v_dc, _, i_load, omega_r = (float(x) for x in meas)
+        if not (np.isfinite(meas).all() and omega_r > 0 and v_dc > 0):
             return None
-        speed_rpm = omega_r / self.machine.pole_pairs * 60.0 / (2.0 * math.pi)
         power = v_dc * i_load + v_dc**2 / self.bus.R
         try:
-            try:
-                opt = optimal_currents(self.machine, speed_rpm, power, v_dc, include_rs=True)
-            except InfeasibleOperatingPoint as exc:
-                reachable = 0.999 * exc.max_power
-                opt = optimal_currents(self.machine, speed_rpm, reachable, v_dc, include_rs=True)
+            found = deliverable_optimum(
+                self.machine, self.machine.speed_rpm(omega_r), power, v_dc, include_rs=True
+            )
         except (ArithmeticError, ValueError):
             return None
-        return opt.i_d, opt.i_q
+        if found is None:
+            return None
+        return found[0].i_d, found[0].i_q
 
-    def _apply(
-        self,
-        i_d: float,
-        i_q: float,
-        outcome: SolveOutcome | None,
-        status: str,
-        applied: str,
-    ) -> tuple[float, float, NmpcSolveStats]:
-        self._last_u = (i_d, i_q)
-        stats = NmpcSolveStats(
-            solve_time_us=outcome.solve_time_us if outcome is not None else 0.0,
-            iterations=outcome.iterations if outcome is not None else -1,
-            status=status,
-            fallback=applied != "solution",
-            applied=applied,
-        )
-        return i_d, i_q, stats
+
+# (i_d, i_q, the solver's outcome if it ran, status, what was applied)
+_Answer = tuple[float, float, SolveOutcome | None, str, str]
 
 
 def _backend_with_fallback(problem: NmpcProblem, params: NmpcParams) -> SolverBackend:

@@ -2,8 +2,8 @@
 
 State x = (v_dc, e_int), input u = (i_d*, i_q*), disturbance d = i_L held over the
 horizon, electrical speed ω_r measured. Prediction model: the reduced model eq. (overalldc)
-with the energy-consistent DC side of DESIGN.md (``reduced_bus_derivative``, the same
-function the reduced plant integrates), discretised by forward Euler at T_s:
+with the energy-consistent DC side of docs/model.md (``reduced_bus_derivative``, the same
+function the reduced closed loop integrates), discretised by forward Euler at T_s:
 
     v_{k+1} = v_k + T_s f_v(v_k, u_k, i_L, ω_r),   e_{k+1} = e_k + T_s (v* - v_k).
 
@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
-from pmsg_nmpc.plant.reduced import reduced_bus_derivative
+from pmsg_nmpc.plant.bus import reduced_bus_derivative
 
 BACKENDS = ("codegen", "sqp", "ipopt")
 # The tuning fields that shape the NLP (the others choose how and how long it is solved).

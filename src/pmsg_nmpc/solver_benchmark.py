@@ -7,11 +7,9 @@ are recorded; every other backend then replays the *same* measurements, warm-sta
 from its own previous solution, so the solvers face identical problems and |Δu| against
 IPOPT is the solver difference.
 
-do-mpc (optional extra ``[bench]``) gets the same discrete model, cost and constraints.
-Its v_dc bounds are hard (do-mpc's soft constraints are formulated differently); they are
-set on the stages and, since do-mpc does not apply ``bounds`` to the terminal state, as
-terminal bounds too. In this loop the plans' tails reach V_min; the exact penalty of our
-formulation keeps the slacks at zero there, so both problems have the same solution.
+do-mpc (optional extra ``[bench]``, ``pmsg_nmpc.control.nmpc.do_mpc_peer``) solves the
+same problem with the same outer-controller face. Each controller integrates its own
+e_int from the replayed v_dc, so every one starts each step from the same state.
 """
 
 from __future__ import annotations
@@ -24,9 +22,10 @@ import numpy as np
 
 from pmsg_nmpc.control.nmpc.controller import Nmpc
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+from pmsg_nmpc.control.outer import OuterController, OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams, bmw_i3
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, LoadProfile
-from pmsg_nmpc.plant.reduced import reduced_bus_derivative, run_reduced_loop
+from pmsg_nmpc.sim import run_reduced_loop
 
 
 @dataclass(frozen=True)
@@ -57,111 +56,35 @@ class BackendTiming:
     failures: int
 
 
-class DoMpcController:
-    """The same NMPC built with do-mpc (discrete model, IPOPT), with the ``step`` face."""
-
-    name = "do-mpc"
-
-    def __init__(self, machine: MachineParams, bus: BusParams, params: NmpcParams) -> None:
-        import do_mpc  # optional: the [bench] extra
-
-        m = machine
-        model = do_mpc.model.Model("discrete")
-        v = model.set_variable("_x", "v_dc")
-        e = model.set_variable("_x", "e_int")
-        i_d = model.set_variable("_u", "i_d")
-        i_q = model.set_variable("_u", "i_q")
-        i_load = model.set_variable("_tvp", "i_L")
-        omega_r = model.set_variable("_tvp", "omega_r")
-        dv = reduced_bus_derivative(v, i_d, i_q, omega_r, i_load, m, bus)
-        model.set_rhs("v_dc", v + params.T_s * dv)
-        model.set_rhs("e_int", e + params.T_s * (bus.v_ref - v))
-        model.setup()
-
-        mpc = do_mpc.controller.MPC(model)
-        mpc.settings.n_horizon = params.N
-        mpc.settings.t_step = params.T_s
-        mpc.settings.store_full_solution = False
-        mpc.settings.use_terminal_bounds = True
-        mpc.settings.nlpsol_opts = {
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "ipopt.tol": params.ipopt_tol,
-            "ipopt.constr_viol_tol": params.ipopt_tol,
-            "print_time": False,
-        }
-        mpc.settings.supress_ipopt_output()
-        q_v, q_e = params.Q_diag
-        r_d, r_q = params.R_diag
-        state_cost = q_v * (v - bus.v_ref) ** 2 + q_e * e**2
-        mpc.set_objective(mterm=state_cost, lterm=state_cost + r_d * i_d**2 + r_q * i_q**2)
-        mpc.set_rterm(i_d=0.0, i_q=0.0)
-        mpc.set_nl_cons("circle", (i_d**2 + i_q**2) / m.i_peak**2, ub=1.0)
-        ellipse = (omega_r * m.L_q * i_q) ** 2 + (omega_r * (m.L_d * i_d + m.lambda_m)) ** 2
-        mpc.set_nl_cons("ellipse", (ellipse - (0.5 * v) ** 2) / (0.5 * bus.v_ref) ** 2, ub=0.0)
-        for bound, value in (("lower", bus.v_min), ("upper", bus.v_max)):
-            mpc.bounds[bound, "_x", "v_dc"] = value
-            mpc.terminal_bounds[bound, "v_dc"] = value
-        template = mpc.get_tvp_template()
-        self._template = template
-
-        def tvp_fun(_t: float):
-            return template
-
-        mpc.set_tvp_fun(tvp_fun)
-        mpc.setup()
-        self._mpc = mpc
-        self._started = False
-
-    def solve(self, v_dc: float, e_int: float, i_L: float, omega_r: float):
-        """(i_d, i_q, solve time µs, iterations, success) at the measured state."""
-        import time
-
-        for k in range(len(self._template["_tvp"])):
-            self._template["_tvp", k, "i_L"] = i_L
-            self._template["_tvp", k, "omega_r"] = omega_r
-        x0 = np.array([[v_dc], [e_int]])
-        if not self._started:
-            self._mpc.x0 = x0
-            self._mpc.set_initial_guess()
-            self._started = True
-        t0 = time.perf_counter_ns()
-        u = self._mpc.make_step(x0)
-        t1 = time.perf_counter_ns()
-        stats = self._mpc.solver_stats
-        return (
-            float(u[0, 0]),
-            float(u[1, 0]),
-            (t1 - t0) * 1e-3,
-            int(stats.get("iter_count", -1)),
-            bool(stats.get("success", False)),
-        )
+# One outer step as recorded: (i_d, i_q, solve time µs, iterations, succeeded)
+_Row = tuple[float, float, float, int, bool]
 
 
 class _Recorder:
     """Passes the steps to a controller and records the measurements and its answers."""
 
-    def __init__(self, controller: Nmpc) -> None:
+    def __init__(self, controller: OuterController) -> None:
         self.controller = controller
-        self.measurements: list[tuple[float, float, float, float]] = []
-        self.rows: list[tuple[float, float, float, int, bool]] = []
+        self.T_s = controller.T_s
+        self.measurements: list[tuple[float, float, float]] = []
+        self.rows: list[_Row] = []
 
-    def step(self, v_dc: float, e_int: float, i_L: float, omega_r: float):
-        i_d, i_q, st = self.controller.step(v_dc, e_int, i_L, omega_r)
-        self.measurements.append((v_dc, e_int, i_L, omega_r))
-        self.rows.append((i_d, i_q, st.solve_time_us, st.iterations, not st.fallback))
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
+        i_d, i_q, st = self.controller.step(v_dc, i_L, omega_r)
+        self.measurements.append((v_dc, i_L, omega_r))
+        self.rows.append(_row(i_d, i_q, st))
         return i_d, i_q, st
 
 
-def _replay(ctrl: object, measurements: list) -> list[tuple[float, float, float, int, bool]]:
-    rows = []
-    for meas in measurements:
-        if isinstance(ctrl, Nmpc):
-            i_d, i_q, st = ctrl.step(*meas)
-            rows.append((i_d, i_q, st.solve_time_us, st.iterations, not st.fallback))
-        else:
-            rows.append(ctrl.solve(*meas))  # type: ignore[attr-defined]
-    return rows
+def _row(i_d: float, i_q: float, st: OuterStats) -> _Row:
+    return (i_d, i_q, st.solve_time_us, st.iterations, not st.fallback)
+
+
+def _replay(ctrl: OuterController, measurements: list[tuple[float, float, float]]) -> list[_Row]:
+    return [_row(*ctrl.step(*meas)) for meas in measurements]
 
 
 def benchmark_nmpc(
@@ -183,7 +106,7 @@ def benchmark_nmpc(
     bus = bus or BusParams()
     params = params or NmpcParams()
     reference = Nmpc(machine, bus, replace(params, backend="ipopt"))
-    others: dict[str, object] = {}
+    others: dict[str, OuterController] = {}
     for name in ("sqp", "codegen"):
         ctrl = Nmpc(machine, bus, replace(params, backend=name))
         label = name if ctrl.backend_name == name else f"{name}->{ctrl.backend_name}"
@@ -192,11 +115,12 @@ def benchmark_nmpc(
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # do-mpc warns about its optional features
+                from pmsg_nmpc.control.nmpc.do_mpc_peer import DoMpcController
+
                 others["do-mpc"] = DoMpcController(machine, bus, params)
         except ImportError:
             pass
-    bleeder = bus.v_ref**2 / bus.R
-    before, after = (ConstantPowerLoad(p - bleeder) for p in powers)
+    before, after = (ConstantPowerLoad.from_bus_power(power, bus) for power in powers)
     t_step = (steps // 2) * params.T_s
     load = LoadProfile.step(before, after, t_step)
     recorder = _Recorder(reference)

@@ -1,0 +1,176 @@
+"""Inner current controller (Section III of the paper), discrete time at T_s = 25 µs.
+
+Structure, per sample k with the measured currents i(k):
+
+1. Observer (steady-state Kalman filter per axis) → î(k|k), and the one-sample
+   prediction i_pred = î(k+1|k) from the voltage actually applied during [k, k+1].
+2. Per-axis output-regulation law on the decoupled, delayed model
+   u(k) = K ξ(k) + T i*, with ξ = (î(k|k), u(k-1)[, z(k)]): the delay state u(k-1) is
+   the virtual input the applied voltage amounts to, so the controller, not the
+   simulator, carries the delay.
+3. Decoupling: v = D_u(ω) u + D_x(ω) i_pred + ω λ_m e_q. With ``decoupling="discrete"``
+   (default) D_u, D_x are chosen from the exact ZOH model so that the currents obey the
+   per-axis models exactly at any speed; to first order in T_s they equal eq. (ctrlmods)
+   (D_u = I, D_x i_pred = (-ω L_q i_pred,q, ω L_d i_pred,d)), which
+   ``decoupling="continuous"`` uses as printed. The continuous form leaves a
+   cross-coupling of the order of (ω T_s / 2)(L_q/L_d) ≈ 25 % at 11400 rpm (the input
+   matrix rotates within a sample); see docs/current_loop.md.
+4. Modulation d = 2 v / v_dc with the measured v_dc, limited to the circle |d| ≤ d_max;
+   the observer and the delay state are then driven by the limited (applied) voltage,
+   which is the anti-windup; the optional integrator is frozen while limited.
+
+Design (``design.design_current_loop``) runs once: LMI disk pole placement (cvxpy) and
+the regulator equations; the controller's ``step`` uses plain floats and cached 2×2
+matrices.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pmsg_nmpc.control.current_loop.design import (
+    CurrentLoopDesign,
+    coupled_zoh_model,
+    decoupling_matrices,
+)
+from pmsg_nmpc.params import MachineParams, ParameterError
+
+
+class CurrentController:
+    """Discrete current controller: ``step(i_dq_measured, v_dc, omega_r, i_dq_ref) -> (d_d, d_q)``.
+
+    Call every T_s with the samples of that instant. With ``delay == 1`` the caller
+    applies the returned duty during the next interval; the controller assumes the duty
+    it returned on the previous call is the one applied now (``reset`` sets the first).
+    After each step, ``saturated`` tells whether the duty was limited.
+    """
+
+    def __init__(self, design: CurrentLoopDesign, machine: MachineParams | None = None) -> None:
+        if machine is not None and machine != design.machine:
+            raise ParameterError("machine differs from the one the design was made for")
+        self.design = design
+        self.machine = design.machine
+        self.delay = design.params.delay
+        ax = (design.d, design.q)
+        self._d_max = design.params.d_max
+        self._a = (ax[0].a, ax[1].a)
+        self._b = (ax[0].b, ax[1].b)
+        # u that holds a current i constant in the per-axis model: u = (1 - a)/b · i.
+        self._hold = ((1.0 - ax[0].a) / ax[0].b, (1.0 - ax[1].a) / ax[1].b)
+        self._l_i = (ax[0].observer_gain, ax[1].observer_gain)
+        self._l_delta = (ax[0].disturbance_gain, ax[1].disturbance_gain)
+        self._T = (ax[0].T, ax[1].T)
+        self._k_i = (float(ax[0].K[0, 0]), float(ax[1].K[0, 0]))
+        self._k_u = (float(ax[0].K[0, 1]), float(ax[1].K[0, 1])) if self.delay else (0.0, 0.0)
+        self._omega_cached: float | None = None
+        self.reset()
+
+    def reset(self, i_dq=(0.0, 0.0), d_dq=(0.0, 0.0)) -> None:
+        """Restart from currents ``i_dq`` (A) with duty ``d_dq`` being applied now."""
+        self._prior = [float(i_dq[0]), float(i_dq[1])]
+        self._delta = [0.0, 0.0]  # disturbance estimate (A per sample)
+        self._d_applied = [float(d_dq[0]), float(d_dq[1])]
+        self.saturated = False
+
+    def _model(self, omega_r: float):
+        """Φ, Γ, e and the decoupling matrices at ω_r, as nested lists (cached per speed)."""
+        if omega_r != self._omega_cached:
+            Phi, Gamma, e = coupled_zoh_model(self.machine, omega_r, self.design.params.T_s)
+            D_u, D_x, v_0 = decoupling_matrices(self.design, omega_r)
+            self._cache = tuple(x.tolist() for x in (Phi, Gamma, e, D_u, D_x, v_0))
+            self._omega_cached = omega_r
+        return self._cache
+
+    def step(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref) -> tuple[float, float]:
+        """Duty (d_d, d_q) for the measured currents (A), bus voltage (V), speed (rad/s)."""
+        Phi, Gamma, e, D_u, D_x, v_0 = self._model(omega_r)
+        half_vdc = 0.5 * max(float(v_dc), 1.0)  # guard a dead bus: no division by ~0
+        y = (float(i_dq_measured[0]), float(i_dq_measured[1]))
+        ref = (float(i_dq_ref[0]), float(i_dq_ref[1]))
+        a, b, hold = self._a, self._b, self._hold
+
+        # Observer update at k: filtered currents and disturbance estimate.
+        innovation = (y[0] - self._prior[0], y[1] - self._prior[1])
+        x_f = [self._prior[j] + self._l_i[j] * innovation[j] for j in range(2)]
+        delta = [self._delta[j] + self._l_delta[j] * innovation[j] for j in range(2)]
+
+        def predict(x, d):
+            w0 = d[0] * half_vdc + e[0]
+            w1 = d[1] * half_vdc + e[1]
+            return [
+                Phi[0][0] * x[0]
+                + Phi[0][1] * x[1]
+                + Gamma[0][0] * w0
+                + Gamma[0][1] * w1
+                + delta[0],
+                Phi[1][0] * x[0]
+                + Phi[1][1] * x[1]
+                + Gamma[1][0] * w0
+                + Gamma[1][1] * w1
+                + delta[1],
+            ]
+
+        if self.delay:
+            # i_pred: currents when the new duty takes effect. u_prev: the (effective)
+            # virtual input the applied voltage amounts to in the per-axis model, x_f → i_pred.
+            i_pred = predict(x_f, self._d_applied)
+            u_prev = [(i_pred[j] - a[j] * x_f[j]) / b[j] for j in range(2)]
+            u_eff = [
+                self._k_i[j] * x_f[j] + self._k_u[j] * u_prev[j] + self._T[j] * ref[j]
+                for j in range(2)
+            ]
+        else:
+            i_pred = x_f
+            u_eff = [self._k_i[j] * x_f[j] + self._T[j] * ref[j] for j in range(2)]
+        # The disturbance adds b·u_δ = δ to the next current: command u_eff - δ/b.
+        u_cmd = [u_eff[j] - delta[j] / b[j] for j in range(2)]
+        u_hold = [hold[j] * i_pred[j] - delta[j] / b[j] for j in range(2)]
+
+        # Voltage = holding part (keeps i_pred, includes the decoupling) + dynamic part.
+        du = (u_cmd[0] - u_hold[0], u_cmd[1] - u_hold[1])
+        h0 = D_u[0][0] * u_hold[0] + D_u[0][1] * u_hold[1] + D_x[0][0] * i_pred[0]
+        h0 += D_x[0][1] * i_pred[1] + v_0[0]
+        h1 = D_u[1][0] * u_hold[0] + D_u[1][1] * u_hold[1] + D_x[1][0] * i_pred[0]
+        h1 += D_x[1][1] * i_pred[1] + v_0[1]
+        g0 = D_u[0][0] * du[0] + D_u[0][1] * du[1]
+        g1 = D_u[1][0] * du[0] + D_u[1][1] * du[1]
+        v_limit = self._d_max * half_vdc
+        alpha = _step_fraction_within_circle(h0, h1, g0, g1, v_limit)
+        self.saturated = alpha < 1.0
+        if alpha > 0.0:
+            v_d = h0 + alpha * g0
+            v_q = h1 + alpha * g1
+        else:
+            # Even holding needs the whole circle (the reference, or where an infeasible
+            # one led, is beyond the voltage limit): apply the whole command shortened
+            # radially, the nearest voltage to it. The outer loop must keep references
+            # inside the voltage ellipse; here the currents cannot be held.
+            v_d = h0 + g0
+            v_q = h1 + g1
+            magnitude = math.hypot(v_d, v_q)
+            self.saturated = magnitude > v_limit
+            if self.saturated:
+                v_d *= v_limit / magnitude
+                v_q *= v_limit / magnitude
+        d_d = v_d / half_vdc
+        d_q = v_q / half_vdc
+
+        # Anti-windup: observer and delay state are driven by the duty actually applied.
+        self._delta = delta
+        self._d_applied = [d_d, d_q]
+        self._prior = i_pred if self.delay else predict(x_f, self._d_applied)
+        return d_d, d_q
+
+
+def _step_fraction_within_circle(h0: float, h1: float, g0: float, g1: float, radius: float):
+    """Largest α in [0, 1] with |h + α g| ≤ radius (0 if h itself is on or outside it)."""
+    hh = h0 * h0 + h1 * h1
+    r2 = radius * radius
+    if hh >= r2:
+        return 0.0
+    end0, end1 = h0 + g0, h1 + g1
+    if end0 * end0 + end1 * end1 <= r2:
+        return 1.0
+    gg = g0 * g0 + g1 * g1
+    hg = h0 * g0 + h1 * g1
+    return (-hg + math.sqrt(hg * hg + gg * (r2 - hh))) / gg

@@ -1,0 +1,95 @@
+"""The outer (bus-voltage) controllers: their face, their stats and their registry.
+
+Every outer controller owns its state (the NMPC its integral e_int, a PI its integrator)
+and is called every ``T_s`` with what it measures:
+
+    i_d_ref, i_q_ref, stats = controller.step(v_dc, i_L, omega_r)
+
+``reset()`` returns it to its initial state. The simulator knows nothing else of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.control.baselines import PiParams
+    from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+
+OUTER_CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa")
+
+
+@dataclass(frozen=True)
+class OuterStats:
+    """What one step of an outer controller did.
+
+    Attributes
+    ----------
+    solve_time_us : float
+        Wall time of the step's computation (µs): the NMPC's solver call, a baseline's
+        whole step; 0 when no solve ran.
+    iterations : int
+        Solver iterations (NMPC; -1 when no solve ran) or static-optimum solves (baselines).
+    status : str
+        The NMPC's solver status ("Solve_Succeeded") or why the step failed; a baseline's
+        "ok", "saturated" or "beyond-voltage-limit".
+    fallback : bool
+        True when the applied references are not the controller's regular answer.
+    applied : str
+        What was applied: "solution", "shifted_plan", "static_optimum" or "hold".
+    e_int : float
+        The controller's integral of the bus-voltage error, ∫(v* - v_dc) dt, after the
+        step (V·s); NaN for a controller without one (the baselines integrate the
+        energy error instead).
+    power_ref : float
+        Power reference after the limits (W); NaN for a controller without one (NMPC).
+    """
+
+    solve_time_us: float
+    iterations: int
+    status: str
+    fallback: bool = False
+    applied: str = "solution"
+    e_int: float = math.nan
+    power_ref: float = math.nan
+
+
+class OuterController(Protocol):
+    """An outer controller: ``step`` every ``T_s`` (s), ``reset`` to start again."""
+
+    T_s: float
+
+    def reset(self) -> None: ...
+
+    def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]: ...
+
+
+def make_outer_controller(
+    name: str,
+    machine: MachineParams,
+    bus: BusParams,
+    nmpc: NmpcParams | None = None,
+    pi: PiParams | None = None,
+) -> OuterController:
+    """The outer controller called ``name`` (one of ``OUTER_CONTROLLERS``).
+
+    ``nmpc`` tunes the NMPC and sets the outer period T_s of every controller (the
+    baselines run at the same period); ``pi`` tunes the baselines.
+    """
+    from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+
+    nmpc = nmpc if nmpc is not None else NmpcParams()
+    if name == "nmpc":
+        from pmsg_nmpc.control.nmpc.controller import Nmpc
+
+        return Nmpc(machine, bus, nmpc)
+    if name in ("pi-id0", "pi-mtpa"):
+        from pmsg_nmpc.control.baselines import Id0Allocation, MtpaAllocation, PiBaseline
+
+        allocation = Id0Allocation(machine) if name == "pi-id0" else MtpaAllocation(machine)
+        return PiBaseline(name, allocation, bus, pi, nmpc.T_s)
+    raise ParameterError(f"controller = {name!r}: unknown; known: {', '.join(OUTER_CONTROLLERS)}")
