@@ -49,6 +49,8 @@ from pmsg_nmpc.plant.machine import steady_state_duty
 from pmsg_nmpc.plant.rk4 import rk4
 
 if TYPE_CHECKING:
+    import pandas as pd
+
     from pmsg_nmpc.plant.switching import SwitchingRecord
 
 PREROLL_REDUCED_S = 0.2
@@ -131,6 +133,19 @@ class SimResult:
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, COLUMNS.index(name)]
+
+    def to_dataframe(self) -> pd.DataFrame:
+        """The recorded run as a pandas DataFrame, one column per ``COLUMNS`` name.
+
+        Needs pandas (``pip install "pmsg-nmpc[dataframe]"``).
+        """
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError(
+                'SimResult.to_dataframe needs pandas: pip install "pmsg-nmpc[dataframe]"'
+            ) from None
+        return pd.DataFrame(self.data, columns=list(COLUMNS))
 
 
 def simulate(
