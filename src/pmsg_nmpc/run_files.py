@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rich.console import Console
@@ -15,6 +17,9 @@ from pmsg_nmpc.results import json_writer, timeseries_writers, write_atomically
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.sim import SimResult
 from pmsg_nmpc.system import run_scenario
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.plant.switching import SwitchingRecord
 
 
 def run_with_progress(scenario: Scenario, console: Console) -> SimResult:
@@ -110,9 +115,11 @@ def default_waveform_window(scenario: Scenario) -> tuple[float, float]:
     return max(scenario.duration - 2e-3, 0.0), scenario.duration
 
 
-def waveform_writers(result: SimResult, window: tuple[float, float], plots: bool) -> dict:
+def waveform_writers(
+    record: SwitchingRecord, result: SimResult, window: tuple[float, float], plots: bool
+) -> dict[str, Callable[[Path], None]]:
     """waveform.csv (every switching interval inside the window) and its PWM figure."""
-    wf = result.switching.waveform
+    wf = record.waveform
     keep = (wf.t >= window[0]) & (wf.t <= window[1])
     cols = {name: values[keep] for name, values in wf.columns().items()}
     table = np.column_stack(list(cols.values()))
@@ -120,7 +127,7 @@ def waveform_writers(result: SimResult, window: tuple[float, float], plots: bool
     def csv(path: Path) -> None:
         np.savetxt(path, table, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
 
-    writers = {"waveform.csv": csv}
+    writers: dict[str, Callable[[Path], None]] = {"waveform.csv": csv}
     if plots:
         from pmsg_nmpc.plots import plot_pwm_phase_currents
 
@@ -153,7 +160,7 @@ def run_and_write(
     if plots:
         writers |= figure_writers(result, scenario)
     if waveform_window is not None and result.switching is not None:
-        writers |= waveform_writers(result, waveform_window, plots)
+        writers |= waveform_writers(result.switching, result, waveform_window, plots)
     writers["metrics.json"] = json_writer(metrics)
     files = write_atomically(out_dir, writers)
     print_metrics(metrics, console)

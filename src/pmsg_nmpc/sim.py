@@ -301,4 +301,12 @@ def run_reduced_loop(
             return reduced_bus_derivative(x, i_d, i_q, omega_r, seg.current(x), machine, bus)
 
         v = rk4(f, v, T_s, substeps)
-    return ReducedLoopResult(*rows.T, stats=tuple(stats), v_dc_end=float(v))
+    return ReducedLoopResult(
+        t=rows[:, 0].copy(),
+        v_dc=rows[:, 1].copy(),
+        i_d_ref=rows[:, 2].copy(),
+        i_q_ref=rows[:, 3].copy(),
+        i_load=rows[:, 4].copy(),
+        stats=tuple(stats),
+        v_dc_end=float(v),
+    )

@@ -124,7 +124,7 @@ def benchmark_nmpc(
     t_step = (steps // 2) * params.T_s
     load = LoadProfile.step(before, after, t_step)
     recorder = _Recorder(reference)
-    run_reduced_loop(recorder, machine, bus, speed_rpm, load, steps * params.T_s, T_s=params.T_s)
+    run_reduced_loop(recorder, machine, bus, speed_rpm, load, steps * params.T_s)
     # Each backend replays the recorded measurements on its own (its warm-start chain
     # intact, its caches not evicted by the other solvers between its calls).
     records = {"ipopt": recorder.rows}

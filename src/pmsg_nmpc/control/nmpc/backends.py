@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -126,7 +127,7 @@ class _CasadiBackend:
         if self.warm_duals:
             args.update(lam_x0=start.lam_w, lam_g0=start.lam_g)
         t0 = time.perf_counter_ns()
-        sol = self.solver(**args)
+        sol = self.solver(**args)  # type: ignore[call-overload]
         t1 = time.perf_counter_ns()
         stats = self.solver.stats()
         return SolveOutcome(
@@ -223,5 +224,9 @@ class CodegenBackend:
 
 def make_backend(name: str, problem: NmpcProblem, params: NmpcParams) -> SolverBackend:
     """The backend called ``name``; ``CodegenError`` if "codegen" cannot be built."""
-    classes = {"ipopt": IpoptBackend, "sqp": SqpBackend, "codegen": CodegenBackend}
+    classes: dict[str, Callable[[NmpcProblem, NmpcParams], SolverBackend]] = {
+        "ipopt": IpoptBackend,
+        "sqp": SqpBackend,
+        "codegen": CodegenBackend,
+    }
     return classes[name](problem, params)

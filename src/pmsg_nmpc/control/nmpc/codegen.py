@@ -144,7 +144,7 @@ def cache_key(problem_data: dict, solver_options: dict, compiler: str) -> str:
         {
             "problem": problem_data,
             "options": solver_options,
-            "casadi": ca.__version__,
+            "casadi": ca.__version__,  # type: ignore[attr-defined]
             "compiler": [compiler, *CFLAGS, *OPTIONAL_CFLAGS],
         },
         sort_keys=True,
@@ -161,9 +161,10 @@ def patch_source(source: str) -> str:
     for pattern, replacement in _PATCHES:
         source, count = re.subn(pattern, replacement, source)
         if count != 1:
+            version = ca.__version__  # type: ignore[attr-defined]
             raise CodegenError(
                 f"generated solver source has {count} matches of {pattern!r} (expected 1); "
-                f"this CasADi version ({ca.__version__}) is not supported by the generator"
+                f"this CasADi version ({version}) is not supported by the generator"
             )
     first = re.search(r"static int casadi_f\d+\(", source)
     assert first is not None  # the first patch matched it

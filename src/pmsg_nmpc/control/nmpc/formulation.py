@@ -225,7 +225,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     circle_scale = 1.0 / m.i_peak**2
     ellipse_scale = 1.0 / (0.5 * bus.v_ref) ** 2
     centre, half_width = 0.5 * (bus.v_min + bus.v_max), 0.5 * (bus.v_max - bus.v_min)
-    cost = 0
+    cost: ca.SX = ca.SX(0)
     x = ca.vertcat(v_meas, e_meas)  # x_0: the measurement
     for k in range(N):
         u = ca.SX.sym(f"u_{k}", 2)
