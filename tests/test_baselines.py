@@ -129,7 +129,7 @@ def test_pi_id0_wastes_current_by_the_analytic_ratio(case1_runs):
     i_opt = math.hypot(case1_runs["pi-mtpa"].i_d_ref[-1], case1_runs["pi-mtpa"].i_q_ref[-1])
     assert case1_runs["pi-id0"].i_d_ref[-1] == 0.0
     analytic = min_current_for_power(7000, 62.25e3) / id0_current_for_power(7000, 62.25e3)
-    assert 0.80 < analytic < 0.82  # the "about 0.81"
+    assert 0.80 < analytic < 0.82  # the target "about 0.81"
     assert i_opt / i_id0 == pytest.approx(analytic, abs=2e-3)
 
 

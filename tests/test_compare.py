@@ -1,4 +1,4 @@
-"""The NMPC against the PI baselines on the paper's cases (issue 7 targets).
+"""The NMPC against the PI baselines on the paper's cases.
 
 Each comparison runs the full closed loop (inner current loop + plant) once per
 controller; the module-scoped fixtures run each scenario and model once.
@@ -126,7 +126,7 @@ def test_losing_regulation_ends_cleanly_and_the_others_run(tmp_path):
     assert [c["regulation_lost"] for c in data["controllers"]] == [True, True]
 
 
-def test_cli_writes_the_files_of_the_issue(tmp_path):
+def test_cli_writes_the_comparison_files(tmp_path):
     result = CliRunner().invoke(
         app, ["compare", "case1", "--out", str(tmp_path), "--controllers", "pi-mtpa,pi-id0"]
     )

@@ -1,6 +1,6 @@
 """Inner current loop on the averaged plant (BMW i3, delay 1, v_dc = 540 V).
 
-Targets of the issue: 2 % settling ≤ 10 samples, overshoot ≤ 5 %, cross-coupling ≤ 5 % at
+Targets: 2 % settling ≤ 10 samples, overshoot ≤ 5 %, cross-coupling ≤ 5 % at
 0, 7000 and 11400 rpm; regulator equations to 1e-9; zero steady-state error nominally;
 recovery from modulation saturation without windup.
 """

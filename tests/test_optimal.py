@@ -4,7 +4,7 @@ The brute force parametrises the power curve by the current angle φ (i = r e^{j
 each φ the power balance is a quadratic in r, solved in closed form; |i| is then minimised
 over a dense φ grid (10⁶ points, Δφ ≈ 6e-6 rad, i.e. ≈ 2.5e-3 A of arc at 400 A), subject
 to both limits. The solver under test parametrises by i_d instead, so the two share no code.
-Tolerance 0.05 A (the issue's), far above the brute-force resolution.
+Tolerance 0.05 A (the target), far above the brute-force resolution.
 """
 
 import json

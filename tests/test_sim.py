@@ -50,7 +50,7 @@ def test_steady_state_currents_are_the_static_optimum(case):
     """At the end of each load level, (i_d, i_q) = optimum with r_s at the simulated v_dc.
 
     The power is what the load and the bleeder draw at that v_dc. Tolerance 0.5 A (the
-    issue's); the residual is the NMPC's slow tail, not a model difference.
+    target); the residual is the NMPC's slow tail, not a model difference.
     """
     sc, _, m = case
     for level in m["levels"]:

@@ -81,7 +81,7 @@ def test_averaged_reference_is_at_rest():
 
 @pytest.mark.parametrize("i_d, i_q", CASE1_POINTS)
 def test_open_loop_steady_state_matches_averaged(i_d, i_q):
-    # Target of issue 6: sampled dq currents within 0.5 A and v_dc within 0.5 V of the
+    # Target: sampled dq currents within 0.5 A and v_dc within 0.5 V of the
     # averaged model at steady state. After 0.15 s (≈ 5 time constants of the slowest
     # mode) the last 20 ms (14 electrical periods) are taken, every sample checked.
     samples = open_loop_samples(i_d, i_q)
@@ -228,7 +228,7 @@ def test_energy_balance_over_whole_electrical_periods(i_d, i_q):
     # Energy in (generated electrical power -P_e) = energy to the DC node (capacitor,
     # bleeder and load) + copper loss + change of magnetic energy, over 7 electrical
     # periods (10 ms = 400 carrier periods at 700 Hz), from the recorded waveform with
-    # quadrature exact for piecewise-linear signals. Issue target: within 0.5 %. Copper
+    # quadrature exact for piecewise-linear signals. Target: within 0.5 %. Copper
     # loss is only ≈ 0.4 % of the power, so the residual must also be below 5 % of it, or
     # a missing loss term would pass unnoticed.
     bus = OPEN_LOOP_BUS
@@ -407,7 +407,7 @@ def test_bad_arguments_are_parameter_errors():
         plant.stop_recording()
 
 
-# ------------------------------------------------------------ closed loop (issue 6 targets)
+# ---------------------------------------------------------------------- closed loop targets
 
 
 @cache
