@@ -2,9 +2,133 @@
 
 Inner dq current loop by output regulation with SDP-tuned gains, outer nonlinear MPC on
 the DC-bus voltage (Herrera, Miller and Tsao), plant models, simulator and CLI.
+
+The public API is what this package exports (``docs/api.md``)::
+
+    import pmsg_nmpc as pn
+
+    scenario = pn.load_scenario("case1")
+    result = pn.run_scenario(scenario)
+    metrics = pn.compute_metrics(result, scenario.machine, scenario.bus)
+
+Names are imported on first use, so ``import pmsg_nmpc`` stays cheap (CasADi and cvxpy
+load only when a controller is built).
 """
 
-from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, bmw_i3
+from __future__ import annotations
 
-__all__ = ["BusParams", "MachineParams", "ParameterError", "bmw_i3"]
+import importlib
+from typing import TYPE_CHECKING, Any
+
 __version__ = "0.1.0"
+
+# public name -> the module that defines it
+_EXPORTS = {
+    # parameters, presets, errors
+    "MachineParams": "pmsg_nmpc.params",
+    "BusParams": "pmsg_nmpc.params",
+    "ParameterError": "pmsg_nmpc.params",
+    "bmw_i3": "pmsg_nmpc.params",
+    "load_machine": "pmsg_nmpc.params",
+    "NmpcParams": "pmsg_nmpc.control.nmpc.formulation",
+    "CurrentLoopParams": "pmsg_nmpc.control.current_loop.design",
+    "PiParams": "pmsg_nmpc.control.baselines",
+    # scenarios and loads
+    "Scenario": "pmsg_nmpc.scenario",
+    "SpeedProfile": "pmsg_nmpc.scenario",
+    "load_scenario": "pmsg_nmpc.scenario",
+    "LoadProfile": "pmsg_nmpc.plant.loads",
+    "ConstantPowerLoad": "pmsg_nmpc.plant.loads",
+    "ConstantCurrentLoad": "pmsg_nmpc.plant.loads",
+    "ResistiveLoad": "pmsg_nmpc.plant.loads",
+    # running, results, metrics, comparison
+    "run_scenario": "pmsg_nmpc.system",
+    "SimResult": "pmsg_nmpc.sim",
+    "compute_metrics": "pmsg_nmpc.metrics",
+    "run_comparison": "pmsg_nmpc.compare",
+    "Comparison": "pmsg_nmpc.compare",
+    # static optimum
+    "optimal_currents": "pmsg_nmpc.control.optimal",
+    "max_deliverable_power": "pmsg_nmpc.control.optimal",
+    "OptimalPoint": "pmsg_nmpc.control.optimal",
+    "InfeasibleOperatingPoint": "pmsg_nmpc.control.optimal",
+    # controllers, for loops of your own
+    "OUTER_CONTROLLERS": "pmsg_nmpc.control.outer",
+    "OuterStats": "pmsg_nmpc.control.outer",
+    "make_outer_controller": "pmsg_nmpc.control.outer",
+    "Nmpc": "pmsg_nmpc.control.nmpc.controller",
+    "CurrentController": "pmsg_nmpc.control.current_loop.controller",
+    "design_current_loop": "pmsg_nmpc.control.current_loop.design",
+}
+
+__all__ = [
+    "BusParams",
+    "Comparison",
+    "ConstantCurrentLoad",
+    "ConstantPowerLoad",
+    "CurrentController",
+    "CurrentLoopParams",
+    "InfeasibleOperatingPoint",
+    "LoadProfile",
+    "MachineParams",
+    "Nmpc",
+    "NmpcParams",
+    "OUTER_CONTROLLERS",
+    "OptimalPoint",
+    "OuterStats",
+    "ParameterError",
+    "PiParams",
+    "ResistiveLoad",
+    "Scenario",
+    "SimResult",
+    "SpeedProfile",
+    "bmw_i3",
+    "compute_metrics",
+    "design_current_loop",
+    "load_machine",
+    "load_scenario",
+    "make_outer_controller",
+    "max_deliverable_power",
+    "optimal_currents",
+    "run_comparison",
+    "run_scenario",
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'pmsg_nmpc' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value  # the next access is a plain lookup
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.compare import Comparison, run_comparison
+    from pmsg_nmpc.control.baselines import PiParams
+    from pmsg_nmpc.control.current_loop.controller import CurrentController
+    from pmsg_nmpc.control.current_loop.design import CurrentLoopParams, design_current_loop
+    from pmsg_nmpc.control.nmpc.controller import Nmpc
+    from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+    from pmsg_nmpc.control.optimal import (
+        InfeasibleOperatingPoint,
+        OptimalPoint,
+        max_deliverable_power,
+        optimal_currents,
+    )
+    from pmsg_nmpc.control.outer import OUTER_CONTROLLERS, OuterStats, make_outer_controller
+    from pmsg_nmpc.metrics import compute_metrics
+    from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, bmw_i3, load_machine
+    from pmsg_nmpc.plant.loads import (
+        ConstantCurrentLoad,
+        ConstantPowerLoad,
+        LoadProfile,
+        ResistiveLoad,
+    )
+    from pmsg_nmpc.scenario import Scenario, SpeedProfile, load_scenario
+    from pmsg_nmpc.sim import SimResult
+    from pmsg_nmpc.system import run_scenario

@@ -1,0 +1,87 @@
+"""The public API: what ``pmsg_nmpc`` exports, the shipped examples, the import structure."""
+
+from __future__ import annotations
+
+import ast
+import runpy
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import pmsg_nmpc
+
+SRC = Path(pmsg_nmpc.__file__).parent
+EXAMPLES = Path(__file__).parent.parent / "examples"
+
+
+def test_every_public_name_resolves():
+    assert set(pmsg_nmpc.__all__) == set(pmsg_nmpc._EXPORTS)
+    for name in pmsg_nmpc.__all__:
+        assert getattr(pmsg_nmpc, name) is not None, name
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        pmsg_nmpc.nope  # noqa: B018
+
+
+def test_importing_the_package_loads_no_solver():
+    # The exports are lazy: the CLI's quick commands must not pay for CasADi and cvxpy.
+    code = "import sys, pmsg_nmpc; print('casadi' in sys.modules, 'cvxpy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_result_to_dataframe_has_every_signal():
+    scenario = pmsg_nmpc.load_scenario("case1").with_options(duration=0.002)
+    result = pmsg_nmpc.run_scenario(scenario)
+    frame = result.to_dataframe()
+    assert list(frame.columns) == list(result_columns())
+    assert len(frame) == len(result.data) == 80
+    assert (frame["v_dc"].to_numpy() == result["v_dc"]).all()
+
+
+def result_columns() -> tuple[str, ...]:
+    from pmsg_nmpc.sim import COLUMNS
+
+    return COLUMNS
+
+
+@pytest.mark.parametrize(
+    "script, expected",
+    [
+        ("paper_case.py", "back within ±1 %"),
+        ("own_machine.py", "largest deliverable power"),
+        ("comparison.py", "regulation lost at"),
+    ],
+)
+def test_examples_run(script, expected, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", [script, str(tmp_path / "out")])
+    runpy.run_path(str(EXAMPLES / script), run_name="__main__")
+    assert expected in capsys.readouterr().out
+    if script == "paper_case.py":
+        assert (tmp_path / "out" / "paper_case.png").stat().st_size > 10_000
+
+
+def _imports(path: Path) -> set[str]:
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+    return {m for m in found if m.startswith("pmsg_nmpc")}
+
+
+def test_import_structure_runs_one_way():
+    # plant/ is physics: it imports neither a controller nor the simulator; control/
+    # uses the physics functions (machine, bus) but no plant model.
+    physics = {"pmsg_nmpc.plant.machine", "pmsg_nmpc.plant.bus", "pmsg_nmpc.plant.loads"}
+    for path in (SRC / "plant").rglob("*.py"):
+        for module in _imports(path):
+            assert not module.startswith(("pmsg_nmpc.control", "pmsg_nmpc.sim")), (path, module)
+    for path in (SRC / "control").rglob("*.py"):
+        for module in _imports(path):
+            if module.startswith("pmsg_nmpc.plant"):
+                assert module in physics, (path, module)
+            assert module.split(".")[1] in {"control", "plant", "params", "frames"}, (path, module)
