@@ -125,8 +125,14 @@ def test_paper_points_do_not_fit_the_voltage_circle_at_top_speed(machine):
     omega_r = machine.omega_r(11400.0)
     for point in PAPER_STEP_POINTS:
         assert math.hypot(*steady_state_voltage(*point, omega_r, machine)) > V_DC / 2
+    # The step-test points move to where every corner of the steps fits with headroom:
+    # |v| ≤ 0.8 v_dc/2 (the default margin) and |i| ≤ I_peak, by flux weakening (i_d more
+    # negative) and a smaller |i_q| than the paper's points.
     a, b = step_test_points(machine, 11400.0, V_DC)
-    assert (b[0] - a[0], b[1] - a[1]) == pytest.approx((-31.5, -39.6))
+    for i_d, i_q in (a, b, (b[0], a[1]), (a[0], b[1])):
+        assert math.hypot(*steady_state_voltage(i_d, i_q, omega_r, machine)) <= 0.8 * V_DC / 2
+        assert math.hypot(i_d, i_q) <= machine.i_peak
+    assert a[0] < PAPER_STEP_POINTS[0][0] and a[1] >= PAPER_STEP_POINTS[0][1]
 
 
 @pytest.mark.parametrize("speed_rpm", SPEEDS)

@@ -117,9 +117,13 @@ def test_simulate_cli_writes_every_file(tmp_path):
         assert key in m
     assert set(m["outer_solve_us"]) == {"median", "p99", "max"}
     assert {"t_s", "v_dc_extreme_V", "settling_time_ms"} <= set(m["events"][0])
-    # phase currents are the inverse Park transform of the dq currents (peak-valued)
-    amp = np.hypot(data[:, 3], data[:, 4])
-    assert np.allclose(np.max(np.abs(data[:, 9:12]), axis=1) <= amp + 1e-9, True)
+    # phase currents are the inverse Park transform of the dq currents (amplitude
+    # invariant, peak-valued): i_x = i_d cos(θ - φ_x) - i_q sin(θ - φ_x), φ = 0, ±2π/3.
+    # Tolerance: the CSV's 9 significant digits on currents of ≤ 400 A.
+    theta, i_d, i_q = data[:, 17], data[:, 3], data[:, 4]
+    for k, phi in enumerate((0.0, 2.0 * np.pi / 3.0, -2.0 * np.pi / 3.0)):
+        expected = i_d * np.cos(theta - phi) - i_q * np.sin(theta - phi)
+        np.testing.assert_allclose(data[:, 9 + k], expected, rtol=0, atol=1e-5)
     assert (tmp_path / "dq_currents_vdc.png").stat().st_size > 10_000
     assert (tmp_path / "phase_currents_duties.png").stat().st_size > 10_000
     assert not list(tmp_path.glob(".partial-*"))
