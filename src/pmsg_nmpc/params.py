@@ -11,11 +11,16 @@ import math
 import tomllib
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 
 class ParameterError(ValueError):
     """A parameter or configuration value is invalid; the message names field and value."""
+
+
+def is_number(value: object) -> TypeGuard[float]:
+    """True for a finite int or float (not a bool): the one check of a numeric input."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _require(condition: bool, name: str, value: object, rule: str) -> None:
@@ -24,9 +29,7 @@ def _require(condition: bool, name: str, value: object, rule: str) -> None:
 
 
 def _check_number(name: str, value: object) -> None:
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    _require(ok, name, value, "a number")
-    _require(math.isfinite(value), name, value, "finite")  # type: ignore[arg-type]
+    _require(is_number(value), name, value, "a finite number")
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,14 @@ from pmsg_nmpc.control.baselines import PiParams
 from pmsg_nmpc.control.current_loop import CurrentLoopParams
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams
 from pmsg_nmpc.control.outer import OUTER_CONTROLLERS
-from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, from_table, read_toml
+from pmsg_nmpc.params import (
+    BusParams,
+    MachineParams,
+    ParameterError,
+    from_table,
+    is_number,
+    read_toml,
+)
 from pmsg_nmpc.plant.loads import (
     ConstantCurrentLoad,
     ConstantPowerLoad,
@@ -156,9 +163,11 @@ def _speed(table: Any, where: str) -> SpeedProfile:
 
 
 def _number(value: Any, key: str, where: str, unit: str = "") -> float:
-    """``value`` as a float; anything but an int or a float (bools included) is an error."""
-    if not isinstance(value, int | float) or isinstance(value, bool):
-        raise ParameterError(f"{where}: {key} = {value!r}: must be a number{unit and ' ' + unit}")
+    """``value`` as a float; anything but a finite int or float is an error."""
+    if not is_number(value):
+        raise ParameterError(
+            f"{where}: {key} = {value!r}: must be a finite number{unit and ' ' + unit}"
+        )
     return float(value)
 
 

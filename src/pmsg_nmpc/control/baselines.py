@@ -40,7 +40,7 @@ from typing import Protocol
 
 from pmsg_nmpc.control.optimal import deliverable_optimum
 from pmsg_nmpc.control.outer import OuterStats
-from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 from pmsg_nmpc.plant.machine import voltage_magnitude
 
 
@@ -68,7 +68,7 @@ class PiParams:
     def __post_init__(self) -> None:
         for name in ("bandwidth", "damping"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            if not (is_number(value) and value > 0):
                 raise ParameterError(f"{name} = {value!r}: must be a positive number")
 
     @property

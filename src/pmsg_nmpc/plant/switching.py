@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 
 _SQRT3_2 = math.sqrt(3.0) / 2.0
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
@@ -155,21 +155,17 @@ class SwitchingPlant:
         *,
         max_step: float | None = None,
     ) -> None:
-        if not (isinstance(f_sw, int | float) and math.isfinite(f_sw) and f_sw > 0):
+        if not (is_number(f_sw) and f_sw > 0):
             raise ParameterError(f"f_sw = {f_sw!r}: must be a positive number (Hz)")
         period = 1.0 / f_sw
-        if not (
-            isinstance(dead_time, int | float)
-            and math.isfinite(dead_time)
-            and 0.0 <= dead_time < 0.25 * period
-        ):
+        if not (is_number(dead_time) and 0.0 <= dead_time < 0.25 * period):
             raise ParameterError(
                 f"dead_time = {dead_time!r}: must be in [0, {0.25 * period:g}) s"
                 " (a quarter carrier period)"
             )
         if max_step is None:
             max_step = 0.25 * period
-        if not (isinstance(max_step, int | float) and math.isfinite(max_step) and max_step > 0):
+        if not (is_number(max_step) and max_step > 0):
             raise ParameterError(f"max_step = {max_step!r}: must be a positive number (s)")
         self.machine = machine
         self.bus = bus

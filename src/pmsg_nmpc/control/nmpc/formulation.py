@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass
 import casadi as ca
 import numpy as np
 
-from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 from pmsg_nmpc.plant.bus import reduced_bus_derivative
 
 BACKENDS = ("codegen", "sqp", "ipopt")
@@ -106,8 +106,7 @@ class NmpcParams:
             return ParameterError(f"{name} = {getattr(self, name)!r}: must be {rule}")
 
         def positive(x: object) -> bool:
-            ok = isinstance(x, int | float) and not isinstance(x, bool)
-            return ok and math.isfinite(x) and x > 0  # type: ignore[arg-type,operator]
+            return is_number(x) and x > 0
 
         for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol"):
             if not positive(getattr(self, name)):
