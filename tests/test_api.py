@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import pmsg_nmpc
@@ -32,18 +33,14 @@ def test_importing_the_package_loads_no_solver():
 
 
 def test_result_to_dataframe_has_every_signal():
-    scenario = pmsg_nmpc.load_scenario("case1").with_options(duration=0.002)
-    result = pmsg_nmpc.run_scenario(scenario)
-    frame = result.to_dataframe()
-    assert list(frame.columns) == list(result_columns())
-    assert len(frame) == len(result.data) == 80
-    assert (frame["v_dc"].to_numpy() == result["v_dc"]).all()
-
-
-def result_columns() -> tuple[str, ...]:
     from pmsg_nmpc.sim import COLUMNS
 
-    return COLUMNS
+    data = np.arange(5.0 * len(COLUMNS)).reshape(5, len(COLUMNS))
+    result = pmsg_nmpc.SimResult(data, (), 25e-6, 0.5e-3, 1.25e-4, (), None, False, 0.0)
+    frame = result.to_dataframe()
+    assert list(frame.columns) == list(COLUMNS)
+    for name in COLUMNS:
+        assert (frame[name].to_numpy() == result[name]).all(), name
 
 
 @pytest.mark.parametrize(
