@@ -7,13 +7,15 @@ speeds are mechanical, in rpm. Bad input ends with one line on stderr and exit s
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 
-from pmsg_nmpc.params import MachineParams, ParameterError, bmw_i3, load_machine
+from pmsg_nmpc.errors import PmsgNmpcError
+from pmsg_nmpc.params import MachineParams, ParameterError, bmw_i3, is_number, load_machine
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -51,6 +53,18 @@ MachineOption = Annotated[
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object instead.")]
 
 
+def require_positive(flag: str, value: float, unit: str) -> None:
+    """Fail unless ``value`` is a positive finite number."""
+    if not (is_number(value) and value > 0):
+        fail(f"{flag} = {value}: must be a positive finite number ({unit})")
+
+
+def require_speed(speed_rpm: float, machine: MachineParams, flag: str = "--speed-rpm") -> None:
+    """Fail unless 0 < speed ≤ the machine's n_max_rpm."""
+    if not (is_number(speed_rpm) and 0 < speed_rpm <= machine.n_max_rpm):
+        fail(f"{flag} = {speed_rpm}: must be in (0, {machine.n_max_rpm:g}] rpm (n_max_rpm)")
+
+
 def print_json(obj: object) -> None:
     typer.echo(json.dumps(obj, indent=2))
 
@@ -72,11 +86,9 @@ def optimal(
     from pmsg_nmpc.control.optimal import InfeasibleOperatingPoint, optimal_currents
 
     m = machine_from_option(machine)
-    if not speed_rpm > 0 or not vdc > 0 or not power_kw > 0:
-        fail(
-            f"need --speed-rpm > 0, --power-kw > 0 and --vdc > 0 (got {speed_rpm}, "
-            f"{power_kw}, {vdc})"
-        )
+    require_speed(speed_rpm, m)
+    require_positive("--power-kw", power_kw, "kW")
+    require_positive("--vdc", vdc, "V")
     try:
         o = optimal_currents(m, speed_rpm, power_kw * 1e3, vdc, include_rs)
     except InfeasibleOperatingPoint as exc:
@@ -186,8 +198,11 @@ def simulate(
         if sc.model != "switching":
             fail("--waveform needs the switching model (--model switching)")
         window = waveform_window or default_waveform_window(sc)
-        if not 0 <= window[0] < window[1]:
-            fail(f"--waveform-window {window[0]} {window[1]}: need 0 <= A < B")
+        if not (all(map(is_number, window)) and 0 <= window[0] < window[1] <= sc.duration):
+            fail(
+                f"--waveform-window {window[0]} {window[1]}: need 0 <= A < B <= the run's "
+                f"duration, {sc.duration:g} s"
+            )
     out_dir = out / sc.name if out == Path("results") else out
     run_and_write(sc, out_dir, plots=not no_plots, waveform_window=window)
 
@@ -388,10 +403,26 @@ def bench_nmpc(
         console.print(f"do-mpc / codegen median ratio: {ratio:.1f}")
 
 
+class _MessageFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        kind = "warning" if record.levelno >= logging.WARNING else "note"
+        return f"{kind}: {record.getMessage()}"
+
+
+def show_library_messages() -> None:
+    """Print the package's notes (e.g. a solver build) and warnings on stderr, one line each."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_MessageFormatter())
+    logger = logging.getLogger("pmsg_nmpc")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+
+
 def main() -> None:
     """Console-script entry point."""
+    show_library_messages()
     try:
         app()
-    except ParameterError as exc:  # bad input found deep inside a command
+    except PmsgNmpcError as exc:  # bad input found deep inside a command
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)

@@ -15,9 +15,11 @@ Every quantity is computed on the recorded run (SI units; names carry the unit):
 - currents over the run: ``i_rms_A`` (phase-current RMS, √(mean(i_d² + i_q²)/2)),
   ``i_abs_max_A``, ``copper_loss_J`` (∫ (3/2) r_s |i|² dt), ``d_abs_max``;
 - outer controller: ``outer_solve_us`` (median, p99, max of the step computation time),
-  ``outer_fallbacks`` (steps whose references were not the controller's regular answer);
-- the run: ``regulation_lost``, ``regulation_lost_at_s``, ``ended_early``,
-  ``simulated_s``, ``wall_time_s``.
+  ``outer_fallbacks`` (steps whose references were not the controller's regular answer),
+  ``outer_deadline_misses`` (steps whose computation took longer than the outer period);
+- the run: ``steady_start`` (the pre-rolls reached the steady state the run starts in),
+  ``regulation_lost``, ``regulation_lost_at_s``, ``ended_early``, ``simulated_s``,
+  ``wall_time_s``.
 """
 
 from __future__ import annotations
@@ -73,8 +75,14 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -> dict:
-    """Every metric of the run (see the module docstring); strict-JSON ready."""
+    """Every metric of the run (see the module docstring); strict-JSON ready.
+
+    A run that lost the bus already in its pre-roll (the loop cannot hold the first
+    load's steady state) has no samples: its metrics say so, with nulls for the rest.
+    """
     t, v = result["t"], result["v_dc"]
+    if len(t) == 0:
+        return _no_sample_metrics(result)
     i_d, i_q = result["i_d"], result["i_q"]
     i_abs = np.hypot(i_d, i_q)
     d_abs = np.hypot(result["d_d"], result["d_q"])
@@ -137,10 +145,36 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
             "max": float(solve_us.max()),
         },
         "outer_fallbacks": int(sum(s.fallback for s in result.outer_stats)),
+        "outer_deadline_misses": int(np.sum(solve_us > 1e6 * result.T_s_outer)),
+        "steady_start": result.steady_start,
         "regulation_lost": result.regulation_lost_at is not None,
         "regulation_lost_at_s": result.regulation_lost_at,
         "ended_early": result.ended_early,
         "simulated_s": float(t[-1] + result.T_s_inner),
+        "wall_time_s": result.wall_time_s,
+    }
+
+
+def _no_sample_metrics(result: SimResult) -> dict:
+    return {
+        "v_dc_min_V": None,
+        "v_dc_max_V": None,
+        "events": [],
+        "levels": [],
+        "i_d_final_A": None,
+        "i_q_final_A": None,
+        "d_abs_max": None,
+        "i_abs_max_A": None,
+        "i_rms_A": None,
+        "copper_loss_J": None,
+        "outer_solve_us": {"median": None, "p99": None, "max": None},
+        "outer_fallbacks": 0,
+        "outer_deadline_misses": 0,
+        "steady_start": result.steady_start,
+        "regulation_lost": True,
+        "regulation_lost_at_s": result.regulation_lost_at,
+        "ended_early": True,
+        "simulated_s": 0.0,
         "wall_time_s": result.wall_time_s,
     }
 

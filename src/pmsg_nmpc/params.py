@@ -13,9 +13,7 @@ from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any, TypeGuard
 
-
-class ParameterError(ValueError):
-    """A parameter or configuration value is invalid; the message names field and value."""
+from pmsg_nmpc.errors import ParameterError
 
 
 def is_number(value: object) -> TypeGuard[float]:
@@ -157,8 +155,16 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ParameterError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ParameterError(f"{path}: is a folder, not a TOML file") from None
+    except PermissionError:
+        raise ParameterError(f"{path}: not readable (permission denied)") from None
+    except UnicodeDecodeError:
+        raise ParameterError(f"{path}: not a text file (TOML must be UTF-8)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ParameterError(f"{path}: not valid TOML ({exc})") from None
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot be read ({exc.strerror or exc})") from None
 
 
 def from_table(cls: type, table: Any, where: str) -> Any:
@@ -175,17 +181,48 @@ def from_table(cls: type, table: Any, where: str) -> Any:
         raise ParameterError(
             f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(names))}"
         )
+    missing = [
+        f.name
+        for f in fields(cls)
+        if f.name not in table and f.default is MISSING and f.default_factory is MISSING
+    ]
+    if missing:
+        raise ParameterError(f"{where}: missing key(s) {', '.join(missing)}")
+    for f in fields(cls):
+        if f.name in table and not _has_type(table[f.name], str(f.type)):
+            kind = _TYPE_WORDS.get(str(f.type), str(f.type))
+            raise ParameterError(f"{where}: {f.name} = {table[f.name]!r}: must be {kind}")
     try:
         return cls(**table)
-    except TypeError as exc:  # missing required arguments
-        missing = [
-            f.name
-            for f in fields(cls)
-            if f.name not in table and f.default is MISSING and f.default_factory is MISSING
-        ]
-        raise ParameterError(f"{where}: missing key(s) {', '.join(missing)}") from exc
     except ParameterError as exc:
         raise ParameterError(f"{where}: {exc}") from None
+
+
+# What a TOML value must be for each annotation of the parameter dataclasses.
+_TYPE_WORDS = {
+    "float": "a finite number",
+    "int": "an integer",
+    "bool": "true or false",
+    "str": "a string",
+    "float | None": "a finite number",
+    "tuple[float, float]": "a pair of finite numbers",
+}
+
+
+def _has_type(value: object, annotation: str) -> bool:
+    if annotation == "float":
+        return is_number(value)
+    if annotation == "int":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation == "bool":
+        return isinstance(value, bool)
+    if annotation == "str":
+        return isinstance(value, str)
+    if annotation == "float | None":
+        return value is None or is_number(value)
+    if annotation == "tuple[float, float]":
+        return isinstance(value, list | tuple) and len(value) == 2 and all(map(is_number, value))
+    return True  # any other annotation: the dataclass checks it
 
 
 def load_machine(path: str | Path) -> MachineParams:

@@ -61,6 +61,12 @@ def _settling_text(settling_ms: float | None) -> str:
 
 
 def print_metrics(metrics: dict, console: Console) -> None:
+    if metrics["simulated_s"] == 0.0:
+        console.print(
+            "regulation lost in the pre-roll: the closed loop cannot hold the steady state "
+            "of the first load (v_dc left its floor or ceiling); no samples recorded"
+        )
+        return
     table = Table(title="metrics")
     table.add_column("quantity")
     table.add_column("value", justify="right")
@@ -93,6 +99,7 @@ def print_metrics(metrics: dict, console: Console) -> None:
             "{median:.0f} / {p99:.0f} / {max:.0f}".format(**metrics["outer_solve_us"]),
         ),
         ("outer fallbacks", str(metrics["outer_fallbacks"])),
+        ("outer steps over their period", str(metrics["outer_deadline_misses"])),
         (
             "regulation lost",
             "no"
@@ -105,6 +112,11 @@ def print_metrics(metrics: dict, console: Console) -> None:
     for name, value in rows:
         table.add_row(name, value)
     console.print(table)
+    if metrics["outer_deadline_misses"]:
+        console.print(
+            f"warning: {metrics['outer_deadline_misses']} outer steps took longer than their "
+            f"period (max {metrics['outer_solve_us']['max']:.0f} µs): not real-time as tuned"
+        )
 
 
 def default_waveform_window(scenario: Scenario) -> tuple[float, float]:

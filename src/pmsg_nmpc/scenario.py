@@ -19,6 +19,7 @@ A scenario is a TOML file (see ``scenarios/case1.toml``):
 from __future__ import annotations
 
 import bisect
+import re
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -45,6 +46,10 @@ from pmsg_nmpc.plant.loads import (
 )
 
 MODELS = ("averaged", "switching")
+# Longest run per model (s): the recorded data take ≈ 4 MB per simulated second, the
+# switching model's record of every switching interval ≈ 120 MB more.
+MAX_DURATION_S = {"averaged": 60.0, "switching": 5.0}
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 SHIPPED = ("case1", "case2")
 
 
@@ -56,6 +61,8 @@ class SpeedProfile:
 
     def __post_init__(self) -> None:
         times = [t for t, _ in self.points]
+        if not all(is_number(t) and is_number(n) for t, n in self.points):
+            raise ParameterError(f"[speed] points {list(self.points)}: must be finite numbers")
         if not self.points or times[0] != 0.0:
             raise ParameterError("[speed] points: must start at t_s = 0")
         if any(b <= a for a, b in zip(times, times[1:], strict=False)):
@@ -96,10 +103,26 @@ class Scenario:
     pi: PiParams = field(default_factory=PiParams)
 
     def __post_init__(self) -> None:
-        if not self.duration > 0:
-            raise ParameterError(f"duration_s = {self.duration!r}: must be positive")
+        if not _SAFE_NAME.fullmatch(self.name):
+            raise ParameterError(
+                f"name = {self.name!r}: must be letters, digits, '.', '_' or '-' (it names "
+                "the result folder), not starting with '.'"
+            )
         if self.model not in MODELS:
             raise ParameterError(f"model = {self.model!r}: must be one of {', '.join(MODELS)}")
+        T_o, T_i = self.nmpc.T_s, self.current_loop.T_s
+        ratio = round(T_o / T_i)
+        if ratio < 1 or abs(ratio * T_i - T_o) > 1e-9 * T_o:
+            raise ParameterError(
+                f"[nmpc] T_s = {T_o:g} s: must be a whole multiple of [current_loop] "
+                f"T_s = {T_i:g} s (the outer loop runs every n-th inner sample)"
+            )
+        longest = MAX_DURATION_S[self.model]
+        if not (is_number(self.duration) and T_o <= self.duration <= longest):
+            raise ParameterError(
+                f"duration_s = {self.duration!r}: must be in [{T_o:g}, {longest:g}] s on the "
+                f"{self.model} model (at least one outer period; longer runs: split them)"
+            )
         if not 0.0 <= self.dead_time < 0.25 * self.current_loop.T_s:
             raise ParameterError(f"dead_time_s = {self.dead_time!r}: must be in [0, T_s/4) (s)")
         top = max(n for _, n in self.speed.points)
@@ -156,10 +179,10 @@ def _speed(table: Any, where: str) -> SpeedProfile:
     if "speed_rpm" in table:
         return SpeedProfile(((0.0, _number(table["speed_rpm"], "speed_rpm", where)),))
     pts = table["points"]
-    try:
-        return SpeedProfile(tuple((float(t), float(n)) for t, n in pts))
-    except (TypeError, ValueError):
-        raise ParameterError(f"{where}: points = {pts!r}: must be [[t_s, rpm], ...]") from None
+    shape_ok = isinstance(pts, list) and all(isinstance(p, list) and len(p) == 2 for p in pts)
+    if not shape_ok or not all(is_number(x) for p in pts for x in p):
+        raise ParameterError(f"{where}: points = {pts!r}: must be [[t_s, rpm], ...] of numbers")
+    return SpeedProfile(tuple((float(t), float(n)) for t, n in pts))
 
 
 def _number(value: Any, key: str, where: str, unit: str = "") -> float:
@@ -225,7 +248,7 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             raise ParameterError(f"{where}: {key} = {data[key]!r}: must be a string")
     try:
         return Scenario(
-            name=data.get("name", Path(where).stem),
+            name=data.get("name", re.sub(r"[^A-Za-z0-9._-]", "_", Path(where).stem).lstrip(".")),
             description=data.get("description", ""),
             machine=machine,
             bus=bus,

@@ -33,6 +33,7 @@ not finite) the run ends there cleanly, with the data up to that instant.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -48,6 +49,8 @@ from pmsg_nmpc.plant.loads import LoadProfile
 from pmsg_nmpc.plant.machine import steady_state_duty
 from pmsg_nmpc.plant.rk4 import rk4
 
+logger = logging.getLogger("pmsg_nmpc")
+
 if TYPE_CHECKING:
     import pandas as pd
 
@@ -55,6 +58,9 @@ if TYPE_CHECKING:
 
 PREROLL_REDUCED_S = 0.2
 PREROLL_FULL_S = 0.01
+# Steady start: over the last 2 ms of the full pre-roll v_dc moves by at most 0.1 V.
+STEADY_CHECK_S = 2e-3
+STEADY_DRIFT_V = 0.1
 V_FLOOR_FRACTION = 0.5
 V_CEILING_FRACTION = 1.25
 
@@ -116,8 +122,9 @@ class SimResult:
     sample, the electrical angle (rad), the load current (A) and the speed (rpm).
     ``outer_stats`` holds the outer controller's stats of every call. ``duration`` is
     the run asked for (s); the data end earlier when the run ``ended_early``.
-    ``switching`` is the plant's record of every switching interval over the run when
-    it was asked for, else None.
+    ``steady_start`` tells whether the pre-rolls reached the steady state the run should
+    start in (else a warning was logged). ``switching`` is the plant's record of every
+    switching interval over the run when it was asked for, else None.
     """
 
     data: np.ndarray
@@ -129,6 +136,7 @@ class SimResult:
     regulation_lost_at: float | None
     ended_early: bool
     wall_time_s: float
+    steady_start: bool = True
     switching: SwitchingRecord | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -187,6 +195,7 @@ def simulate(
     current_loop.reset(i_dq=i_ref, d_dq=d_pending)
     x = np.array([v_dc, i_ref[0], i_ref[1]])
 
+    v_pre = np.full(n_pre, np.nan)  # v_dc over the full pre-roll: did it settle?
     data = np.full((n_run, len(COLUMNS)), np.nan)
     stats = []
     theta = 0.0
@@ -205,6 +214,8 @@ def simulate(
             if lost_at is None:
                 lost_at = max(t, 0.0)
             break
+        if k < 0:
+            v_pre[k + n_pre] = v_dc
         if k >= 0 and lost_at is None and not bus.v_min <= v_dc <= bus.v_max:
             lost_at = t
         i_load = seg.current(v_dc)
@@ -235,6 +246,16 @@ def simulate(
     started = record_switching and len(stats) > 0
     record = cast(RecordingPlant, plant).stop_recording() if started else None
     kept = data[: int(np.sum(np.isfinite(data[:, 0])))]
+    steady = _settled(v_pre, bus, round(STEADY_CHECK_S / T_s_inner))
+    if not steady and len(kept):
+        logger.warning(
+            "the run does not start in steady state: v_dc = %.1f V at t = 0 (v_ref = %g V); "
+            "the pre-roll (%g s reduced, %g s full loop) is too short for this bus",
+            kept[0, 1],
+            bus.v_ref,
+            PREROLL_REDUCED_S,
+            PREROLL_FULL_S,
+        )
     return SimResult(
         data=kept,
         outer_stats=tuple(stats),
@@ -245,8 +266,18 @@ def simulate(
         regulation_lost_at=lost_at,
         ended_early=ended_early,
         wall_time_s=time.perf_counter() - wall0,
+        steady_start=steady,
         switching=record,
     )
+
+
+def _settled(v_pre: np.ndarray, bus: BusParams, n_last: int) -> bool:
+    """True if v_dc ends the pre-roll within ±1 % of v_ref and moves by at most
+    ``STEADY_DRIFT_V`` over its last ``n_last`` samples."""
+    tail = v_pre[-n_last:]
+    if not np.isfinite(tail).all():
+        return False
+    return bool(abs(tail[-1] - bus.v_ref) <= 0.01 * bus.v_ref and np.ptp(tail) <= STEADY_DRIFT_V)
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from pmsg_nmpc.control.current_loop import CurrentController, design_current_loop
+from pmsg_nmpc.control.optimal import max_deliverable_power
 from pmsg_nmpc.control.outer import OuterController, make_outer_controller
+from pmsg_nmpc.errors import InfeasibleOperatingPoint
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.sim import Plant, SimResult, simulate
@@ -43,6 +45,21 @@ def make_outer_loop(scenario: Scenario, controller: str | None = None) -> OuterC
     )
 
 
+def check_initial_operating_point(scenario: Scenario) -> None:
+    """InfeasibleOperatingPoint if the machine cannot deliver the first load at v_ref.
+
+    The run starts in the steady state of its first load; one the machine cannot carry
+    has none, so it is refused before the run, with the largest deliverable power.
+    """
+    bus = scenario.bus
+    first = scenario.load.at(0.0)
+    power = bus.v_ref * first.current(bus.v_ref) + bus.v_ref**2 / bus.R
+    speed = scenario.speed.rpm(0.0)
+    p_max = max_deliverable_power(scenario.machine, speed, bus.v_ref, include_rs=True)
+    if power > p_max:
+        raise InfeasibleOperatingPoint(speed, power, bus.v_ref, p_max)
+
+
 def run_scenario(
     scenario: Scenario,
     controller: str | None = None,
@@ -51,7 +68,10 @@ def run_scenario(
     """Simulate the scenario in closed loop.
 
     On the switching model every switching interval is recorded (``SimResult.switching``).
+    A first load the machine cannot deliver raises ``InfeasibleOperatingPoint`` before
+    the run.
     """
+    check_initial_operating_point(scenario)
     return simulate(
         make_plant(scenario),
         make_current_loop(scenario),

@@ -28,23 +28,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq, minimize, minimize_scalar
 
-from pmsg_nmpc.params import MachineParams
+from pmsg_nmpc.errors import InfeasibleOperatingPoint, ParameterError
+from pmsg_nmpc.params import MachineParams, is_number
 from pmsg_nmpc.plant.machine import voltage_magnitude
 
 _GRID = 4001  # i_d grid points over [-I_peak, I_peak]: step I_peak/2000 (0.2 A for 400 A)
 _TOL = 1e-6  # relative slack (of the limit) under which a constraint counts as binding
-
-
-class InfeasibleOperatingPoint(ValueError):
-    """The requested power cannot be delivered within the current and voltage limits."""
-
-    def __init__(self, speed_rpm: float, power: float, v_dc: float, max_power: float):
-        self.speed_rpm, self.power, self.v_dc, self.max_power = speed_rpm, power, v_dc, max_power
-        super().__init__(
-            f"{power / 1e3:.2f} kW cannot be delivered at {speed_rpm:g} rpm and "
-            f"v_dc = {v_dc:g} V within the current and voltage limits; the largest "
-            f"deliverable power is {max_power / 1e3:.2f} kW"
-        )
 
 
 @dataclass(frozen=True)
@@ -166,7 +155,25 @@ def max_deliverable_power(
     machine: MachineParams, speed_rpm: float, v_dc: float, include_rs: bool = False
 ) -> float:
     """Largest power (W) deliverable to the DC node within the current and voltage limits."""
+    check_operating_inputs(machine, speed_rpm, v_dc)
     return _max_power_point(machine, speed_rpm, v_dc, include_rs)[0]
+
+
+def check_operating_inputs(
+    machine: MachineParams, speed_rpm: float, v_dc: float, power: float = 0.0
+) -> None:
+    """ParameterError unless 0 < speed ≤ n_max (rpm), v_dc > 0 (V) and the power (W) are
+    finite numbers."""
+    # (1 + 1e-9): a speed of exactly n_max survives the round trip through ω_r.
+    if not (is_number(speed_rpm) and 0 < speed_rpm <= machine.n_max_rpm * (1 + 1e-9)):
+        raise ParameterError(
+            f"speed_rpm = {speed_rpm!r}: must be in (0, {machine.n_max_rpm:g}] rpm "
+            "(the machine's n_max_rpm)"
+        )
+    if not (is_number(v_dc) and v_dc > 0):
+        raise ParameterError(f"v_dc = {v_dc!r}: must be a positive finite number (V)")
+    if not is_number(power):
+        raise ParameterError(f"power = {power!r}: must be a finite number (W)")
 
 
 def _max_power_point(
@@ -239,14 +246,13 @@ def optimal_currents(
 
     Raises
     ------
+    ParameterError
+        If the speed is not in (0, n_max], v_dc not positive or a value not finite.
     InfeasibleOperatingPoint
         If no point of the power curve lies in the current circle and the voltage
         ellipse; its message states the largest deliverable power.
     """
-    if not speed_rpm > 0 or not v_dc > 0 or not math.isfinite(power):
-        raise ValueError(
-            f"need speed_rpm > 0, v_dc > 0 and finite power; got {speed_rpm}, {v_dc}, {power}"
-        )
+    check_operating_inputs(machine, speed_rpm, v_dc, power)
     m = machine
     w = m.omega_r(speed_rpm)
     problem = _Problem(m, w, float(power), float(v_dc), include_rs)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass
 
-from pmsg_nmpc.params import BusParams, ParameterError
+from pmsg_nmpc.params import BusParams, ParameterError, is_number
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class ResistiveLoad:
     resistance: float
 
     def __post_init__(self) -> None:
-        if not self.resistance > 0:
+        if not (is_number(self.resistance) and self.resistance > 0):
             raise ParameterError(f"resistance = {self.resistance!r}: must be positive (Ω)")
 
     def current(self, v_dc: float) -> float:
@@ -43,6 +43,10 @@ class ConstantCurrentLoad:
     """
 
     current_A: float
+
+    def __post_init__(self) -> None:
+        if not is_number(self.current_A):
+            raise ParameterError(f"current_A = {self.current_A!r}: must be a finite number (A)")
 
     def current(self, v_dc: float) -> float:
         """Load current (A); independent of v_dc."""
@@ -70,7 +74,9 @@ class ConstantPowerLoad:
     v_knee: float = 200.0
 
     def __post_init__(self) -> None:
-        if not self.v_knee > 0:
+        if not is_number(self.power):
+            raise ParameterError(f"power = {self.power!r}: must be a finite number (W)")
+        if not (is_number(self.v_knee) and self.v_knee > 0):
             raise ParameterError(f"v_knee = {self.v_knee!r}: must be positive (V)")
 
     @classmethod
@@ -106,6 +112,8 @@ class LoadProfile:
         if not self.segments:
             raise ParameterError("load profile: needs at least one segment")
         times = [t for t, _ in self.segments]
+        if not all(map(is_number, times)):
+            raise ParameterError(f"load profile: start times {times} must be finite numbers")
         if times[0] != 0.0:
             raise ParameterError(f"load profile: first segment starts at {times[0]!r}, not 0")
         if any(b <= a for a, b in zip(times, times[1:], strict=False)):
