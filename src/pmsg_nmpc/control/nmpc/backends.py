@@ -164,7 +164,10 @@ class SqpBackend(_CasadiBackend):
 class CodegenBackend:
     """The ``sqp`` solver generated as C, compiled once (cached), called through ctypes.
 
-    Raises ``CodegenError`` at construction when no compiler is found or the build fails.
+    Raises ``CodegenError`` at construction when no compiler is found, the build fails or
+    every solver memory of the library is in use. Each instance owns its solver memory and
+    buffers (released when it is garbage collected), so backends in different threads
+    solve concurrently with the results of a serial run.
     """
 
     name = "codegen"

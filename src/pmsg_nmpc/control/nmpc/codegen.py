@@ -26,20 +26,30 @@ Calls go through ctypes on buffers allocated once: no numpy → DM conversion pe
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import functools
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
+import signal
 import subprocess
+import sys
 import tempfile
+import threading
 import time
-from collections.abc import Callable
+import weakref
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
+
+if sys.platform != "win32":
+    import fcntl
 
 FUNCTION_NAME = "pmsg_nmpc_sqp"
 CFLAGS = ("-O3", "-fPIC", "-shared")
@@ -48,57 +58,75 @@ CFLAGS = ("-O3", "-fPIC", "-shared")
 # solve (measured). Compilers that reject the flag build with CFLAGS alone.
 OPTIONAL_CFLAGS = ("-fno-semantic-interposition",)
 
+# Solver memories per process (CasADi's CASADI_MAX_NUM_THREADS, 1 by default): every
+# CompiledSolver checks one out, so this many can be alive (and solve concurrently) at once.
+MAX_MEMORIES = 1024
+
+# The statistics, one record per solver memory (indexed by CasADi's memory id), padded to
+# 64 bytes so that concurrent solvers do not write to the same cache line.
 _EXPORTS = """
-CASADI_SYMBOL_EXPORT casadi_int pmsg_nmpc_iterations = 0;
-CASADI_SYMBOL_EXPORT casadi_int pmsg_nmpc_qp_failures = 0;
-CASADI_SYMBOL_EXPORT casadi_real pmsg_nmpc_pr_inf = 0;
-CASADI_SYMBOL_EXPORT casadi_real pmsg_nmpc_du_inf = 0;
+struct pmsg_nmpc_stats {
+  casadi_int iterations, qp_failures;
+  casadi_real pr_inf, du_inf;
+  casadi_real pad[4];
+};
+CASADI_SYMBOL_EXPORT struct pmsg_nmpc_stats pmsg_nmpc_stats[CASADI_MAX_NUM_THREADS];
+CASADI_SYMBOL_EXPORT const int pmsg_nmpc_stats_bytes = sizeof(struct pmsg_nmpc_stats);
 """
 
 # Inserted before qrqp_reset. The KKT row of z_i is that of an inactive (lam_i == 0) or
-# an active bound/constraint; pmsg_nmpc_kkt_inactive records the pattern factorised.
-_KKT_CACHE = r"""#define PMSG_NMPC_KKT_MAX 4096
-static int pmsg_nmpc_kkt_valid = 0;
-static char pmsg_nmpc_kkt_inactive[PMSG_NMPC_KKT_MAX];
-static int pmsg_nmpc_kkt_same(const struct casadi_qrqp_data* d) {
+# an active bound/constraint; kkt_inactive records the pattern factorised. The cache
+# lives in qrqp's data (on the stack of the QP call): it is valid within one QP solve.
+_KKT_CACHE = r"""static int pmsg_nmpc_kkt_same(const struct casadi_qrqp_data* d) {
   casadi_int i, nz = d->prob->qp->nz;
-  if (!pmsg_nmpc_kkt_valid) return 0;
-  for (i=0; i<nz; ++i) if ((d->lam[i]==0) != pmsg_nmpc_kkt_inactive[i]) return 0;
+  if (!d->pmsg_kkt_valid) return 0;
+  for (i=0; i<nz; ++i) if ((d->lam[i]==0) != d->pmsg_kkt_inactive[i]) return 0;
   return 1;
 }
-static void pmsg_nmpc_kkt_store(const struct casadi_qrqp_data* d) {
+static void pmsg_nmpc_kkt_store(struct casadi_qrqp_data* d) {
   casadi_int i, nz = d->prob->qp->nz;
-  pmsg_nmpc_kkt_valid = !d->sing && nz <= PMSG_NMPC_KKT_MAX;
-  if (pmsg_nmpc_kkt_valid) for (i=0; i<nz; ++i) pmsg_nmpc_kkt_inactive[i] = d->lam[i]==0;
+  d->pmsg_kkt_valid = !d->sing && nz <= PMSG_NMPC_KKT_MAX;
+  if (d->pmsg_kkt_valid) for (i=0; i<nz; ++i) d->pmsg_kkt_inactive[i] = d->lam[i]==0;
 }
 """
 
 # (pattern, replacement) applied once each to the generated source; each must match once.
 _PATCHES = (
     (
-        r"(static int casadi_f\d+\([^)]*\) \{\n  casadi_int iter_count=0[^;]*;\n)",
-        r"\1  pmsg_nmpc_iterations = 0; pmsg_nmpc_qp_failures = 0;\n",
+        r"(#ifndef CASADI_MAX_NUM_THREADS\n#define CASADI_MAX_NUM_THREADS) 1\n",
+        rf"\1 {MAX_MEMORIES}\n",
+    ),
+    # --- statistics of the call, in the record of its memory `mem` ---
+    (
+        r"(static int casadi_f\d+\([^)]*, int mem\) \{\n  casadi_int iter_count=0[^;]*;\n)",
+        r"\1  struct pmsg_nmpc_stats* const pmsg_st = pmsg_nmpc_stats + mem;\n"
+        r"  pmsg_st->iterations = 0; pmsg_st->qp_failures = 0;\n",
     ),
     (
         r"(    du_inf = casadi_norm_inf\(\d+, d->gLag\);\n)",
-        r"\1    pmsg_nmpc_pr_inf = pr_inf; pmsg_nmpc_du_inf = du_inf;\n",
+        r"\1    pmsg_st->pr_inf = pr_inf; pmsg_st->du_inf = du_inf;\n",
     ),
-    (r"(    iter_count\+\+;\n)", r"\1    pmsg_nmpc_iterations = iter_count;\n"),
+    (r"(    iter_count\+\+;\n)", r"\1    pmsg_st->iterations = iter_count;\n"),
     (
         r"(    ret = casadi_f\d+\(d->arg, d->res, d->iw, d->w, 0\);\n)",
-        r"\1    if (ret) pmsg_nmpc_qp_failures++;\n",
+        r"\1    if (ret) pmsg_st->qp_failures++;\n",
     ),
     # --- qrqp: keep the KKT factorisation while the active set is unchanged ---
     (
+        r"(struct casadi_qrqp_data \{\n(?:  [^\n]*;\n)*?  casadi_int iter;\n)\};",
+        r"#define PMSG_NMPC_KKT_MAX 4096\n\1  int pmsg_kkt_valid;\n"
+        r"  char pmsg_kkt_inactive[PMSG_NMPC_KKT_MAX];\n};",
+    ),
+    (
         r"(int casadi_qrqp_reset\(struct casadi_qrqp_data\* d\) \{\n"
         r"(?:  [^\n]*;\n)*?  d->msg = 0;\n)",
-        _KKT_CACHE + r"\1  pmsg_nmpc_kkt_valid = 0;\n",
+        _KKT_CACHE + r"\1  d->pmsg_kkt_valid = 0;\n",
     ),
     (
         # singular_step overwrites the factorisation (it factorises the transpose)
         r"(int casadi_qrqp_singular_step\(struct casadi_qrqp_data\* d\) \{\n"
         r"(?:  [^\n]*;\n)*?  const struct casadi_qrqp_prob\* p = d->prob;\n)",
-        r"\1  pmsg_nmpc_kkt_valid = 0;\n",
+        r"\1  d->pmsg_kkt_valid = 0;\n",
     ),
     (
         r"(void casadi_qrqp_factorize\(struct casadi_qrqp_data\* d\) \{\n"
@@ -167,7 +195,7 @@ def patch_source(source: str) -> str:
                 f"this CasADi version ({version}) is not supported by the generator"
             )
     first = re.search(r"static int casadi_f\d+\(", source)
-    assert first is not None  # the first patch matched it
+    assert first is not None  # the statistics patch matched one
     return source[: first.start()] + _EXPORTS + source[first.start() :]
 
 
@@ -175,7 +203,9 @@ def compiled_library(build_solver: Callable[[], ca.Function], key: str, compiler
     """Path of the cached shared library for ``key``; generate and compile it if absent.
 
     ``build_solver`` makes the CasADi sqpmethod Function named FUNCTION_NAME; it is called
-    only on a cache miss.
+    only on a cache miss. A build holds the cache directory's lock (processes building at
+    once build once), works in a temporary directory removed whatever happens, and
+    renames the finished library into place.
     """
     directory = cache_dir()
     target = directory / f"nmpc_{key[:32]}.so"
@@ -183,28 +213,90 @@ def compiled_library(build_solver: Callable[[], ca.Function], key: str, compiler
         return target
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=directory) as tmp:
-            cg = ca.CodeGenerator(f"{FUNCTION_NAME}.c", {"with_header": False})
-            cg.add(build_solver())
-            cg.generate(tmp + os.sep)
-            c_file = Path(tmp) / f"{FUNCTION_NAME}.c"
-            c_file.write_text(patch_source(c_file.read_text()))
-            so_tmp = Path(tmp) / "solver.so"
-            for flags in ((*CFLAGS, *OPTIONAL_CFLAGS), CFLAGS):
-                proc = subprocess.run(
-                    [compiler, *flags, str(c_file), "-o", str(so_tmp), "-lm"],
-                    capture_output=True,
-                    text=True,
-                    check=False,
-                )
-                if proc.returncode == 0:
-                    break
-            if proc.returncode != 0:
-                raise CodegenError(f"{compiler} failed: {proc.stderr.strip()[:2000]}")
-            os.replace(so_tmp, target)  # atomic: a concurrent build leaves one good file
+        with _build_lock(directory):
+            if target.exists():  # built by another process while this one waited
+                return target
+            _remove_stale_builds(directory)
+            _log.info("building the NMPC solver (once per problem; cached in %s)", directory)
+            tmp = Path(tempfile.mkdtemp(prefix=_BUILD_PREFIX, dir=directory))
+            try:
+                so_tmp = _build(build_solver, compiler, tmp)
+                os.replace(so_tmp, target)  # atomic: readers see no library or a whole one
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
     except OSError as exc:
         raise CodegenError(f"cannot build the solver in {directory}: {exc}") from exc
     return target
+
+
+_log = logging.getLogger("pmsg_nmpc")
+_LOCK_NAME = ".build.lock"
+_BUILD_PREFIX = ".build-"
+
+
+@contextlib.contextmanager
+def _build_lock(directory: Path) -> Iterator[None]:
+    """Exclusive lock of the cache directory between processes (and threads): one build
+    at a time, so a temporary build directory seen while holding it is a stale one."""
+    fd = os.open(directory / _LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if sys.platform != "win32":
+            fcntl.flock(fd, fcntl.LOCK_EX)  # released when fd is closed
+        yield
+    finally:
+        os.close(fd)
+
+
+def _remove_stale_builds(directory: Path) -> None:
+    """Remove the temporary directories of builds that were killed (the lock is held)."""
+    for stale in directory.glob(_BUILD_PREFIX + "*"):
+        shutil.rmtree(stale, ignore_errors=True)
+
+
+def _build(build_solver: Callable[[], ca.Function], compiler: str, tmp: Path) -> Path:
+    """Generate, patch and compile the solver in ``tmp``; the path of the library."""
+    cg = ca.CodeGenerator(f"{FUNCTION_NAME}.c", {"with_header": False})
+    cg.add(build_solver())
+    cg.generate(str(tmp) + os.sep)
+    c_file = tmp / f"{FUNCTION_NAME}.c"
+    c_file.write_text(patch_source(c_file.read_text()))
+    so_tmp = tmp / "solver.so"
+    for flags in ((*CFLAGS, *OPTIONAL_CFLAGS), CFLAGS):
+        # run() kills the compiler on any exception while waiting for it, including
+        # KeyboardInterrupt and SystemExit; _die_with_parent covers a killed parent.
+        proc = subprocess.run(
+            [compiler, *flags, str(c_file), "-o", str(so_tmp), "-lm"],
+            capture_output=True,
+            text=True,
+            check=False,
+            preexec_fn=_child_setup(),
+        )
+        if proc.returncode == 0:
+            return so_tmp
+    raise CodegenError(f"{compiler} failed: {proc.stderr.strip()[:2000]}")
+
+
+def _child_setup() -> Callable[[], None] | None:
+    """The compiler child's setup on Linux: it gets SIGKILL when its parent dies."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    return functools.partial(_die_with_parent, prctl, int(signal.SIGKILL), os.getpid())
+
+
+def _die_with_parent(prctl: Callable[[int, int], int], sig: int, parent: int) -> None:
+    # Runs in the child between fork and exec: nothing but the two system calls.
+    prctl(_PR_SET_PDEATHSIG, sig)
+    if os.getppid() != parent:  # the parent died before the prctl
+        os._exit(1)
+
+
+_PR_SET_PDEATHSIG = 1
 
 
 class CompiledSolver:
@@ -214,8 +306,11 @@ class CompiledSolver:
     ``outputs`` its results (x, f, g, lam_x, lam_g, lam_p), as numpy arrays the C code
     reads and writes in place. The bound buffers are filled once at construction.
 
-    The generated code keeps a static per-process memory slot; calls must not overlap
-    (one step at a time per process), which is how a controller is used.
+    Each instance checks out one of the library's MAX_MEMORIES solver memories (CasADi's
+    checkout/release; the statistics are kept per memory) and releases it when it is
+    garbage collected, and owns its work buffers: instances can be called concurrently
+    from different threads (ctypes releases the GIL during the call). One instance must
+    not be called concurrently with itself.
     """
 
     def __init__(self, library: Path, n_w: int, n_g: int, n_p: int, bounds: tuple) -> None:
@@ -253,33 +348,64 @@ class CompiledSolver:
         fn.argtypes = [ptr, ptr, ptr, ptr, ctypes.c_int]
         fn.restype = ctypes.c_int
         self._fn = fn
-        checkout = getattr(lib, f"{FUNCTION_NAME}_checkout", None)
-        self._mem = checkout() if checkout is not None else 0
-        if self._mem < 0:  # every memory slot taken: the slots hold no state between calls
-            self._mem = 0
-        self._iterations = c_int.in_dll(lib, "pmsg_nmpc_iterations")
-        self._qp_failures = c_int.in_dll(lib, "pmsg_nmpc_qp_failures")
-        self._pr_inf = ctypes.c_double.in_dll(lib, "pmsg_nmpc_pr_inf")
-        self._du_inf = ctypes.c_double.in_dll(lib, "pmsg_nmpc_du_inf")
+        try:
+            checkout = getattr(lib, f"{FUNCTION_NAME}_checkout")
+            release = getattr(lib, f"{FUNCTION_NAME}_release")
+            stats = (_Stats * MAX_MEMORIES).in_dll(lib, "pmsg_nmpc_stats")
+            stats_bytes = ctypes.c_int.in_dll(lib, "pmsg_nmpc_stats_bytes").value
+        except (ValueError, AttributeError) as exc:
+            raise CodegenError(f"cannot load {library}: {exc}") from exc
+        if stats_bytes != ctypes.sizeof(_Stats):
+            raise CodegenError(f"{library}: statistics record of {stats_bytes} bytes")
+        checkout.restype = ctypes.c_int
+        release.argtypes = [ctypes.c_int]
+        release.restype = None
+        with _MEMORY_LOCK:  # the generated checkout/release are not thread-safe
+            mem = int(checkout())
+        if not 0 <= mem < MAX_MEMORIES:
+            raise CodegenError(f"all {MAX_MEMORIES} memories of the compiled solver are in use")
+        self.mem = mem
+        self._stats = stats[mem]  # a view of the record of this memory
+        self._finalizer = weakref.finalize(self, _release_memory, release, mem)
 
     def __call__(self) -> tuple[int, float]:
         """Run the solver on the current input buffers: (return code, wall time in µs)."""
         t0 = time.perf_counter_ns()
-        rc = self._fn(self._arg, self._res, self._iw_ptr, self._wk_ptr, self._mem)
+        rc = self._fn(self._arg, self._res, self._iw_ptr, self._wk_ptr, self.mem)
         t1 = time.perf_counter_ns()
         return rc, (t1 - t0) * 1e-3
 
     @property
     def iterations(self) -> int:
         """SQP iterations of the last call."""
-        return int(self._iterations.value)
+        return int(self._stats.iterations)
 
     @property
     def qp_failures(self) -> int:
         """QP subproblems that did not succeed in the last call."""
-        return int(self._qp_failures.value)
+        return int(self._stats.qp_failures)
 
     @property
     def infeasibility(self) -> tuple[float, float]:
         """(primal, dual) infeasibility at the returned iterate of the last call."""
-        return float(self._pr_inf.value), float(self._du_inf.value)
+        return float(self._stats.pr_inf), float(self._stats.du_inf)
+
+
+class _Stats(ctypes.Structure):
+    """struct pmsg_nmpc_stats of the patched source (casadi_int is long long)."""
+
+    _fields_ = [
+        ("iterations", ctypes.c_longlong),
+        ("qp_failures", ctypes.c_longlong),
+        ("pr_inf", ctypes.c_double),
+        ("du_inf", ctypes.c_double),
+        ("pad", ctypes.c_double * 4),
+    ]
+
+
+_MEMORY_LOCK = threading.Lock()
+
+
+def _release_memory(release: Callable[[int], None], mem: int) -> None:
+    with _MEMORY_LOCK:
+        release(mem)
