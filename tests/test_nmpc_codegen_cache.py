@@ -1,0 +1,264 @@
+"""The on-disk cache of compiled NMPC solvers: locked builds, no leftovers, one log line.
+
+Every test builds into its own fresh cache folder ($PMSG_NMPC_CACHE) a small problem
+(horizon N = 3, which compiles in about two seconds). Killed and interrupted builds use
+a stand-in compiler that records its process id and sleeps, so the test can tell when
+the build is under way and whether the compiler outlived its parent.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import casadi as ca
+import pytest
+
+from pmsg_nmpc.control.nmpc import codegen as codegen_module
+from pmsg_nmpc.control.nmpc.backends import sqp_options
+from pmsg_nmpc.control.nmpc.codegen import (
+    FUNCTION_NAME,
+    CodegenError,
+    cache_key,
+    compiled_library,
+    find_compiler,
+)
+from pmsg_nmpc.control.nmpc.formulation import NmpcParams, build_problem
+from pmsg_nmpc.params import BusParams, bmw_i3
+
+pytestmark = pytest.mark.skipif(
+    find_compiler() is None or not sys.platform.startswith("linux"),
+    reason="needs a C compiler and Linux (flock, prctl, /proc)",
+)
+
+PARAMS = NmpcParams(N=3)
+MESSAGE = "building the NMPC solver (once per problem; cached in"
+
+# Builds the small problem's solver with the compiler argv[1] into $PMSG_NMPC_CACHE.
+BUILD_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    import casadi as ca
+    from pmsg_nmpc.control.nmpc.backends import sqp_options
+    from pmsg_nmpc.control.nmpc.codegen import FUNCTION_NAME, cache_key, compiled_library
+    from pmsg_nmpc.control.nmpc.formulation import NmpcParams, build_problem
+    from pmsg_nmpc.params import BusParams, bmw_i3
+
+    params = NmpcParams(N=3)
+    pb = build_problem(bmw_i3(), BusParams(), params)
+    options = sqp_options(params)
+    compiled_library(
+        lambda: ca.nlpsol(FUNCTION_NAME, "sqpmethod", pb.nlp, options),
+        cache_key(pb.data, options, sys.argv[1]),
+        sys.argv[1],
+    )
+    """
+)
+
+# Waits for the file argv[1], then makes and steps a codegen controller; prints JSON.
+SOLVE_SCRIPT = textwrap.dedent(
+    """
+    import json, logging, os, sys, time
+    from pmsg_nmpc.control.nmpc import Nmpc, NmpcParams
+    from pmsg_nmpc.params import BusParams, bmw_i3
+
+    messages = []
+    handler = logging.Handler()
+    handler.emit = lambda record: messages.append(record.getMessage())
+    logger = logging.getLogger("pmsg_nmpc")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    while not os.path.exists(sys.argv[1]):
+        time.sleep(0.005)
+    machine, bus = bmw_i3(), BusParams()
+    ctrl = Nmpc(machine, bus, NmpcParams(N=3, backend="codegen"))
+    _, _, st = ctrl.step(bus.v_ref, 80.0, machine.omega_r(7000.0))
+    print(json.dumps({
+        "backend": ctrl.backend_name,
+        "library": str(getattr(ctrl.backend, "library", "")),
+        "fallback": st.fallback,
+        "status": st.status,
+        "messages": messages,
+    }))
+    """
+)
+
+
+def child_env(cache: Path, **extra: str) -> dict:
+    return dict(os.environ, PMSG_NMPC_CACHE=str(cache), **extra)
+
+
+def leftovers(cache: Path) -> list[str]:
+    """Entries of the cache folder other than libraries and the lock file."""
+    return sorted(
+        p.name for p in cache.iterdir() if not p.name.endswith(".so") and p.name != ".build.lock"
+    )
+
+
+def libraries(cache: Path) -> list[str]:
+    return sorted(p.name for p in cache.glob("*.so"))
+
+
+def running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+
+
+def wait_for(condition, timeout: float = 60.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return condition()
+
+
+@pytest.fixture
+def sleeping_compiler(tmp_path) -> tuple[Path, Path]:
+    """A stand-in compiler that writes its process id to a file and sleeps."""
+    pid_file = tmp_path / "compiler.pid"
+    script = tmp_path / "sleeping-cc"
+    script.write_text(f'#!/bin/sh\necho $$ > "{pid_file}.tmp"\nmv "{pid_file}.tmp" "{pid_file}"\n')
+    with script.open("a") as f:
+        f.write("exec sleep 60\n")
+    script.chmod(0o755)
+    return script, pid_file
+
+
+def build_in_process(compiler: str):
+    """compiled_library for the small problem, in this process."""
+    pb = build_problem(bmw_i3(), BusParams(), PARAMS)
+    options = sqp_options(PARAMS)
+    key = cache_key(pb.data, options, compiler)
+    return compiled_library(
+        lambda: ca.nlpsol(FUNCTION_NAME, "sqpmethod", pb.nlp, options), key, compiler
+    )
+
+
+def test_two_processes_building_at_once_build_once_and_both_solve(tmp_path):
+    cache, go = tmp_path / "cache", tmp_path / "go"
+    children = [
+        subprocess.Popen(
+            [sys.executable, "-c", SOLVE_SCRIPT, str(go)],
+            env=child_env(cache),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
+    time.sleep(3.0)  # both import, then wait for the file; the build takes ≈ 2 s
+    go.touch()
+    answers = []
+    for child in children:
+        out, err = child.communicate(timeout=300)
+        assert child.returncode == 0, err
+        answers.append(json.loads(out.strip().splitlines()[-1]))
+    for a in answers:
+        assert a["backend"] == "codegen" and not a["fallback"], a
+        assert a["status"] == "Solve_Succeeded"
+    assert answers[0]["library"] == answers[1]["library"]
+    # One of them compiled (and said so); the other waited for the lock and loaded it.
+    built = [a for a in answers if any(m.startswith(MESSAGE) for m in a["messages"])]
+    assert len(built) == 1
+    assert libraries(cache) == [Path(answers[0]["library"]).name]
+    assert leftovers(cache) == []
+
+
+def test_a_build_logs_once_and_a_cache_hit_does_not(tmp_path, monkeypatch, caplog):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("PMSG_NMPC_CACHE", str(cache))
+    compiler = find_compiler()
+    assert compiler is not None
+    with caplog.at_level(logging.INFO, logger="pmsg_nmpc"):
+        library = build_in_process(compiler)
+    ours = [r for r in caplog.records if r.name == "pmsg_nmpc"]
+    assert [r.getMessage() for r in ours] == [f"{MESSAGE} {cache})"]
+    assert ours[0].levelno == logging.INFO
+    assert library.exists() and libraries(cache) == [library.name]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="pmsg_nmpc"):
+        assert build_in_process(compiler) == library
+    assert [r for r in caplog.records if r.name == "pmsg_nmpc"] == []
+    assert leftovers(cache) == []
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, OSError])
+def test_a_failing_compile_leaves_nothing_behind(tmp_path, monkeypatch, exc):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("PMSG_NMPC_CACHE", str(cache))
+
+    def failing_compile(*args, **kwargs):
+        assert leftovers(cache) != []  # the temporary build folder exists meanwhile
+        raise exc("compile failed")
+
+    monkeypatch.setattr(codegen_module.subprocess, "run", failing_compile)
+    # An interrupt passes through unchanged, an error of the build is a CodegenError.
+    with pytest.raises(KeyboardInterrupt if exc is KeyboardInterrupt else CodegenError):
+        build_in_process("cc")
+    assert libraries(cache) == [] and leftovers(cache) == []
+
+
+def test_a_rejected_source_leaves_nothing_behind(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("PMSG_NMPC_CACHE", str(cache))
+    with pytest.raises(CodegenError, match="failed"):
+        build_in_process("/bin/false")  # a "compiler" that always fails
+    assert libraries(cache) == [] and leftovers(cache) == []
+
+
+def test_an_interrupted_build_stops_the_compiler_and_cleans_up(tmp_path, sleeping_compiler):
+    cache = tmp_path / "cache"
+    compiler, pid_file = sleeping_compiler
+    child = subprocess.Popen(
+        [sys.executable, "-c", BUILD_SCRIPT, str(compiler)],
+        env=child_env(cache),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert wait_for(pid_file.exists), "the compiler never started"
+        compiler_pid = int(pid_file.read_text())
+        assert leftovers(cache) != []  # mid-build: the temporary folder exists
+        child.send_signal(signal.SIGINT)  # Ctrl-C
+        _, err = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert "KeyboardInterrupt" in err
+    assert wait_for(lambda: not running(compiler_pid), 10.0), "the compiler kept running"
+    assert libraries(cache) == [] and leftovers(cache) == []
+
+
+def test_a_killed_build_takes_the_compiler_along_and_the_next_build_cleans_up(
+    tmp_path, monkeypatch, sleeping_compiler
+):
+    cache = tmp_path / "cache"
+    compiler, pid_file = sleeping_compiler
+    child = subprocess.Popen(
+        [sys.executable, "-c", BUILD_SCRIPT, str(compiler)], env=child_env(cache)
+    )
+    try:
+        assert wait_for(pid_file.exists), "the compiler never started"
+        compiler_pid = int(pid_file.read_text())
+    finally:
+        child.kill()  # SIGKILL: no clean-up runs in the child
+        child.wait()
+    assert wait_for(lambda: not running(compiler_pid), 10.0), "the compiler outlived its parent"
+    stale = leftovers(cache)
+    assert stale and all(name.startswith(".build-") for name in stale)
+    # The next build (here one that fails at once) removes the stale temporaries.
+    monkeypatch.setenv("PMSG_NMPC_CACHE", str(cache))
+    with pytest.raises(CodegenError):
+        build_in_process("/bin/false")
+    assert libraries(cache) == [] and leftovers(cache) == []
