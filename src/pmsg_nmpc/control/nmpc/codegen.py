@@ -4,14 +4,20 @@ CasADi generates the whole sqpmethod + qrqp solver as one C file. We patch a few
 exactly-matched lines of it; if a line is not found (another CasADi version) the build
 fails with ``CodegenError`` and the controller falls back to the ``sqp`` backend:
 
-- four exported variables the generated code does not give back (iteration count, last
-  primal and dual infeasibility, QP failures);
+- CasADi's number of solver memories per process (``CASADI_MAX_NUM_THREADS``, 1 by
+  default) is raised to MAX_MEMORIES; each ``CompiledSolver`` checks one out;
+- the statistics the generated code does not give back (iteration count, last primal and
+  dual infeasibility, QP failures), exported as one record per memory;
 - qrqp re-forms and re-factorises its KKT matrix at every QP iteration, including the
   final one that only confirms convergence after a full step with an unchanged active
   set. The KKT matrix depends only on the QP data (fixed during one QP solve) and on
   which multipliers are zero, so the patch keeps the factorisation when that pattern is
   the one last factorised in the same QP solve (and the factorisation was regular). The
   iterates are unchanged; it saves one sparse QR per QP, ≈ 30 % of a solve (measured).
+  The cache is a field of qrqp's data, which lives on the stack of the QP call.
+
+So the code has no state shared between memories: solvers called from different threads
+at once give the results of serial calls.
 
 The shared library is compiled with the system C compiler (``$CC``, else ``cc``, else
 ``gcc``; ``-O3 -fPIC -shared -fno-semantic-interposition``, without the last flag if
@@ -19,7 +25,12 @@ the compiler rejects it) into the cache directory ``$PMSG_NMPC_CACHE``, else
 ``$XDG_CACHE_HOME/pmsg-nmpc``, else ``~/.cache/pmsg-nmpc``, under a SHA-256 of the problem
 data, the CasADi version, the compiler command and the source of this package's
 formulation and generator, so a change of any of these builds a new library and an
-unchanged problem is never compiled twice. Writes are atomic (temporary file, rename).
+unchanged problem is never compiled twice. A build holds an exclusive lock
+(``fcntl.flock`` on ``.build.lock`` in the cache directory; processes building at once
+build once), works in a temporary directory ``.build-*`` removed in any case (and, if the
+build was killed, by the next build), and renames the finished library into place; the
+compiler dies with its parent (Linux: ``PR_SET_PDEATHSIG``). A build logs one INFO
+message on the ``pmsg_nmpc`` logger.
 
 Calls go through ctypes on buffers allocated once: no numpy → DM conversion per call.
 """
