@@ -126,7 +126,8 @@ def test_simulate_cli_writes_every_file(tmp_path):
         np.testing.assert_allclose(data[:, 9 + k], expected, rtol=0, atol=1e-5)
     assert (tmp_path / "dq_currents_vdc.png").stat().st_size > 10_000
     assert (tmp_path / "phase_currents_duties.png").stat().st_size > 10_000
-    assert not list(tmp_path.glob(".partial-*"))
+    # no temporary folder left (they are hidden siblings of the target)
+    assert not list(tmp_path.parent.glob(f".{tmp_path.name}.partial-*"))
 
 
 def test_failed_write_leaves_nothing(tmp_path):
@@ -136,6 +137,7 @@ def test_failed_write_leaves_nothing(tmp_path):
     with pytest.raises(OSError):
         write_atomically(tmp_path, {"a.csv": lambda p: p.write_text("x"), "b.json": broken})
     assert list(tmp_path.iterdir()) == []
+    assert not list(tmp_path.parent.glob(f".{tmp_path.name}.partial-*"))
 
 
 BAD = [

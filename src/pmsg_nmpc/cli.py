@@ -138,28 +138,25 @@ def map_command(
     import numpy as np
     from rich.progress import Progress
 
-    from pmsg_nmpc.operating_map import operating_map, power_limit_curve, write_map_csv
-    from pmsg_nmpc.plots import plot_operating_map
+    from pmsg_nmpc.operating_map import operating_map, write_map
+    from pmsg_nmpc.results import check_target
 
     m = machine_from_option(machine)
     (s0, s1), (p0, p1) = speed_rpm_range, power_kw_range
     if not (0 < s0 < s1 and 0 < p0 < p1 and points >= 2):
         fail("need 0 < A < B for both ranges and --points >= 2")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        check_target(out)  # before the grid is computed
+    except ParameterError as exc:
+        fail(str(exc))
     speeds, powers = np.linspace(s0, s1, points), np.linspace(p0, p1, points)
     with Progress(transient=True) as bar:
         task = bar.add_task("static optimum", total=points * points)
         grid = operating_map(m, speeds, powers, vdc, progress=lambda: bar.advance(task))
-    write_map_csv(grid, out / "map.csv")
-    limit_speeds = np.linspace(s0, s1, 200)
-    limit_kw = power_limit_curve(m, limit_speeds, vdc)
-    plot_operating_map(
-        grid,
-        limit_speeds,
-        limit_kw,
-        out / "map.png",
-        f"Minimum-current operating map, v_dc = {vdc:g} V",
-    )
+    try:  # map.csv and map.png (with its power-limit curve), replacing the folder whole
+        write_map(out, m, grid, speeds, powers, vdc)
+    except ParameterError as exc:
+        fail(str(exc))
     typer.echo(f"wrote {out / 'map.csv'} and {out / 'map.png'}")
 
 

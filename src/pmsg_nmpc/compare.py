@@ -232,8 +232,15 @@ def _csv_values(row: ControllerMetrics) -> list:
     return ["" if v is None else v for v in values]
 
 
-def write_outputs(comparison: Comparison, out_dir: Path) -> list[Path]:
-    """comparison.csv, comparison.json and the overlay figures, all or none; the paths."""
+def write_outputs(
+    comparison: Comparison, out_dir: Path, scenario: Scenario | None = None
+) -> list[Path]:
+    """comparison.csv, comparison.json and the overlay figures, all or none; the paths.
+
+    ``out_dir`` is replaced whole (:func:`pmsg_nmpc.results.write_atomically`). Its
+    manifest records the scenario as run when ``scenario`` is given, else what the
+    comparison itself holds (scenario name, model, load levels and events).
+    """
     from pmsg_nmpc.plots import plot_comparison_currents, plot_comparison_v_dc
 
     def write_csv(path: Path) -> None:
@@ -250,5 +257,15 @@ def write_outputs(comparison: Comparison, out_dir: Path) -> list[Path]:
             "comparison.json": json_writer(comparison.as_json()),
             "comparison_v_dc.png": lambda p: plot_comparison_v_dc(comparison, p),
             "comparison_currents.png": lambda p: plot_comparison_currents(comparison, p),
+        },
+        kind="compare",
+        run={
+            "scenario": scenario
+            if scenario is not None
+            else {"name": comparison.scenario, "model": comparison.model},
+            "controllers": [row.controller for row in comparison.rows],
+            "level_starts_s": comparison.level_starts_s,
+            "level_power_kW": comparison.level_power_kW,
+            "event_times_s": comparison.event_times_s,
         },
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -71,3 +72,54 @@ def power_limit_curve(
     return np.array(
         [max_deliverable_power(machine, float(n), v_dc, include_rs) / 1e3 for n in speeds_rpm]
     )
+
+
+def map_writers(
+    machine: MachineParams,
+    grid: list[MapPoint],
+    speed_range_rpm: tuple[float, float],
+    v_dc: float,
+    include_rs: bool = False,
+    limit_points: int = 200,
+) -> dict[str, Callable[[Path], None]]:
+    """Writers of map.csv and map.png; the figure's power-limit curve (``limit_points``
+    speeds over the range) is computed when the figure is written."""
+
+    def png(path: Path) -> None:
+        from pmsg_nmpc.plots import plot_operating_map
+
+        speeds = np.linspace(speed_range_rpm[0], speed_range_rpm[1], limit_points)
+        limit_kw = power_limit_curve(machine, speeds, v_dc, include_rs)
+        title = f"Minimum-current operating map, v_dc = {v_dc:g} V"
+        plot_operating_map(grid, speeds, limit_kw, path, title)
+
+    return {"map.csv": lambda path: write_map_csv(grid, path), "map.png": png}
+
+
+def write_map(
+    out_dir: Path,
+    machine: MachineParams,
+    grid: list[MapPoint],
+    speeds_rpm: np.ndarray,
+    powers_kw: np.ndarray,
+    v_dc: float,
+    include_rs: bool = False,
+    limit_points: int = 200,
+) -> list[Path]:
+    """Write map.csv and map.png as a result folder (``manifest.json`` with the grid's
+    ranges, points and v_dc), replacing ``out_dir`` whole; the paths."""
+    from pmsg_nmpc.results import write_atomically
+
+    speed_range = (float(speeds_rpm[0]), float(speeds_rpm[-1]))
+    run = {
+        "speed_rpm_range": speed_range,
+        "power_kw_range": (float(powers_kw[0]), float(powers_kw[-1])),
+        "speed_points": len(speeds_rpm),
+        "power_points": len(powers_kw),
+        "v_dc_V": v_dc,
+        "include_rs": include_rs,
+        "limit_curve_points": limit_points,
+        "machine": machine,
+    }
+    writers = map_writers(machine, grid, speed_range, v_dc, include_rs, limit_points)
+    return write_atomically(out_dir, writers, kind="map", run=run)

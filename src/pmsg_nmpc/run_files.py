@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from pmsg_nmpc.metrics import compute_metrics, phase_quantities
-from pmsg_nmpc.results import json_writer, timeseries_writers, write_atomically
+from pmsg_nmpc.results import check_target, json_writer, timeseries_writers, write_atomically
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.sim import SimResult
 from pmsg_nmpc.system import run_scenario
@@ -158,8 +158,11 @@ def run_and_write(
     """Run, write timeseries.csv/.mat, metrics.json (and figures) atomically, print table.
 
     With ``waveform_window`` (s, s) and the switching model also waveform.csv and the
-    PWM phase-current figure of that window.
+    PWM phase-current figure of that window. ``out_dir`` is replaced whole (see
+    :func:`pmsg_nmpc.results.write_atomically`); it is checked before the run, so a bad
+    folder is a ParameterError before any simulation time is spent.
     """
+    check_target(out_dir)
     console = Console(stderr=False)
     wall0 = time.perf_counter()
     result = run_with_progress(scenario, console)
@@ -174,7 +177,12 @@ def run_and_write(
     if waveform_window is not None and result.switching is not None:
         writers |= waveform_writers(result.switching, result, waveform_window, plots)
     writers["metrics.json"] = json_writer(metrics)
-    files = write_atomically(out_dir, writers)
+    run = {
+        "scenario": scenario,
+        "plots": plots,
+        "waveform_window_s": None if waveform_window is None else list(waveform_window),
+    }
+    files = write_atomically(out_dir, writers, kind="simulate", run=run)
     print_metrics(metrics, console)
     console.print(f"wrote {', '.join(str(f) for f in files)}")
     return metrics
