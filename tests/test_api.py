@@ -81,4 +81,5 @@ def test_import_structure_runs_one_way():
         for module in _imports(path):
             if module.startswith("pmsg_nmpc.plant"):
                 assert module in physics, (path, module)
-            assert module.split(".")[1] in {"control", "plant", "params", "frames"}, (path, module)
+            allowed = {"control", "plant", "params", "frames", "errors"}
+            assert module.split(".")[1] in allowed, (path, module)

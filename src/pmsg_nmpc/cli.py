@@ -400,18 +400,19 @@ def bench_nmpc(
         console.print(f"do-mpc / codegen median ratio: {ratio:.1f}")
 
 
-class _MessageFormatter(logging.Formatter):
-    def format(self, record: logging.LogRecord) -> str:
+class _StderrLines(logging.Handler):
+    """One line per message on the current stderr: "note: ..." or "warning: ..."."""
+
+    def emit(self, record: logging.LogRecord) -> None:
         kind = "warning" if record.levelno >= logging.WARNING else "note"
-        return f"{kind}: {record.getMessage()}"
+        print(f"{kind}: {record.getMessage()}", file=sys.stderr)
 
 
 def show_library_messages() -> None:
-    """Print the package's notes (e.g. a solver build) and warnings on stderr, one line each."""
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(_MessageFormatter())
+    """Print the package's notes (e.g. a solver build) and warnings on stderr."""
     logger = logging.getLogger("pmsg_nmpc")
-    logger.addHandler(handler)
+    if not any(isinstance(h, _StderrLines) for h in logger.handlers):
+        logger.addHandler(_StderrLines())
     logger.setLevel(logging.INFO)
 
 
@@ -423,3 +424,7 @@ def main() -> None:
     except PmsgNmpcError as exc:  # bad input found deep inside a command
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

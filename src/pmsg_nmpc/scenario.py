@@ -49,6 +49,7 @@ MODELS = ("averaged", "switching")
 # Longest run per model (s): the recorded data take ≈ 4 MB per simulated second, the
 # switching model's record of every switching interval ≈ 120 MB more.
 MAX_DURATION_S = {"averaged": 60.0, "switching": 5.0}
+MAX_PERIOD_RATIO = 100_000  # inner samples per outer period (the paper: 20)
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 SHIPPED = ("case1", "case2")
 
@@ -111,11 +112,13 @@ class Scenario:
         if self.model not in MODELS:
             raise ParameterError(f"model = {self.model!r}: must be one of {', '.join(MODELS)}")
         T_o, T_i = self.nmpc.T_s, self.current_loop.T_s
-        ratio = round(T_o / T_i)
-        if ratio < 1 or abs(ratio * T_i - T_o) > 1e-9 * T_o:
+        quotient = T_o / T_i
+        ratio = round(quotient) if quotient < MAX_PERIOD_RATIO else 0
+        if not 1 <= ratio < MAX_PERIOD_RATIO or abs(ratio * T_i - T_o) > 1e-9 * T_o:
             raise ParameterError(
                 f"[nmpc] T_s = {T_o:g} s: must be a whole multiple of [current_loop] "
-                f"T_s = {T_i:g} s (the outer loop runs every n-th inner sample)"
+                f"T_s = {T_i:g} s (the outer loop runs every n-th inner sample, "
+                f"n < {MAX_PERIOD_RATIO})"
             )
         longest = MAX_DURATION_S[self.model]
         if not (is_number(self.duration) and T_o <= self.duration <= longest):
@@ -151,7 +154,7 @@ def _load_segment(entry: Any, bus: BusParams, where: str) -> tuple[float, Load]:
         "resistive": {"resistance_ohm"},
         "constant_current": {"current_A"},
     }
-    if kind not in allowed:
+    if not isinstance(kind, str) or kind not in allowed:
         raise ParameterError(f"{where}: type = {kind!r}: must be one of {', '.join(allowed)}")
     unknown = sorted(set(entry) - allowed[kind])
     if unknown:

@@ -44,6 +44,9 @@ BACKENDS = ("codegen", "sqp", "ipopt")
 # The tuning fields that shape the NLP (the others choose how and how long it is solved).
 _NLP_FIELDS = ("T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic")
 WARM_STARTS = ("shift", "previous")
+# Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
+# twenty times the paper's N = 10 and far beyond the 0.5 ms period).
+MAX_HORIZON = 100
 
 
 @dataclass(frozen=True)
@@ -111,10 +114,12 @@ class NmpcParams:
         for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol"):
             if not positive(getattr(self, name)):
                 raise bad(name, "a positive number")
-        for name in ("N", "max_iter"):
+        for name, largest in (("N", MAX_HORIZON), ("max_iter", 1000)):
             value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-                raise bad(name, "an integer ≥ 1")
+            if not (isinstance(value, int) and not isinstance(value, bool)):
+                raise bad(name, "an integer")
+            if not 1 <= value <= largest:
+                raise bad(name, f"in [1, {largest}]")
         for name in ("Q_diag", "R_diag"):
             value = getattr(self, name)
             if isinstance(value, list):  # from TOML; stored as a tuple (hashable, frozen)
