@@ -27,7 +27,8 @@ _EXPORTS = {
     # parameters, presets, errors
     "MachineParams": "pmsg_nmpc.params",
     "BusParams": "pmsg_nmpc.params",
-    "ParameterError": "pmsg_nmpc.params",
+    "ParameterError": "pmsg_nmpc.errors",
+    "PmsgNmpcError": "pmsg_nmpc.errors",
     "bmw_i3": "pmsg_nmpc.params",
     "load_machine": "pmsg_nmpc.params",
     "NmpcParams": "pmsg_nmpc.control.nmpc.formulation",
@@ -51,7 +52,7 @@ _EXPORTS = {
     "optimal_currents": "pmsg_nmpc.control.optimal",
     "max_deliverable_power": "pmsg_nmpc.control.optimal",
     "OptimalPoint": "pmsg_nmpc.control.optimal",
-    "InfeasibleOperatingPoint": "pmsg_nmpc.control.optimal",
+    "InfeasibleOperatingPoint": "pmsg_nmpc.errors",
     # controllers, for loops of your own
     "OUTER_CONTROLLERS": "pmsg_nmpc.control.outer",
     "OuterStats": "pmsg_nmpc.control.outer",
@@ -77,6 +78,7 @@ __all__ = [
     "OptimalPoint",
     "OuterStats",
     "ParameterError",
+    "PmsgNmpcError",
     "PiParams",
     "ResistiveLoad",
     "Scenario",
@@ -114,15 +116,11 @@ if TYPE_CHECKING:
     from pmsg_nmpc.control.current_loop.design import CurrentLoopParams, design_current_loop
     from pmsg_nmpc.control.nmpc.controller import Nmpc
     from pmsg_nmpc.control.nmpc.formulation import NmpcParams
-    from pmsg_nmpc.control.optimal import (
-        InfeasibleOperatingPoint,
-        OptimalPoint,
-        max_deliverable_power,
-        optimal_currents,
-    )
+    from pmsg_nmpc.control.optimal import OptimalPoint, max_deliverable_power, optimal_currents
     from pmsg_nmpc.control.outer import OUTER_CONTROLLERS, OuterStats, make_outer_controller
+    from pmsg_nmpc.errors import InfeasibleOperatingPoint, ParameterError, PmsgNmpcError
     from pmsg_nmpc.metrics import compute_metrics
-    from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, bmw_i3, load_machine
+    from pmsg_nmpc.params import BusParams, MachineParams, bmw_i3, load_machine
     from pmsg_nmpc.plant.loads import (
         ConstantCurrentLoad,
         ConstantPowerLoad,
