@@ -20,7 +20,8 @@ one-line :class:`ParameterError`. SIGINT and SIGTERM during the write (SIGTERM r
 ``SystemExit`` while the write lasts) remove the temporary folder and leave the previous
 result as it was; the swap itself and the clean-up are not interrupted (a signal arriving
 then is delivered right after). A temporary folder left by a killed process (SIGKILL) is
-removed by the next write into the same parent once that process is gone.
+removed by the next write into the same parent once that process is gone (POSIX only:
+elsewhere there is no harmless way to ask whether a process still runs).
 :func:`verify_result_folder` checks a folder against its manifest.
 """
 
