@@ -215,3 +215,37 @@ def test_outer_steps_longer_than_their_period_are_counted():
     stats = tuple(OuterStats(us, 2, "ok") for us in (120.0, 499.0, 501.0, 4000.0))
     result = SimResult(data, stats, 25e-6, 0.5e-3, 60 * 25e-6, (), None, False, 0.0)
     assert compute_metrics(result, bmw_i3(), BusParams())["outer_deadline_misses"] == 2
+
+
+# --- map ---
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--vdc", 0], ("--vdc",)),
+        (["--vdc", -540], ("--vdc",)),
+        (["--vdc", "nan"], ("--vdc",)),
+        (["--speed-rpm-range", 1000, 12000], ("12000", "n_max_rpm")),
+        (["--speed-rpm-range", 1000, "inf"], ("--speed-rpm-range",)),
+        (["--power-kw-range", 10, 5], ("--power-kw-range",)),
+        (["--points", 1], ("--points",)),
+        (["--points", 100_000], ("--points", "200")),
+    ],
+)
+def test_map_refuses_bad_grids(args, words, tmp_path, capsys, monkeypatch):
+    result = run_cli(["map", *args, "--out", tmp_path / "m"], capsys, monkeypatch)
+    assert_one_line_error(result, *words)
+    assert not (tmp_path / "m").exists()
+
+
+def test_compare_refuses_before_its_runs(tmp_path, capsys, monkeypatch):
+    path = scenario_file(tmp_path, CASE1.replace("bus_power_kw = 43.5", "bus_power_kw = 150.0"))
+    result = run_cli(["compare", path, "--out", tmp_path / "c"], capsys, monkeypatch)
+    assert_one_line_error(result, "150.00 kW", "largest deliverable")
+    stray = tmp_path / "mine"
+    stray.mkdir()
+    (stray / "notes.txt").write_text("mine")
+    result = run_cli(["compare", "case1", "--out", stray], capsys, monkeypatch)
+    assert_one_line_error(result, "not a pmsg-nmpc result folder")
+    assert (stray / "notes.txt").read_text() == "mine"

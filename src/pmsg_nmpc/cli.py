@@ -121,6 +121,9 @@ def optimal(
     Console().print(table)
 
 
+MAX_MAP_POINTS = 200  # per axis: 40 000 global optima at most
+
+
 @app.command("map")
 def map_command(
     speed_rpm_range: Annotated[
@@ -143,8 +146,12 @@ def map_command(
 
     m = machine_from_option(machine)
     (s0, s1), (p0, p1) = speed_rpm_range, power_kw_range
-    if not (0 < s0 < s1 and 0 < p0 < p1 and points >= 2):
-        fail("need 0 < A < B for both ranges and --points >= 2")
+    if not (all(map(is_number, (s0, s1, p0, p1))) and 0 < s0 < s1 and 0 < p0 < p1):
+        fail("need finite 0 < A < B for --speed-rpm-range and --power-kw-range")
+    require_speed(s1, m, "--speed-rpm-range B")
+    require_positive("--vdc", vdc, "V")
+    if not 2 <= points <= MAX_MAP_POINTS:
+        fail(f"--points = {points}: must be in [2, {MAX_MAP_POINTS}]")
     try:
         check_target(out)  # before the grid is computed
     except ParameterError as exc:
@@ -222,7 +229,9 @@ def compare(
     from rich.console import Console
 
     from pmsg_nmpc.compare import parse_controllers, run_comparison, write_outputs
+    from pmsg_nmpc.results import check_target
     from pmsg_nmpc.scenario import load_scenario
+    from pmsg_nmpc.system import check_initial_operating_point
 
     try:
         names = parse_controllers(controllers)
@@ -230,11 +239,16 @@ def compare(
     except ParameterError as exc:
         fail(str(exc))
     out_dir = out / f"{sc.name}_{sc.model}" if out == Path("results/compare") else out
+    try:  # before the runs: a folder that cannot be written, a first load beyond reach
+        check_target(out_dir)
+        check_initial_operating_point(sc)
+    except PmsgNmpcError as exc:
+        fail(str(exc))
     status = Console(stderr=True)
     comparison = run_comparison(
         sc, names, on_start=lambda name: status.print(f"running {name} on the {sc.model} model")
     )
-    paths = write_outputs(comparison, out_dir)
+    paths = write_outputs(comparison, out_dir, scenario=sc)
     table_console = Console()
     if not table_console.is_terminal:  # piped: do not squeeze the table into 80 columns
         table_console = Console(width=160)
