@@ -44,7 +44,11 @@ MESSAGE = "building the NMPC solver (once per problem; cached in"
 # Builds the small problem's solver with the compiler argv[1] into $PMSG_NMPC_CACHE.
 BUILD_SCRIPT = textwrap.dedent(
     """
+    import signal
     import sys
+    # Ctrl-C must raise KeyboardInterrupt even where this test runs as a background job,
+    # whose children inherit SIGINT ignored.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     import casadi as ca
     from pmsg_nmpc.control.nmpc.backends import sqp_options
     from pmsg_nmpc.control.nmpc.codegen import FUNCTION_NAME, cache_key, compiled_library

@@ -118,7 +118,7 @@ def comparison_row(name: str, scenario: Scenario, result: SimResult) -> Controll
     """One run's row, from its metrics; levels and events it did not reach are None."""
     if not len(result["t"]):  # the run ended at its first sample
         return _failed_row(name, scenario, None, result)
-    m = compute_metrics(result, scenario.machine, scenario.bus)
+    m = compute_metrics(result, scenario.plant_machine, scenario.plant_bus)
     levels = {lv["t_start_s"]: lv for lv in m["levels"]}
     events = {ev["t_s"]: ev for ev in m["events"]}
     starts = [s for s, _ in scenario.load.segments]

@@ -166,7 +166,7 @@ def run_and_write(
     console = Console(stderr=False)
     wall0 = time.perf_counter()
     result = run_with_progress(scenario, console)
-    metrics = compute_metrics(result, scenario.machine, scenario.bus)
+    metrics = compute_metrics(result, scenario.plant_machine, scenario.plant_bus)
     metrics["wall_time_s"] = time.perf_counter() - wall0  # whole run: design, build, sim
     metrics["scenario"] = scenario.name
     metrics["model"] = scenario.model

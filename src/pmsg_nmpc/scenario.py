@@ -13,14 +13,17 @@ A scenario is a TOML file (see ``scenarios/case1.toml``):
   with the bleeder included), "resistive" (``resistance_ohm``) or "constant_current"
   (``current_A``);
 - optional tuning tables ``[nmpc]``, ``[current_loop]``, ``[pi]`` with the fields of
-  NmpcParams, CurrentLoopParams and PiParams.
+  NmpcParams, CurrentLoopParams and PiParams;
+- optional ``[plant.machine]`` and ``[plant.bus]``: what the plant really is, where it
+  differs from the ``[machine]`` and ``[bus]`` that every controller is designed from;
+  each key an absolute value or a relative change such as ``L_q = "+20%"``.
 """
 
 from __future__ import annotations
 
 import bisect
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -85,6 +88,42 @@ class SpeedProfile:
         return len({n for _, n in self.points}) == 1
 
 
+# (key, value): an absolute value in SI units, or a relative change such as "+20%".
+ParameterChanges = tuple[tuple[str, float | str], ...]
+_RELATIVE = re.compile(r"\s*([+-]?\d+(?:\.\d*)?(?:[eE][+-]?\d+)?)\s*%\s*")
+
+
+def apply_changes(params: Any, changes: ParameterChanges, where: str) -> Any:
+    """``params`` (a frozen parameter dataclass) with each (key, value) applied.
+
+    A number replaces the key's value; a string "+20%" or "-5 %" scales it by 1.2 or 0.95.
+    """
+    names = {f.name for f in fields(params)}
+    values = {}
+    for key, value in changes:
+        if key not in names:
+            raise ParameterError(f"{where}: unknown key {key}; allowed: {', '.join(sorted(names))}")
+        if isinstance(value, str):
+            match = _RELATIVE.fullmatch(value)
+            if match is None:
+                raise ParameterError(
+                    f'{where}: {key} = {value!r}: must be a number or a change like "+20%"'
+                )
+            values[key] = getattr(params, key) * (1.0 + float(match.group(1)) / 100.0)
+        elif key == "poles":
+            values[key] = value
+        elif is_number(value):
+            values[key] = float(value)
+        else:
+            raise ParameterError(
+                f'{where}: {key} = {value!r}: must be a finite number or a change like "+20%"'
+            )
+    try:
+        return replace(params, **values)
+    except ParameterError as exc:
+        raise ParameterError(f"{where}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Everything a closed-loop run needs (SI units; duration in s)."""
@@ -102,8 +141,23 @@ class Scenario:
     nmpc: NmpcParams = field(default_factory=NmpcParams)
     current_loop: CurrentLoopParams = field(default_factory=CurrentLoopParams)
     pi: PiParams = field(default_factory=PiParams)
+    plant_machine_changes: ParameterChanges = ()
+    plant_bus_changes: ParameterChanges = ()
+
+    @property
+    def plant_machine(self) -> MachineParams:
+        """The machine the plant is: ``machine`` with ``plant_machine_changes`` applied.
+
+        Every controller is designed from ``machine`` (what it believes)."""
+        return apply_changes(self.machine, self.plant_machine_changes, "[plant.machine]")
+
+    @property
+    def plant_bus(self) -> BusParams:
+        """The bus the plant is: ``bus`` with ``plant_bus_changes`` applied."""
+        return apply_changes(self.bus, self.plant_bus_changes, "[plant.bus]")
 
     def __post_init__(self) -> None:
+        self.plant_machine, self.plant_bus  # noqa: B018  (validates the changes)
         if not _SAFE_NAME.fullmatch(self.name):
             raise ParameterError(
                 f"name = {self.name!r}: must be letters, digits, '.', '_' or '-' (it names "
@@ -204,6 +258,17 @@ def _tuning(cls: type, data: dict, key: str, where: str) -> Any:
     return from_table(cls, table, f"{where} [{key}]")
 
 
+def _changes(data: dict, table: str, where: str) -> ParameterChanges:
+    """The (key, value) pairs of ``[plant.<table>]``; checked by ``apply_changes``."""
+    plant = data.get("plant", {})
+    if not isinstance(plant, dict) or set(plant) - {"machine", "bus"}:
+        raise ParameterError(f"{where}: [plant] holds only [plant.machine] and [plant.bus]")
+    changes = plant.get(table, {})
+    if not isinstance(changes, dict):
+        raise ParameterError(f"{where}: [plant.{table}] must be a table")
+    return tuple(changes.items())
+
+
 def load_scenario(source: str | Path) -> Scenario:
     """A shipped scenario by name ("case1", "case2") or a scenario TOML file."""
     if str(source) in SHIPPED:
@@ -221,7 +286,7 @@ def load_scenario(source: str | Path) -> Scenario:
 def _scenario_from(data: dict, where: str) -> Scenario:
     known = {
         "name", "description", "duration_s", "model", "controller", "dead_time_s",
-        "machine", "bus", "speed", "load", "nmpc", "current_loop", "pi",
+        "machine", "bus", "speed", "load", "nmpc", "current_loop", "pi", "plant",
     }  # fmt: skip
     unknown = sorted(set(data) - known)
     if unknown:
@@ -264,6 +329,8 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             nmpc=_tuning(NmpcParams, data, "nmpc", where),
             current_loop=_tuning(CurrentLoopParams, data, "current_loop", where),
             pi=_tuning(PiParams, data, "pi", where),
+            plant_machine_changes=_changes(data, "machine", where),
+            plant_bus_changes=_changes(data, "bus", where),
         )
     except ParameterError as exc:
         msg = str(exc)

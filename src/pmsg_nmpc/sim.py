@@ -171,6 +171,10 @@ def simulate(
 ) -> SimResult:
     """Run the closed loop for ``duration`` (s) after the discarded pre-rolls.
 
+    ``machine`` and ``bus`` are what the plant is (they set the pre-rolls' plant, the
+    steady-state start and the bus bounds); the controllers were built from whatever
+    their designer believed.
+
     ``speed_rpm(t)`` gives the mechanical speed (rpm); ``progress(fraction)`` is called
     now and then with the fraction of the run done. With ``record_switching`` the plant
     (then a ``RecordingPlant``) keeps every switching interval of the run.

@@ -14,17 +14,18 @@ from pmsg_nmpc.sim import Plant, SimResult, simulate
 
 
 def make_plant(scenario: Scenario) -> Plant:
-    """The plant model the scenario names ("averaged" or "switching")."""
+    """The plant model the scenario names ("averaged" or "switching"), built from what the
+    plant is (``plant_machine``, ``plant_bus``)."""
     if scenario.model == "switching":
         from pmsg_nmpc.plant.switching import SwitchingPlant
 
         return SwitchingPlant(
-            scenario.machine,
-            scenario.bus,
+            scenario.plant_machine,
+            scenario.plant_bus,
             f_sw=1.0 / scenario.current_loop.T_s,
             dead_time=scenario.dead_time,
         )
-    return AveragedPlant(scenario.machine, scenario.bus)
+    return AveragedPlant(scenario.plant_machine, scenario.plant_bus)
 
 
 def make_current_loop(scenario: Scenario) -> CurrentController:
@@ -51,11 +52,11 @@ def check_initial_operating_point(scenario: Scenario) -> None:
     The run starts in the steady state of its first load; one the machine cannot carry
     has none, so it is refused before the run, with the largest deliverable power.
     """
-    bus = scenario.bus
+    bus = scenario.plant_bus
     first = scenario.load.at(0.0)
     power = bus.v_ref * first.current(bus.v_ref) + bus.v_ref**2 / bus.R
     speed = scenario.speed.rpm(0.0)
-    p_max = max_deliverable_power(scenario.machine, speed, bus.v_ref, include_rs=True)
+    p_max = max_deliverable_power(scenario.plant_machine, speed, bus.v_ref, include_rs=True)
     if power > p_max:
         raise InfeasibleOperatingPoint(speed, power, bus.v_ref, p_max)
 
@@ -76,8 +77,8 @@ def run_scenario(
         make_plant(scenario),
         make_current_loop(scenario),
         make_outer_loop(scenario, controller),
-        scenario.machine,
-        scenario.bus,
+        scenario.plant_machine,
+        scenario.plant_bus,
         scenario.speed.rpm,
         scenario.load,
         scenario.duration,
