@@ -285,3 +285,22 @@ def test_losing_regulation_ends_the_run_cleanly(tmp_path):
     assert m["v_dc_min_V"] < 0.5 * 420.0 + 5.0  # ended at the floor (0.5 V_dc-min)
     assert m["simulated_s"] < 0.08 and len(m["events"]) == 1  # the 0.08 s event never came
     assert m["events"][0]["settling_time_ms"] is None  # strict JSON: null, not NaN
+
+
+def test_timeseries_power_and_torque_columns_balance_the_bus():
+    # At the end of case 1's first level the generator supplies the bus power (43.5 kW
+    # at 540 V, bleeder included) plus the copper loss: P_e = -(P_bus + P_cu), and
+    # T_e = P_e / ω_m. Tolerance 0.1 %: v_dc is within 1 mV of 540 V there and the
+    # currents are at their steady state; the torque identity is exact.
+    from pmsg_nmpc.plant.machine import copper_loss
+    from pmsg_nmpc.results import TIMESERIES_COLUMNS, timeseries_table
+
+    sc = load_scenario("case1").with_options(duration=0.03)
+    table = timeseries_table(run_scenario(sc), sc.plant_machine)
+    col = {name: table[:, k] for k, name in enumerate(TIMESERIES_COLUMNS)}
+    last = slice(-200, None)
+    p_cu = copper_loss(col["i_d_A"][last], col["i_q_A"][last], sc.machine)
+    expected = -(43.5e3 + p_cu)
+    np.testing.assert_allclose(col["p_e_W"][last], expected, rtol=1e-3)
+    omega_m = col["speed_rpm"] * 2.0 * np.pi / 60.0
+    np.testing.assert_allclose(col["torque_Nm"], col["p_e_W"] / omega_m, rtol=1e-12)

@@ -11,9 +11,13 @@ import math
 import tomllib
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
-from typing import Any, TypeGuard
+from typing import Any, TypeGuard, TypeVar
+
+import numpy as np
 
 from pmsg_nmpc.errors import ParameterError
+
+Speed = TypeVar("Speed", float, np.ndarray)
 
 
 def is_number(value: object) -> TypeGuard[float]:
@@ -86,8 +90,8 @@ class MachineParams:
         """Number of pole pairs."""
         return self.poles // 2
 
-    def omega_r(self, speed_rpm: float) -> float:
-        """Electrical angular speed (rad/s) at a mechanical speed (rpm)."""
+    def omega_r(self, speed_rpm: Speed) -> Speed:
+        """Electrical angular speed (rad/s) at a mechanical speed (rpm), scalar or array."""
         return speed_rpm * 2.0 * math.pi / 60.0 * self.pole_pairs
 
     def speed_rpm(self, omega_r: float) -> float:

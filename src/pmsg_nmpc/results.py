@@ -50,28 +50,43 @@ import numpy as np
 from scipy.io import savemat
 
 from pmsg_nmpc.metrics import phase_quantities
-from pmsg_nmpc.params import ParameterError
+from pmsg_nmpc.params import MachineParams, ParameterError
+from pmsg_nmpc.plant.machine import electrical_power, torque
 from pmsg_nmpc.sim import SimResult
 
 TIMESERIES_COLUMNS = (
     "t_s", "v_dc_V", "e_int_Vs", "i_d_A", "i_q_A", "i_d_ref_A", "i_q_ref_A", "d_d", "d_q",
     "i_a_A", "i_b_A", "i_c_A", "d_a", "d_b", "d_c", "i_load_A", "speed_rpm", "theta_rad",
+    "p_e_W", "torque_Nm",
 )  # fmt: skip
 
 
-def timeseries_table(result: SimResult) -> np.ndarray:
-    """The run on the inner sample grid, columns ``TIMESERIES_COLUMNS``."""
+def timeseries_table(result: SimResult, machine: MachineParams) -> np.ndarray:
+    """The run on the inner sample grid, columns ``TIMESERIES_COLUMNS``.
+
+    ``machine`` is what the plant is: it gives the air-gap power P_e and the torque
+    (motor convention: both negative when generating).
+    """
     i_abc, d_abc = phase_quantities(result)
     names = ("t", "v_dc", "e_int", "i_d", "i_q", "i_d_ref", "i_q_ref", "d_d", "d_q")
+    i_d, i_q = result["i_d"], result["i_q"]
+    omega_r = machine.omega_r(result["speed_rpm"])
     return np.column_stack(
         [result[n] for n in names]
         + [i_abc, d_abc, result["i_load"], result["speed_rpm"], result["theta"]]
+        + [electrical_power(i_d, i_q, omega_r, machine), torque(i_d, i_q, machine)]
     )
 
 
-def timeseries_writers(result: SimResult) -> dict[str, Callable[[Path], None]]:
-    """Writers of timeseries.csv and timeseries.mat."""
-    table = timeseries_table(result)
+def timeseries_writers(
+    result: SimResult, machine: MachineParams, run: object = None
+) -> dict[str, Callable[[Path], None]]:
+    """Writers of timeseries.csv and timeseries.mat.
+
+    The .mat file also carries ``run_json``, what was run (e.g. the scenario) as JSON
+    text, so that a MATLAB user has the parameters beside the data (``jsondecode``).
+    """
+    table = timeseries_table(result, machine)
 
     def csv(path: Path) -> None:
         np.savetxt(
@@ -81,7 +96,8 @@ def timeseries_writers(result: SimResult) -> dict[str, Callable[[Path], None]]:
     def mat(path: Path) -> None:
         savemat(
             path,
-            {name: table[:, k] for k, name in enumerate(TIMESERIES_COLUMNS)},
+            {name: table[:, k] for k, name in enumerate(TIMESERIES_COLUMNS)}
+            | {"run_json": json.dumps(plain_json(run))},
             do_compression=True,
         )
 

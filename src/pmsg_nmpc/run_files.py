@@ -171,17 +171,17 @@ def run_and_write(
     metrics["scenario"] = scenario.name
     metrics["model"] = scenario.model
     metrics["controller"] = scenario.controller
-    writers = timeseries_writers(result)
-    if plots:
-        writers |= figure_writers(result, scenario)
-    if waveform_window is not None and result.switching is not None:
-        writers |= waveform_writers(result.switching, result, waveform_window, plots)
-    writers["metrics.json"] = json_writer(metrics)
     run = {
         "scenario": scenario,
         "plots": plots,
         "waveform_window_s": None if waveform_window is None else list(waveform_window),
     }
+    writers = timeseries_writers(result, scenario.plant_machine, run)
+    if plots:
+        writers |= figure_writers(result, scenario)
+    if waveform_window is not None and result.switching is not None:
+        writers |= waveform_writers(result.switching, result, waveform_window, plots)
+    writers["metrics.json"] = json_writer(metrics)
     files = write_atomically(out_dir, writers, kind="simulate", run=run)
     print_metrics(metrics, console)
     console.print(f"wrote {', '.join(str(f) for f in files)}")
