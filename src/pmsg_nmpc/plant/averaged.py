@@ -12,6 +12,7 @@ import numpy as np
 
 from pmsg_nmpc.params import BusParams, MachineParams
 from pmsg_nmpc.plant.bus import averaged_bridge_current, bus_voltage_derivative
+from pmsg_nmpc.plant.diode_bridge import DEFAULT_MAX_STEP, DiodeBridge
 from pmsg_nmpc.plant.machine import current_derivative
 from pmsg_nmpc.plant.rk4 import rk4
 
@@ -37,6 +38,7 @@ class AveragedPlant:
     """
 
     substeps = 2
+    gates_off_max_step = DEFAULT_MAX_STEP
 
     def __init__(self, machine: MachineParams, bus: BusParams) -> None:
         self.machine = machine
@@ -50,12 +52,19 @@ class AveragedPlant:
         omega_r: float,
         load_current: Callable[[float], float],
         dt: float,
+        gates_on: bool = True,
     ) -> np.ndarray:
         """State after dt (s) with duties d_dq held; load_current(v_dc) gives i_L (A).
 
         ``theta`` (electrical rotor angle at the start of the interval, rad) is part of
-        every plant's face; the averaged model, written in the rotor frame, ignores it.
+        every plant's face; the averaged model, written in the rotor frame, ignores it
+        under PWM. With ``gates_on=False`` the duties are ignored and the bridge is a
+        diode rectifier (``plant.diode_bridge``, steps ≤ ``gates_off_max_step``), the
+        same code and result as the switching plant's gates-off mode.
         """
+        if not gates_on:
+            bridge = DiodeBridge(self.machine, self.bus, self.gates_off_max_step)
+            return np.array(bridge.advance(x, theta, omega_r, load_current, dt))
 
         def f(s: np.ndarray) -> np.ndarray:
             return averaged_derivative(s, d_dq, omega_r, load_current(s[0]), self.machine, self.bus)

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
+from pmsg_nmpc.plant.diode_bridge import DiodeBridge, Mode
 
 _SQRT3_2 = math.sqrt(3.0) / 2.0
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
@@ -213,6 +214,7 @@ class SwitchingPlant:
         omega_r: float,
         load_current: Callable[[float], float],
         dt: float,
+        gates_on: bool = True,
     ) -> np.ndarray:
         """State (v_dc, i_d, i_q) at the end of one carrier period.
 
@@ -230,12 +232,19 @@ class SwitchingPlant:
             i_L (A) as a function of v_dc (V).
         dt : float
             Must be one carrier period 1/f_sw (s).
+        gates_on : bool
+            False: all six switches off, the duties ignored; the bridge is a diode
+            rectifier (``plant.diode_bridge``, steps ≤ ``max_step``). While recording,
+            s_x = 1 marks a phase on DC+ through its upper diode and s_x = 0 one on DC-
+            or blocked (then i_x = 0).
         """
         T = self.period
         if abs(dt - T) > 1e-9 * T:
             raise ParameterError(
                 f"dt = {dt!r}: the switching plant advances one carrier period, 1/f_sw = {T!r} s"
             )
+        if not gates_on:
+            return self._advance_gates_off(x, theta, omega_r, load_current, T)
         v = float(x[0])
         i_d = float(x[1])
         i_q = float(x[2])
@@ -321,6 +330,32 @@ class SwitchingPlant:
                 rec.add(t, theta + omega * t, v, i_d, i_q, legs)
         if rec is not None:
             rec.end_period(T, theta + omega * T, v, i_d, i_q)
+        return np.array([v, i_d, i_q])
+
+    def _advance_gates_off(
+        self,
+        x: np.ndarray,
+        theta: float,
+        omega_r: float,
+        load_current: Callable[[float], float],
+        T: float,
+    ) -> np.ndarray:
+        """One carrier period with every gate off (diode rectifier)."""
+        theta = float(theta)
+        omega = float(omega_r)
+        bridge = DiodeBridge(self.machine, self.bus, self.max_step)
+        rec = self._recording
+        if rec is None:
+            return np.array(bridge.advance(x, theta, omega, load_current, T))
+
+        def observe(t: float, mode: Mode, v: float, i_d: float, i_q: float) -> None:
+            if t == 0.0:
+                rec.begin_period(theta, omega, v, i_d, i_q, mode)
+            else:
+                rec.add(t, theta + omega * t, v, i_d, i_q, mode)
+
+        v, i_d, i_q = bridge.advance(x, theta, omega, load_current, T, observe)
+        rec.end_period(T, theta + omega * T, v, i_d, i_q)
         return np.array([v, i_d, i_q])
 
     def _integrate(
