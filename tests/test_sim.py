@@ -268,8 +268,9 @@ def test_dead_time_from_the_scenario_file(tmp_path):
 
 
 def test_losing_regulation_ends_the_run_cleanly(tmp_path):
-    """A baseline named in the scenario, an overload it cannot carry: the bus collapses,
-    the run ends at the floor before the later event, and the files say so."""
+    """A baseline named in the scenario, an overload it cannot carry: the currents run
+    past the overcurrent level, the protection trips, the bus collapses, the run ends at
+    the floor before the later event, and the files say so."""
     text = load_scenario_text().replace('controller = "nmpc"', 'controller = "pi-id0"')
     text = text.replace("bus_power_kw = 62.25", "bus_power_kw = 300.0").replace(
         "t_s = 0.04", "t_s = 0.02"
@@ -282,7 +283,13 @@ def test_losing_regulation_ends_the_run_cleanly(tmp_path):
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["regulation_lost"] and m["ended_early"]
     assert 0.02 < m["regulation_lost_at_s"] < 0.08
-    assert m["v_dc_min_V"] < 0.5 * 420.0 + 5.0  # ended at the floor (0.5 V_dc-min)
+    trip = m["trips"][0]
+    assert trip["cause"] == "overcurrent" and trip["value"] > 1.25 * 400.0
+    assert 0.02 < trip["t_s"] < m["simulated_s"]
+    # Ended at the floor (0.5 V_dc-min = 210 V): the 300 kW load drains ≈ 33 V per 25 µs
+    # sample from a bus the tripped bridge no longer feeds, so the last recorded sample
+    # lies within one sample's fall above the floor.
+    assert 210.0 <= m["v_dc_min_V"] < 210.0 + 35.0
     assert m["simulated_s"] < 0.08 and len(m["events"]) == 1  # the 0.08 s event never came
     assert m["events"][0]["settling_time_ms"] is None  # strict JSON: null, not NaN
 

@@ -17,7 +17,9 @@ Every quantity is computed on the recorded run (SI units; names carry the unit):
 - outer controller: ``outer_solve_us`` (median, p99, max of the step computation time),
   ``outer_fallbacks`` (steps whose references were not the controller's regular answer),
   ``outer_deadline_misses`` (steps whose computation took longer than the outer period);
-- the run: ``steady_start`` (the pre-rolls reached the steady state the run starts in),
+- protection: ``trips`` (time, cause, tripping value, restart time of each trip);
+- the run: ``steady_start`` (the pre-rolls reached the steady state the run starts in;
+  null for a start from a pre-charged bus),
   ``regulation_lost``, ``regulation_lost_at_s``, ``ended_early``, ``simulated_s``,
   ``wall_time_s``.
 """
@@ -147,12 +149,20 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
         "outer_fallbacks": int(sum(s.fallback for s in result.outer_stats)),
         "outer_deadline_misses": int(np.sum(solve_us > 1e6 * result.T_s_outer)),
         "steady_start": result.steady_start,
+        "trips": _trips(result),
         "regulation_lost": result.regulation_lost_at is not None,
         "regulation_lost_at_s": result.regulation_lost_at,
         "ended_early": result.ended_early,
         "simulated_s": float(t[-1] + result.T_s_inner),
         "wall_time_s": result.wall_time_s,
     }
+
+
+def _trips(result: SimResult) -> list[dict]:
+    return [
+        {"t_s": tr.t_s, "cause": tr.cause, "value": tr.value, "restarted_s": tr.restarted_s}
+        for tr in result.trips
+    ]
 
 
 def _no_sample_metrics(result: SimResult) -> dict:
@@ -171,6 +181,7 @@ def _no_sample_metrics(result: SimResult) -> dict:
         "outer_fallbacks": 0,
         "outer_deadline_misses": 0,
         "steady_start": result.steady_start,
+        "trips": _trips(result),
         "regulation_lost": True,
         "regulation_lost_at_s": result.regulation_lost_at,
         "ended_early": True,
@@ -184,16 +195,21 @@ def switching_metrics(record, start: float, end: float) -> dict:
 
     ``i_ripple_pp_A`` (d, q): the mean over the carrier periods of the peak-to-peak of
     i_d and i_q inside each period (A); ``i_thd_pct``: THD of phase a (%), from the
-    switching record of the run.
+    switching record of the run. Both are null where the window has no PWM period (the
+    gates were off) or less than one electrical period of record.
     """
     lo = max(start, end - STEADY_WINDOW_S)
     rip = record.ripple
     per = (rip.t >= lo) & (rip.t < end)
     wf = record.waveform
     win = (wf.t >= lo) & (wf.t < end)
-    d_pp, q_pp = current_ripple_pp(rip.i_d_pp[per], rip.i_q_pp[per])
-    f_e = float(np.mean(np.gradient(np.unwrap(wf.theta[win]), wf.t[win]))) / (2 * math.pi)
-    thd = phase_current_thd(wf.t[win], wf.i_a[win], f_e)
+    try:
+        d_pp, q_pp = current_ripple_pp(rip.i_d_pp[per], rip.i_q_pp[per])
+        angle = np.unwrap(wf.theta[win])
+        f_e = float(np.mean(np.gradient(angle, wf.t[win]))) / (2 * math.pi)
+        thd = phase_current_thd(wf.t[win], wf.i_a[win], f_e)
+    except ValueError:  # no periods in the window, or shorter than a fundamental period
+        return {"i_ripple_pp_A": None, "i_thd_pct": None}
     return {"i_ripple_pp_A": {"d": d_pp, "q": q_pp}, "i_thd_pct": 100.0 * thd}
 
 

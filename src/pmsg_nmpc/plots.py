@@ -73,6 +73,7 @@ def plot_dq_and_bus(result, bus, path: Path, title: str) -> None:
     bottom.fill_between(
         t_ms, 0.99 * bus.v_ref, 1.01 * bus.v_ref, color="C2", alpha=0.15, label="±1 %"
     )
+    _mark_trips(bottom, result)
     bottom.set_ylabel("bus voltage (V)")
     bottom.set_xlabel("time (ms)")
     bottom.legend(ncol=4, fontsize=8, loc="best")
@@ -169,5 +170,48 @@ def plot_comparison_currents(comparison: Comparison, path: Path) -> None:
     ax_q.set_xlabel("t (ms)")
     ax_d.set_title(f"{_comparison_title(comparison)}: dq currents (solid) and references (dashed)")
     ax_d.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _mark_trips(ax, result: SimResult) -> None:
+    for k, trip in enumerate(result.trips):
+        label = "trip" if k == 0 else None
+        ax.axvline(1e3 * trip.t_s, color="C3", ls=":", lw=1.0, label=label)
+        if trip.restarted_s is not None:
+            ax.axvline(1e3 * trip.restarted_s, color="C2", ls=":", lw=1.0)
+
+
+def plot_power_torque_speed(result: SimResult, machine, path: Path, title: str) -> None:
+    """Air-gap power and torque (generating: negative), |i_dq| against I_peak, and the
+    speed when it varies; the protection's trips (dotted red) and restarts (dotted green)."""
+    from pmsg_nmpc.plant.machine import electrical_power, torque
+
+    t_ms = 1e3 * result["t"]
+    i_d, i_q = result["i_d"], result["i_q"]
+    omega_r = machine.omega_r(result["speed_rpm"])
+    speed_varies = len(t_ms) > 0 and np.ptp(result["speed_rpm"]) > 0.0
+    rows = 3 if speed_varies else 2
+    fig, axes = plt.subplots(
+        rows, 1, figsize=(8, 2.4 * rows + 1), sharex=True, constrained_layout=True
+    )
+    power_ax, current_ax = axes[0], axes[1]
+    power_ax.plot(t_ms, 1e-3 * electrical_power(i_d, i_q, omega_r, machine), color="C0")
+    power_ax.set_ylabel("P_e (kW)", color="C0")
+    torque_ax = power_ax.twinx()
+    torque_ax.plot(t_ms, torque(i_d, i_q, machine), color="C1", lw=0.8)
+    torque_ax.set_ylabel("T_e (N·m)", color="C1")
+    current_ax.plot(t_ms, np.hypot(i_d, i_q), color="k", lw=1.0, label="|i_dq|")
+    current_ax.axhline(machine.i_peak, ls="--", color="C3", lw=1.0, label="I_peak")
+    current_ax.set_ylabel("current (A)")
+    if speed_varies:
+        axes[2].plot(t_ms, result["speed_rpm"], color="C4")
+        axes[2].set_ylabel("speed (rpm)")
+    for ax in axes:
+        _mark_trips(ax, result)
+        ax.grid(alpha=0.3)
+    current_ax.legend(fontsize=8, loc="best")
+    axes[-1].set_xlabel("time (ms)")
+    fig.suptitle(title)
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -45,15 +45,29 @@ def run_with_progress(scenario: Scenario, console: Console) -> SimResult:
 
 
 def figure_writers(result: SimResult, scenario: Scenario) -> dict:
-    """Writers of the paper's figures (Fig. 4a/5a and 4b/5b)."""
-    from pmsg_nmpc.plots import plot_dq_and_bus, plot_phase
+    """Writers of the paper's figures (Fig. 4a/5a and 4b/5b) and of the drive's power,
+    torque and speed with the current limit and the trips."""
+    from pmsg_nmpc.plots import plot_dq_and_bus, plot_phase, plot_power_torque_speed
 
     label = f"{scenario.name}: {scenario.description}"
     i_abc, d_abc = phase_quantities(result)
+    machine = scenario.plant_machine
     return {
         "dq_currents_vdc.png": lambda p: plot_dq_and_bus(result, scenario.bus, p, label),
         "phase_currents_duties.png": lambda p: plot_phase(result["t"], i_abc, d_abc, p, label),
+        "power_torque_speed.png": lambda p: plot_power_torque_speed(result, machine, p, label),
     }
+
+
+def _trips_text(trips: list[dict]) -> str:
+    if not trips:
+        return "none"
+    units = {"overcurrent": "A", "overvoltage": "V", "undervoltage": "V"}
+    return "; ".join(
+        f"{tr['cause']} at {1e3 * tr['t_s']:.2f} ms ({tr['value']:.0f} {units[tr['cause']]})"
+        + ("" if tr["restarted_s"] is None else f", restarted at {1e3 * tr['restarted_s']:.2f} ms")
+        for tr in trips
+    )
 
 
 def _settling_text(settling_ms: float | None) -> str:
@@ -89,7 +103,7 @@ def print_metrics(metrics: dict, console: Console) -> None:
                 ),
                 ("phase-current THD, last 5 ms (%)", f"{metrics['i_thd_pct']:.2f}"),
             ]
-            if "i_ripple_pp_A" in metrics
+            if metrics.get("i_ripple_pp_A")
             else []
         ),
         ("phase current rms (A)", f"{metrics['i_rms_A']:.2f}"),
@@ -107,6 +121,7 @@ def print_metrics(metrics: dict, console: Console) -> None:
             else f"at {1e3 * metrics['regulation_lost_at_s']:.2f} ms"
             + (" (run ended at the floor)" if metrics["ended_early"] else ""),
         ),
+        ("protection trips", _trips_text(metrics["trips"])),
         ("wall time (s)", f"{metrics['wall_time_s']:.2f}"),
     ]
     for name, value in rows:

@@ -16,12 +16,17 @@ A scenario is a TOML file (see ``scenarios/case1.toml``):
   NmpcParams, CurrentLoopParams and PiParams;
 - optional ``[plant.machine]`` and ``[plant.bus]``: what the plant really is, where it
   differs from the ``[machine]`` and ``[bus]`` that every controller is designed from;
-  each key an absolute value or a relative change such as ``L_q = "+20%"``.
+  each key an absolute value or a relative change such as ``L_q = "+20%"``;
+- optional ``[sensors]`` (what the controllers see, ``pmsg_nmpc.sensors``),
+  ``load_measured`` (false: the outer controller gets the estimate of a load observer
+  tuned by ``[load_observer]``), ``initial_state`` ("steady" or "discharged", with an
+  optional ``initial_v_dc``) and ``[protection]`` (trip levels).
 """
 
 from __future__ import annotations
 
 import bisect
+import math
 import re
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
@@ -30,8 +35,10 @@ from typing import Any
 
 from pmsg_nmpc.control.baselines import PiParams
 from pmsg_nmpc.control.current_loop import CurrentLoopParams
+from pmsg_nmpc.control.load_observer import LoadObserverParams
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams
 from pmsg_nmpc.control.outer import OUTER_CONTROLLERS
+from pmsg_nmpc.control.protection import ProtectionParams
 from pmsg_nmpc.params import (
     BusParams,
     MachineParams,
@@ -47,8 +54,11 @@ from pmsg_nmpc.plant.loads import (
     LoadProfile,
     ResistiveLoad,
 )
+from pmsg_nmpc.sensors import SensorParams
+from pmsg_nmpc.sim import V_CEILING_FRACTION
 
 MODELS = ("averaged", "switching")
+INITIAL_STATES = ("steady", "discharged")
 # Longest run per model (s): the recorded data take ≈ 4 MB per simulated second, the
 # switching model's record of every switching interval ≈ 120 MB more.
 MAX_DURATION_S = {"averaged": 60.0, "switching": 5.0}
@@ -143,6 +153,12 @@ class Scenario:
     pi: PiParams = field(default_factory=PiParams)
     plant_machine_changes: ParameterChanges = ()
     plant_bus_changes: ParameterChanges = ()
+    sensors: SensorParams = field(default_factory=SensorParams)
+    load_measured: bool = True
+    load_observer: LoadObserverParams = field(default_factory=LoadObserverParams)
+    initial_state: str = "steady"
+    initial_v_dc: float | None = None
+    protection: ProtectionParams = field(default_factory=ProtectionParams)
 
     @property
     def plant_machine(self) -> MachineParams:
@@ -191,6 +207,37 @@ class Scenario:
             raise ParameterError(
                 f"controller = {self.controller!r}: must be one of {', '.join(OUTER_CONTROLLERS)}"
             )
+        if not isinstance(self.load_measured, bool):
+            raise ParameterError(f"load_measured = {self.load_measured!r}: must be true or false")
+        if self.initial_state not in INITIAL_STATES:
+            raise ParameterError(
+                f"initial_state = {self.initial_state!r}: must be one of "
+                f"{', '.join(INITIAL_STATES)}"
+            )
+        v0 = self.initial_v_dc
+        if v0 is not None and (self.initial_state != "discharged" or not is_number(v0)):
+            raise ParameterError(
+                f"initial_v_dc = {v0!r}: a finite voltage (V), only with "
+                'initial_state = "discharged"'
+            )
+        if v0 is not None and not 0 < v0 < V_CEILING_FRACTION * self.bus.v_max:
+            raise ParameterError(
+                f"initial_v_dc = {v0!r}: must be in (0, {V_CEILING_FRACTION * self.bus.v_max:g}) V"
+            )
+
+    @property
+    def start_v_dc(self) -> float | None:
+        """The bus voltage a discharged start begins from (V), None for a steady start.
+
+        Default: the diode bridge's natural voltage at the first speed, the peak
+        line-to-line back-EMF √3 ω_r λ_m of the plant's machine (no load current).
+        """
+        if self.initial_state == "steady":
+            return None
+        if self.initial_v_dc is not None:
+            return self.initial_v_dc
+        m = self.plant_machine
+        return math.sqrt(3.0) * m.omega_r(self.speed.rpm(0.0)) * m.lambda_m
 
     def with_options(self, **changes: Any) -> Scenario:
         """A copy with some fields changed (e.g. model, duration, controller)."""
@@ -287,6 +334,8 @@ def _scenario_from(data: dict, where: str) -> Scenario:
     known = {
         "name", "description", "duration_s", "model", "controller", "dead_time_s",
         "machine", "bus", "speed", "load", "nmpc", "current_loop", "pi", "plant",
+        "sensors", "load_measured", "load_observer", "initial_state", "initial_v_dc",
+        "protection",
     }  # fmt: skip
     unknown = sorted(set(data) - known)
     if unknown:
@@ -311,7 +360,7 @@ def _scenario_from(data: dict, where: str) -> Scenario:
     except ParameterError as exc:
         raise ParameterError(f"{where}: {exc}") from None
     duration = _number(data["duration_s"], "duration_s", where, "(s)")
-    for key in ("name", "description", "model", "controller"):
+    for key in ("name", "description", "model", "controller", "initial_state"):
         if key in data and not isinstance(data[key], str):
             raise ParameterError(f"{where}: {key} = {data[key]!r}: must be a string")
     try:
@@ -331,6 +380,12 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             pi=_tuning(PiParams, data, "pi", where),
             plant_machine_changes=_changes(data, "machine", where),
             plant_bus_changes=_changes(data, "bus", where),
+            sensors=SensorParams.from_table(data.get("sensors", {}), f"{where} [sensors]"),
+            load_measured=data.get("load_measured", True),
+            load_observer=_tuning(LoadObserverParams, data, "load_observer", where),
+            initial_state=data.get("initial_state", "steady"),
+            initial_v_dc=data.get("initial_v_dc"),
+            protection=_tuning(ProtectionParams, data, "protection", where),
         )
     except ParameterError as exc:
         msg = str(exc)

@@ -48,17 +48,22 @@ from pmsg_nmpc.plant.bus import reduced_bus_derivative
 from pmsg_nmpc.plant.loads import LoadProfile
 from pmsg_nmpc.plant.machine import steady_state_duty
 from pmsg_nmpc.plant.rk4 import rk4
+from pmsg_nmpc.sensors import dq_to_abc
 
 logger = logging.getLogger("pmsg_nmpc")
 
 if TYPE_CHECKING:
     import pandas as pd
 
+    from pmsg_nmpc.control.load_observer import LoadObserver
+    from pmsg_nmpc.control.protection import Protection, Trip
     from pmsg_nmpc.plant.switching import SwitchingRecord
+    from pmsg_nmpc.sensors import Sensors
 
 PREROLL_REDUCED_S = 0.2
 PREROLL_FULL_S = 0.01
-# Steady start: over the last 2 ms of the full pre-roll v_dc moves by at most 0.1 V.
+# Steady start: over the last 2 ms of the full pre-roll the mean of v_dc moves by at most
+# 0.1 V from the first half to the second.
 STEADY_CHECK_S = 2e-3
 STEADY_DRIFT_V = 0.1
 V_FLOOR_FRACTION = 0.5
@@ -66,7 +71,8 @@ V_CEILING_FRACTION = 1.25
 
 
 class Plant(Protocol):
-    """A plant model advanced over one inner interval with the duties held."""
+    """A plant model advanced over one inner interval with the duties held; with
+    ``gates_on=False`` every switch is off and the bridge is a diode rectifier."""
 
     def advance(
         self,
@@ -76,6 +82,7 @@ class Plant(Protocol):
         omega_r: float,
         load_current: Callable[[float], float],
         dt: float,
+        gates_on: bool = True,
     ) -> np.ndarray: ...
 
 
@@ -105,10 +112,13 @@ class CurrentLoop(Protocol):
     ) -> tuple[float, float]: ...
 
 
-# Columns of the recorded trajectory, one row per inner sample (SI units).
+# Columns of the recorded trajectory, one row per inner sample (SI units): the true
+# signals, then what the controllers saw (measured v_dc and dq currents, the load current
+# the outer controller used: measured or estimated) and whether the gates were on.
 COLUMNS = (
     "t", "v_dc", "e_int", "i_d", "i_q", "i_d_ref", "i_q_ref", "d_d", "d_q",
-    "theta", "i_load", "speed_rpm",
+    "theta", "i_load", "speed_rpm", "v_dc_meas", "i_d_meas", "i_q_meas", "i_load_ctrl",
+    "gates_on",
 )  # fmt: skip
 
 
@@ -123,7 +133,8 @@ class SimResult:
     ``outer_stats`` holds the outer controller's stats of every call. ``duration`` is
     the run asked for (s); the data end earlier when the run ``ended_early``.
     ``steady_start`` tells whether the pre-rolls reached the steady state the run should
-    start in (else a warning was logged). ``switching`` is the plant's record of every
+    start in (else a warning was logged; None for a run started from a pre-charged bus).
+    ``trips`` lists the protection's trips. ``switching`` is the plant's record of every
     switching interval over the run when it was asked for, else None.
     """
 
@@ -136,7 +147,8 @@ class SimResult:
     regulation_lost_at: float | None
     ended_early: bool
     wall_time_s: float
-    steady_start: bool = True
+    steady_start: bool | None = True
+    trips: tuple[Trip, ...] = ()
     switching: SwitchingRecord | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -168,6 +180,11 @@ def simulate(
     T_s_inner: float = 25e-6,
     progress: Callable[[float], None] | None = None,
     record_switching: bool = False,
+    *,
+    sensors: Sensors | None = None,
+    load_observer: LoadObserver | None = None,
+    protection: Protection | None = None,
+    start_v_dc: float | None = None,
 ) -> SimResult:
     """Run the closed loop for ``duration`` (s) after the discarded pre-rolls.
 
@@ -178,26 +195,45 @@ def simulate(
     ``speed_rpm(t)`` gives the mechanical speed (rpm); ``progress(fraction)`` is called
     now and then with the fraction of the run done. With ``record_switching`` the plant
     (then a ``RecordingPlant``) keeps every switching interval of the run.
+
+    The controllers see what ``sensors`` report (None: the true signals). Without a
+    load-current sensor, ``load_observer`` estimates i_L for the outer controller from the
+    measured v_dc, currents and applied duties (the estimate of the previous sample: the
+    outer step comes before the duty of its own sample is known). ``protection`` checks
+    the measured phase currents and v_dc every sample; a trip turns the gates off (the
+    plant's diode-rectifier mode) and holds both controllers until it restarts them.
+    ``start_v_dc`` (V) starts the run from a bus pre-charged to that voltage, currents
+    zero, controllers fresh, no pre-roll (instead of the steady state of the first load).
     """
     wall0 = time.perf_counter()
     ratio = round(outer.T_s / T_s_inner)
     if ratio < 1 or abs(ratio * T_s_inner - outer.T_s) > 1e-12:
         raise ValueError(f"outer period {outer.T_s} is not a multiple of {T_s_inner}")
-    n_pre = round(PREROLL_FULL_S / T_s_inner / ratio) * ratio
     n_run = round(duration / T_s_inner)
     v_low, v_high = V_FLOOR_FRACTION * bus.v_min, V_CEILING_FRACTION * bus.v_max
-
-    # Pre-roll 1: the outer controller on the reduced model, at the initial load and speed.
     first_load = LoadProfile.constant(load.at(0.0))
-    outer.reset()
-    pre = run_reduced_loop(outer, machine, bus, speed_rpm(0.0), first_load, PREROLL_REDUCED_S)
-    v_dc = pre.v_dc_end
-    i_ref = (float(pre.i_d_ref[-1]), float(pre.i_q_ref[-1]))
-    e_int = float(pre.stats[-1].e_int)
     omega = machine.omega_r(speed_rpm(0.0))
-    d_pending = steady_state_duty(i_ref[0], i_ref[1], omega, v_dc, machine)
+    outer.reset()
+    if start_v_dc is None:
+        # Pre-roll 1: the outer controller on the reduced model, at the first load and speed.
+        n_pre = round(PREROLL_FULL_S / T_s_inner / ratio) * ratio
+        pre = run_reduced_loop(outer, machine, bus, speed_rpm(0.0), first_load, PREROLL_REDUCED_S)
+        v_dc = pre.v_dc_end
+        i_ref = (float(pre.i_d_ref[-1]), float(pre.i_q_ref[-1]))
+        e_int = float(pre.stats[-1].e_int)
+        d_pending = steady_state_duty(i_ref[0], i_ref[1], omega, v_dc, machine)
+    else:  # a bus pre-charged through the diodes: no pre-roll, nothing flowing yet
+        n_pre = 0
+        v_dc, i_ref, e_int, d_pending = float(start_v_dc), (0.0, 0.0), 0.0, (0.0, 0.0)
     current_loop.reset(i_dq=i_ref, d_dq=d_pending)
+    if load_observer is not None:
+        # Steady start: the estimate has converged in the pre-roll; from a pre-charged bus
+        # nothing is known yet.
+        load_observer.reset(v_dc, first_load.at(0.0).current(v_dc) if n_pre else 0.0)
+    if protection is not None:
+        protection.reset()
     x = np.array([v_dc, i_ref[0], i_ref[1]])
+    rotate = sensors is not None and not sensors.params.angle.is_ideal
 
     v_pre = np.full(n_pre, np.nan)  # v_dc over the full pre-roll: did it settle?
     data = np.full((n_run, len(COLUMNS)), np.nan)
@@ -205,6 +241,7 @@ def simulate(
     theta = 0.0
     lost_at = None
     ended_early = False
+    gates = True
     report_every = max(n_run // 100, 1)
     for k in range(-n_pre, n_run):
         t = k * T_s_inner
@@ -212,7 +249,7 @@ def simulate(
             rpm = speed_rpm(max(t, 0.0))
             omega = machine.omega_r(rpm)
         seg = load.at(max(t + 0.5 * T_s_inner, 0.0)) if k >= 0 else first_load.at(0.0)
-        v_dc = float(x[0])
+        v_dc, i_d, i_q = float(x[0]), float(x[1]), float(x[2])
         if not (math.isfinite(v_dc) and v_low <= v_dc <= v_high):
             ended_early = True
             if lost_at is None:
@@ -223,35 +260,60 @@ def simulate(
         if k >= 0 and lost_at is None and not bus.v_min <= v_dc <= bus.v_max:
             lost_at = t
         i_load = seg.current(v_dc)
-        if k % ratio == 0:
-            i_d_ref, i_q_ref, st = outer.step(v_dc, i_load, omega)
+        # What the controllers see.
+        if sensors is None:
+            i_dq_m, v_m, i_load_m, omega_m, theta_m = (i_d, i_q), v_dc, i_load, omega, theta
+        else:
+            m = sensors.measure_dq((i_d, i_q), v_dc, i_load, theta, omega)
+            i_dq_m, v_m, i_load_m, omega_m, theta_m = m.i_dq, m.v_dc, m.i_load, m.omega_r, m.theta
+        if k % ratio == 0:  # the measured speed too is held per outer period
+            omega_ctrl = omega_m
+        if protection is not None:
+            i_abc_m = dq_to_abc(i_d, i_q, theta) if sensors is None else m.i_abc
+            was_on, gates = gates, protection.update(t, i_abc_m, v_m)
+            if gates and not was_on:  # restart: both controllers start again from here
+                outer.reset()
+                d_pending = steady_state_duty(i_dq_m[0], i_dq_m[1], omega_ctrl, v_m, machine)
+                current_loop.reset(i_dq=i_dq_m, d_dq=d_pending)
+        i_ctrl = i_load_m if load_observer is None else load_observer.i_L
+        if k % ratio == 0 and gates:
+            i_d_ref, i_q_ref, st = outer.step(v_m, i_ctrl, omega_ctrl)
             i_ref = (i_d_ref, i_q_ref)
             e_int = st.e_int
             if k >= 0:
                 stats.append(st)
-        d_new = current_loop.step((float(x[1]), float(x[2])), v_dc, omega, i_ref)
-        if current_loop.delay:
-            d_apply, d_pending = d_pending, d_new
+        if gates:
+            d_new = current_loop.step(i_dq_m, v_m, omega_ctrl, i_ref)
+            if current_loop.delay:
+                d_apply, d_pending = d_pending, d_new
+            else:
+                d_apply = d_new
         else:
-            d_apply = d_new
+            d_apply = d_pending = (0.0, 0.0)
+        if load_observer is not None:
+            load_observer.update(v_m, i_dq_m, d_apply)
         if k == 0 and record_switching:
             cast(RecordingPlant, plant).start_recording(0.0)
         if k >= 0:
             data[k] = (
-                t, v_dc, e_int, x[1], x[2], i_ref[0], i_ref[1], d_apply[0], d_apply[1],
-                theta, i_load, rpm,
+                t, v_dc, e_int, i_d, i_q, i_ref[0], i_ref[1], d_apply[0], d_apply[1],
+                theta, i_load, rpm, v_m, i_dq_m[0], i_dq_m[1], i_ctrl, float(gates),
             )  # fmt: skip
             if progress is not None and k % report_every == 0:
                 progress(k / n_run)
-        x = plant.advance(x, d_apply, theta, omega, seg.current, T_s_inner)
+        if rotate:  # the modulator turns the duty into abc at the measured angle
+            d_apply = _rotate(d_apply, theta_m - theta)
+        x = plant.advance(x, d_apply, theta, omega, seg.current, T_s_inner, gates_on=gates)
         theta = (theta + omega * T_s_inner) % (2.0 * math.pi)
     if progress is not None:
         progress(1.0)
     started = record_switching and len(stats) > 0
     record = cast(RecordingPlant, plant).stop_recording() if started else None
     kept = data[: int(np.sum(np.isfinite(data[:, 0])))]
-    steady = _settled(v_pre, bus, round(STEADY_CHECK_S / T_s_inner))
-    if not steady and len(kept):
+    steady = (
+        None if start_v_dc is not None else _settled(v_pre, bus, round(STEADY_CHECK_S / T_s_inner))
+    )
+    if steady is False and len(kept):
         logger.warning(
             "the run does not start in steady state: v_dc = %.1f V at t = 0 (v_ref = %g V); "
             "the pre-roll (%g s reduced, %g s full loop) is too short for this bus",
@@ -271,17 +333,27 @@ def simulate(
         ended_early=ended_early,
         wall_time_s=time.perf_counter() - wall0,
         steady_start=steady,
+        trips=tuple(protection.trips) if protection is not None else (),
         switching=record,
     )
 
 
+def _rotate(d: tuple[float, float], angle: float) -> tuple[float, float]:
+    c, s = math.cos(angle), math.sin(angle)
+    return c * d[0] - s * d[1], s * d[0] + c * d[1]
+
+
 def _settled(v_pre: np.ndarray, bus: BusParams, n_last: int) -> bool:
-    """True if v_dc ends the pre-roll within ±1 % of v_ref and moves by at most
-    ``STEADY_DRIFT_V`` over its last ``n_last`` samples."""
+    """True if v_dc ends the pre-roll within ±1 % of v_ref and its mean moves by at most
+    ``STEADY_DRIFT_V`` between the two halves of its last ``n_last`` samples (means, so
+    that measurement noise fed back into the loop does not count as drift)."""
     tail = v_pre[-n_last:]
     if not np.isfinite(tail).all():
         return False
-    return bool(abs(tail[-1] - bus.v_ref) <= 0.01 * bus.v_ref and np.ptp(tail) <= STEADY_DRIFT_V)
+    first, second = np.mean(tail[: n_last // 2]), np.mean(tail[n_last // 2 :])
+    return bool(
+        abs(second - bus.v_ref) <= 0.01 * bus.v_ref and abs(second - first) <= STEADY_DRIFT_V
+    )
 
 
 @dataclass(frozen=True)

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 from pmsg_nmpc.control.current_loop import CurrentController, design_current_loop
+from pmsg_nmpc.control.load_observer import LoadObserver
 from pmsg_nmpc.control.optimal import max_deliverable_power
 from pmsg_nmpc.control.outer import OuterController, make_outer_controller
+from pmsg_nmpc.control.protection import Protection
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.scenario import Scenario
+from pmsg_nmpc.sensors import Sensors
 from pmsg_nmpc.sim import Plant, SimResult, simulate
 
 
@@ -68,11 +72,20 @@ def run_scenario(
 ) -> SimResult:
     """Simulate the scenario in closed loop.
 
+    The controllers and the protection are built from what their designer believes
+    (``machine``, ``bus``), the plant from what it is (``plant_machine``, ``plant_bus``);
+    the controllers see what the scenario's sensors report.
+
     On the switching model every switching interval is recorded (``SimResult.switching``).
     A first load the machine cannot deliver raises ``InfeasibleOperatingPoint`` before
     the run.
     """
-    check_initial_operating_point(scenario)
+    if scenario.initial_state == "steady":
+        check_initial_operating_point(scenario)
+    machine, bus, T_s = scenario.machine, scenario.bus, scenario.current_loop.T_s
+    observer = None
+    if not scenario.load_measured:
+        observer = LoadObserver(bus, replace(scenario.load_observer, T_s=T_s))
     return simulate(
         make_plant(scenario),
         make_current_loop(scenario),
@@ -85,4 +98,8 @@ def run_scenario(
         T_s_inner=scenario.current_loop.T_s,
         progress=progress,
         record_switching=scenario.model == "switching",
+        sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
+        load_observer=observer,
+        protection=Protection(scenario.protection, machine, bus, T_s),
+        start_v_dc=scenario.start_v_dc,
     )
