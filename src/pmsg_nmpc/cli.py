@@ -256,6 +256,24 @@ def compare(
     status.print("wrote " + ", ".join(str(p) for p in paths))
 
 
+@app.command()
+def faults() -> None:
+    """List the shipped fault library: run one with `pmsg-nmpc simulate faults/NAME`."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from pmsg_nmpc.scenario import load_scenario, shipped_faults
+
+    table = Table(title="fault library (pmsg-nmpc simulate faults/NAME)")
+    table.add_column("name", no_wrap=True)
+    table.add_column("model")
+    table.add_column("what happens")
+    for name in shipped_faults():
+        sc = load_scenario(name)
+        table.add_row(name, sc.model, sc.description)
+    Console(width=140).print(table)
+
+
 @app.command("tune-current")
 def tune_current(
     speed_rpm: Annotated[

@@ -67,6 +67,14 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 SHIPPED = ("case1", "case2")
 
 
+def shipped_faults() -> tuple[str, ...]:
+    """Names of the fault library, ``faults/<name>`` (``scenarios/faults/*.toml``)."""
+    folder = resources.files("pmsg_nmpc.scenarios") / "faults"
+    return tuple(
+        sorted(f"faults/{f.name[:-5]}" for f in folder.iterdir() if f.name.endswith(".toml"))
+    )
+
+
 @dataclass(frozen=True)
 class SpeedProfile:
     """Mechanical speed, piecewise linear through ``points`` = ((t_s, speed_rpm), ...)."""
@@ -317,15 +325,16 @@ def _changes(data: dict, table: str, where: str) -> ParameterChanges:
 
 
 def load_scenario(source: str | Path) -> Scenario:
-    """A shipped scenario by name ("case1", "case2") or a scenario TOML file."""
-    if str(source) in SHIPPED:
+    """A shipped scenario by name ("case1", "case2", "faults/<name>") or a TOML file."""
+    if str(source) in SHIPPED or str(source) in shipped_faults():
         text_file = resources.files("pmsg_nmpc.scenarios") / f"{source}.toml"
         with resources.as_file(text_file) as path:
             return _scenario_from(read_toml(path), str(source))
     path = Path(source)
     if path.suffix != ".toml" and not path.exists():
         raise ParameterError(
-            f"scenario {source!r}: not a shipped scenario ({', '.join(SHIPPED)}) nor a file"
+            f"scenario {source!r}: not a shipped scenario ({', '.join(SHIPPED)}, "
+            "faults/<name>: pmsg-nmpc faults) nor a file"
         )
     return _scenario_from(read_toml(path), str(path))
 

@@ -63,9 +63,9 @@ if TYPE_CHECKING:
 PREROLL_REDUCED_S = 0.2
 PREROLL_FULL_S = 0.01
 # Steady start: over the last 2 ms of the full pre-roll the mean of v_dc moves by at most
-# 0.1 V from the first half to the second.
+# 0.5 V from the first half to the second (noisy sensors move it by tenths of a volt).
 STEADY_CHECK_S = 2e-3
-STEADY_DRIFT_V = 0.1
+STEADY_DRIFT_V = 0.5
 V_FLOOR_FRACTION = 0.5
 V_CEILING_FRACTION = 1.25
 
@@ -242,6 +242,7 @@ def simulate(
     lost_at = None
     ended_early = False
     gates = True
+    in_band = start_v_dc is None  # has the bus been inside [v_min, v_max] yet?
     report_every = max(n_run // 100, 1)
     for k in range(-n_pre, n_run):
         t = k * T_s_inner
@@ -250,14 +251,11 @@ def simulate(
             omega = machine.omega_r(rpm)
         seg = load.at(max(t + 0.5 * T_s_inner, 0.0)) if k >= 0 else first_load.at(0.0)
         v_dc, i_d, i_q = float(x[0]), float(x[1]), float(x[2])
-        if not (math.isfinite(v_dc) and v_low <= v_dc <= v_high):
-            ended_early = True
-            if lost_at is None:
-                lost_at = max(t, 0.0)
-            break
         if k < 0:
             v_pre[k + n_pre] = v_dc
-        if k >= 0 and lost_at is None and not bus.v_min <= v_dc <= bus.v_max:
+        inside = bus.v_min <= v_dc <= bus.v_max
+        in_band = in_band or inside  # a start-up counts from the moment the bus is up
+        if k >= 0 and lost_at is None and in_band and not inside:
             lost_at = t
         i_load = seg.current(v_dc)
         # What the controllers see.
@@ -275,6 +273,12 @@ def simulate(
                 outer.reset()
                 d_pending = steady_state_duty(i_dq_m[0], i_dq_m[1], omega_ctrl, v_m, machine)
                 current_loop.reset(i_dq=i_dq_m, d_dq=d_pending)
+        # The run ends (after the protection has seen the sample) where the bus is gone.
+        if not (math.isfinite(v_dc) and v_low <= v_dc <= v_high):
+            ended_early = True
+            if lost_at is None:
+                lost_at = max(t, 0.0)
+            break
         i_ctrl = i_load_m if load_observer is None else load_observer.i_L
         if k % ratio == 0 and gates:
             i_d_ref, i_q_ref, st = outer.step(v_m, i_ctrl, omega_ctrl)

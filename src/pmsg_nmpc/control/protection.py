@@ -11,8 +11,8 @@ Levels (defaults at what a drive engineer would set):
   constant ``overcurrent_filter_s`` (0: none), above ``overcurrent_factor`` · I_peak
   (1.25 · 400 A = 500 A for the BMW i3);
 - DC overvoltage: v_dc above ``overvoltage_factor`` · V_dc-max (1.15 · 670 V = 770.5 V);
-- DC undervoltage: v_dc below ``undervoltage_factor`` · V_dc-min (0.6 · 420 V = 252 V),
-  armed only once v_dc has been above that level (a bus still charging does not trip).
+- DC undervoltage: v_dc below ``undervoltage_factor`` · V_dc-min (0.7 · 420 V = 294 V),
+  armed only once v_dc has reached V_dc-min (a bus still starting up does not trip).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class ProtectionParams:
     overcurrent_factor: float = 1.25
     overcurrent_filter_s: float = 0.0
     overvoltage_factor: float = 1.15
-    undervoltage_factor: float = 0.6
+    undervoltage_factor: float = 0.7
     restart_after_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -95,6 +95,7 @@ class Protection:
         self.i_max = params.overcurrent_factor * machine.i_peak
         self.v_high = params.overvoltage_factor * bus.v_max
         self.v_low = params.undervoltage_factor * bus.v_min
+        self.v_arm = bus.v_min
         tau = params.overcurrent_filter_s
         self._alpha = 1.0 if tau == 0.0 else 1.0 - math.exp(-T_s / tau)
         self.reset()
@@ -110,7 +111,7 @@ class Protection:
         """Check the samples of time ``t`` (s); True while the gates are on."""
         i_peak = max(abs(i_abc[0]), abs(i_abc[1]), abs(i_abc[2]))
         self._i_filtered += self._alpha * (i_peak - self._i_filtered)
-        if v_dc > self.v_low:
+        if v_dc >= self.v_arm:
             self._uv_armed = True
         if not self.params.enabled:
             return True

@@ -1,0 +1,123 @@
+"""The fault library shipped in ``scenarios/faults/``: each scenario and what must happen.
+
+Every scenario obeys the rule of the library: a run that went beyond 1.25 · I_peak or
+left [V_dc-min, V_dc-max] says so — the protection tripped (and the trip is reported) or
+the metrics report lost regulation; nothing passes silently. With the NMPC as outer loop
+the current loop keeps |i_dq| ≤ 1.05 · I_peak, the modulator's saturation included.
+Then each scenario has its own expected outcome below.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import pytest
+
+from pmsg_nmpc import compute_metrics, load_scenario, run_scenario
+from pmsg_nmpc.scenario import shipped_faults
+
+I_PEAK, V_MIN, V_MAX = 400.0, 420.0, 670.0
+
+
+@cache
+def outcome(name: str) -> dict:
+    sc = load_scenario(f"faults/{name}")
+    return compute_metrics(run_scenario(sc), sc.plant_machine, sc.plant_bus)
+
+
+def causes(m: dict) -> list[str]:
+    return [trip["cause"] for trip in m["trips"]]
+
+
+def test_the_library_has_every_fault():
+    assert len(shipped_faults()) >= 14
+
+
+@pytest.mark.parametrize("name", [n.removeprefix("faults/") for n in shipped_faults()])
+def test_nothing_passes_silently(name):
+    m = outcome(name)
+    beyond = m["i_abs_max_A"] > 1.25 * I_PEAK
+    # (a start-up begins below V_dc-min: its own test checks the bus once it is up)
+    starts_low = load_scenario(f"faults/{name}").initial_state == "discharged"
+    outside = (m["v_dc_min_V"] < V_MIN and not starts_low) or m["v_dc_max_V"] > V_MAX
+    if beyond or outside:
+        assert m["trips"] or m["regulation_lost"], m
+    assert m["i_abs_max_A"] <= 1.05 * I_PEAK  # the NMPC's references stay in the circle
+
+
+# Recoverable faults: the bus stays inside its bounds, no trip, every event settles
+# within ±1 % (the bound in ms is the window to the next event or the end).
+RECOVERED = {
+    "load_rejection_62kw": 40.0,
+    "load_rejection_110kw": 40.0,
+    "speed_ramp_into_flux_weakening": None,
+    "mismatch_minus_20pct": 60.0,
+    "mismatch_plus_20pct": 60.0,
+    "sensor_noise_12bit": 10.0,
+    "current_sensor_offset": 10.0,
+    "unmeasured_load": 15.0,
+    "dead_time_3us": 10.0,
+    "external_source": 40.0,
+}
+
+
+@pytest.mark.parametrize("name", sorted(RECOVERED))
+def test_recoverable_faults_keep_the_bus(name):
+    m = outcome(name)
+    assert not m["trips"] and not m["regulation_lost"] and not m["ended_early"]
+    assert m["v_dc_min_V"] >= V_MIN and m["v_dc_max_V"] <= V_MAX
+    for event in m["events"]:
+        assert event["settling_time_ms"] is not None
+        assert event["settling_time_ms"] <= RECOVERED[name]
+    assert m["outer_fallbacks"] == 0
+
+
+# Faults the drive cannot ride through: the protection trips with the expected cause.
+TRIPPED = {
+    "overload_beyond_capability": "undervoltage",  # 160 kW > the 142 kW the machine gives
+    "weak_bus_collapse": "undervoltage",  # a constant-power load on 100 µF
+    "short_circuit_load": "undervoltage",  # 1 Ω: 540 A, more than the machine can feed
+    "speed_falling_under_load": "undervoltage",  # 60 kW is beyond reach below ≈ 2500 rpm
+    "small_capacitor_50uF": "overvoltage",  # the 0.5 ms NMPC cannot hold a 50 µF bus
+}
+
+
+@pytest.mark.parametrize("name", sorted(TRIPPED))
+def test_faults_beyond_reach_trip_and_say_why(name):
+    m = outcome(name)
+    assert causes(m)[:1] == [TRIPPED[name]]
+    assert m["regulation_lost"]
+
+
+def test_discharged_start_reaches_the_reference():
+    # From the diode-charged bus (√3 ω λ_m = 293 V at 7000 rpm) with a 5 kW load: within
+    # ±1 % of 540 V in ≤ 50 ms, without exceeding I_peak or V_dc-max, and then the
+    # 43.5 kW step settles.
+    sc = load_scenario("faults/discharged_start")
+    r = run_scenario(sc)
+    m = compute_metrics(r, sc.plant_machine, sc.plant_bus)
+    v, t = r["v_dc"], r["t"]
+    assert v[0] == pytest.approx(293.29, abs=0.01)
+    before_step = t < 0.06
+    outside = abs(v[before_step] - 540.0) > 5.4
+    reached = t[before_step][outside.nonzero()[0][-1] + 1]
+    assert reached <= 0.05
+    up = t >= reached
+    assert v[up].min() >= V_MIN  # once up, the bus stays up (the 43.5 kW step included)
+    assert m["i_abs_max_A"] <= I_PEAK * (1 + 1e-9) and m["v_dc_max_V"] <= V_MAX
+    assert not m["trips"] and not m["regulation_lost"]
+    assert m["events"][0]["settling_time_ms"] <= 10.0
+
+
+def test_cli_lists_the_library_and_runs_a_fault(tmp_path):
+    from typer.testing import CliRunner
+
+    from pmsg_nmpc.cli import app
+
+    listing = CliRunner().invoke(app, ["faults"])
+    assert listing.exit_code == 0 and "faults/short_circuit_load" in listing.output
+    out = tmp_path / "sc"
+    res = CliRunner().invoke(app, ["simulate", "faults/short_circuit_load", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "undervoltage at" in res.output  # the trip in the printed table
+    assert (out / "power_torque_speed.png").stat().st_size > 10_000
