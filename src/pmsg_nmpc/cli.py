@@ -366,6 +366,8 @@ def comparison_table(comparison: Comparison) -> Table:
         lost = _fmt(r.regulation_lost)
         if r.regulation_lost and r.regulation_lost_at_s is not None:
             lost = f"at {r.regulation_lost_at_s * 1e3:.1f} ms"
+        if r.trips:
+            lost += f"; trip: {', '.join(r.trips)}"
         if r.error:
             lost = f"error: {r.error}"
         table.add_row(

@@ -70,6 +70,7 @@ class ControllerMetrics:
     outer_solve_us_max: float | None
     outer_fallbacks: int
     wall_time_s: float | None
+    trips: tuple[str, ...] = ()
     error: str | None = None
 
 
@@ -141,6 +142,7 @@ def comparison_row(name: str, scenario: Scenario, result: SimResult) -> Controll
         outer_solve_us_max=solve["max"],
         outer_fallbacks=m["outer_fallbacks"],
         wall_time_s=m["wall_time_s"],
+        trips=tuple(f"{tr['cause']}@{tr['t_s']:g}s" for tr in m["trips"]),
     )
 
 
@@ -218,7 +220,7 @@ def csv_columns(comparison: Comparison) -> list[str]:
     cols += [
         "d_abs_max", "regulation_lost", "regulation_lost_at_s", "ended_early",
         "outer_solve_us_median", "outer_solve_us_p99", "outer_solve_us_max",
-        "outer_fallbacks", "wall_time_s", "error",
+        "outer_fallbacks", "wall_time_s", "trips", "error",
     ]  # fmt: skip
     return cols
 
@@ -228,7 +230,7 @@ def _csv_values(row: ControllerMetrics) -> list:
     values += [row.v_dc_min_V, row.v_dc_max_V, *row.settling_time_ms, *row.v_dc_dev_max_V]
     values += [row.d_abs_max, row.regulation_lost, row.regulation_lost_at_s, row.ended_early]
     values += [row.outer_solve_us_median, row.outer_solve_us_p99, row.outer_solve_us_max]
-    values += [row.outer_fallbacks, row.wall_time_s, row.error]
+    values += [row.outer_fallbacks, row.wall_time_s, " ".join(row.trips), row.error]
     return ["" if v is None else v for v in values]
 
 

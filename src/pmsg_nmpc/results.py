@@ -57,7 +57,8 @@ from pmsg_nmpc.sim import SimResult
 TIMESERIES_COLUMNS = (
     "t_s", "v_dc_V", "e_int_Vs", "i_d_A", "i_q_A", "i_d_ref_A", "i_q_ref_A", "d_d", "d_q",
     "i_a_A", "i_b_A", "i_c_A", "d_a", "d_b", "d_c", "i_load_A", "speed_rpm", "theta_rad",
-    "p_e_W", "torque_Nm",
+    "p_e_W", "torque_Nm", "v_dc_meas_V", "i_d_meas_A", "i_q_meas_A", "i_load_ctrl_A",
+    "gates_on",
 )  # fmt: skip
 
 
@@ -75,6 +76,7 @@ def timeseries_table(result: SimResult, machine: MachineParams) -> np.ndarray:
         [result[n] for n in names]
         + [i_abc, d_abc, result["i_load"], result["speed_rpm"], result["theta"]]
         + [electrical_power(i_d, i_q, omega_r, machine), torque(i_d, i_q, machine)]
+        + [result[n] for n in ("v_dc_meas", "i_d_meas", "i_q_meas", "i_load_ctrl", "gates_on")]
     )
 
 
