@@ -1,18 +1,22 @@
 """Sensitivity of the closed loop to a plant that is not the model.
 
     python studies/sensitivity.py [--cases case1,case2] [--model averaged]
+                                  [--integral] [--voltage-margin M]
 
 Every controller is designed from the nominal BMW i3 and bus; the plant gets one
 parameter changed by ±20 % (L_d, L_q, λ_m, r_s of the machine, C of the bus). Per run:
 the bus range, the largest dip after the events, the slowest ±1 % settling, the v_dc
 error at the end of each load level (the integral state's work), and the steady-state
 current against the plant's own optimum (the price of designing on the wrong model).
+``--integral`` turns on the current loop's integral action, ``--voltage-margin`` the
+NMPC's margin on the voltage ellipse (both off by default, as in the paper).
 Prints a Markdown table.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 from pmsg_nmpc import compute_metrics, load_scenario, optimal_currents, run_scenario
 
@@ -32,8 +36,12 @@ def level_rows(scenario, metrics):
     return rows
 
 
-def study(case: str, model: str, table: str, key: str, change: str):
+def study(case: str, model: str, table: str, key: str, change: str, integral: bool, margin: float):
     base = load_scenario(case).with_options(model=model)
+    base = base.with_options(
+        current_loop=replace(base.current_loop, integral_action=integral),
+        nmpc=replace(base.nmpc, voltage_margin=margin),
+    )
     field = "plant_machine_changes" if table == "machine" else "plant_bus_changes"
     scenario = base.with_options(**{field: ((key, change),)})
     result = run_scenario(scenario)
@@ -45,6 +53,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="case1,case2")
     ap.add_argument("--model", default="averaged")
+    ap.add_argument("--integral", action="store_true")
+    ap.add_argument("--voltage-margin", type=float, default=0.0)
     args = ap.parse_args()
     print(
         "| case | plant change | v_dc range (V) | largest dip (V) | slowest settling (ms) "
@@ -54,7 +64,9 @@ def main() -> None:
     for case in args.cases.split(","):
         for table, key in CHANGES:
             for change in ("-20%", "+20%"):
-                scenario, m = study(case, args.model, table, key, change)
+                scenario, m = study(
+                    case, args.model, table, key, change, args.integral, args.voltage_margin
+                )
                 levels = level_rows(scenario, m)
                 dips = [e["v_dc_dev_max_V"] for e in m["events"]]
                 settle = [e["settling_time_ms"] for e in m["events"]]

@@ -78,3 +78,42 @@ def test_case1_holds_the_bus_with_a_20_percent_wrong_model(table, key, change):
         power = 540.0 * load.current(540.0) + 540.0**2 / sc.plant_bus.R
         opt = optimal_currents(sc.plant_machine, 7000.0, power, level["v_dc_end_V"], True)
         assert 0.0 - 1e-3 <= level["i_abs_ss_A"] - opt.i_abs < 1.0
+
+
+# Case 2 at 81 kW sits on the voltage ellipse: a plant needing more voltage than the
+# model (λ_m +20 %, L_d −20 %) loses the bus with the paper's controller; the current
+# loop's integral action keeps it inside [420, 670] V (docs/robustness.md).
+@pytest.mark.parametrize("key, change", [("lambda_m", "+20%"), ("L_d", "-20%")])
+def test_case2_needs_the_current_loop_integrator_with_a_wrong_model(key, change):
+    from dataclasses import replace
+
+    base = load_scenario("case2").with_options(plant_machine_changes=((key, change),))
+    outcomes = {}
+    for integral in (False, True):
+        sc = base.with_options(current_loop=replace(base.current_loop, integral_action=integral))
+        outcomes[integral] = compute_metrics(run_scenario(sc), sc.plant_machine, sc.plant_bus)
+    assert outcomes[False]["regulation_lost"]
+    held = outcomes[True]
+    assert not held["regulation_lost"] and not held["trips"]
+    assert held["v_dc_min_V"] >= 420.0 and held["v_dc_max_V"] <= 670.0
+
+
+def test_the_voltage_margin_keeps_the_plan_inside_the_smaller_ellipse():
+    import numpy as np
+
+    from pmsg_nmpc.control.nmpc import Nmpc, NmpcParams
+
+    sc = load_scenario("case2")
+    w = sc.machine.omega_r(8000.0)
+    i_load = 81e3 / 540.0 - 540.0 / sc.bus.R
+    for margin in (0.0, 0.1):
+        nmpc = Nmpc(sc.machine, sc.bus, NmpcParams(voltage_margin=margin))
+        nmpc.step(540.0, i_load, w)
+        u, x = nmpc.plan.u, nmpc.plan.x
+        m = sc.machine
+        v_abs = w * np.hypot(m.L_q * u[:, 1], m.L_d * u[:, 0] + m.lambda_m)
+        # SQP tolerance 1e-6 on the scaled rows: 1e-3 V
+        assert np.all(v_abs <= (1.0 - margin) * 0.5 * x[:-1, 0] + 1e-3)
+        assert v_abs.max() >= (1.0 - margin) * 0.5 * 540.0 - 1.0  # it binds at 81 kW
+    with pytest.raises(ParameterError, match="voltage_margin"):
+        NmpcParams(voltage_margin=0.5)

@@ -42,7 +42,9 @@ from pmsg_nmpc.plant.bus import reduced_bus_derivative
 
 BACKENDS = ("codegen", "sqp", "ipopt")
 # The tuning fields that shape the NLP (the others choose how and how long it is solved).
-_NLP_FIELDS = ("T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic")
+_NLP_FIELDS = (
+    "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "voltage_margin",
+)  # fmt: skip
 WARM_STARTS = ("shift", "previous")
 # Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
 # twenty times the paper's N = 10 and far beyond the 0.5 ms period).
@@ -89,6 +91,12 @@ class NmpcParams:
         residuals of the NLP above); 1e-6 leaves u within ~1e-5 A of IPOPT's.
     ipopt_tol : float
         IPOPT's tolerance (the reference is solved tightly).
+    voltage_margin : float
+        Share of the voltage circle the plan leaves unused (dimensionless): the ellipse
+        is planned within (1 - margin) v_dc/2. 0 is the paper's; a margin keeps the
+        references feasible for a real machine that needs more voltage than the model
+        (a higher flux linkage, a lower L_d: docs/robustness.md), at the price of more
+        flux-weakening current where the voltage limit binds.
     """
 
     T_s: float = 0.5e-3
@@ -103,6 +111,7 @@ class NmpcParams:
     max_iter: int = 20
     tol: float = 1e-6
     ipopt_tol: float = 1e-10
+    voltage_margin: float = 0.0
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ParameterError:
@@ -131,6 +140,8 @@ class NmpcParams:
             raise bad("backend", f"one of {', '.join(BACKENDS)}")
         if self.warm_start not in WARM_STARTS:
             raise bad("warm_start", f"one of {', '.join(WARM_STARTS)}")
+        if not (is_number(self.voltage_margin) and 0.0 <= self.voltage_margin < 0.5):
+            raise bad("voltage_margin", "in [0, 0.5)")
         if self.time_budget is not None and not positive(self.time_budget):
             raise bad("time_budget", "None or a positive number (s)")
 
@@ -240,7 +251,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         ellipse = (
             (omega_r * m.L_q * u[1]) ** 2
             + (omega_r * (m.L_d * u[0] + m.lambda_m)) ** 2
-            - (0.5 * x[0]) ** 2
+            - ((1.0 - params.voltage_margin) * 0.5 * x[0]) ** 2
         ) * ellipse_scale
         ic = add_con(circle, -inf, 1.0)
         ie = add_con(ellipse, -inf, 0.0)
