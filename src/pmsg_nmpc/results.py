@@ -30,6 +30,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import errno
+import functools
 import hashlib
 import json
 import math
@@ -280,23 +281,20 @@ def _temporary_name(target: Path) -> Path:
 
 _AT_FDCWD = -100
 _RENAME_EXCHANGE = 2
-_renameat2_cache: list = []
 
 
+@functools.cache
 def _renameat2() -> Callable[..., int] | None:
     """libc's renameat2 (Linux, glibc 2.28+ / musl 1.2.4+), or None."""
-    if not _renameat2_cache:
-        fn = None
-        if sys.platform.startswith("linux"):
-            try:
-                fn = ctypes.CDLL(None, use_errno=True).renameat2
-                fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p]
-                fn.argtypes += [ctypes.c_uint]
-                fn.restype = ctypes.c_int
-            except (AttributeError, OSError):
-                fn = None
-        _renameat2_cache.append(fn)
-    return _renameat2_cache[0]
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    return fn
 
 
 def _exchange(a: Path, b: Path) -> bool:
