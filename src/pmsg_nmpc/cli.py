@@ -450,6 +450,44 @@ def show_library_messages() -> None:
     logger.setLevel(logging.INFO)
 
 
+@app.command()
+def sweep(
+    spec_file: Annotated[Path, typer.Argument(help="A sweep file (TOML, docs/envelope.md).")],
+    out: Annotated[Path, typer.Option("--out", help="Results folder (resumed if it exists).")],
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="Address of a running Dask scheduler (tcp://host:port)."),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", help="Local cluster: worker processes (default: one per core)."),
+    ] = None,
+    model: Annotated[
+        str | None, typer.Option("--model", help="Plant model of every run: averaged or switching.")
+    ] = None,
+) -> None:
+    """Run a sweep or Monte Carlo on Dask: one Parquet row per run under OUT/runs/, resumable."""
+    from pmsg_nmpc.sweep.command import sweep_main
+
+    try:
+        sweep_main(spec_file, out, scheduler, workers, model)
+    except PmsgNmpcError as exc:
+        fail(str(exc))
+
+
+@app.command("sweep-report")
+def sweep_report(
+    out: Annotated[Path, typer.Argument(help="A sweep's results folder.")],
+) -> None:
+    """Summary table and figures of a sweep's results folder, without rerunning."""
+    from pmsg_nmpc.sweep.command import report_main
+
+    try:
+        report_main(out)
+    except PmsgNmpcError as exc:
+        fail(str(exc))
+
+
 def main() -> None:
     """Console-script entry point."""
     show_library_messages()

@@ -2,19 +2,41 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import replace
 
-from pmsg_nmpc.control.current_loop import CurrentController, design_current_loop
+from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
+from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
 from pmsg_nmpc.control.load_observer import LoadObserver
-from pmsg_nmpc.control.optimal import max_deliverable_power
+from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_power
 from pmsg_nmpc.control.outer import OuterController, make_outer_controller
 from pmsg_nmpc.control.protection import Protection
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
+from pmsg_nmpc.params import MachineParams
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.sensors import Sensors
 from pmsg_nmpc.sim import Plant, SimResult, simulate
+
+# Per-process memos of the per-problem work that does not depend on the run: the inputs
+# are frozen (hashable) dataclasses and the results are only read. A sweep's worker runs
+# many scenarios with the same machine, tuning or speed: the SDP design (≈ 60 ms) and the
+# capability search (≈ 60 ms) are done once per distinct input instead of once per run.
+
+
+@functools.lru_cache(maxsize=64)
+def design_current_loop(machine: MachineParams, params: CurrentLoopParams) -> CurrentLoopDesign:
+    """``control.current_loop.design_current_loop``, memoised per process."""
+    return _design_current_loop(machine, params)
+
+
+@functools.lru_cache(maxsize=1024)
+def max_deliverable_power(
+    machine: MachineParams, speed_rpm: float, v_dc: float, include_rs: bool = False
+) -> float:
+    """``control.optimal.max_deliverable_power``, memoised per process."""
+    return _max_deliverable_power(machine, speed_rpm, v_dc, include_rs)
 
 
 def make_plant(scenario: Scenario) -> Plant:
