@@ -151,7 +151,7 @@ def _flatten_table(table: dict, where: str, leaf_keys: set[str], prefix: str = "
 
 def _grid_axis(path: str, value: Any, where: str) -> Axis:
     if isinstance(value, dict):  # {linspace = [a, b, n]}
-        spec = value.get("linspace")
+        spec: Any = value.get("linspace")
         ok = isinstance(spec, list) and len(spec) == 3 and all(map(is_number, spec))
         if set(value) != {"linspace"} or not ok or spec[2] != int(spec[2]) or spec[2] < 1:
             raise ParameterError(
