@@ -7,7 +7,8 @@ Case 1 (NMPC, averaged model, 0.1 s), the step's level over 45 → 80 kW. The se
 runs each point with ``pmsg_nmpc.sweep.run.run_serial`` (``run_scenario`` +
 ``compute_metrics``, the worker's own function) after one warm-up run; the sweep is
 ``run_sweep`` into a temporary folder (rows to Parquet as they arrive), timed from
-submission to the last row written, the cluster's start-up reported apart. Reports:
+submission to the last row written, after the same warm-up run on every worker (the
+cluster's start-up and that warm-up are reported apart). Reports:
 
 - ``speedup``: serial time / sweep time;
 - ``overhead_in_task``: Σ (task wall time − simulation wall time) / Σ simulation wall time
@@ -25,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pmsg_nmpc.sweep.run import dask_client, run_serial, run_sweep
+from pmsg_nmpc.sweep.run import dask_client, run_point, run_serial, run_sweep
 from pmsg_nmpc.sweep.spec import distinct, expand, parse_sweep
 
 
@@ -52,6 +53,9 @@ def main() -> None:
         t0 = time.perf_counter()
         with dask_client(workers=args.workers) as client:
             startup_s = time.perf_counter() - t0
+            t0 = time.perf_counter()  # the same warm-up on every worker
+            client.run(run_point, runs[0].scenario, runs[0].key)
+            warm_up_s = time.perf_counter() - t0
             outcome = run_sweep(spec, Path(tmp) / "out", client, runs)
         from pmsg_nmpc.sweep.store import read_rows
 
@@ -67,6 +71,8 @@ def main() -> None:
         "sweep_s": outcome.elapsed_s,
         "cluster_startup_s": startup_s,
         "speedup": serial_s / outcome.elapsed_s,
+        "worker_warm_up_s": warm_up_s,
+        "speedup_with_warm_up": serial_s / (outcome.elapsed_s + warm_up_s),
         "serial_overhead": (serial_s - serial_sim) / serial_sim,
         "overhead_in_task": (task - sim) / sim,
         "overhead_total": (outcome.elapsed_s * outcome.workers - sim) / sim,
@@ -78,7 +84,8 @@ def main() -> None:
     print(
         f"{result['runs']} runs: serial {serial_s:.1f} s, sweep on {outcome.workers} workers "
         f"{outcome.elapsed_s:.1f} s (+ {startup_s:.1f} s cluster start-up): "
-        f"{result['speedup']:.2f}x; overhead beyond the simulation: "
+        f"{result['speedup']:.2f}x ({result['speedup_with_warm_up']:.2f}x counting the workers' "
+        f"warm-up of {warm_up_s:.1f} s); overhead beyond the simulation: "
         f"{100 * result['overhead_in_task']:.1f} % in the task, "
         f"{100 * result['overhead_total']:.1f} % in all (serial loop "
         f"{100 * result['serial_overhead']:.1f} %); mean simulation {result['mean_sim_s']:.3f} s"
