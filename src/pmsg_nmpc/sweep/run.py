@@ -254,10 +254,10 @@ def run_sweep(
                 store.write_timeseries(key, TIMESERIES_COLUMNS, table)
                 outcome.timeseries.append(key)
             full = point_row(by_key[key], row)
-            if store.add(full):
+            if store.add(full):  # a new row (not the rerun of a worst run for its series)
                 outcome.computed.append(key)
-            if on_result is not None:
-                on_result(full)
+                if on_result is not None:
+                    on_result(full)
 
     futures: list[Any] = []
     try:
