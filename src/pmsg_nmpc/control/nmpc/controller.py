@@ -24,6 +24,7 @@ No exception escapes ``step`` for a numerical failure.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -101,7 +102,7 @@ class Nmpc:
         self.bus = bus
         self.params = params if params is not None else NmpcParams()
         self.T_s = self.params.T_s
-        self.problem: NmpcProblem = build_problem(machine, bus, self.params)
+        self.problem: NmpcProblem = _problem(machine, bus, self.params)
         self.backend: SolverBackend = _backend_with_fallback(self.problem, self.params)
         self.backend_name = self.backend.name
         self.reset()
@@ -222,6 +223,13 @@ class Nmpc:
 
 # (i_d, i_q, the solver's outcome if it ran, status, what was applied)
 _Answer = tuple[float, float, SolveOutcome | None, str, str]
+
+
+@functools.lru_cache(maxsize=32)
+def _problem(machine: MachineParams, bus: BusParams, params: NmpcParams) -> NmpcProblem:
+    # The NLP is a pure function of frozen inputs and only read afterwards: every
+    # controller of the same problem (a sweep's runs, the pre-roll of each run) shares it.
+    return build_problem(machine, bus, params)
 
 
 def _backend_with_fallback(problem: NmpcProblem, params: NmpcParams) -> SolverBackend:
