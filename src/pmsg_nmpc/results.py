@@ -327,7 +327,7 @@ def _install(new: Path, target: Path) -> Path | None:
     return None
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     """Flush a folder's entries to disk where the system allows it (best effort)."""
     if os.name != "posix":
         return
@@ -465,12 +465,12 @@ def write_atomically(
         json_writer(manifest)(tmp / MANIFEST)
         with (tmp / MANIFEST).open("rb") as fh:
             os.fsync(fh.fileno())
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         with guard.deferred():
             check_target(out_dir)  # the target may have changed while the run ran
             old = _install(tmp, target)
             tmp = old  # the previous result (or None), deleted below
-            _fsync_dir(parent)
+            fsync_dir(parent)
     finally:
         with guard.deferred():
             if tmp is not None:

@@ -38,7 +38,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pmsg_nmpc.params import ParameterError
-from pmsg_nmpc.results import json_safe
+from pmsg_nmpc.results import fsync_dir, json_safe
 
 RUNS = "runs"
 TIMESERIES = "timeseries"
@@ -51,19 +51,6 @@ def _fsync(path: Path) -> None:
         os.fsync(fh.fileno())
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def write_table_atomically(table: pa.Table, path: Path) -> None:
     """Write a Parquet file under a hidden temporary name beside ``path``, then rename it."""
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
@@ -74,7 +61,7 @@ def write_table_atomically(table: pa.Table, path: Path) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def write_json_atomically(obj: object, path: Path) -> None:
