@@ -25,13 +25,14 @@ def is_number(value: object) -> TypeGuard[float]:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _require(condition: bool, name: str, value: object, rule: str) -> None:
+def require(condition: bool, name: str, value: object, rule: str) -> None:
+    """ParameterError "name = value: must be rule" unless ``condition``."""
     if not condition:
         raise ParameterError(f"{name} = {value!r}: must be {rule}")
 
 
 def _check_number(name: str, value: object) -> None:
-    _require(is_number(value), name, value, "a finite number")
+    require(is_number(value), name, value, "a finite number")
 
 
 @dataclass(frozen=True)
@@ -76,14 +77,14 @@ class MachineParams:
             value = getattr(self, f.name)
             if f.name == "poles":
                 ok = isinstance(value, int) and not isinstance(value, bool)
-                _require(ok, "poles", value, "an integer")
-                _require(value > 0 and value % 2 == 0, "poles", value, "even and positive")
+                require(ok, "poles", value, "an integer")
+                require(value > 0 and value % 2 == 0, "poles", value, "even and positive")
                 continue
             _check_number(f.name, value)
             if f.name == "r_s":
-                _require(value >= 0, f.name, value, "non-negative (Ω)")
+                require(value >= 0, f.name, value, "non-negative (Ω)")
             else:
-                _require(value > 0, f.name, value, "positive")
+                require(value > 0, f.name, value, "positive")
 
     @property
     def pole_pairs(self) -> int:
@@ -127,8 +128,8 @@ class BusParams:
         for f in fields(self):
             value = getattr(self, f.name)
             _check_number(f.name, value)
-            _require(value > 0, f.name, value, "positive")
-        _require(
+            require(value > 0, f.name, value, "positive")
+        require(
             self.v_min < self.v_ref < self.v_max,
             "v_ref",
             self.v_ref,

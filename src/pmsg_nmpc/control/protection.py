@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
+from pmsg_nmpc.params import BusParams, MachineParams, is_number, require
 
 
 @dataclass(frozen=True)
@@ -53,21 +53,15 @@ class ProtectionParams:
     restart_after_s: float | None = None
 
     def __post_init__(self) -> None:
-        def require(ok: bool, name: str, rule: str) -> None:
-            if not ok:
-                raise ParameterError(f"{name} = {getattr(self, name)!r}: must be {rule}")
-
-        require(isinstance(self.enabled, bool), "enabled", "true or false")
+        require(isinstance(self.enabled, bool), "enabled", self.enabled, "true or false")
         for name in ("overcurrent_factor", "overvoltage_factor"):
             value = getattr(self, name)
-            require(is_number(value) and value >= 1.0, name, "a number ≥ 1")
-        value = self.undervoltage_factor
-        require(is_number(value) and 0.0 < value < 1.0, "undervoltage_factor", "in (0, 1)")
-        value = self.overcurrent_filter_s
-        require(is_number(value) and value >= 0.0, "overcurrent_filter_s", "≥ 0 (s)")
-        value = self.restart_after_s
-        ok = value is None or (is_number(value) and value > 0.0)
-        require(ok, "restart_after_s", "a positive number (s) or absent")
+            require(is_number(value) and value >= 1.0, name, value, "a number ≥ 1")
+        uv, tau, hold = self.undervoltage_factor, self.overcurrent_filter_s, self.restart_after_s
+        require(is_number(uv) and 0.0 < uv < 1.0, "undervoltage_factor", uv, "in (0, 1)")
+        require(is_number(tau) and tau >= 0.0, "overcurrent_filter_s", tau, "≥ 0 (s)")
+        ok = hold is None or (is_number(hold) and hold > 0.0)
+        require(ok, "restart_after_s", hold, "a positive number (s) or absent")
 
 
 @dataclass(frozen=True)
