@@ -65,13 +65,14 @@ def test_converges_to_a_constant_current_load_without_offset():
     est, true, v, obs = run(bus, lambda k: ConstantCurrentLoad(i_load), 1200)  # 30 ms
     assert v[-1] < 538.0  # the bus did move
     # From 0 A, 25 t_63 later. Tolerance 1e-5 A (1e-7 of the load): the only model errors
-    # left are the curvature of the currents within a sample and RK4 (measured 4e-7 A).
+    # left are the curvature of the currents within a sample and RK4 (measured 3.6e-6 A
+    # at the default 8000 rad/s).
     assert np.max(np.abs(est[-200:] - true[-200:])) < 1e-5
 
 
 def test_follows_a_constant_power_load_with_only_the_ramp_lag():
     # Constant power: the sagging bus (−100 V/s) makes i_L = P/v_dc rise at ≈ 17 A/s. An
-    # offset-free filter then trails by di_L/dt · ramp_lag (≈ 1 ms) and by nothing else.
+    # offset-free filter then trails by di_L/dt · ramp_lag (≈ 0.18 ms) and by nothing else.
     bus = BusParams(C=0.1)
     load = ConstantPowerLoad(540.0 * (balance_current(bus) + 10.0))
     est, true, v, obs = run(bus, lambda k: load, 1200)
@@ -82,8 +83,8 @@ def test_follows_a_constant_power_load_with_only_the_ramp_lag():
     # is the mid-sample value: hence half a sample less lag.
     expected = rate * (obs.ramp_lag - 0.5 * T_s)
     # 2 %: the ramp steepens slowly (the constant-power bus is unstable, τ ≈ 0.6 s), a
-    # second-order effect of ≈ lag/τ; measured 0.04 %. A constant offset of 0.3 mA (2 %
-    # of the ≈ 16 mA lag) would fail this.
+    # second-order effect of ≈ lag/τ; measured 0.04 %. A constant offset of 0.06 mA (2 %
+    # of the ≈ 2.8 mA lag) would fail this.
     assert est[-1] - true[-1] == pytest.approx(-expected, rel=0.02)
 
 
@@ -92,12 +93,12 @@ def test_follows_a_constant_power_load_with_only_the_ramp_lag():
 
 def test_design_follows_the_tuning_rule():
     bus = BusParams()
-    for bandwidth in (500.0, 1000.0, 1500.0, 2000.0):
+    for bandwidth in (500.0, 1000.0, 1500.0, 2000.0, 8000.0):
         p = LoadObserverParams(bandwidth=bandwidth)
         obs = LoadObserver(bus, p)
         omega_b = 0.75 * p.sigma_i / (bus.C * p.sigma_v)
         zeta = math.sqrt(2.0 + (omega_b / bandwidth) ** 2) / 2.0
-        # 1 %: the rule is the continuous-time limit; ω_o T_s ≤ 0.05 here.
+        # 1 %: the rule is the continuous-time limit; ω_o T_s ≤ 0.2 here.
         assert obs.natural_frequency == pytest.approx(bandwidth, rel=0.01)
         assert obs.damping == pytest.approx(zeta, rel=0.01)
         assert obs.ramp_lag == pytest.approx(2.0 * zeta / bandwidth, rel=0.01)
@@ -124,9 +125,9 @@ def test_step_is_followed_with_the_designed_t63():
     y = (est[n_step:] - i0) / 5.0  # y[0] is the sample at the step: nothing seen yet
     k = int(np.argmax(y >= T63))
     t63 = (k - 1 + (T63 - y[k - 1]) / (y[k] - y[k - 1])) * obs.params.T_s
-    # Design: 1.19 ms at 1500 rad/s. 1 % (0.5 sample): the plant differs from the model
-    # only by the currents' curvature within a sample; measured 1e-5 relative.
-    assert obs.t63 == pytest.approx(1.19e-3, rel=0.01)
+    # Design: 0.2076 ms at the default 8000 rad/s. 1 % (0.1 sample): the plant differs
+    # from the model only by the currents' curvature within a sample.
+    assert obs.t63 == pytest.approx(0.2076e-3, rel=0.01)
     assert t63 == pytest.approx(obs.t63, rel=0.01)
     assert est[-1] - true[-1] == pytest.approx(0.0, abs=1e-3)  # settled, 10 ms later
 
@@ -138,8 +139,8 @@ def test_rms_error_matches_the_kalman_prediction_when_its_model_holds():
     # The exact discrete bus (the filter's model) with a load doing the random walk the
     # filter assumes, white noise on v_dc and on both currents, |d| = 1 (so the current
     # noise enters the bridge current with the assumed (3/4) σ_i). 4 s after a 50 ms
-    # burn-in. Over eight seeds the ratio rms / predicted scattered by 0.6 % (one σ):
-    # tolerance ±3 % (5 σ).
+    # burn-in. Over eight seeds the ratio rms / predicted scattered by 0.5 % (one σ):
+    # tolerance ±3 % (6 σ).
     bus = BusParams()
     obs = LoadObserver(bus)
     p = obs.params
@@ -158,7 +159,7 @@ def test_rms_error_matches_the_kalman_prediction_when_its_model_holds():
         err[k] = i_L[k] - obs.i_L
         v = obs.a * v + obs.b * (i_bridge - i_L[k])
     rms = math.sqrt(float(np.mean(err[burn:] ** 2)))
-    assert obs.i_L_std == pytest.approx(0.178, rel=0.01)  # the design figure of the docs
+    assert obs.i_L_std == pytest.approx(2.135, rel=0.01)  # the design figure of the docs
     assert rms / obs.i_L_std == pytest.approx(1.0, abs=0.03)
 
 
@@ -167,7 +168,7 @@ def test_rms_error_under_a_constant_load_matches_the_noise_propagation():
     # random walk, so the error is what the fixed gains make of the sensor noise, from
     # the Lyapunov equation of the error dynamics — about half the Kalman figure, which
     # includes the assumed load walk. 1 s after a 50 ms burn-in; the ratio
-    # rms / predicted of five seeds scattered by 1.6 % (one σ): tolerance ±8 % (5 σ).
+    # rms / predicted of five seeds scattered by 0.8 % (one σ): tolerance ±8 % (10 σ).
     bus = BusParams()
     i0 = balance_current(bus)
     n, burn = 40_000, 2000

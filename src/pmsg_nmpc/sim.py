@@ -55,7 +55,7 @@ logger = logging.getLogger("pmsg_nmpc")
 if TYPE_CHECKING:
     import pandas as pd
 
-    from pmsg_nmpc.control.load_observer import LoadObserver
+    from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
     from pmsg_nmpc.control.protection import Protection, Trip
     from pmsg_nmpc.plant.switching import SwitchingRecord
     from pmsg_nmpc.sensors import Sensors
@@ -183,6 +183,7 @@ def simulate(
     *,
     sensors: Sensors | None = None,
     load_observer: LoadObserver | None = None,
+    load_feedforward: LoadFeedforward | None = None,
     protection: Protection | None = None,
     start_v_dc: float | None = None,
 ) -> SimResult:
@@ -199,7 +200,9 @@ def simulate(
     The controllers see what ``sensors`` report (None: the true signals). Without a
     load-current sensor, ``load_observer`` estimates i_L for the outer controller from the
     measured v_dc, currents and applied duties (the estimate of the previous sample: the
-    outer step comes before the duty of its own sample is known). ``protection`` checks
+    outer step comes before the duty of its own sample is known); ``load_feedforward``
+    turns the change of that estimate since the last outer step into extra q current at
+    every inner sample. ``protection`` checks
     the measured phase currents and v_dc every sample; a trip turns the gates off (the
     plant's diode-rectifier mode) and holds both controllers until it restarts them.
     ``start_v_dc`` (V) starts the run from a bus pre-charged to that voltage, currents
@@ -230,6 +233,8 @@ def simulate(
         # Steady start: the estimate has converged in the pre-roll; from a pre-charged bus
         # nothing is known yet.
         load_observer.reset(v_dc, first_load.at(0.0).current(v_dc) if n_pre else 0.0)
+    if load_feedforward is not None:
+        load_feedforward.reset()
     if protection is not None:
         protection.reset()
     x = np.array([v_dc, i_ref[0], i_ref[1]])
@@ -271,6 +276,8 @@ def simulate(
             was_on, gates = gates, protection.update(t, i_abc_m, v_m)
             if gates and not was_on:  # restart: both controllers start again from here
                 outer.reset()
+                if load_feedforward is not None:
+                    load_feedforward.reset()
                 d_pending = steady_state_duty(i_dq_m[0], i_dq_m[1], omega_ctrl, v_m, machine)
                 current_loop.reset(i_dq=i_dq_m, d_dq=d_pending)
         # The run ends (after the protection has seen the sample) where the bus is gone.
@@ -284,10 +291,15 @@ def simulate(
             i_d_ref, i_q_ref, st = outer.step(v_m, i_ctrl, omega_ctrl)
             i_ref = (i_d_ref, i_q_ref)
             e_int = st.e_int
+            if load_feedforward is not None:
+                load_feedforward.latch(i_ctrl, i_d_ref, omega_ctrl)
             if k >= 0:
                 stats.append(st)
+        i_ref_now = i_ref  # what the current loop is asked for this sample
         if gates:
-            d_new = current_loop.step(i_dq_m, v_m, omega_ctrl, i_ref)
+            if load_feedforward is not None:
+                i_ref_now = load_feedforward.reference(i_ref, i_ctrl, v_m)
+            d_new = current_loop.step(i_dq_m, v_m, omega_ctrl, i_ref_now)
             if current_loop.delay:
                 d_apply, d_pending = d_pending, d_new
             else:
@@ -300,7 +312,7 @@ def simulate(
             cast(RecordingPlant, plant).start_recording(0.0)
         if k >= 0:
             data[k] = (
-                t, v_dc, e_int, i_d, i_q, i_ref[0], i_ref[1], d_apply[0], d_apply[1],
+                t, v_dc, e_int, i_d, i_q, i_ref_now[0], i_ref_now[1], d_apply[0], d_apply[1],
                 theta, i_load, rpm, v_m, i_dq_m[0], i_dq_m[1], i_ctrl, float(gates),
             )  # fmt: skip
             if progress is not None and k % report_every == 0:

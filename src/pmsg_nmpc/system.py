@@ -8,7 +8,7 @@ from dataclasses import replace
 
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
 from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
-from pmsg_nmpc.control.load_observer import LoadObserver
+from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
 from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_power
 from pmsg_nmpc.control.outer import OuterController, make_outer_controller
 from pmsg_nmpc.control.protection import Protection
@@ -105,9 +105,10 @@ def run_scenario(
     if scenario.initial_state == "steady":
         check_initial_operating_point(scenario)
     machine, bus, T_s = scenario.machine, scenario.bus, scenario.current_loop.T_s
-    observer = None
+    observer = feedforward = None
     if not scenario.load_measured:
         observer = LoadObserver(bus, replace(scenario.load_observer, T_s=T_s))
+        feedforward = LoadFeedforward(machine)
     return simulate(
         make_plant(scenario),
         make_current_loop(scenario),
@@ -122,6 +123,7 @@ def run_scenario(
         record_switching=scenario.model == "switching",
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
         load_observer=observer,
+        load_feedforward=feedforward,
         protection=Protection(scenario.protection, machine, bus, T_s),
         start_v_dc=scenario.start_v_dc,
     )

@@ -30,7 +30,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from pmsg_nmpc.params import BusParams, ParameterError, is_number
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 
 # The bridge current is computed with |d| ≤ 1 (linear sine PWM): the current-sensor noise
 # enters it with at most this gain, (3/4)|d| σ_i ≤ (3/4) σ_i.
@@ -47,13 +47,14 @@ class LoadObserverParams:
     frequency ``bandwidth``. Its damping is ζ = √(2 + (ω_b/ω_o)²)/2 with
     ω_b = (3/4) σ_i / (C σ_v): 1/√2 when the current noise is negligible, more with it.
 
-    Recommended: ω_o between 500 and 2000 rad/s for the 0.5 ms outer period. Faster than
-    the bus-voltage loop (the NMPC settles in ≈ 3 ms), so that the estimate is not the
-    slowest part of the disturbance rejection; slow enough that the estimate's noise band
-    stays well below the outer loop's Nyquist frequency π/0.5 ms ≈ 6300 rad/s (little
-    noise is aliased into the 0.5 ms samples) and its noise small: the rms error grows
-    like ω_o^(3/2). Default 1500 rad/s: t_63 ≈ 1.2 ms (2.4 outer periods) and
-    ≈ 0.2 A rms on the BMW i3 bus (C = 1 mF) with the default noises.
+    Recommended: t_63 ≈ 1.75/ω_o at most half the outer period T_o, ω_o ≥ 3.5/T_o
+    (7000 rad/s for 0.5 ms), and ω_o T_s ≤ 0.2 (8000 rad/s for 25 µs). The estimate acts
+    at every inner sample through ``LoadFeedforward``, so until it has seen a load step
+    the bus drains unopposed: the faster the better, up to the noise, whose rms grows
+    like ω_o^(3/2) and reaches the q current amplified by v_dc/(∂P/∂i_q) (≈ 13 A per A
+    in case 1); at ω_o T_s ≤ 0.2 the discrete filter keeps the tuning rule within 1 %.
+    Default 8000 rad/s: t_63 = 0.21 ms and ≈ 2.1 A rms predicted error on the BMW i3 bus
+    (C = 1 mF) with the default noises (docs/load_observer.md).
 
     Parameters
     ----------
@@ -70,7 +71,7 @@ class LoadObserverParams:
         Sampling period of ``update`` (s), the inner period; positive.
     """
 
-    bandwidth: float = 1500.0
+    bandwidth: float = 8000.0
     sigma_v: float = 0.5
     sigma_i: float = 0.5
     T_s: float = 25e-6
@@ -96,6 +97,54 @@ class LoadObserverParams:
         """Random-walk intensity q of i_L (A/√s) that gives ``bandwidth`` on a bus of
         capacitance C (F): q = ω_o² C σ_v √T_s."""
         return self.bandwidth**2 * C * self.sigma_v * math.sqrt(self.T_s)
+
+
+class LoadFeedforward:
+    """The load estimate fed forward into the 25 µs current reference between outer steps.
+
+    The outer controller acts on the estimate only at its own samples (every 0.5 ms); a
+    load step just after one would drain the bus unopposed for a whole outer period
+    (34.7 A · 0.5 ms / 1 mF = 17.4 V in case 1). So at every inner sample the change of
+    the estimate since the last outer step, Δî_L, is turned into the q current that
+    delivers the extra power v_dc Δî_L to the bus, to first order about the outer
+    controller's reference (air-gap power, copper loss neglected):
+
+        Δi_q = v_dc Δî_L / (∂P_bus/∂i_q),   ∂P_bus/∂i_q = -(3/2) ω_r (λ_m + (L_d - L_q) i_d),
+
+    and the reference given to the current loop is (i_d*, i_q* + Δi_q), kept inside the
+    current circle |i| ≤ I_peak. At the next outer step Δî_L is zero again and the outer
+    controller plans from the new estimate. Built from the machine the controllers
+    believe in.
+    """
+
+    def __init__(self, machine: MachineParams) -> None:
+        self.machine = machine
+        self.reset()
+
+    def reset(self) -> None:
+        """Nothing to feed forward until the next outer step."""
+        self._i_L = math.nan
+        self._gain = 0.0  # ∂i_q/∂P_bus (A/W); 0: no feed-forward
+
+    def latch(self, i_L_estimate: float, i_d_ref: float, omega_r: float) -> None:
+        """At an outer step: the estimate it used (A), its i_d reference (A) and ω_r (rad/s)."""
+        m = self.machine
+        slope = -1.5 * omega_r * (m.lambda_m + (m.L_d - m.L_q) * i_d_ref)
+        # Near standstill (or a non-finite input) the slope says nothing: no feed-forward.
+        finite = math.isfinite(slope) and math.isfinite(i_L_estimate)
+        self._gain = 1.0 / slope if finite and abs(slope) > 1e-6 else 0.0
+        self._i_L = i_L_estimate
+
+    def reference(
+        self, i_ref: tuple[float, float], i_L_estimate: float, v_dc: float
+    ) -> tuple[float, float]:
+        """The current reference (A) for this inner sample, from the outer controller's."""
+        i_d, i_q = i_ref
+        extra = self._gain * v_dc * (i_L_estimate - self._i_L)
+        if not (self._gain and math.isfinite(extra)):
+            return i_ref
+        room = math.sqrt(max(self.machine.i_peak**2 - i_d * i_d, 0.0))
+        return i_d, min(max(i_q + extra, -room), room)
 
 
 class LoadObserver:
