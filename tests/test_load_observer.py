@@ -1,4 +1,5 @@
-"""Load-current observer: convergence, lag, noise against the Kalman prediction, bad input.
+"""Load-current observer: convergence, lag, noise against the Kalman prediction, bad input;
+the feed-forward of its estimate, and the closed loop without a load-current sensor.
 
 The plant runs at fixed duties: those that hold the case-1 currents (7000 rpm, 43.5 kW,
 with r_s) on a 540 V bus. The observer gets what a controller has: v_dc and the dq currents
@@ -11,13 +12,16 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_lyapunov
 
-from pmsg_nmpc.control.load_observer import LoadObserver, LoadObserverParams
+from pmsg_nmpc import compute_metrics, load_scenario, run_scenario
+from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver, LoadObserverParams
 from pmsg_nmpc.control.optimal import optimal_currents
 from pmsg_nmpc.params import BusParams, ParameterError, bmw_i3
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.plant.bus import averaged_bridge_current
 from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad
-from pmsg_nmpc.plant.machine import steady_state_duty
+from pmsg_nmpc.plant.machine import electrical_power, steady_state_duty
+from pmsg_nmpc.sim import simulate
+from pmsg_nmpc.system import make_current_loop, make_outer_loop, make_plant
 
 M = bmw_i3()
 W = M.omega_r(7000)
@@ -236,3 +240,57 @@ def test_bad_parameters_raise(kwargs):
 def test_boundary_parameters_are_accepted():
     assert LoadObserverParams(sigma_i=0.0).sigma_i == 0.0
     assert LoadObserverParams(bandwidth=0.5 / 25e-6).bandwidth == 20_000.0
+
+
+# --- (5) the feed-forward, and the closed loop without a load-current sensor ------------
+
+
+def test_feedforward_delivers_the_change_of_the_estimate():
+    ff = LoadFeedforward(M)
+    i_ref = (CASE1.i_d, CASE1.i_q)
+    assert ff.reference(i_ref, 100.0, 540.0) == i_ref  # nothing latched yet
+    ff.latch(100.0, CASE1.i_d, W)
+    assert ff.reference(i_ref, 100.0, 540.0) == i_ref  # the estimate has not moved
+    i_d, i_q = ff.reference(i_ref, 120.0, 540.0)
+    extra = -(electrical_power(i_d, i_q, W, M) - electrical_power(*i_ref, W, M))
+    # The air-gap power is linear in i_q at a fixed i_d: exact up to rounding (1e-9).
+    assert i_d == CASE1.i_d and i_q < CASE1.i_q
+    assert extra == pytest.approx(540.0 * 20.0, rel=1e-9)
+    # Never outside the current circle; nothing at standstill or after a reset.
+    i_d, i_q = ff.reference(i_ref, 1e4, 540.0)
+    assert math.hypot(i_d, i_q) == pytest.approx(M.i_peak, rel=1e-12)
+    ff.latch(100.0, CASE1.i_d, 0.0)
+    assert ff.reference(i_ref, 120.0, 540.0) == i_ref
+    ff.latch(100.0, CASE1.i_d, W)
+    ff.reset()
+    assert ff.reference(i_ref, 120.0, 540.0) == i_ref
+
+
+def _dip_and_settling(scenario, result):
+    event = compute_metrics(result, scenario.machine, scenario.bus)["events"][0]
+    return event["v_dc_dev_max_V"], event["settling_time_ms"]
+
+
+def test_unmeasured_load_dips_at_most_one_and_a_half_times_the_measured():
+    # Case 1's 34.7 A step. Target: without a load-current sensor the dip is within 1.5 ×
+    # the measured-load dip and the bus is back within ±1 % in ≤ 15 ms.
+    measured = load_scenario("case1")
+    observed = measured.with_options(load_measured=False)
+    dip_measured, _ = _dip_and_settling(measured, run_scenario(measured))
+    dip_observed, settling = _dip_and_settling(observed, run_scenario(observed))
+    assert dip_observed <= 1.5 * dip_measured
+    assert settling is not None and settling <= 15.0
+    # Without the feed-forward nothing acts on the step before the next outer sample: it
+    # drains ΔI·T_o/C = 17.4 V in that period alone (the bus current balance, exact up to
+    # the bleeder's change), more than 1.4 × the measured dip.
+    obs = LoadObserver(observed.bus, observed.load_observer)
+    result = simulate(
+        make_plant(observed), make_current_loop(observed), make_outer_loop(observed),
+        observed.machine, observed.bus, observed.speed.rpm, observed.load, observed.duration,
+        load_observer=obs,
+    )  # fmt: skip
+    dip_without, _ = _dip_and_settling(observed, result)
+    step = (62.25e3 - 43.5e3) / 540.0
+    bound = step * measured.nmpc.T_s / measured.bus.C
+    assert dip_measured < bound < dip_without
+    assert dip_observed < bound

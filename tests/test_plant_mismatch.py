@@ -117,19 +117,3 @@ def test_the_voltage_margin_keeps_the_plan_inside_the_smaller_ellipse():
         assert v_abs.max() >= (1.0 - margin) * 0.5 * 540.0 - 1.0  # it binds at 81 kW
     with pytest.raises(ParameterError, match="voltage_margin"):
         NmpcParams(voltage_margin=0.5)
-
-
-def test_an_unmeasured_load_step_costs_at_least_one_outer_period_of_sag():
-    # With the load measured, the NMPC acts on a step at the sample it happens. Without a
-    # sensor nothing can act before the next outer sample: the 34.7 A step of case 1
-    # drains ΔI·T_o/C = 17.4 V in that period alone (the bus current balance, exact up to
-    # the bleeder's change), more than the whole measured-load dip (12.4 V).
-    measured = load_scenario("case1")
-    observed = measured.with_options(load_measured=False)
-    dips = {}
-    for name, sc in (("measured", measured), ("observed", observed)):
-        m = compute_metrics(run_scenario(sc), sc.machine, sc.bus)
-        dips[name] = m["events"][0]["v_dc_dev_max_V"]
-    step = (62.25e3 - 43.5e3) / 540.0
-    bound = step * measured.nmpc.T_s / measured.bus.C
-    assert dips["measured"] < bound < dips["observed"]
