@@ -1,7 +1,7 @@
 """Sensitivity of the closed loop to a plant that is not the model.
 
     python studies/sensitivity.py [--cases case1,case2] [--model averaged]
-                                  [--integral] [--voltage-margin M]
+                                  [--integral] [--voltage-margin M] [--learn-voltage]
 
 Every controller is designed from the nominal BMW i3 and bus; the plant gets one
 parameter changed by ±20 % (L_d, L_q, λ_m, r_s of the machine, C of the bus). Per run:
@@ -9,7 +9,8 @@ the bus range, the largest dip after the events, the slowest ±1 % settling, the
 error at the end of each load level (the integral state's work), and the steady-state
 current against the plant's own optimum (the price of designing on the wrong model).
 ``--integral`` turns on the current loop's integral action, ``--voltage-margin`` the
-NMPC's margin on the voltage ellipse (both off by default, as in the paper).
+NMPC's margin on the voltage ellipse, ``--learn-voltage`` the NMPC's ellipse scaled by the
+measured voltage requirement (all off by default, as in the paper).
 Prints a Markdown table.
 """
 
@@ -36,11 +37,20 @@ def level_rows(scenario, metrics):
     return rows
 
 
-def study(case: str, model: str, table: str, key: str, change: str, integral: bool, margin: float):
+def study(
+    case: str,
+    model: str,
+    table: str,
+    key: str,
+    change: str,
+    integral: bool,
+    margin: float,
+    learn: bool,
+):
     base = load_scenario(case).with_options(model=model)
     base = base.with_options(
         current_loop=replace(base.current_loop, integral_action=integral),
-        nmpc=replace(base.nmpc, voltage_margin=margin),
+        nmpc=replace(base.nmpc, voltage_margin=margin, learn_voltage=learn),
     )
     field = "plant_machine_changes" if table == "machine" else "plant_bus_changes"
     scenario = base.with_options(**{field: ((key, change),)})
@@ -55,6 +65,7 @@ def main() -> None:
     ap.add_argument("--model", default="averaged")
     ap.add_argument("--integral", action="store_true")
     ap.add_argument("--voltage-margin", type=float, default=0.0)
+    ap.add_argument("--learn-voltage", action="store_true")
     args = ap.parse_args()
     print(
         "| case | plant change | v_dc range (V) | largest dip (V) | slowest settling (ms) "
@@ -65,7 +76,14 @@ def main() -> None:
         for table, key in CHANGES:
             for change in ("-20%", "+20%"):
                 scenario, m = study(
-                    case, args.model, table, key, change, args.integral, args.voltage_margin
+                    case,
+                    args.model,
+                    table,
+                    key,
+                    change,
+                    args.integral,
+                    args.voltage_margin,
+                    args.learn_voltage,
                 )
                 levels = level_rows(scenario, m)
                 dips = [e["v_dc_dev_max_V"] for e in m["events"]]

@@ -117,3 +117,61 @@ def test_the_voltage_margin_keeps_the_plan_inside_the_smaller_ellipse():
         assert v_abs.max() >= (1.0 - margin) * 0.5 * 540.0 - 1.0  # it binds at 81 kW
     with pytest.raises(ParameterError, match="voltage_margin"):
         NmpcParams(voltage_margin=0.5)
+
+
+# The learnt voltage requirement (``[nmpc] learn_voltage``) with the current loop's
+# integral action: every single ±20 % change of case 2 keeps the bus inside its bounds,
+# settles every event, and ends the 81 kW level near the plant's optimum.
+@pytest.mark.parametrize("table, key, change", CHANGES)
+def test_case2_holds_every_20_percent_error_with_the_learnt_voltage(table, key, change):
+    from dataclasses import replace
+
+    base = load_scenario("case2")
+    field = "plant_machine_changes" if table == "machine" else "plant_bus_changes"
+    sc = base.with_options(
+        current_loop=replace(base.current_loop, integral_action=True),
+        nmpc=replace(base.nmpc, learn_voltage=True),
+        **{field: ((key, change),)},
+    )
+    m = compute_metrics(run_scenario(sc), sc.plant_machine, sc.plant_bus)
+    assert not m["regulation_lost"] and not m["trips"]
+    assert m["v_dc_min_V"] >= 420.0 and m["v_dc_max_V"] <= 670.0
+    assert all(e["settling_time_ms"] is not None for e in m["events"])
+    for level in m["levels"]:
+        # 40 ms levels: the integral state has 0.04 V left at the worst (measured 0.038 V,
+        # L_q +20 %); the held level below goes to zero.
+        assert abs(level["v_dc_end_V"] - sc.bus.v_ref) < 0.1
+        load = sc.load.at(level["t_start_s"])
+        power = 540.0 * load.current(540.0) + 540.0**2 / sc.plant_bus.R
+        opt = optimal_currents(sc.plant_machine, 8000.0, power, level["v_dc_end_V"], True)
+        # Measured at most 0.97 A above the plant's optimum (L_q −20 % at 81 kW); with
+        # κ = 1 the same plants carry up to 11.8 A more.
+        assert level["i_abs_ss_A"] - opt.i_abs < 1.5
+
+
+# Held at 81 kW, a plant needing more voltage than the model limit-cycles on the voltage
+# limit with κ = 1 (L_d −20 %: ±18 V; L_q +20 %: ±58 V, in the last 100 ms of 260 ms);
+# with the learnt voltage requirement the bus settles at 540 V.
+@pytest.mark.parametrize("key, change", [("L_d", "-20%"), ("L_q", "+20%")])
+def test_the_learnt_voltage_ends_the_limit_cycle_on_the_voltage_limit(key, change):
+    from dataclasses import replace
+
+    from pmsg_nmpc.plant.loads import LoadProfile
+
+    base = load_scenario("case2")
+    held = base.with_options(
+        load=LoadProfile(base.load.segments[:2]),  # 34 kW, then 81 kW from 40 ms on
+        duration=0.3,
+        plant_machine_changes=((key, change),),
+        current_loop=replace(base.current_loop, integral_action=True),
+    )
+    swing = {}
+    for learn in (False, True):
+        sc = held.with_options(nmpc=replace(held.nmpc, learn_voltage=learn))
+        result = run_scenario(sc)
+        tail = result["v_dc"][result["t"] > 0.2]
+        swing[learn] = float(max(abs(tail - 540.0)))
+    assert swing[False] > 10.0
+    # Zero steady-state error: measured below 0.1 mV; 1 mV leaves room for the solver's
+    # 1e-6 tolerance, not for a cycle.
+    assert swing[True] < 1e-3

@@ -57,6 +57,7 @@ if TYPE_CHECKING:
 
     from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
     from pmsg_nmpc.control.protection import Protection, Trip
+    from pmsg_nmpc.control.voltage_scale import VoltageScale
     from pmsg_nmpc.plant.switching import SwitchingRecord
     from pmsg_nmpc.sensors import Sensors
 
@@ -184,6 +185,7 @@ def simulate(
     sensors: Sensors | None = None,
     load_observer: LoadObserver | None = None,
     load_feedforward: LoadFeedforward | None = None,
+    voltage_scale: VoltageScale | None = None,
     protection: Protection | None = None,
     start_v_dc: float | None = None,
 ) -> SimResult:
@@ -202,7 +204,9 @@ def simulate(
     measured v_dc, currents and applied duties (the estimate of the previous sample: the
     outer step comes before the duty of its own sample is known); ``load_feedforward``
     turns the change of that estimate since the last outer step into extra q current at
-    every inner sample. ``protection`` checks
+    every inner sample. ``voltage_scale`` (the NMPC's estimate of how much more voltage
+    the machine needs than its model) is updated every sample from the measured currents
+    and v_dc and the duty applied over the interval before. ``protection`` checks
     the measured phase currents and v_dc every sample; a trip turns the gates off (the
     plant's diode-rectifier mode) and holds both controllers until it restarts them.
     ``start_v_dc`` (V) starts the run from a bus pre-charged to that voltage, currents
@@ -233,12 +237,12 @@ def simulate(
         # Steady start: the estimate has converged in the pre-roll; from a pre-charged bus
         # nothing is known yet.
         load_observer.reset(v_dc, first_load.at(0.0).current(v_dc) if n_pre else 0.0)
-    if load_feedforward is not None:
-        load_feedforward.reset()
-    if protection is not None:
-        protection.reset()
+    for block in (load_feedforward, voltage_scale, protection):
+        if block is not None:
+            block.reset()
     x = np.array([v_dc, i_ref[0], i_ref[1]])
     rotate = sensors is not None and not sensors.params.angle.is_ideal
+    d_before = d_pending  # the duty applied over the interval before the first sample
 
     v_pre = np.full(n_pre, np.nan)  # v_dc over the full pre-roll: did it settle?
     data = np.full((n_run, len(COLUMNS)), np.nan)
@@ -276,8 +280,9 @@ def simulate(
             was_on, gates = gates, protection.update(t, i_abc_m, v_m)
             if gates and not was_on:  # restart: both controllers start again from here
                 outer.reset()
-                if load_feedforward is not None:
-                    load_feedforward.reset()
+                for block in (load_feedforward, voltage_scale):
+                    if block is not None:
+                        block.reset()
                 d_pending = steady_state_duty(i_dq_m[0], i_dq_m[1], omega_ctrl, v_m, machine)
                 current_loop.reset(i_dq=i_dq_m, d_dq=d_pending)
         # The run ends (after the protection has seen the sample) where the bus is gone.
@@ -287,6 +292,8 @@ def simulate(
                 lost_at = max(t, 0.0)
             break
         i_ctrl = i_load_m if load_observer is None else load_observer.i_L
+        if voltage_scale is not None and gates:
+            voltage_scale.update(i_dq_m, v_m, d_before, omega_ctrl)
         if k % ratio == 0 and gates:
             i_d_ref, i_q_ref, st = outer.step(v_m, i_ctrl, omega_ctrl)
             i_ref = (i_d_ref, i_q_ref)
@@ -306,6 +313,7 @@ def simulate(
                 d_apply = d_new
         else:
             d_apply = d_pending = (0.0, 0.0)
+        d_before = d_apply
         if load_observer is not None:
             load_observer.update(v_m, i_dq_m, d_apply)
         if k == 0 and record_switching:

@@ -12,6 +12,7 @@ from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
 from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_power
 from pmsg_nmpc.control.outer import OuterController, make_outer_controller
 from pmsg_nmpc.control.protection import Protection
+from pmsg_nmpc.control.voltage_scale import VoltageScale
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
 from pmsg_nmpc.params import MachineParams
 from pmsg_nmpc.plant.averaged import AveragedPlant
@@ -61,14 +62,18 @@ def make_current_loop(scenario: Scenario) -> CurrentController:
     )
 
 
-def make_outer_loop(scenario: Scenario, controller: str | None = None) -> OuterController:
-    """The outer controller ("nmpc", "pi-id0" or "pi-mtpa"; default: the scenario's)."""
+def make_outer_loop(
+    scenario: Scenario, controller: str | None = None, voltage_scale: VoltageScale | None = None
+) -> OuterController:
+    """The outer controller ("nmpc", "pi-id0" or "pi-mtpa"; default: the scenario's);
+    ``voltage_scale`` is the NMPC's estimate of κ when it learns the voltage."""
     return make_outer_controller(
         controller or scenario.controller,
         scenario.machine,
         scenario.bus,
         nmpc=scenario.nmpc,
         pi=scenario.pi,
+        voltage_scale=voltage_scale,
     )
 
 
@@ -109,10 +114,14 @@ def run_scenario(
     if not scenario.load_measured:
         observer = LoadObserver(bus, replace(scenario.load_observer, T_s=T_s))
         feedforward = LoadFeedforward(machine)
+    name = controller or scenario.controller
+    voltage_scale = None
+    if name == "nmpc" and scenario.nmpc.learn_voltage:
+        voltage_scale = VoltageScale(machine, T_s)
     return simulate(
         make_plant(scenario),
         make_current_loop(scenario),
-        make_outer_loop(scenario, controller),
+        make_outer_loop(scenario, controller, voltage_scale),
         scenario.plant_machine,
         scenario.plant_bus,
         scenario.speed.rpm,
@@ -124,6 +133,7 @@ def run_scenario(
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
         load_observer=observer,
         load_feedforward=feedforward,
+        voltage_scale=voltage_scale,
         protection=Protection(scenario.protection, machine, bus, T_s),
         start_v_dc=scenario.start_v_dc,
     )

@@ -19,6 +19,7 @@ from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 if TYPE_CHECKING:
     from pmsg_nmpc.control.baselines import PiParams
     from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+    from pmsg_nmpc.control.voltage_scale import VoltageScale
 
 OUTER_CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa")
 
@@ -74,11 +75,13 @@ def make_outer_controller(
     bus: BusParams,
     nmpc: NmpcParams | None = None,
     pi: PiParams | None = None,
+    voltage_scale: VoltageScale | None = None,
 ) -> OuterController:
     """The outer controller called ``name`` (one of ``OUTER_CONTROLLERS``).
 
     ``nmpc`` tunes the NMPC and sets the outer period T_s of every controller (the
-    baselines run at the same period); ``pi`` tunes the baselines.
+    baselines run at the same period); ``pi`` tunes the baselines; ``voltage_scale``
+    is the NMPC's estimate of κ (with ``nmpc.learn_voltage``; the baselines do not use it).
     """
     from pmsg_nmpc.control.nmpc.formulation import NmpcParams
 
@@ -86,7 +89,7 @@ def make_outer_controller(
     if name == "nmpc":
         from pmsg_nmpc.control.nmpc.controller import Nmpc
 
-        return Nmpc(machine, bus, nmpc)
+        return Nmpc(machine, bus, nmpc, voltage_scale)
     if name in ("pi-id0", "pi-mtpa"):
         from pmsg_nmpc.control.baselines import Id0Allocation, MtpaAllocation, PiBaseline
 

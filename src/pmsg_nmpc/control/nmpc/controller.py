@@ -41,6 +41,7 @@ from pmsg_nmpc.control.nmpc.codegen import CodegenError
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem, build_problem
 from pmsg_nmpc.control.optimal import deliverable_optimum
 from pmsg_nmpc.control.outer import OuterStats
+from pmsg_nmpc.control.voltage_scale import VoltageScale
 from pmsg_nmpc.params import BusParams, MachineParams
 
 
@@ -82,6 +83,10 @@ class Nmpc:
         Bus data (C, R, v_ref and the bounds v_min, v_max).
     params : NmpcParams
         Tuning and backend.
+    voltage_scale : VoltageScale or None
+        With ``params.learn_voltage``: the estimate of κ, the ratio of the voltage the
+        machine needs to the model's, read at every step (whoever runs the current loop
+        updates it every inner sample). None: κ = 1.
 
     Attributes
     ----------
@@ -96,9 +101,14 @@ class Nmpc:
     """
 
     def __init__(
-        self, machine: MachineParams, bus: BusParams, params: NmpcParams | None = None
+        self,
+        machine: MachineParams,
+        bus: BusParams,
+        params: NmpcParams | None = None,
+        voltage_scale: VoltageScale | None = None,
     ) -> None:
         self.machine = machine
+        self.voltage_scale = voltage_scale
         self.bus = bus
         self.params = params if params is not None else NmpcParams()
         self.T_s = self.params.T_s
@@ -120,7 +130,8 @@ class Nmpc:
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
         """Current references (A) for the measured bus voltage v_dc (V), load current
         i_L (A) and electrical speed omega_r (rad/s); then e_int is integrated."""
-        meas = np.array([v_dc, self.e_int, i_L, omega_r], dtype=float)  # the NLP's p
+        kappa = self.voltage_scale.value if self.voltage_scale is not None else 1.0
+        meas = np.array([v_dc, self.e_int, i_L, omega_r, kappa], dtype=float)  # the NLP's p
         i_d, i_q, outcome, status, applied = self._solve(meas)
         if math.isfinite(v_dc):  # a bad sample must not poison the integral state
             self.e_int += self.T_s * (self.bus.v_ref - v_dc)
@@ -206,7 +217,7 @@ class Nmpc:
         return *self._last_u, outcome, failure, "hold"
 
     def _static_optimum(self, meas: np.ndarray) -> tuple[float, float] | None:
-        v_dc, _, i_load, omega_r = (float(x) for x in meas)
+        v_dc, _, i_load, omega_r = (float(x) for x in meas[:4])
         if not (np.isfinite(meas).all() and omega_r > 0 and v_dc > 0):
             return None
         power = v_dc * i_load + v_dc**2 / self.bus.R

@@ -11,20 +11,22 @@ Cost: Σ_{k<N} (x_k - x_ref)ᵀ Q (x_k - x_ref) + u_kᵀ R u_k + (x_N - x_ref)�
 plus the slack penalty; x_ref = (v*, 0).
 
 Constraints, k = 0..N-1: current circle |u_k|² ≤ I_peak² and voltage ellipse
-(ω L_q u_2)² + (ω (L_d u_1 + λ_m))² ≤ (x_{1,k}/2)² (the paper's, r_s neglected; at k = 0
-x_{1,0} is the measured v_dc). The bus bounds V_min ≤ x_{1,k} ≤ V_max, k = 1..N (the
-terminal state included), are soft, with one row per stage: with the band's centre
-c = (V_min + V_max)/2 and half-width h = (V_max - V_min)/2, the bounds are
-(x_{1,k} - c)² ≤ h², softened to ((x_{1,k} - c)² - h²) / (2h) ≤ s_k, s_k ≥ 0, with the
-exact (linear) plus quadratic penalty ρ₁ s_k + ρ₂ s_k². The row's gradient is ±1 at the
-bounds, so for a violation δ_k the tight slack is s_k = δ_k + δ_k²/(2h) ≈ δ_k. The NLP
-is feasible from any measured state, and whenever the hard-bounded problem is feasible
-(with bound multipliers below ρ₁) its solution is unchanged, s = 0.
+κ² ((ω L_q u_2)² + (ω (L_d u_1 + λ_m))²) ≤ (x_{1,k}/2)² (the paper's, r_s neglected, with
+κ = 1; at k = 0 x_{1,0} is the measured v_dc). κ is the ratio of the voltage the machine
+really needs to the model's (``control/voltage_scale.py``, with ``learn_voltage``).
+The bus bounds V_min ≤ x_{1,k} ≤ V_max, k = 1..N (the terminal state included), are
+soft, with one row per stage: with the band's centre c = (V_min + V_max)/2 and
+half-width h = (V_max - V_min)/2, the bounds are (x_{1,k} - c)² ≤ h², softened to
+((x_{1,k} - c)² - h²) / (2h) ≤ s_k, s_k ≥ 0, with the exact (linear) plus quadratic
+penalty ρ₁ s_k + ρ₂ s_k². The row's gradient is ±1 at the bounds, so for a violation δ_k
+the tight slack is s_k = δ_k + δ_k²/(2h) ≈ δ_k. The NLP is feasible from any measured
+state, and whenever the hard-bounded problem is feasible (with bound multipliers below
+ρ₁) its solution is unchanged, s = 0.
 
 Multiple shooting, variables ordered stage by stage (u_0 | s_1 x_1 u_1 | ... | s_N x_N),
 constraints likewise, so the KKT matrices are banded and the shift of a solution by one
 stage is a fixed permutation. x_0 is not a variable: the measured state enters through
-the parameter vector p = (v_dc, e_int, i_L, ω_r), the only thing that changes from call
+the parameter vector p = (v_dc, e_int, i_L, ω_r, κ), the only thing that changes from call
 to call. The circle and the ellipse are scaled to be O(1) (divided by I_peak² and
 (v*/2)²).
 """
@@ -97,6 +99,12 @@ class NmpcParams:
         references feasible for a real machine that needs more voltage than the model
         (a higher flux linkage, a lower L_d: docs/robustness.md), at the price of more
         flux-weakening current where the voltage limit binds.
+    learn_voltage : bool
+        Plan on the voltage ellipse of the machine as measured: the ratio κ of the
+        voltage the current loop applies to the voltage the model needs for the measured
+        currents (``VoltageScale``), instead of κ = 1 (the paper's). With the current
+        loop's integral action it holds the bus with 20 % errors of λ_m, L_d or L_q where
+        the voltage limit binds (docs/robustness.md).
     """
 
     T_s: float = 0.5e-3
@@ -112,6 +120,7 @@ class NmpcParams:
     tol: float = 1e-6
     ipopt_tol: float = 1e-10
     voltage_margin: float = 0.0
+    learn_voltage: bool = False
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ParameterError:
@@ -142,6 +151,8 @@ class NmpcParams:
             raise bad("warm_start", f"one of {', '.join(WARM_STARTS)}")
         if not (is_number(self.voltage_margin) and 0.0 <= self.voltage_margin < 0.5):
             raise bad("voltage_margin", "in [0, 0.5)")
+        if not isinstance(self.learn_voltage, bool):
+            raise bad("learn_voltage", "true or false")
         if self.time_budget is not None and not positive(self.time_budget):
             raise bad("time_budget", "None or a positive number (s)")
 
@@ -153,7 +164,7 @@ class NmpcProblem:
     Attributes
     ----------
     nlp : dict
-        CasADi NLP {"x", "p", "f", "g"} (SX); p = (v_dc, e_int, i_L, ω_r).
+        CasADi NLP {"x", "p", "f", "g"} (SX); p = (v_dc, e_int, i_L, ω_r, κ).
     lbw, ubw, lbg, ubg : numpy.ndarray
         Variable and constraint bounds (constant: only p changes between calls).
     idx_x : numpy.ndarray
@@ -206,8 +217,8 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     m, N, T_s = machine, params.N, params.T_s
     q_v, q_e = params.Q_diag
     r_d, r_q = params.R_diag
-    p = ca.SX.sym("p", 4)
-    v_meas, e_meas, i_load, omega_r = p[0], p[1], p[2], p[3]
+    p = ca.SX.sym("p", 5)
+    v_meas, e_meas, i_load, omega_r, kappa = p[0], p[1], p[2], p[3], p[4]
 
     w: list[ca.SX] = []
     lbw: list[float] = []
@@ -249,8 +260,8 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         cost += stage_cost(x) + r_d * u[0] ** 2 + r_q * u[1] ** 2
         circle = (u[0] ** 2 + u[1] ** 2) * circle_scale
         ellipse = (
-            (omega_r * m.L_q * u[1]) ** 2
-            + (omega_r * (m.L_d * u[0] + m.lambda_m)) ** 2
+            (kappa * omega_r * m.L_q * u[1]) ** 2
+            + (kappa * omega_r * (m.L_d * u[0] + m.lambda_m)) ** 2
             - ((1.0 - params.voltage_margin) * 0.5 * x[0]) ** 2
         ) * ellipse_scale
         ic = add_con(circle, -inf, 1.0)
