@@ -53,6 +53,7 @@ RECOVERED = {
     "speed_ramp_into_flux_weakening": None,
     "mismatch_minus_20pct": 60.0,
     "mismatch_plus_20pct": 60.0,
+    "mismatch_voltage_limit_learnt": 40.0,
     "sensor_noise_12bit": 10.0,
     "current_sensor_offset": 10.0,
     "unmeasured_load": 15.0,
