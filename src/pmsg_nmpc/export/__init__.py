@@ -1,0 +1,6 @@
+"""The controller outside Python: a standalone C library (``export_c``), its
+software-in-the-loop check (``sil``) and an FMI 2.0 co-simulation FMU (``fmu``)."""
+
+from pmsg_nmpc.export.c_library import ExportedLibrary, ExportError, check_exportable, export_c
+
+__all__ = ["ExportError", "ExportedLibrary", "check_exportable", "export_c"]

@@ -1,0 +1,355 @@
+"""``export-c``: the whole controller of a scenario as a standalone C99 library.
+
+The library is written from the designed Python objects, not from their control flow:
+the current loop's per-axis gains, observer gains and model (``CurrentLoopDesign``), the
+NMPC's NLP and its layout (``formulation.build_problem``) with the CasADi-generated
+sqpmethod + qrqp solver of the ``codegen`` backend (the same options, the same patches
+of ``codegen.patch_source``), and the protection's trip levels. ``templates/`` holds the
+hand-written C (``ctrl.h``, ``ctrl.c``, ``main.c``, ``Makefile``); ``ctrl_params.h`` is
+generated here with every parameter as ``static const`` data.
+
+What the C controller does not have is refused with the reason (``ExportError``): an
+outer controller other than the NMPC, a load observer (no load-current sensor), a
+protection that restarts. Where it differs from the Python controller (docs/deployment.md):
+the NMPC's cold start and its last fallback, which in Python use the static optimum
+(a nonlinear solve with scipy).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import shutil
+import subprocess
+from collections.abc import Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from pmsg_nmpc.control.nmpc.backends import sqp_options
+from pmsg_nmpc.control.nmpc.codegen import find_compiler, patch_source
+from pmsg_nmpc.control.nmpc.formulation import NmpcProblem, build_problem
+from pmsg_nmpc.errors import PmsgNmpcError
+from pmsg_nmpc.scenario import Scenario
+
+SOLVER_NAME = "ctrl_nmpc_sqp"
+# The files of an exported library (``main.c`` and the Makefile are the host example).
+SOURCES = ("ctrl.h", "ctrl_params.h", "ctrl.c", "nmpc_solver.c")
+FILES = (*SOURCES, "main.c", "Makefile", "example_input.csv")
+# Warning flags every hand-written file passes; the CasADi-generated solver passes them
+# too except -Wunused-parameter (its memory functions take an unused ``mem``).
+STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror")
+SOLVER_EXTRA_FLAGS = ("-Wno-unused-parameter",)
+OPT_FLAGS = ("-O2",)
+
+
+class ExportError(PmsgNmpcError):
+    """The scenario cannot be exported, or the output cannot be written."""
+
+
+@dataclass(frozen=True)
+class ExportedLibrary:
+    """An exported library: its folder and the files written there."""
+
+    directory: Path
+    files: tuple[Path, ...]
+
+
+def check_exportable(scenario: Scenario) -> None:
+    """``ExportError`` naming what the C controller does not implement, if anything."""
+    if scenario.controller != "nmpc":
+        raise ExportError(
+            f"controller = {scenario.controller!r}: only the NMPC outer controller is exported"
+        )
+    if not scenario.load_measured:
+        raise ExportError(
+            "load_measured = false: the load observer is not part of the C controller "
+            "(it needs a load-current sensor)"
+        )
+    if scenario.protection.enabled and scenario.protection.restart_after_s is not None:
+        raise ExportError(
+            "[protection] restart_after_s: the C protection does not restart (a trip "
+            "holds the gates off until ctrl_init)"
+        )
+
+
+def export_c(scenario: Scenario, out: Path) -> ExportedLibrary:
+    """Write the C library of ``scenario``'s controller into the folder ``out``."""
+    check_exportable(scenario)
+    out = Path(out)
+    _check_writable(out)
+    problem = build_problem(scenario.machine, scenario.bus, scenario.nmpc)
+    solver = ca.nlpsol(SOLVER_NAME, "sqpmethod", problem.nlp, sqp_options(scenario.nmpc))
+    values = _template_values(scenario, problem, solver)
+    written = []
+    for name in ("ctrl.h", "ctrl.c", "main.c", "Makefile"):
+        text = _fill(_template(name), values)
+        written.append(_write(out / name, text))
+    written.append(_write(out / "ctrl_params.h", params_header(scenario, problem)))
+    written.append(_write(out / "nmpc_solver.c", solver_source(solver, out)))
+    written.append(_write(out / "example_input.csv", example_input(scenario)))
+    return ExportedLibrary(out, tuple(written))
+
+
+def solver_source(solver: ca.Function, scratch: Path) -> str:
+    """The generated solver, patched as the ``codegen`` backend's, with one static memory."""
+    name = "nmpc_solver.c"
+    cg = ca.CodeGenerator(name, {"with_header": False, "main": False})
+    cg.add(solver)
+    tmp = scratch / ".nmpc_solver_tmp"
+    tmp.mkdir(exist_ok=True)
+    try:
+        cg.generate(str(tmp) + os.sep)
+        source = (tmp / name).read_text()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    # patch_source raises CASADI_MAX_NUM_THREADS for the process-wide Python library;
+    # here one controller has one memory (the default is guarded by #ifndef).
+    header = (
+        "/* The NMPC solver of ctrl.c: CasADi sqpmethod + qrqp generated as C, with the\n"
+        " * statistics and KKT-reuse patches of pmsg-nmpc's codegen backend. One static\n"
+        " * solver memory (index 0), no heap. */\n"
+        "#define CASADI_MAX_NUM_THREADS 1\n"
+    )
+    return header + patch_source(source)
+
+
+def _template(name: str) -> str:
+    return resources.files("pmsg_nmpc.export").joinpath("templates", name).read_text()
+
+
+def _fill(text: str, values: dict[str, str]) -> str:
+    for key, value in values.items():
+        text = text.replace(f"@{key}@", value)
+    left = re.findall(r"@[A-Z_0-9]+@", text)
+    if left:
+        raise AssertionError(f"template placeholders left: {sorted(set(left))}")
+    return text
+
+
+def _template_values(scenario: Scenario, problem: NmpcProblem, solver: ca.Function) -> dict:
+    cl, nmpc = scenario.current_loop, scenario.nmpc
+    return {
+        "SCENARIO": scenario.name,
+        "T_S_FAST": c_double(cl.T_s),
+        "T_S_SLOW": c_double(nmpc.T_s),
+        "SLOW_RATIO": str(round(nmpc.T_s / cl.T_s)),
+        "DELAY": str(cl.delay),
+        "N": str(nmpc.N),
+        "NW": str(problem.n_w),
+        "NG": str(problem.n_g),
+        "SZ_ARG": str(solver.sz_arg()),
+        "SZ_RES": str(solver.sz_res()),
+        "SZ_IW": str(solver.sz_iw()),
+        "SZ_W": str(solver.sz_w()),
+        "STRICT_FLAGS": " ".join(STRICT_FLAGS),
+        "SOLVER_EXTRA_FLAGS": " ".join(SOLVER_EXTRA_FLAGS),
+        "OPT_FLAGS": " ".join(OPT_FLAGS),
+    }
+
+
+def c_double(x: float) -> str:
+    """A C literal that parses to exactly the double ``x`` (repr round-trips)."""
+    x = float(x)
+    if math.isinf(x):
+        return "HUGE_VAL" if x > 0 else "-HUGE_VAL"
+    if not math.isfinite(x):
+        raise ValueError(f"not a finite number: {x}")
+    text = repr(x)
+    return text if any(c in text for c in ".e") else text + ".0"
+
+
+def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
+    """ctrl_params.h: every parameter of the designed controller as static const data."""
+    from pmsg_nmpc.system import design_current_loop
+
+    design = design_current_loop(scenario.machine, scenario.current_loop)
+    m, bus, nmpc, prot = scenario.machine, scenario.bus, scenario.nmpc, scenario.protection
+    ax = (design.d, design.q)
+    delay = design.params.delay
+    k_u = [float(a.K[0, 1]) for a in ax] if delay else [0.0, 0.0]
+    tau = prot.overcurrent_filter_s
+    alpha = 1.0 if tau == 0.0 else 1.0 - math.exp(-cl_ts(scenario) / tau)
+    budget = nmpc.time_budget
+    lines = [
+        f"/* ctrl_params.h: the designed controller of scenario {scenario.name!r} (generated",
+        " * by `pmsg-nmpc export-c`; do not edit: export again). SI units. */",
+        "#ifndef CTRL_PARAMS_H",
+        "#define CTRL_PARAMS_H",
+        "#include <math.h>",
+        "",
+        "/* Machine model the controller was designed for. */",
+        _scalar("double", "CTRL_L_D", m.L_d, "H"),
+        _scalar("double", "CTRL_L_Q", m.L_q, "H"),
+        _scalar("double", "CTRL_LAMBDA_M", m.lambda_m, "V s, PM flux linkage"),
+        _scalar("double", "CTRL_R_S", m.r_s, "Ohm"),
+        _scalar("double", "CTRL_I_PEAK", m.i_peak, "A, phase-current peak limit"),
+        "/* Bus. */",
+        _scalar("double", "CTRL_V_REF", bus.v_ref, "V, bus reference v*"),
+        _scalar("double", "CTRL_BUS_R", bus.R, "Ohm, bleeder resistance"),
+        "",
+        "/* Current loop: per-axis (d, q) model i(k+1) = a i(k) + b u(k-1), gains, observer. */",
+        _array("ctrl_real", "CTRL_AXIS_A", [a.a for a in ax], "-"),
+        _array("ctrl_real", "CTRL_AXIS_B", [a.b for a in ax], "A/V"),
+        _array("double", "CTRL_MODEL_A0", [a.a for a in ax], "-, a in double for the model"),
+        _array("double", "CTRL_MODEL_B0", [a.b for a in ax], "A/V, b in double for the model"),
+        _array("ctrl_real", "CTRL_AXIS_HOLD", [(1.0 - a.a) / a.b for a in ax], "V/A, (1-a)/b"),
+        _array("ctrl_real", "CTRL_OBS_L_I", [a.observer_gain for a in ax], "-, observer"),
+        _array("ctrl_real", "CTRL_OBS_L_DELTA", [a.disturbance_gain for a in ax], "-"),
+        _array("ctrl_real", "CTRL_GAIN_K_I", [float(a.K[0, 0]) for a in ax], "V/A"),
+        _array("ctrl_real", "CTRL_GAIN_K_U", k_u, "V/V, on the delay state"),
+        _array("ctrl_real", "CTRL_GAIN_T", [a.T for a in ax], "V/A, reference feed-forward"),
+        _scalar("ctrl_real", "CTRL_D_MAX", design.params.d_max, "-, modulation circle"),
+        _scalar(
+            "int",
+            "CTRL_DECOUPLING_DISCRETE",
+            int(design.params.decoupling == "discrete"),
+            "1: exact ZOH decoupling, 0: eq. (ctrlmods)",
+        ),
+        _scalar("double", "CTRL_SQRT3_2", math.sqrt(3.0) / 2.0, "-"),
+        "",
+        "/* NMPC: solver settings, the NLP's bounds and layout (formulation.build_problem). */",
+        _scalar("double", "CTRL_NMPC_TOL", nmpc.tol, "primal and dual infeasibility"),
+        _scalar("int", "CTRL_NMPC_MAX_ITER", nmpc.max_iter, "SQP iterations"),
+        _scalar(
+            "double",
+            "CTRL_NMPC_TIME_BUDGET_US",
+            0.0 if budget is None else budget * 1e6,
+            "us, 0: none; enforced only with CTRL_NOW_US",
+        ),
+        _scalar("int", "CTRL_WARM_SHIFT", int(nmpc.warm_start == "shift"), "1: shifted warm start"),
+        _array("double", "CTRL_LBW", problem.lbw, "variable lower bounds"),
+        _array("double", "CTRL_UBW", problem.ubw, "variable upper bounds"),
+        _array("double", "CTRL_LBG", problem.lbg, "constraint lower bounds"),
+        _array("double", "CTRL_UBG", problem.ubg, "constraint upper bounds"),
+        _int_matrix("CTRL_IDX_X", problem.idx_x, "indices of x_1..x_N = (v_dc, e_int)"),
+        _int_matrix("CTRL_IDX_U", problem.idx_u, "indices of u_0..u_N-1 = (i_d, i_q)"),
+        _int_array("CTRL_SHIFT_W", problem.shift_w, "one-stage shift of the variables"),
+        _int_array("CTRL_SHIFT_G", problem.shift_g, "one-stage shift of the constraints"),
+        "",
+        "/* Protection (trips on the measured phase currents and v_dc). */",
+        _scalar("int", "CTRL_PROT_ENABLED", int(prot.enabled), "0: never trips"),
+        _scalar("ctrl_real", "CTRL_PROT_I_MAX", prot.overcurrent_factor * m.i_peak, "A"),
+        _scalar("ctrl_real", "CTRL_PROT_ALPHA", alpha, "-, overcurrent filter per sample"),
+        _scalar("ctrl_real", "CTRL_PROT_V_HIGH", prot.overvoltage_factor * bus.v_max, "V"),
+        _scalar("ctrl_real", "CTRL_PROT_V_LOW", prot.undervoltage_factor * bus.v_min, "V"),
+        _scalar("ctrl_real", "CTRL_PROT_V_ARM", bus.v_min, "V, undervoltage armed above"),
+        "",
+        "#endif /* CTRL_PARAMS_H */",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def cl_ts(scenario: Scenario) -> float:
+    return scenario.current_loop.T_s
+
+
+def _scalar(ctype: str, name: str, value: float, unit: str) -> str:
+    text = str(int(value)) if ctype == "int" else c_double(value)
+    return f"static const {ctype} {name} = {text}; /* {unit} */"
+
+
+def _array(ctype: str, name: str, values: Sequence[float] | np.ndarray, unit: str) -> str:
+    items = [c_double(v) for v in values]
+    return f"static const {ctype} {name}[{len(items)}] = /* {unit} */\n" + _wrap(items) + ";"
+
+
+def _int_array(name: str, values: np.ndarray, what: str) -> str:
+    items = [str(int(v)) for v in values]
+    return f"static const int {name}[{len(items)}] = /* {what} */\n" + _wrap(items) + ";"
+
+
+def _int_matrix(name: str, values: np.ndarray, what: str) -> str:
+    rows = ["{" + ", ".join(str(int(v)) for v in row) + "}" for row in values]
+    shape = f"[{values.shape[0]}][{values.shape[1]}]"
+    return f"static const int {name}{shape} = /* {what} */\n" + _wrap(rows) + ";"
+
+
+def _wrap(items: list[str], width: int = 88) -> str:
+    lines, line = [], "  {"
+    for i, item in enumerate(items):
+        piece = item + (", " if i < len(items) - 1 else "")
+        if len(line) + len(piece) > width:
+            lines.append(line.rstrip())
+            line = "   "
+        line += piece
+    lines.append(line + "}")
+    return "\n".join(lines)
+
+
+def example_input(scenario: Scenario) -> str:
+    """A recorded input for main.c: the measurements of the Python closed loop of the
+    scenario (averaged model) and the duties its controller applied."""
+    from pmsg_nmpc.sensors import dq_to_abc
+    from pmsg_nmpc.system import run_scenario
+
+    result = run_scenario(scenario.with_options(model="averaged"))
+    m, bus, T_s = scenario.machine, scenario.bus, scenario.nmpc.T_s
+    # e_int before the first step: the recorded e_int is the state after it.
+    e_int0 = result["e_int"][0] - T_s * (bus.v_ref - result["v_dc_meas"][0])
+    rows = [
+        f"#e_int0={e_int0!r}",
+        "t,i_a,i_b,i_c,theta,omega_r,v_dc,i_load,d_d,d_q",
+    ]
+    for r in range(len(result.data)):
+        i_abc = dq_to_abc(result["i_d_meas"][r], result["i_q_meas"][r], result["theta"][r])
+        omega = m.omega_r(float(result["speed_rpm"][r]))
+        values = (
+            result["t"][r], *i_abc, result["theta"][r], omega, result["v_dc_meas"][r],
+            result["i_load_ctrl"][r], result["d_d"][r], result["d_q"][r],
+        )  # fmt: skip
+        rows.append(",".join(repr(float(v)) for v in values))
+    return "\n".join(rows) + "\n"
+
+
+def _check_writable(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise ExportError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+
+
+def _write(path: Path, text: str) -> Path:
+    try:
+        path.write_text(text)
+    except OSError as exc:
+        raise ExportError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def compile_shared(
+    directory: Path, output: Path, precision: str = "double", extra: Sequence[str] = ()
+) -> Path:
+    """Compile the exported sources of ``directory`` into the shared library ``output``
+    (with the flags of the Makefile); ``precision`` "float" builds -DCTRL_FLOAT=float."""
+    compiler = find_compiler()
+    if compiler is None:
+        raise ExportError("no C compiler found ($CC, cc, gcc)")
+    defines = ["-DCTRL_FLOAT=float"] if precision == "float" else []
+    objects = []
+    for source, flags in (
+        ("ctrl.c", STRICT_FLAGS),
+        ("nmpc_solver.c", (*STRICT_FLAGS, *SOLVER_EXTRA_FLAGS)),
+    ):
+        obj = output.parent / f"{output.stem}_{Path(source).stem}.o"
+        _run(
+            [compiler, *flags, *OPT_FLAGS, "-fPIC", *defines, *extra, "-c",
+             str(directory / source), "-o", str(obj)]
+        )  # fmt: skip
+        objects.append(str(obj))
+    _run([compiler, "-shared", *extra, *objects, "-o", str(output), "-lm"])
+    return output
+
+
+def _run(command: list[str]) -> None:
+    proc = subprocess.run(command, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise ExportError(f"{' '.join(command)} failed: {proc.stderr.strip()[:2000]}")
