@@ -488,6 +488,42 @@ def sweep_report(
         fail(str(exc))
 
 
+@app.command("export-c")
+def export_c_command(
+    scenario: Annotated[
+        str, typer.Argument(help="A shipped scenario (case1, case2) or a scenario TOML file.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output folder of the C sources.")],
+) -> None:
+    """The scenario's whole controller as a standalone C99 library (docs/deployment.md)."""
+    from pmsg_nmpc.export import export_c
+    from pmsg_nmpc.scenario import load_scenario
+
+    try:
+        library = export_c(load_scenario(scenario), out)
+    except PmsgNmpcError as exc:
+        fail(str(exc))
+    typer.echo("wrote " + ", ".join(str(p) for p in library.files))
+
+
+@app.command("export-fmu")
+def export_fmu_command(
+    scenario: Annotated[
+        str, typer.Argument(help="A shipped scenario (case1, case2) or a scenario TOML file.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="The FMU file to write (.fmu).")],
+) -> None:
+    """The scenario's controller as an FMI 2.0 co-simulation FMU (docs/deployment.md)."""
+    from pmsg_nmpc.export.fmu import export_fmu
+    from pmsg_nmpc.scenario import load_scenario
+
+    try:
+        path = export_fmu(load_scenario(scenario), out)
+    except PmsgNmpcError as exc:
+        fail(str(exc))
+    typer.echo(f"wrote {path}")
+
+
 def main() -> None:
     """Console-script entry point."""
     show_library_messages()

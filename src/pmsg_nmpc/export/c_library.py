@@ -77,8 +77,9 @@ def check_exportable(scenario: Scenario) -> None:
         )
 
 
-def export_c(scenario: Scenario, out: Path) -> ExportedLibrary:
-    """Write the C library of ``scenario``'s controller into the folder ``out``."""
+def export_c(scenario: Scenario, out: Path, example: bool = True) -> ExportedLibrary:
+    """Write the C library of ``scenario``'s controller into the folder ``out``; with
+    ``example``, also ``example_input.csv`` for main.c (a Python run of the scenario)."""
     check_exportable(scenario)
     out = Path(out)
     _check_writable(out)
@@ -91,7 +92,8 @@ def export_c(scenario: Scenario, out: Path) -> ExportedLibrary:
         written.append(_write(out / name, text))
     written.append(_write(out / "ctrl_params.h", params_header(scenario, problem)))
     written.append(_write(out / "nmpc_solver.c", solver_source(solver, out)))
-    written.append(_write(out / "example_input.csv", example_input(scenario)))
+    if example:
+        written.append(_write(out / "example_input.csv", example_input(scenario)))
     return ExportedLibrary(out, tuple(written))
 
 
@@ -293,7 +295,7 @@ def example_input(scenario: Scenario) -> str:
     # e_int before the first step: the recorded e_int is the state after it.
     e_int0 = result["e_int"][0] - T_s * (bus.v_ref - result["v_dc_meas"][0])
     rows = [
-        f"#e_int0={e_int0!r}",
+        f"#e_int0={float(e_int0)!r}",
         "t,i_a,i_b,i_c,theta,omega_r,v_dc,i_load,d_d,d_q",
     ]
     for r in range(len(result.data)):

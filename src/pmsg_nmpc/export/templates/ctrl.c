@@ -4,7 +4,8 @@
 #include "ctrl.h"
 #include "ctrl_params.h"
 
-#include <math.h>
+/* type-generic: with CTRL_FLOAT=float the current loop calls sqrtf, hypotf, ... */
+#include <tgmath.h>
 #include <string.h>
 
 /* The generated solver (nmpc_solver.c): CasADi sqpmethod + qrqp, static memory 0. */

@@ -47,7 +47,7 @@ int main(int argc, char** argv) {
   FILE* in;
   FILE* out = NULL;
   char line[1024];
-  double e_int0 = 0.0, max_diff = 0.0;
+  double e_int0 = 0.0, max_diff = 0.0, max_diff_late = 0.0;
   long n = 0, r, n_fast = 0, n_slow = 0;
   if (argc < 2) {
     fprintf(stderr, "usage: %s INPUT.csv [DUTIES.csv]\n", argv[0]);
@@ -108,8 +108,9 @@ int main(int argc, char** argv) {
     if (r + CTRL_DELAY < n) { /* the recorded duty this one became */
       double dd = fabs(o.d_dq[0] - rows[r + CTRL_DELAY][8]);
       double dq = fabs(o.d_dq[1] - rows[r + CTRL_DELAY][9]);
+      if (dq > dd) dd = dq;
       if (dd > max_diff) max_diff = dd;
-      if (dq > max_diff) max_diff = dq;
+      if (2 * r >= n && dd > max_diff_late) max_diff_late = dd;
     }
     if (out)
       fprintf(out, "%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%d\n", rows[r][0],
@@ -119,7 +120,8 @@ int main(int argc, char** argv) {
   if (out) fclose(out);
   printf("%ld samples, %ld NMPC fallbacks, %s\n", n, state.fallback_count,
          state.gates_on ? "gates on" : "tripped");
-  printf("largest |duty - recorded duty|: %.3g\n", max_diff);
+  printf("largest |duty - recorded duty|: %.3g (second half of the file: %.3g)\n", max_diff,
+         max_diff_late);
   report("fast steps (current loop)", t_fast, n_fast);
   report("slow steps (NMPC + current loop)", t_slow, n_slow);
   return 0;

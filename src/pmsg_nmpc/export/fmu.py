@@ -1,0 +1,203 @@
+"""``export-fmu``: the exported C controller as an FMI 2.0 co-simulation FMU.
+
+The FMU is a zip of ``modelDescription.xml``, ``binaries/linux64/<id>.so`` (compiled
+here) and ``sources/`` (the C library of ``c_library``, the wrapper ``fmu.c`` and the
+FMI 2.0 headers, BSD-2-licensed, vendored from FMPy with their notice), so a tool on
+another platform can build it from source. Inputs: the measured signals; outputs: the
+duties and references; a communication step of 25 µs (a whole multiple is accepted, the
+inputs then held).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import platform
+import shutil
+import sys
+import tempfile
+import uuid
+import zipfile
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+from pmsg_nmpc.export.c_library import (
+    OPT_FLAGS,
+    SOLVER_EXTRA_FLAGS,
+    SOURCES,
+    STRICT_FLAGS,
+    ExportError,
+    _run,
+    check_exportable,
+    export_c,
+)
+from pmsg_nmpc.scenario import Scenario
+
+MODEL_IDENTIFIER = "pmsg_nmpc_controller"
+FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
+
+
+@dataclass(frozen=True)
+class FmuVariable:
+    """One variable of the FMU (value reference, FMI type, causality, unit, description)."""
+
+    name: str
+    vr: int
+    kind: str  # "Real" or "Integer"
+    causality: str  # "input", "output" or "parameter"
+    unit: str
+    description: str
+
+
+# The value references are those of templates/fmu.c.
+VARIABLES = (
+    FmuVariable("i_a", 0, "Real", "input", "A", "phase current a"),
+    FmuVariable("i_b", 1, "Real", "input", "A", "phase current b"),
+    FmuVariable("i_c", 2, "Real", "input", "A", "phase current c"),
+    FmuVariable("theta", 3, "Real", "input", "rad", "electrical angle"),
+    FmuVariable("omega_r", 4, "Real", "input", "rad/s", "electrical speed"),
+    FmuVariable("v_dc", 5, "Real", "input", "V", "bus voltage"),
+    FmuVariable("i_load", 6, "Real", "input", "A", "DC load current"),
+    FmuVariable("d_a", 10, "Real", "output", "1", "phase-a duty in [-1, 1]"),
+    FmuVariable("d_b", 11, "Real", "output", "1", "phase-b duty in [-1, 1]"),
+    FmuVariable("d_c", 12, "Real", "output", "1", "phase-c duty in [-1, 1]"),
+    FmuVariable("d_d", 13, "Real", "output", "1", "d-axis duty"),
+    FmuVariable("d_q", 14, "Real", "output", "1", "q-axis duty"),
+    FmuVariable("i_d_ref", 15, "Real", "output", "A", "d-current reference of the NMPC"),
+    FmuVariable("i_q_ref", 16, "Real", "output", "A", "q-current reference of the NMPC"),
+    FmuVariable("i_d0", 20, "Real", "parameter", "A", "start: d current"),
+    FmuVariable("i_q0", 21, "Real", "parameter", "A", "start: q current"),
+    FmuVariable("d_d0", 22, "Real", "parameter", "1", "start: d duty being applied"),
+    FmuVariable("d_q0", 23, "Real", "parameter", "1", "start: q duty being applied"),
+    FmuVariable("e_int0", 24, "Real", "parameter", "V.s", "start: NMPC integral state"),
+    FmuVariable("gates_on", 0, "Integer", "output", "", "0 after a protection trip"),
+    FmuVariable("nmpc_fallbacks", 1, "Integer", "output", "", "NMPC steps not solved"),
+    FmuVariable("nmpc_iterations", 2, "Integer", "output", "", "SQP iterations, last solve"),
+)
+
+
+def export_fmu(scenario: Scenario, out: Path) -> Path:
+    """Write the FMU of ``scenario``'s controller to the file ``out`` (.fmu)."""
+    check_exportable(scenario)
+    if scenario.current_loop.delay != 1:
+        raise ExportError(
+            "current_loop delay = 0: the FMU's outputs act from the end of its step, the "
+            "one-sample delay; export-c supports delay 0"
+        )
+    out = Path(out)
+    if out.suffix != ".fmu":
+        raise ExportError(f"--out {out}: the file name must end in .fmu")
+    if not sys.platform.startswith("linux") or platform.machine() not in ("x86_64", "AMD64"):
+        raise ExportError("export-fmu builds the linux64 binary: run it on x86-64 Linux")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with open(out, "ab"):
+            pass
+    except OSError as exc:
+        raise ExportError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    with tempfile.TemporaryDirectory(prefix="pmsg-nmpc-fmu-") as tmp_name:
+        tmp = Path(tmp_name)
+        sources = tmp / "sources"
+        export_c(scenario, sources, example=False)
+        for name in ("main.c", "Makefile"):
+            (sources / name).unlink()
+        digest = hashlib.sha256()
+        for name in SOURCES:
+            digest.update((sources / name).read_bytes())
+        guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, digest.hexdigest())) + "}"
+        wrapper = _template("fmu.c").replace("@GUID@", guid)
+        (sources / "fmu.c").write_text(wrapper)
+        for name in FMI_HEADERS:
+            (sources / name).write_text(_template(f"fmi2/{name}"))
+        binary = tmp / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so"
+        binary.parent.mkdir(parents=True)
+        _compile(sources, binary)
+        (tmp / "modelDescription.xml").write_text(model_description(scenario, guid))
+        staged = out.with_name(out.name + ".tmp")
+        with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as z:
+            z.write(tmp / "modelDescription.xml", "modelDescription.xml")
+            z.write(binary, f"binaries/linux64/{binary.name}")
+            for path in sorted(sources.iterdir()):
+                z.write(path, f"sources/{path.name}")
+        staged.replace(out)
+    return out
+
+
+def _template(name: str) -> str:
+    return resources.files("pmsg_nmpc.export").joinpath("templates", name).read_text()
+
+
+def _compile(sources: Path, binary: Path) -> None:
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise ExportError("no C compiler found (cc, gcc)")
+    objects = []
+    for name, flags in (
+        ("ctrl.c", STRICT_FLAGS),
+        ("nmpc_solver.c", (*STRICT_FLAGS, *SOLVER_EXTRA_FLAGS)),
+        ("fmu.c", STRICT_FLAGS),
+    ):
+        obj = binary.parent / f"{Path(name).stem}.o"
+        _run([compiler, *flags, *OPT_FLAGS, "-fPIC", "-c", str(sources / name), "-o", str(obj)])
+        objects.append(str(obj))
+    _run([compiler, "-shared", *objects, "-o", str(binary), "-lm"])
+    for obj in objects:
+        Path(obj).unlink()
+
+
+def model_description(scenario: Scenario, guid: str) -> str:
+    """modelDescription.xml of the FMU (FMI 2.0, co-simulation, fixed step)."""
+    T_s = scenario.current_loop.T_s
+    units = sorted({v.unit for v in VARIABLES if v.unit})
+    rows = []
+    for v in VARIABLES:
+        if v.causality == "input":
+            attrs, start = 'variability="continuous"', ' start="0.0"'
+        elif v.causality == "output":
+            attrs, start = 'variability="discrete" initial="calculated"', ""
+        else:
+            attrs, start = 'variability="fixed" initial="exact"', ' start="0.0"'
+        unit = f' unit="{escape(v.unit)}"' if v.unit else ""
+        body = f"<{v.kind}{start}{unit if v.kind == 'Real' else ''}/>"
+        if v.kind == "Integer" and v.causality == "output":
+            body = "<Integer/>"
+        rows.append(
+            f'    <ScalarVariable name="{v.name}" valueReference="{v.vr}" '
+            f'causality="{v.causality}" {attrs} description="{escape(v.description)}">\n'
+            f"      {body}\n    </ScalarVariable>"
+        )
+    outputs = [i + 1 for i, v in enumerate(VARIABLES) if v.causality == "output"]
+    unknowns = "\n".join(f'      <Unknown index="{i}"/>' for i in outputs)
+    unit_defs = "\n".join(f'    <Unit name="{escape(u)}"/>' for u in units)
+    sources = "\n".join(
+        f'      <File name="{name}"/>' for name in ("ctrl.c", "nmpc_solver.c", "fmu.c")
+    )
+    description = escape(f"pmsg-nmpc controller of scenario {scenario.name}")
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="2.0" modelName="{escape(scenario.name)}_controller"
+  guid="{guid}" description="{description}" generationTool="pmsg-nmpc export-fmu"
+  variableNamingConvention="flat" numberOfEventIndicators="0">
+  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" canHandleVariableCommunicationStepSize="false"
+    canBeInstantiatedOnlyOncePerProcess="true" canNotUseMemoryManagementFunctions="false">
+    <SourceFiles>
+{sources}
+    </SourceFiles>
+  </CoSimulation>
+  <UnitDefinitions>
+{unit_defs}
+  </UnitDefinitions>
+  <DefaultExperiment startTime="0.0" stopTime="{scenario.duration!r}" stepSize="{T_s!r}"/>
+  <ModelVariables>
+{chr(10).join(rows)}
+  </ModelVariables>
+  <ModelStructure>
+    <Outputs>
+{unknowns}
+    </Outputs>
+    <InitialUnknowns>
+{unknowns}
+    </InitialUnknowns>
+  </ModelStructure>
+</fmiModelDescription>
+"""
