@@ -1,0 +1,278 @@
+"""The exported C controller: it compiles strictly, needs nothing but libm, and in the
+loop with the project's plant gives the Python controller's duties (software in the loop).
+
+Needs a C compiler (the ``codegen`` NMPC backend needs one too); the 32-bit check needs
+``gcc -m32`` (gcc-multilib) and is skipped without it.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pmsg_nmpc.cli import main
+from pmsg_nmpc.export.c_library import (
+    SOLVER_EXTRA_FLAGS,
+    STRICT_FLAGS,
+    compile_shared,
+    export_c,
+)
+from pmsg_nmpc.export.sil import simulate_c
+from pmsg_nmpc.metrics import compute_metrics
+from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.system import run_scenario
+
+CC = shutil.which("cc") or shutil.which("gcc")
+pytestmark = pytest.mark.skipif(CC is None, reason="needs a C compiler (cc or gcc)")
+SCENARIOS = Path(__file__).parent.parent / "src/pmsg_nmpc/scenarios"
+CASES = ("case1", "case2")
+# Metrics that are wall times, not properties of the trajectory.
+TIMING_METRICS = ("outer_solve_us", "outer_deadline_misses", "wall_time_s")
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> dict:
+    """case → (exported folder, double library, float library)."""
+    libs = {}
+    for case in CASES:
+        d = tmp_path_factory.mktemp(case)
+        export_c(load_scenario(case), d, example=case == "case1")
+        libs[case] = (
+            d,
+            compile_shared(d, d / "libctrl.so"),
+            compile_shared(d, d / "libctrl_float.so", precision="float"),
+        )
+    return libs
+
+
+def assert_same_metrics(a, b, where: str = "") -> None:
+    """Equal to 1e-9 relative (numbers), exactly (everything else)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            if key not in TIMING_METRICS:
+                assert_same_metrics(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same_metrics(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9), (where, a, b)
+    else:
+        assert a == b, (where, a, b)
+
+
+@pytest.mark.parametrize("model", ["averaged", "switching"])
+@pytest.mark.parametrize("case", CASES)
+def test_sil_duties_match_python(built, case, model) -> None:
+    """Whole runs (with the load steps) through the unchanged simulator: the C duties are
+    the Python controller's at every sample. Tolerance 1e-9: the two compute the same
+    operations in double (the solver is the same generated code); what differs is the
+    order of a few sums, the matrix exponential (scipy's Padé vs a Taylor series,
+    both to rounding) and the NMPC's cold-start guess, washed out in the pre-roll
+    (measured ≤ 5e-12)."""
+    sc = load_scenario(case).with_options(model=model)
+    py = run_scenario(sc)
+    c = simulate_c(sc, built[case][1])
+    # The comparison is only valid without fallbacks (Python's second one is the static
+    # optimum, C's is hold): both runs must have none.
+    assert sum(s.fallback for s in py.outer_stats) == 0
+    assert sum(s.fallback for s in c.outer_stats) == 0
+    assert py.data.shape == c.data.shape and not c.ended_early
+    for col in ("d_d", "d_q"):
+        assert np.max(np.abs(py[col] - c[col])) <= 1e-9, col
+    assert [s.iterations for s in py.outer_stats] == [s.iterations for s in c.outer_stats]
+    assert_same_metrics(
+        compute_metrics(py, sc.plant_machine, sc.plant_bus),
+        compute_metrics(c, sc.plant_machine, sc.plant_bus),
+    )
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_float_build_stays_close_to_double(built, case) -> None:
+    """-DCTRL_FLOAT=float (current loop and protection in single precision, the NMPC in
+    double): the documented tolerance is bus within 0.5 V and currents within 0.5 A of
+    the double build at every sample (measured: about 1e-4 of either)."""
+    sc = load_scenario(case)
+    double = simulate_c(sc, built[case][1])
+    single = simulate_c(sc, built[case][2])
+    assert sum(s.fallback for s in single.outer_stats) == 0
+    assert double.data.shape == single.data.shape
+    assert np.max(np.abs(double["v_dc"] - single["v_dc"])) <= 0.5
+    for col in ("i_d", "i_q"):
+        assert np.max(np.abs(double[col] - single[col])) <= 0.5
+    # and single precision does change the result (the build is really float)
+    assert np.max(np.abs(double["d_q"] - single["d_q"])) > 1e-9
+
+
+def test_library_needs_only_libm_and_no_heap(built, tmp_path) -> None:
+    """The objects call nothing but libm and memset/memcpy: no malloc, no printf."""
+    nm = shutil.which("nm")
+    if nm is None:
+        pytest.skip("needs nm (binutils)")
+    d = built["case1"][0]
+    allowed = {
+        "memset", "memcpy", "sqrt", "sqrtf", "fabs", "fabsf", "hypot", "hypotf", "cos",
+        "cosf", "sin", "sinf", "sincos", "sincosf", "ldexp", "exp", "log", "floor", "ceil",
+        "fmax", "fmin", "pow", "round", "trunc",
+        # the solver and the controller reference each other
+        "ctrl_nmpc_sqp", "pmsg_nmpc_stats",
+    }  # fmt: skip
+    for source, flags in (("ctrl.c", STRICT_FLAGS), ("nmpc_solver.c", SOLVER_EXTRA_FLAGS)):
+        obj = tmp_path / (source + ".o")
+        subprocess.run(
+            [CC, *STRICT_FLAGS, *flags, "-O2", "-c", str(d / source), "-o", str(obj)], check=True
+        )
+        undefined = subprocess.run([nm, "-u", str(obj)], capture_output=True, text=True)
+        names = {line.split()[-1] for line in undefined.stdout.splitlines() if line.strip()}
+        assert names <= allowed, names - allowed
+
+
+def test_generated_solver_warns_only_about_unused_parameters(built, tmp_path) -> None:
+    """The CasADi file passes -std=c99 -Wall -Wextra -Werror once -Wunused-parameter is
+    off (docs/deployment.md); the hand-written files pass with every flag (compile_shared
+    compiles them so)."""
+    d = built["case1"][0]
+    proc = subprocess.run(
+        [CC, *STRICT_FLAGS, "-Wno-error", "-O2", "-c", str(d / "nmpc_solver.c"), "-o",
+         str(tmp_path / "s.o")],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    kinds = set(re.findall(r"\[(-W[a-z0-9-]+)\]", proc.stderr))
+    assert kinds <= {"-Wunused-parameter"}, kinds
+
+
+def test_32_bit_build(built, tmp_path) -> None:
+    """The library compiles and links with -m32 (a 32-bit target)."""
+    probe = tmp_path / "probe.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    if subprocess.run([CC, "-m32", str(probe), "-o", str(tmp_path / "probe")]).returncode:
+        pytest.skip("no 32-bit compiler: gcc -m32 needs gcc-multilib")
+    d = built["case1"][0]
+    objects = []
+    for source, extra in (("ctrl.c", ()), ("nmpc_solver.c", SOLVER_EXTRA_FLAGS), ("main.c", ())):
+        obj = tmp_path / (source + ".o")
+        subprocess.run(
+            [CC, "-m32", *STRICT_FLAGS, *extra, "-O2", "-c", str(d / source), "-o", str(obj)],
+            check=True,
+        )
+        objects.append(str(obj))
+    subprocess.run([CC, "-m32", *objects, "-lm", "-o", str(tmp_path / "ctrl_main32")], check=True)
+    run = subprocess.run(
+        [str(tmp_path / "ctrl_main32"), str(d / "example_input.csv")],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert replay_difference(run.stdout) <= 1e-9
+
+
+def replay_difference(stdout: str) -> float:
+    match = re.search(r"second half of the file: ([0-9.e+-]+)\)", stdout)
+    assert match, stdout
+    return float(match.group(1))
+
+
+def test_makefile_and_example_replay(built, tmp_path) -> None:
+    """`make` builds the library and main.c; the replay of the recorded Python run starts
+    from a state the recording does not hold (observer, NMPC warm start) and so differs
+    at first, by ~1e-8; over the second half of the file the duties are the recorded
+    ones to 1e-9 (the same tolerance as the SIL test)."""
+    if shutil.which("make") is None:
+        pytest.skip("needs make")
+    d = tmp_path / "lib"
+    shutil.copytree(built["case1"][0], d)
+    subprocess.run(["make", "-s"], cwd=d, check=True, capture_output=True)
+    run = subprocess.run(
+        ["./ctrl_main", "example_input.csv", "duties.csv"],
+        cwd=d, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert "0 NMPC fallbacks, gates on" in run.stdout
+    assert replay_difference(run.stdout) <= 1e-9
+    duties = np.loadtxt(d / "duties.csv", delimiter=",", skiprows=1)
+    assert duties.shape == (4000, 9)
+    # the abc duties are the dq duty at the middle of the period it acts in, |d| ≤ 1
+    assert np.all(np.abs(duties[:, 1:4]) <= 1.0 + 1e-12)
+
+
+def test_user_machine_file(tmp_path) -> None:
+    """A scenario with its own machine (another inductance ratio, flux and limit) exports,
+    compiles and matches the Python controller in the loop (shortened run, load step
+    included; tolerance as in the SIL test)."""
+    text = (SCENARIOS / "case1.toml").read_text()
+    text = text.replace("L_q = 0.255e-3", "L_q = 0.200e-3").replace("i_peak = 400.0", "i_peak = 450.0")
+    text = text.replace("lambda_m = 0.0385", "lambda_m = 0.0400").replace("duration_s = 0.1", "duration_s = 0.05")
+    assert "L_q = 0.200e-3" in text and "duration_s = 0.05" in text
+    path = tmp_path / "my_machine_case.toml"
+    path.write_text(text)
+    sc = load_scenario(path)
+    d = tmp_path / "lib"
+    export_c(sc, d, example=False)
+    assert "static const double CTRL_L_Q = 0.0002;" in (d / "ctrl_params.h").read_text()
+    c = simulate_c(sc, compile_shared(d, d / "libctrl.so"))
+    py = run_scenario(sc)
+    assert sum(s.fallback for s in py.outer_stats) == sum(s.fallback for s in c.outer_stats) == 0
+    assert np.max(np.abs(py["d_q"] - c["d_q"])) <= 1e-9
+    assert np.max(np.abs(py["d_d"] - c["d_d"])) <= 1e-9
+
+
+# --- bad input: one line, exit 2 ---
+
+
+def run_cli(args, capsys, monkeypatch) -> tuple[int, str]:
+    monkeypatch.setattr(sys, "argv", ["pmsg-nmpc", *map(str, args)])
+    with pytest.raises(SystemExit) as end:
+        main()
+    return end.value.code, capsys.readouterr().err
+
+
+def assert_one_line_error(result, *words: str) -> None:
+    code, err = result
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 2, err
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for word in words:
+        assert word in lines[0], err
+
+
+def test_unknown_scenario(tmp_path, capsys, monkeypatch) -> None:
+    result = run_cli(["export-c", "case9", "--out", tmp_path / "x"], capsys, monkeypatch)
+    assert_one_line_error(result, "case9")
+
+
+def test_unwritable_out(tmp_path, capsys, monkeypatch) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    result = run_cli(["export-c", "case1", "--out", blocker / "sub"], capsys, monkeypatch)
+    assert_one_line_error(result, "--out", "cannot write")
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        (('controller = "nmpc"', 'controller = "pi-id0"'), ("pi-id0", "only the NMPC")),
+        (('controller = "nmpc"', 'controller = "nmpc"\nload_measured = false'), ("load observer",)),
+        (("[[load]]", "[protection]\nrestart_after_s = 0.01\n\n[[load]]"), ("restart",)),
+    ],
+)
+def test_configuration_that_cannot_be_exported(tmp_path, capsys, monkeypatch, change, words):
+    text = (SCENARIOS / "case1.toml").read_text()
+    assert change[0] in text
+    path = tmp_path / "sc.toml"
+    path.write_text(text.replace(change[0], change[1], 1))
+    result = run_cli(["export-c", path, "--out", tmp_path / "out"], capsys, monkeypatch)
+    assert_one_line_error(result, *words)
+
+
+def test_export_c_command_writes_the_library(tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.setattr(sys, "argv", ["pmsg-nmpc", "export-c", "case2", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as end:
+        main()
+    assert end.value.code in (0, None)
+    for name in ("ctrl.h", "ctrl.c", "ctrl_params.h", "nmpc_solver.c", "main.c", "Makefile"):
+        assert (tmp_path / name).is_file()
