@@ -205,8 +205,13 @@ def test_user_machine_file(tmp_path) -> None:
     compiles and matches the Python controller in the loop (shortened run, load step
     included; tolerance as in the SIL test)."""
     text = (SCENARIOS / "case1.toml").read_text()
-    text = text.replace("L_q = 0.255e-3", "L_q = 0.200e-3").replace("i_peak = 400.0", "i_peak = 450.0")
-    text = text.replace("lambda_m = 0.0385", "lambda_m = 0.0400").replace("duration_s = 0.1", "duration_s = 0.05")
+    for old, new in (
+        ("L_q = 0.255e-3", "L_q = 0.200e-3"),
+        ("i_peak = 400.0", "i_peak = 450.0"),
+        ("lambda_m = 0.0385", "lambda_m = 0.0400"),
+        ("duration_s = 0.1", "duration_s = 0.05"),
+    ):
+        text = text.replace(old, new)
     assert "L_q = 0.200e-3" in text and "duration_s = 0.05" in text
     path = tmp_path / "my_machine_case.toml"
     path.write_text(text)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import platform
-import shutil
 import sys
 import tempfile
 import uuid
@@ -22,6 +21,7 @@ from importlib import resources
 from pathlib import Path
 from xml.sax.saxutils import escape
 
+from pmsg_nmpc.control.nmpc.codegen import find_compiler
 from pmsg_nmpc.export.c_library import (
     OPT_FLAGS,
     SOLVER_EXTRA_FLAGS,
@@ -90,37 +90,40 @@ def export_fmu(scenario: Scenario, out: Path) -> Path:
         raise ExportError(f"--out {out}: the file name must end in .fmu")
     if not sys.platform.startswith("linux") or platform.machine() not in ("x86_64", "AMD64"):
         raise ExportError("export-fmu builds the linux64 binary: run it on x86-64 Linux")
+    staged = out.with_name(out.name + ".tmp")  # renamed to out once whole
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        with open(out, "ab"):
-            pass
+        staged.write_bytes(b"")
     except OSError as exc:
         raise ExportError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
-    with tempfile.TemporaryDirectory(prefix="pmsg-nmpc-fmu-") as tmp_name:
-        tmp = Path(tmp_name)
-        sources = tmp / "sources"
-        export_c(scenario, sources, example=False)
-        for name in ("main.c", "Makefile"):
-            (sources / name).unlink()
-        digest = hashlib.sha256()
-        for name in SOURCES:
-            digest.update((sources / name).read_bytes())
-        guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, digest.hexdigest())) + "}"
-        wrapper = _template("fmu.c").replace("@GUID@", guid)
-        (sources / "fmu.c").write_text(wrapper)
-        for name in FMI_HEADERS:
-            (sources / name).write_text(_template(f"fmi2/{name}"))
-        binary = tmp / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so"
-        binary.parent.mkdir(parents=True)
-        _compile(sources, binary)
-        (tmp / "modelDescription.xml").write_text(model_description(scenario, guid))
-        staged = out.with_name(out.name + ".tmp")
-        with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as z:
-            z.write(tmp / "modelDescription.xml", "modelDescription.xml")
-            z.write(binary, f"binaries/linux64/{binary.name}")
-            for path in sorted(sources.iterdir()):
-                z.write(path, f"sources/{path.name}")
-        staged.replace(out)
+    try:
+        with tempfile.TemporaryDirectory(prefix="pmsg-nmpc-fmu-") as tmp_name:
+            tmp = Path(tmp_name)
+            sources = tmp / "sources"
+            export_c(scenario, sources, example=False)
+            for name in ("main.c", "Makefile"):
+                (sources / name).unlink()
+            digest = hashlib.sha256()
+            for name in SOURCES:
+                digest.update((sources / name).read_bytes())
+            guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, digest.hexdigest())) + "}"
+            wrapper = _template("fmu.c").replace("@GUID@", guid)
+            (sources / "fmu.c").write_text(wrapper)
+            for name in FMI_HEADERS:
+                (sources / name).write_text(_template(f"fmi2/{name}"))
+            binary = tmp / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so"
+            binary.parent.mkdir(parents=True)
+            _compile(sources, binary)
+            (tmp / "modelDescription.xml").write_text(model_description(scenario, guid))
+            with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as z:
+                z.write(tmp / "modelDescription.xml", "modelDescription.xml")
+                z.write(binary, f"binaries/linux64/{binary.name}")
+                for path in sorted(sources.iterdir()):
+                    z.write(path, f"sources/{path.name}")
+            staged.replace(out)
+    except BaseException:
+        staged.unlink(missing_ok=True)
+        raise
     return out
 
 
@@ -129,9 +132,9 @@ def _template(name: str) -> str:
 
 
 def _compile(sources: Path, binary: Path) -> None:
-    compiler = shutil.which("cc") or shutil.which("gcc")
+    compiler = find_compiler()
     if compiler is None:
-        raise ExportError("no C compiler found (cc, gcc)")
+        raise ExportError("no C compiler found ($CC, cc, gcc)")
     objects = []
     for name, flags in (
         ("ctrl.c", STRICT_FLAGS),
@@ -140,10 +143,10 @@ def _compile(sources: Path, binary: Path) -> None:
     ):
         obj = binary.parent / f"{Path(name).stem}.o"
         _run([compiler, *flags, *OPT_FLAGS, "-fPIC", "-c", str(sources / name), "-o", str(obj)])
-        objects.append(str(obj))
-    _run([compiler, "-shared", *objects, "-o", str(binary), "-lm"])
-    for obj in objects:
-        Path(obj).unlink()
+        objects.append(obj)
+    _run([compiler, "-shared", *map(str, objects), "-o", str(binary), "-lm"])
+    for path in objects:
+        path.unlink()
 
 
 def model_description(scenario: Scenario, guid: str) -> str:

@@ -10,8 +10,13 @@ plants and metrics run unchanged with the C controller in place of the Python on
 from __future__ import annotations
 
 import ctypes
+import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.control.protection import Trip
@@ -64,6 +69,8 @@ class CController:
         lib.ctrl_current_step.argtypes = [ptr, real, real, real, real, ctypes.POINTER(real)]
         lib.ctrl_outer_result.argtypes = [ptr]
         lib.ctrl_outer_result.restype = ctypes.POINTER(_OuterResult)
+        lib.ctrl_fallback_count.argtypes = [ptr]
+        lib.ctrl_fallback_count.restype = ctypes.c_long
         self._d = (real * 2)()
         self._abc = (real * 3)()
         self.T_s_fast, self.T_s_slow, self.delay = T_s_fast, T_s_slow, delay
@@ -164,3 +171,120 @@ def simulate_c(scenario: Scenario, library: Path) -> SimResult:
         protection=CProtection(c),  # type: ignore[arg-type]
         start_v_dc=scenario.start_v_dc,
     )
+
+
+def _struct_types(real: Any) -> tuple[Any, Any]:
+    """ctrl_meas_t and ctrl_out_t with fields in ctrl_real."""
+    meas = type(
+        "Meas",
+        (ctypes.Structure,),
+        {"_fields_": [("i_abc", real * 3), ("theta", real), ("omega_r", real),
+                      ("v_dc", real), ("i_load", real)]},
+    )  # fmt: skip
+    out = type(
+        "Out",
+        (ctypes.Structure,),
+        {"_fields_": [("d_abc", real * 3), ("d_dq", real * 2), ("i_ref", real * 2),
+                      ("gates_on", ctypes.c_int)]},
+    )  # fmt: skip
+    return meas, out
+
+
+class CStepper:
+    """The whole C controller as one call per sample (``ctrl_step``), as a board (or the
+    FMU) runs it: ``start`` from a state, then ``step(i_abc, theta, omega_r, v_dc,
+    i_load) -> (d_d, d_q)``, the duty to apply from the next sample on."""
+
+    def __init__(self, library: Path, scenario: Scenario) -> None:
+        sc = scenario
+        self.c = CController(library, sc.current_loop.T_s, sc.nmpc.T_s, sc.current_loop.delay)
+        meas_t, out_t = _struct_types(self.c.real)
+        self.meas, self.out = meas_t(), out_t()
+        self.c.lib.ctrl_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        self._meas_ptr = ctypes.cast(ctypes.pointer(self.meas), ctypes.c_void_p)
+        self._out_ptr = ctypes.cast(ctypes.pointer(self.out), ctypes.c_void_p)
+
+    def start(self, i_dq: tuple[float, float], d_dq: tuple[float, float], e_int: float) -> None:
+        lib, state = self.c.lib, self.c.state
+        lib.ctrl_init(state)
+        lib.ctrl_reset_current(state, i_dq[0], i_dq[1], d_dq[0], d_dq[1])
+        lib.ctrl_reset_outer(state, e_int)
+
+    def step(self, i_abc, theta: float, omega_r: float, v_dc: float, i_load: float):
+        m = self.meas
+        m.i_abc[0], m.i_abc[1], m.i_abc[2] = i_abc
+        m.theta, m.omega_r, m.v_dc, m.i_load = theta, omega_r, v_dc, i_load
+        self.c.lib.ctrl_step(self.c.state, self._meas_ptr, self._out_ptr)
+        return float(self.out.d_dq[0]), float(self.out.d_dq[1])
+
+    @property
+    def fallbacks(self) -> int:
+        """NMPC steps since ``start`` whose references were not a solution."""
+        return int(self.c.lib.ctrl_fallback_count(self.c.state))
+
+
+@dataclass(frozen=True)
+class StepwiseStart:
+    """Where a stepwise run starts: bus voltage (V), currents (A), the duty being applied
+    and the NMPC's integral state (V·s)."""
+
+    v_dc: float
+    i_dq: tuple[float, float]
+    d_dq: tuple[float, float]
+    e_int: float
+
+
+def steady_start(scenario: Scenario, library: Path) -> StepwiseStart:
+    """The start of ``simulate``'s first pre-roll: the C NMPC on the reduced model at the
+    first load for ``PREROLL_REDUCED_S``; the duty that holds its last references."""
+    from pmsg_nmpc.plant.loads import LoadProfile
+    from pmsg_nmpc.plant.machine import steady_state_duty
+    from pmsg_nmpc.sim import PREROLL_REDUCED_S, run_reduced_loop
+
+    sc = scenario
+    c = CController(library, sc.current_loop.T_s, sc.nmpc.T_s, sc.current_loop.delay)
+    outer = COuter(c)
+    outer.reset()
+    first = LoadProfile.constant(sc.load.at(0.0))
+    pre = run_reduced_loop(
+        outer, sc.plant_machine, sc.plant_bus, sc.speed.rpm(0.0), first, PREROLL_REDUCED_S
+    )
+    i_dq = (float(pre.i_d_ref[-1]), float(pre.i_q_ref[-1]))
+    omega = sc.plant_machine.omega_r(sc.speed.rpm(0.0))
+    d_dq = steady_state_duty(i_dq[0], i_dq[1], omega, pre.v_dc_end, sc.plant_machine)
+    return StepwiseStart(pre.v_dc_end, i_dq, d_dq, float(pre.stats[-1].e_int))
+
+
+def run_stepwise(scenario: Scenario, controller, start: StepwiseStart, duration: float):
+    """Close the loop of a one-call-per-sample controller (``CStepper`` or an FMU) around
+    the scenario's plant: true signals measured, the duty returned at sample k applied
+    over [k+1, k+2] (the one-sample delay), speed and load as in ``simulate``. Returns
+    an (n, 4) array of t (s), v_dc (V), i_d, i_q (A) per sample and the (n, 2) duties
+    applied over each sample."""
+    from pmsg_nmpc.sensors import dq_to_abc
+    from pmsg_nmpc.system import make_plant
+
+    sc = scenario
+    plant, m = make_plant(sc), sc.plant_machine
+    T_s = sc.current_loop.T_s
+    ratio = round(sc.nmpc.T_s / T_s)
+    n = round(duration / T_s)
+    controller.start(start.i_dq, start.d_dq, start.e_int)
+    x = np.array([start.v_dc, *start.i_dq])
+    d_pending = start.d_dq
+    theta, omega = 0.0, 0.0
+    rows = np.zeros((n, 4))
+    duties = np.zeros((n, 2))
+    for k in range(n):
+        t = k * T_s
+        if k % ratio == 0:
+            omega = m.omega_r(sc.speed.rpm(t))
+        seg = sc.load.at(t + 0.5 * T_s)
+        v_dc, i_d, i_q = float(x[0]), float(x[1]), float(x[2])
+        d_new = controller.step(dq_to_abc(i_d, i_q, theta), theta, omega, v_dc, seg.current(v_dc))
+        d_apply, d_pending = d_pending, d_new
+        rows[k] = (t, v_dc, i_d, i_q)
+        duties[k] = d_apply
+        x = plant.advance(x, d_apply, theta, omega, seg.current, T_s)
+        theta = (theta + omega * T_s) % (2.0 * math.pi)
+    return rows, duties

@@ -402,6 +402,8 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
 
 const ctrl_outer_result_t* ctrl_outer_result(const ctrl_state_t* s) { return &s->outer; }
 
+long ctrl_fallback_count(const ctrl_state_t* s) { return s->fallback_count; }
+
 /* ---- protection (Protection.update) ---- */
 
 void ctrl_reset_protection(ctrl_state_t* s) {

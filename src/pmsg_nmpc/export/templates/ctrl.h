@@ -151,6 +151,7 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
 void ctrl_current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real v_dc,
                        ctrl_real omega_r, ctrl_real d_dq[2]);
 const ctrl_outer_result_t* ctrl_outer_result(const ctrl_state_t* s);
+long ctrl_fallback_count(const ctrl_state_t* s); /* NMPC steps not solved since reset */
 
 /* Park and inverse Park (amplitude-invariant, zero sequence dropped). */
 void ctrl_abc_to_dq(const ctrl_real x_abc[3], ctrl_real theta, ctrl_real x_dq[2]);
