@@ -25,6 +25,7 @@
 static ctrl_state_t state; /* the controller: static, as on a board */
 static double rows[MAX_ROWS][10];
 static double t_fast[MAX_ROWS], t_slow[MAX_ROWS / CTRL_SLOW_RATIO + 1];
+static double iters[MAX_ROWS / CTRL_SLOW_RATIO + 1];
 
 static int cmp(const void* a, const void* b) {
   double x = *(const double*)a, y = *(const double*)b;
@@ -34,7 +35,8 @@ static int cmp(const void* a, const void* b) {
 static void report(const char* what, double* t, long n) {
   if (n == 0) return;
   qsort(t, (size_t)n, sizeof *t, cmp);
-  printf("%s: %ld steps, median %.2f us, max %.2f us\n", what, n, t[n / 2], t[n - 1]);
+  printf("%s: %ld steps, median %.2f us, p99 %.2f us, max %.2f us\n", what, n, t[n / 2],
+         t[(n * 99) / 100], t[n - 1]);
 }
 
 static double now_us(void) {
@@ -47,7 +49,7 @@ int main(int argc, char** argv) {
   FILE* in;
   FILE* out = NULL;
   char line[1024];
-  double e_int0 = 0.0, max_diff = 0.0, max_diff_late = 0.0;
+  double e_int0 = 0.0, max_diff = 0.0, max_diff_late = 0.0, t_first = 0.0;
   long n = 0, r, n_fast = 0, n_slow = 0;
   if (argc < 2) {
     fprintf(stderr, "usage: %s INPUT.csv [DUTIES.csv]\n", argv[0]);
@@ -101,10 +103,14 @@ int main(int argc, char** argv) {
     t0 = now_us();
     ctrl_step(&state, &m, &o);
     dt = now_us() - t0;
-    if (slow)
+    if (r == 0) { /* the first NMPC solve starts cold: reported on its own */
+      t_first = dt;
+    } else if (slow) {
+      iters[n_slow] = ctrl_outer_result(&state)->iterations;
       t_slow[n_slow++] = dt;
-    else
+    } else {
       t_fast[n_fast++] = dt;
+    }
     if (r + CTRL_DELAY < n) { /* the recorded duty this one became */
       double dd = fabs(o.d_dq[0] - rows[r + CTRL_DELAY][8]);
       double dq = fabs(o.d_dq[1] - rows[r + CTRL_DELAY][9]);
@@ -124,5 +130,14 @@ int main(int argc, char** argv) {
          max_diff_late);
   report("fast steps (current loop)", t_fast, n_fast);
   report("slow steps (NMPC + current loop)", t_slow, n_slow);
+  printf("first step (cold NMPC start): %.2f us\n", t_first);
+  for (r = 0; r < n_fast && r < 1000; ++r) { /* what the timer itself adds to a step */
+    double t0 = now_us();
+    t_fast[r] = now_us() - t0;
+  }
+  qsort(t_fast, (size_t)r, sizeof *t_fast, cmp);
+  printf("timer overhead: median %.3f us\n", t_fast[r / 2]);
+  qsort(iters, (size_t)n_slow, sizeof *iters, cmp);
+  if (n_slow) printf("SQP iterations: median %.0f, max %.0f\n", iters[n_slow / 2], iters[n_slow - 1]);
   return 0;
 }

@@ -1,0 +1,188 @@
+"""Timing, code size and stack of the exported C controller (docs/deployment.md).
+
+    python benchmarks/exported_controller.py [--repeats 5]
+
+For each shipped case: ``export-c`` into a temporary folder, ``make`` (the export's own
+Makefile, -O2), then ``ctrl_main example_input.csv`` (the recorded Python closed loop,
+replayed through ``ctrl_step``; each step timed with clock_gettime) ``--repeats`` times,
+the two cases interleaved. Prints the median over repeats of each run's median step time
+and the largest step time seen, for the steps without the NMPC (fast) and with it (slow),
+beside the Python controller replaying the same input in the same process (the current
+loop's ``step`` and the NMPC's ``step`` with the ``codegen`` backend), and the ratio.
+Then ``size`` of the two objects, the state's size, and the deepest stack of ``ctrl_step``
+from gcc's -fstack-usage / -fcallgraph-info (libm calls not included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import ctypes
+import re
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+from pmsg_nmpc.control.current_loop import CurrentController
+from pmsg_nmpc.export import export_c
+from pmsg_nmpc.export.c_library import compile_shared
+from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.sensors import abc_to_dq
+from pmsg_nmpc.system import design_current_loop, make_outer_loop
+
+CASES = ("case1", "case2")
+
+
+def run_c(directory: Path) -> dict[str, tuple[float, ...]]:
+    """(median, p99, max) µs of the fast and slow steps, the cold first step, iterations."""
+    out = subprocess.run(
+        ["./ctrl_main", "example_input.csv"], cwd=directory, capture_output=True, text=True,
+        check=True,
+    ).stdout  # fmt: skip
+    found: dict[str, tuple[float, ...]] = {}
+    for kind in ("fast", "slow"):
+        pattern = (
+            kind
+            + r" steps [^:]*: \d+ steps, median ([0-9.]+) us, p99 ([0-9.]+) us, max ([0-9.]+) us"
+        )
+        m = re.search(pattern, out)
+        assert m, out
+        found[kind] = tuple(float(x) for x in m.groups())
+    m = re.search(r"first step \(cold NMPC start\): ([0-9.]+) us", out)
+    n = re.search(r"SQP iterations: median (\d+), max (\d+)", out)
+    assert m and n, out
+    found["first"] = (float(m.group(1)),)
+    o = re.search(r"timer overhead: median ([0-9.]+) us", out)
+    assert o, out
+    found["timer"] = (float(o.group(1)),)
+    found["iterations"] = (float(n.group(1)), float(n.group(2)))
+    return found
+
+
+def cpu_mhz() -> float:
+    text = Path("/proc/cpuinfo").read_text()
+    m = re.search(r"cpu MHz\s*:\s*([0-9.]+)", text)
+    return float(m.group(1)) if m else float("nan")
+
+
+def run_python(case: str, directory: Path) -> dict[str, tuple[float, ...]]:
+    """The Python controller on the same recorded input, timed the same way."""
+    sc = load_scenario(case)
+    loop = CurrentController(design_current_loop(sc.machine, sc.current_loop), sc.machine)
+    outer = make_outer_loop(sc)
+    with open(directory / "example_input.csv") as f:
+        e_int0 = float(f.readline().split("=")[1])
+        rows = [list(map(float, r)) for r in csv.reader(f) if r and r[0] != "t"]
+    outer.reset()
+    outer.e_int = e_int0  # type: ignore[attr-defined]
+    ratio = round(sc.nmpc.T_s / sc.current_loop.T_s)
+    i0 = abc_to_dq(rows[0][1], rows[0][2], rows[0][3], rows[0][4])
+    loop.reset(i_dq=i0, d_dq=(rows[0][8], rows[0][9]))
+    fast, slow = [], []
+    i_ref, omega = (0.0, 0.0), 0.0
+    for k, r in enumerate(rows):
+        t0 = time.perf_counter_ns()
+        i_dq = abc_to_dq(r[1], r[2], r[3], r[4])
+        if k % ratio == 0:
+            omega = r[5]
+            i_d, i_q, _ = outer.step(r[6], r[7], omega)
+            i_ref = (i_d, i_q)
+        loop.step(i_dq, r[6], omega, i_ref)
+        dt = (time.perf_counter_ns() - t0) * 1e-3
+        (slow if k % ratio == 0 else fast).append(dt)
+    return {"fast": (statistics.median(fast),), "slow": (statistics.median(slow),)}
+
+
+def stack_depth(directory: Path, root: str = "ctrl_step") -> int:
+    """Deepest stack (bytes) below ``root`` from the .ci call graphs."""
+    frames: dict[str, int] = {}
+    edges: dict[str, list[str]] = {}
+    for ci in directory.glob("*.ci"):
+        text = ci.read_text()
+        for title, size in re.findall(
+            r'node: \{ title: "([^"]+)" label: "[^"]*\\n(\d+) bytes', text
+        ):
+            frames[title] = int(size)
+        for src, dst in re.findall(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"', text):
+            edges.setdefault(src, []).append(dst)
+
+    def resolve(name: str) -> str:
+        if name in frames:
+            return name
+        matches = [t for t in frames if t.endswith(":" + name)]
+        return matches[0] if matches else name
+
+    def depth(name: str, seen: frozenset) -> int:
+        name = resolve(name)
+        if name in seen:
+            raise RuntimeError(f"recursion through {name}")
+        below = [depth(d, seen | {name}) for d in edges.get(name, [])]
+        return frames.get(name, 0) + max(below, default=0)
+
+    return depth(root, frozenset())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        dirs = {}
+        for case in CASES:
+            d = tmp / case
+            export_c(load_scenario(case), d)
+            subprocess.run(["make", "-s"], cwd=d, check=True)
+            dirs[case] = d
+        c_runs: dict[str, list] = {c: [] for c in CASES}
+        py_runs: dict[str, list] = {c: [] for c in CASES}
+        for _ in range(args.repeats):
+            for case in CASES:
+                c_runs[case].append(run_c(dirs[case]))
+                py_runs[case].append(run_python(case, dirs[case]))
+        mhz = cpu_mhz()
+        print(f"CPU clock {mhz:.0f} MHz (/proc/cpuinfo); cycles = µs × MHz")
+        print(
+            "| case | step | C median µs (cycles) | C p99 µs | C max µs | Python median µs "
+            "| Python / C |"
+        )
+        print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+        for case in CASES:
+            for kind in ("fast", "slow"):
+                c_med = statistics.median(r[kind][0] for r in c_runs[case])
+                c_p99 = statistics.median(r[kind][1] for r in c_runs[case])
+                c_max = max(r[kind][2] for r in c_runs[case])
+                p_med = statistics.median(r[kind][0] for r in py_runs[case])
+                print(
+                    f"| {case} | {kind} | {c_med:.2f} ({c_med * mhz:.0f}) | {c_p99:.2f} "
+                    f"| {c_max:.1f} | {p_med:.2f} | {p_med / c_med:.0f} |"
+                )
+            first = statistics.median(r["first"][0] for r in c_runs[case])
+            its = c_runs[case][0]["iterations"]
+            timer = statistics.median(r["timer"][0] for r in c_runs[case])
+            print(
+                f"{case}: first (cold) step {first:.1f} µs; SQP iterations median "
+                f"{its[0]:.0f}, max {its[1]:.0f}; timer overhead {timer:.3f} µs per step"
+            )
+        # memory, on case1's build
+        d = dirs["case1"]
+        sizes = subprocess.run(
+            ["size", "ctrl.o", "nmpc_solver.o"], cwd=d, capture_output=True, text=True, check=True
+        ).stdout
+        print("\n" + sizes)
+        lib = ctypes.CDLL(str(compile_shared(d, d / "libctrl.so")))
+        lib.ctrl_state_size.restype = ctypes.c_ulong
+        print(f"sizeof(ctrl_state_t) = {lib.ctrl_state_size()} bytes")
+        for source, extra in (("ctrl.c", []), ("nmpc_solver.c", ["-Wno-unused-parameter"])):
+            subprocess.run(
+                ["cc", "-std=c99", "-O2", *extra, "-fstack-usage", "-fcallgraph-info=su", "-c",
+                 source, "-o", f"su_{source}.o"],
+                cwd=d, check=True,
+            )  # fmt: skip
+        print(f"deepest stack below ctrl_step: {stack_depth(d)} bytes (libm calls not counted)")
+
+
+if __name__ == "__main__":
+    main()
