@@ -145,15 +145,17 @@ def main() -> None:
         mhz = cpu_mhz()
         print(f"CPU clock {mhz:.0f} MHz (/proc/cpuinfo); cycles = µs × MHz")
         print(
-            "| case | step | C median µs (cycles) | C p99 µs | C max µs | Python median µs "
-            "| Python / C |"
+            "| case | step | C median µs (cycles) | C p99 µs | C max µs (median of runs) "
+            "| Python median µs | Python / C |"
         )
         print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
         for case in CASES:
             for kind in ("fast", "slow"):
                 c_med = statistics.median(r[kind][0] for r in c_runs[case])
                 c_p99 = statistics.median(r[kind][1] for r in c_runs[case])
-                c_max = max(r[kind][2] for r in c_runs[case])
+                # the median over the runs of each run's largest step: a single run's
+                # maximum on this shared machine is the longest preemption it suffered
+                c_max = statistics.median(r[kind][2] for r in c_runs[case])
                 p_med = statistics.median(r[kind][0] for r in py_runs[case])
                 print(
                     f"| {case} | {kind} | {c_med:.2f} ({c_med * mhz:.0f}) | {c_p99:.2f} "

@@ -95,6 +95,31 @@ def test_sil_duties_match_python(built, case, model) -> None:
     )
 
 
+@pytest.mark.parametrize(
+    "name", ["faults/short_circuit_load", "faults/speed_ramp_into_flux_weakening"]
+)
+def test_sil_protection_trip_and_speed_ramp(tmp_path, name) -> None:
+    """A short circuit that trips the undervoltage protection (the NMPC's shifted plan
+    covers two steps before it), and a speed ramp into flux weakening (the current
+    loop's model recomputed at every new speed): the C trips at the same sample for the
+    same cause, applies the same fallbacks, and its duties are the Python's to 1e-9
+    (tolerance as in the SIL test; measured ≤ 2e-13)."""
+    sc = load_scenario(name)
+    d = tmp_path / "lib"
+    export_c(sc, d, example=False)
+    c = simulate_c(sc, compile_shared(d, d / "libctrl.so"))
+    py = run_scenario(sc)
+    # Python's second fallback (static optimum) has no C counterpart: none may occur.
+    assert "static_optimum" not in {s.applied for s in py.outer_stats}
+    assert [s.applied for s in py.outer_stats] == [s.applied for s in c.outer_stats]
+    assert [(t.t_s, t.cause) for t in py.trips] == [(t.t_s, t.cause) for t in c.trips]
+    assert py.data.shape == c.data.shape
+    for col in ("d_d", "d_q"):
+        assert np.max(np.abs(py[col] - c[col])) <= 1e-9, col
+    if "short_circuit" in name:
+        assert [t.cause for t in c.trips] == ["undervoltage"]
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_float_build_stays_close_to_double(built, case) -> None:
     """-DCTRL_FLOAT=float (current loop and protection in single precision, the NMPC in

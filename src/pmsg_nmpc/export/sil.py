@@ -71,6 +71,9 @@ class CController:
         lib.ctrl_outer_result.restype = ctypes.POINTER(_OuterResult)
         lib.ctrl_fallback_count.argtypes = [ptr]
         lib.ctrl_fallback_count.restype = ctypes.c_long
+        lib.ctrl_trip_cause.argtypes = [ptr]
+        lib.ctrl_trip_value.argtypes = [ptr]
+        lib.ctrl_trip_value.restype = ctypes.c_double
         self._d = (real * 2)()
         self._abc = (real * 3)()
         self.T_s_fast, self.T_s_slow, self.delay = T_s_fast, T_s_slow, delay
@@ -139,9 +142,11 @@ class CProtection:
     def update(self, t: float, i_abc: tuple[float, float, float], v_dc: float) -> bool:
         abc = self.c._abc
         abc[0], abc[1], abc[2] = i_abc
-        on = bool(self.c.lib.ctrl_protection_update(self.c.state, abc, v_dc))
-        if not on and not self.trips:
-            self.trips.append(Trip(t, "tripped", float("nan")))
+        lib, state = self.c.lib, self.c.state
+        on = bool(lib.ctrl_protection_update(state, abc, v_dc))
+        if not on and not self.trips:  # the C protection does not restart: one trip at most
+            cause = TRIP_CAUSES[lib.ctrl_trip_cause(state)]
+            self.trips.append(Trip(t, str(cause), float(lib.ctrl_trip_value(state))))
         return on
 
 

@@ -404,6 +404,10 @@ const ctrl_outer_result_t* ctrl_outer_result(const ctrl_state_t* s) { return &s-
 
 long ctrl_fallback_count(const ctrl_state_t* s) { return s->fallback_count; }
 
+int ctrl_trip_cause(const ctrl_state_t* s) { return s->trip_cause; }
+
+double ctrl_trip_value(const ctrl_state_t* s) { return (double)s->trip_value; }
+
 /* ---- protection (Protection.update) ---- */
 
 void ctrl_reset_protection(ctrl_state_t* s) {

@@ -152,6 +152,8 @@ void ctrl_current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real 
                        ctrl_real omega_r, ctrl_real d_dq[2]);
 const ctrl_outer_result_t* ctrl_outer_result(const ctrl_state_t* s);
 long ctrl_fallback_count(const ctrl_state_t* s); /* NMPC steps not solved since reset */
+int ctrl_trip_cause(const ctrl_state_t* s);      /* CTRL_TRIP_* of the trip, if any */
+double ctrl_trip_value(const ctrl_state_t* s);   /* A or V: the value that tripped */
 
 /* Park and inverse Park (amplitude-invariant, zero sequence dropped). */
 void ctrl_abc_to_dq(const ctrl_real x_abc[3], ctrl_real theta, ctrl_real x_dq[2]);

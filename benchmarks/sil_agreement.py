@@ -1,0 +1,54 @@
+"""Agreement of the exported C controller with the Python controller (docs/deployment.md).
+
+    python benchmarks/sil_agreement.py
+
+For case1 and case2 on the averaged and switching models: the Python closed loop
+(``run_scenario``) and the same loop with the C controller (``export.sil.simulate_c``),
+double and float builds. Prints the largest difference over every sample of the duties
+(double vs Python) and of v_dc and the currents (float vs double), and the fallback
+counts (the comparison holds for runs without fallbacks).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pmsg_nmpc.export import export_c
+from pmsg_nmpc.export.c_library import compile_shared
+from pmsg_nmpc.export.sil import simulate_c
+from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.system import run_scenario
+
+
+def largest(a, b, cols) -> float:
+    return max(float(np.max(np.abs(a[c] - b[c]))) for c in cols)
+
+
+def main() -> None:
+    print(
+        "| case | model | max |Δd| C double vs Python | max |Δv_dc| float vs double (V) "
+        "| max |Δi_d|, |Δi_q| float vs double (A) | fallbacks Python / C / C float |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | --- |")
+    with tempfile.TemporaryDirectory() as tmp:
+        for case in ("case1", "case2"):
+            d = Path(tmp) / case
+            export_c(load_scenario(case), d, example=False)
+            lib = compile_shared(d, d / "libctrl.so")
+            lib_f = compile_shared(d, d / "libctrl_f.so", precision="float")
+            for model in ("averaged", "switching"):
+                sc = load_scenario(case).with_options(model=model)
+                py, c, f = run_scenario(sc), simulate_c(sc, lib), simulate_c(sc, lib_f)
+                counts = [sum(s.fallback for s in r.outer_stats) for r in (py, c, f)]
+                print(
+                    f"| {case} | {model} | {largest(py, c, ('d_d', 'd_q')):.1e} "
+                    f"| {largest(c, f, ('v_dc',)):.1e} | {largest(c, f, ('i_d', 'i_q')):.1e} "
+                    f"| {' / '.join(map(str, counts))} |"
+                )
+
+
+if __name__ == "__main__":
+    main()
