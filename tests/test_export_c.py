@@ -7,6 +7,7 @@ Needs a C compiler (the ``codegen`` NMPC backend needs one too); the 32-bit chec
 
 from __future__ import annotations
 
+import ctypes
 import math
 import re
 import shutil
@@ -24,7 +25,7 @@ from pmsg_nmpc.export.c_library import (
     compile_shared,
     export_c,
 )
-from pmsg_nmpc.export.sil import simulate_c
+from pmsg_nmpc.export.sil import CStepper, run_stepwise, simulate_c, steady_start
 from pmsg_nmpc.metrics import compute_metrics
 from pmsg_nmpc.scenario import load_scenario
 from pmsg_nmpc.system import run_scenario
@@ -135,6 +136,51 @@ def test_float_build_stays_close_to_double(built, case) -> None:
         assert np.max(np.abs(double[col] - single[col])) <= 0.5
     # and single precision does change the result (the build is really float)
     assert np.max(np.abs(double["d_q"] - single["d_q"])) > 1e-9
+
+
+class SplitStepper(CStepper):
+    """ctrl_step_fast every sample and ctrl_step_slow every 20th, in a chosen order."""
+
+    def __init__(self, library, scenario, slow_first: bool) -> None:
+        super().__init__(library, scenario)
+        ptr = ctypes.c_void_p
+        self.c.lib.ctrl_step_fast.argtypes = [ptr, ptr, ptr]
+        self.c.lib.ctrl_step_slow.argtypes = [ptr, ptr]
+        self.slow_first = slow_first
+        self.k = 0
+
+    def step(self, i_abc, theta, omega_r, v_dc, i_load):
+        m = self.meas
+        m.i_abc[0], m.i_abc[1], m.i_abc[2] = i_abc
+        m.theta, m.omega_r, m.v_dc, m.i_load = theta, omega_r, v_dc, i_load
+        lib, state = self.c.lib, self.c.state
+        slow = self.k % round(self.c.T_s_slow / self.c.T_s_fast) == 0
+        if slow and self.slow_first:
+            lib.ctrl_step_slow(state, self._meas_ptr)
+        lib.ctrl_step_fast(state, self._meas_ptr, self._out_ptr)
+        if slow and not self.slow_first:  # the lower-priority task finishes after the ISR
+            lib.ctrl_step_slow(state, self._meas_ptr)
+        self.k += 1
+        return float(self.out.d_dq[0]), float(self.out.d_dq[1])
+
+
+def test_split_fast_and_slow_steps(built) -> None:
+    """ctrl_step_slow then ctrl_step_fast on the same sample is ctrl_step (exactly: the
+    same operations); with the slow step finishing after the fast one (its references
+    used from the next sample, the two-priority layout) the loop still regulates case 1
+    through its load step: back within ±1 % of 540 V by the end, no fallback."""
+    sc = load_scenario("case1")
+    lib = built["case1"][1]
+    start = steady_start(sc, lib)
+    whole_rows, whole = run_stepwise(sc, CStepper(lib, sc), start, 0.06)
+    same_rows, same = run_stepwise(sc, SplitStepper(lib, sc, slow_first=True), start, 0.06)
+    assert np.array_equal(whole, same) and np.array_equal(whole_rows, same_rows)
+    late = SplitStepper(lib, sc, slow_first=False)
+    late_rows, late_duties = run_stepwise(sc, late, start, 0.06)
+    assert late.fallbacks == 0
+    assert not np.array_equal(late_duties, whole)  # the references do arrive later
+    t, v = late_rows[:, 0], late_rows[:, 1]
+    assert np.all(np.abs(v[t > 0.055] - 540.0) <= 5.4)
 
 
 def test_library_needs_only_libm_and_no_heap(built, tmp_path) -> None:
