@@ -35,11 +35,12 @@ from pmsg_nmpc.control.nmpc.codegen import find_compiler, patch_source
 from pmsg_nmpc.control.nmpc.formulation import NmpcProblem, build_problem
 from pmsg_nmpc.errors import PmsgNmpcError
 from pmsg_nmpc.scenario import Scenario
+from pmsg_nmpc.system import design_current_loop
 
 SOLVER_NAME = "ctrl_nmpc_sqp"
-# The files of an exported library (``main.c`` and the Makefile are the host example).
+# The files a firmware project needs (export_c also writes the host example: main.c, the
+# Makefile and example_input.csv).
 SOURCES = ("ctrl.h", "ctrl_params.h", "ctrl.c", "nmpc_solver.c")
-FILES = (*SOURCES, "main.c", "Makefile", "example_input.csv")
 # Warning flags every hand-written file passes; the CasADi-generated solver passes them
 # too except -Wunused-parameter (its memory functions take an unused ``mem``).
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror")
@@ -167,15 +168,13 @@ def c_double(x: float) -> str:
 
 def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
     """ctrl_params.h: every parameter of the designed controller as static const data."""
-    from pmsg_nmpc.system import design_current_loop
-
     design = design_current_loop(scenario.machine, scenario.current_loop)
     m, bus, nmpc, prot = scenario.machine, scenario.bus, scenario.nmpc, scenario.protection
     ax = (design.d, design.q)
     delay = design.params.delay
     k_u = [float(a.K[0, 1]) for a in ax] if delay else [0.0, 0.0]
     tau = prot.overcurrent_filter_s
-    alpha = 1.0 if tau == 0.0 else 1.0 - math.exp(-cl_ts(scenario) / tau)
+    alpha = 1.0 if tau == 0.0 else 1.0 - math.exp(-scenario.current_loop.T_s / tau)
     budget = nmpc.time_budget
     lines = [
         f"/* ctrl_params.h: the designed controller of scenario {scenario.name!r} (generated",
@@ -245,10 +244,6 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
         "",
     ]
     return "\n".join(lines)
-
-
-def cl_ts(scenario: Scenario) -> float:
-    return scenario.current_loop.T_s
 
 
 def _scalar(ctype: str, name: str, value: float, unit: str) -> str:
@@ -342,16 +337,16 @@ def compile_shared(
         ("nmpc_solver.c", (*STRICT_FLAGS, *SOLVER_EXTRA_FLAGS)),
     ):
         obj = output.parent / f"{output.stem}_{Path(source).stem}.o"
-        _run(
+        run_compiler(
             [compiler, *flags, *OPT_FLAGS, "-fPIC", *defines, *extra, "-c",
              str(directory / source), "-o", str(obj)]
         )  # fmt: skip
         objects.append(str(obj))
-    _run([compiler, "-shared", *extra, *objects, "-o", str(output), "-lm"])
+    run_compiler([compiler, "-shared", *extra, *objects, "-o", str(output), "-lm"])
     return output
 
 
-def _run(command: list[str]) -> None:
+def run_compiler(command: list[str]) -> None:
     proc = subprocess.run(command, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise ExportError(f"{' '.join(command)} failed: {proc.stderr.strip()[:2000]}")

@@ -28,9 +28,9 @@ from pmsg_nmpc.export.c_library import (
     SOURCES,
     STRICT_FLAGS,
     ExportError,
-    _run,
     check_exportable,
     export_c,
+    run_compiler,
 )
 from pmsg_nmpc.scenario import Scenario
 
@@ -142,9 +142,10 @@ def _compile(sources: Path, binary: Path) -> None:
         ("fmu.c", STRICT_FLAGS),
     ):
         obj = binary.parent / f"{Path(name).stem}.o"
-        _run([compiler, *flags, *OPT_FLAGS, "-fPIC", "-c", str(sources / name), "-o", str(obj)])
+        source = str(sources / name)
+        run_compiler([compiler, *flags, *OPT_FLAGS, "-fPIC", "-c", source, "-o", str(obj)])
         objects.append(obj)
-    _run([compiler, "-shared", *map(str, objects), "-o", str(binary), "-lm"])
+    run_compiler([compiler, "-shared", *map(str, objects), "-o", str(binary), "-lm"])
     for path in objects:
         path.unlink()
 

@@ -74,8 +74,8 @@ class CController:
         lib.ctrl_trip_cause.argtypes = [ptr]
         lib.ctrl_trip_value.argtypes = [ptr]
         lib.ctrl_trip_value.restype = ctypes.c_double
-        self._d = (real * 2)()
-        self._abc = (real * 3)()
+        self.d_buf = (real * 2)()
+        self.abc_buf = (real * 3)()
         self.T_s_fast, self.T_s_slow, self.delay = T_s_fast, T_s_slow, delay
         lib.ctrl_init(self.state)
         self.outer_result = lib.ctrl_outer_result(self.state).contents
@@ -97,7 +97,7 @@ class CCurrentLoop:
         published = tuple(self.c.outer_result.i_ref)
         if tuple(float(x) for x in i_dq_ref) != published:
             raise AssertionError(f"references {i_dq_ref} differ from the C's {published}")
-        d = self.c._d
+        d = self.c.d_buf
         self.c.lib.ctrl_current_step(self.c.state, i_dq[0], i_dq[1], v_dc, omega_r, d)
         return float(d[0]), float(d[1])
 
@@ -113,6 +113,8 @@ class COuter:
         self.c.lib.ctrl_reset_outer(self.c.state, 0.0)
 
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
+        # solve_time_us: the wall time of the whole C step seen from Python (ctypes
+        # included); the C library measures its solve only with CTRL_NOW_US defined.
         t0 = time.perf_counter_ns()
         self.c.lib.ctrl_outer_step(self.c.state, v_dc, i_L, omega_r)
         elapsed = (time.perf_counter_ns() - t0) * 1e-3
@@ -140,7 +142,7 @@ class CProtection:
         self.trips = []
 
     def update(self, t: float, i_abc: tuple[float, float, float], v_dc: float) -> bool:
-        abc = self.c._abc
+        abc = self.c.abc_buf
         abc[0], abc[1], abc[2] = i_abc
         lib, state = self.c.lib, self.c.state
         on = bool(lib.ctrl_protection_update(state, abc, v_dc))
