@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from pmsg_nmpc.control.nmpc.backends import sqp_options
-from pmsg_nmpc.control.nmpc.codegen import find_compiler, patch_source
+from pmsg_nmpc.control.nmpc.codegen import CodegenError, find_compiler, patch_source
 from pmsg_nmpc.control.nmpc.formulation import NmpcProblem, build_problem
 from pmsg_nmpc.errors import PmsgNmpcError
 from pmsg_nmpc.scenario import Scenario
@@ -118,7 +118,10 @@ def solver_source(solver: ca.Function, scratch: Path) -> str:
         " * solver memory (index 0), no heap. */\n"
         "#define CASADI_MAX_NUM_THREADS 1\n"
     )
-    return header + patch_source(source)
+    try:
+        return header + patch_source(source)
+    except CodegenError as exc:  # a CasADi version whose generated code is not the known one
+        raise ExportError(str(exc)) from None
 
 
 def _template(name: str) -> str:
