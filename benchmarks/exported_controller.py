@@ -159,7 +159,7 @@ def main() -> None:
                 p_med = statistics.median(r[kind][0] for r in py_runs[case])
                 print(
                     f"| {case} | {kind} | {c_med:.2f} ({c_med * mhz:.0f}) | {c_p99:.2f} "
-                    f"| {c_max:.1f} | {p_med:.2f} | {p_med / c_med:.0f} |"
+                    f"| {c_max:.1f} | {p_med:.2f} | {p_med / c_med:.1f} |"
                 )
             first = statistics.median(r["first"][0] for r in c_runs[case])
             its = c_runs[case][0]["iterations"]

@@ -475,7 +475,7 @@ void ctrl_init(ctrl_state_t* s) {
 
 /* Protection and the speed held for the slow period: the first half of a fast step. */
 static int fast_begin(ctrl_state_t* s, const ctrl_meas_t* m) {
-  if (s->k % CTRL_SLOW_RATIO == 0) s->omega_hold = m->omega_r;
+  if (s->phase == 0) s->omega_hold = m->omega_r;
   return ctrl_protection_update(s, m->i_abc, m->v_dc);
 }
 
@@ -496,12 +496,13 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t
   out->i_ref[1] = (ctrl_real)ref[1];
   out->gates_on = gates;
   s->k++;
+  if (++s->phase == CTRL_SLOW_RATIO) s->phase = 0; /* k % ratio, without k's wrap-around */
   return gates;
 }
 
 int ctrl_step(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
   int gates = fast_begin(s, m);
-  if (s->k % CTRL_SLOW_RATIO == 0 && gates)
+  if (s->phase == 0 && gates)
     ctrl_outer_step(s, (double)m->v_dc, (double)m->i_load, (double)s->omega_hold);
   return fast_end(s, m, gates, out);
 }

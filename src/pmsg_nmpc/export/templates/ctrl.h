@@ -97,7 +97,8 @@ typedef struct {
   ctrl_real phi[2][2], gamma[2][2], e[2], d_u[2][2], d_x[2][2], v_0[2];
   int saturated;          /* 1 if the last duty was limited */
   ctrl_real omega_hold;   /* rad/s: the speed held for one slow period */
-  unsigned long k;        /* fast steps since init */
+  unsigned long k;        /* fast steps since init (wraps) */
+  int phase;              /* fast steps since the last slow period began, 0..ratio-1 */
   /* references, double-buffered: the slow step writes the other half, then flips */
   double ref_buf[2][2];
   volatile int ref_idx;

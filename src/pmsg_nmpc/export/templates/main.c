@@ -92,7 +92,7 @@ int main(int argc, char** argv) {
     ctrl_meas_t m;
     ctrl_out_t o;
     double t0, dt;
-    int slow = state.k % CTRL_SLOW_RATIO == 0;
+    int slow = state.phase == 0;
     m.i_abc[0] = (ctrl_real)rows[r][1];
     m.i_abc[1] = (ctrl_real)rows[r][2];
     m.i_abc[2] = (ctrl_real)rows[r][3];
