@@ -3,12 +3,14 @@
     python benchmarks/exported_controller.py [--repeats 5]
 
 For each shipped case: ``export-c`` into a temporary folder, ``make`` (the export's own
-Makefile, -O2), then ``ctrl_main example_input.csv`` (the recorded Python closed loop,
-replayed through ``ctrl_step``; each step timed with clock_gettime) ``--repeats`` times,
-the two cases interleaved. Prints the median over repeats of each run's median step time
-and the largest step time seen, for the steps without the NMPC (fast) and with it (slow),
-beside the Python controller replaying the same input in the same process (the current
-loop's ``step`` and the NMPC's ``step`` with the ``codegen`` backend), and the ratio.
+Makefile, -O2), then ``ctrl_main example_input.csv duties.csv`` (the recorded Python
+closed loop, replayed through ``ctrl_step``; each step timed with clock_gettime)
+``--repeats`` times, the two cases interleaved. Each step's time is taken at its fastest
+over the repeats (preemption by other work only adds time); prints the median, p99 and
+largest of those over the steps without the NMPC (fast) and with it (slow), beside the
+Python controller replaying the same input in the same process (the current loop's
+``step`` and the NMPC's ``step`` with the ``codegen`` backend, median over the repeats)
+and the ratio.
 Then ``size`` of the two objects, the state's size, and the deepest stack of ``ctrl_step``
 from gcc's -fstack-usage / -fcallgraph-info (libm calls not included).
 """
@@ -25,6 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from pmsg_nmpc.control.current_loop import CurrentController
 from pmsg_nmpc.export import export_c
 from pmsg_nmpc.export.c_library import compile_shared
@@ -35,12 +39,14 @@ from pmsg_nmpc.system import design_current_loop, make_outer_loop
 CASES = ("case1", "case2")
 
 
-def run_c(directory: Path) -> dict[str, tuple[float, ...]]:
-    """(median, p99, max) µs of the fast and slow steps, the cold first step, iterations."""
+def run_c(directory: Path) -> tuple[dict[str, tuple[float, ...]], np.ndarray]:
+    """ctrl_main's summary ((median, p99, max) µs of the fast and slow steps, the cold
+    first step, iterations, the timer's overhead) and the time of every step (µs)."""
     out = subprocess.run(
-        ["./ctrl_main", "example_input.csv"], cwd=directory, capture_output=True, text=True,
-        check=True,
+        ["./ctrl_main", "example_input.csv", "duties.csv"], cwd=directory,
+        capture_output=True, text=True, check=True,
     ).stdout  # fmt: skip
+    step_us = np.loadtxt(directory / "duties.csv", delimiter=",", skiprows=1)[:, 9]
     found: dict[str, tuple[float, ...]] = {}
     for kind in ("fast", "slow"):
         pattern = (
@@ -58,7 +64,7 @@ def run_c(directory: Path) -> dict[str, tuple[float, ...]]:
     assert o, out
     found["timer"] = (float(o.group(1)),)
     found["iterations"] = (float(n.group(1)), float(n.group(2)))
-    return found
+    return found, step_us
 
 
 def cpu_mhz() -> float:
@@ -80,7 +86,8 @@ def run_python(case: str, directory: Path) -> dict[str, tuple[float, ...]]:
     ratio = round(sc.nmpc.T_s / sc.current_loop.T_s)
     i0 = abc_to_dq(rows[0][1], rows[0][2], rows[0][3], rows[0][4])
     loop.reset(i_dq=i0, d_dq=(rows[0][8], rows[0][9]))
-    fast, slow = [], []
+    fast: list[float] = []
+    slow: list[float] = []
     i_ref, omega = (0.0, 0.0), 0.0
     for k, r in enumerate(rows):
         t0 = time.perf_counter_ns()
@@ -137,37 +144,50 @@ def main() -> None:
             subprocess.run(["make", "-s"], cwd=d, check=True)
             dirs[case] = d
         c_runs: dict[str, list] = {c: [] for c in CASES}
+        c_steps: dict[str, list] = {c: [] for c in CASES}
         py_runs: dict[str, list] = {c: [] for c in CASES}
         for _ in range(args.repeats):
             for case in CASES:
-                c_runs[case].append(run_c(dirs[case]))
+                summary, steps = run_c(dirs[case])
+                c_runs[case].append(summary)
+                c_steps[case].append(steps)
                 py_runs[case].append(run_python(case, dirs[case]))
         mhz = cpu_mhz()
         print(f"CPU clock {mhz:.0f} MHz (/proc/cpuinfo); cycles = µs × MHz")
         print(
-            "| case | step | C median µs (cycles) | C p99 µs | C max µs (median of runs) "
-            "| Python median µs | Python / C |"
+            "Each step's time is its fastest over the repeats (preemption by other work only "
+            "adds time); median, p99 and max over the steps of the run, the first (cold) "
+            "step aside."
+        )
+        print(
+            "| case | step | C median µs (cycles) | C p99 µs | C max µs | Python median µs "
+            "| Python / C |"
         )
         print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
         for case in CASES:
-            for kind in ("fast", "slow"):
-                c_med = statistics.median(r[kind][0] for r in c_runs[case])
-                c_p99 = statistics.median(r[kind][1] for r in c_runs[case])
-                # the median over the runs of each run's largest step: a single run's
-                # maximum on this shared machine is the longest preemption it suffered
-                c_max = statistics.median(r[kind][2] for r in c_runs[case])
+            fastest = np.min(np.vstack(c_steps[case]), axis=0)
+            ratio = round(load_scenario(case).nmpc.T_s / load_scenario(case).current_loop.T_s)
+            slow_rows = np.arange(len(fastest)) % ratio == 0
+            slow_rows[0] = False
+            fast_rows = np.arange(len(fastest)) % ratio != 0
+            for kind, rows in (("fast", fast_rows), ("slow", slow_rows)):
+                x = fastest[rows]
+                med, p99, top = np.median(x), np.percentile(x, 99), x.max()
                 p_med = statistics.median(r[kind][0] for r in py_runs[case])
                 print(
-                    f"| {case} | {kind} | {c_med:.2f} ({c_med * mhz:.0f}) | {c_p99:.2f} "
-                    f"| {c_max:.1f} | {p_med:.2f} | {p_med / c_med:.1f} |"
+                    f"| {case} | {kind} | {med:.2f} ({med * mhz:.0f}) | {p99:.2f} | {top:.1f} "
+                    f"| {p_med:.2f} | {p_med / med:.1f} |"
                 )
-            first = statistics.median(r["first"][0] for r in c_runs[case])
+            raw_max = max(max(r["fast"][2], r["slow"][2]) for r in c_runs[case])
             its = c_runs[case][0]["iterations"]
             timer = statistics.median(r["timer"][0] for r in c_runs[case])
             print(
-                f"{case}: first (cold) step {first:.1f} µs; SQP iterations median "
-                f"{its[0]:.0f}, max {its[1]:.0f}; timer overhead {timer:.3f} µs per step"
+                f"{case}: first (cold) step {fastest[0]:.1f} µs; SQP iterations median "
+                f"{its[0]:.0f}, max {its[1]:.0f}; timer overhead {timer:.3f} µs per step; "
+                f"longest single step seen (preemption included) {raw_max:.0f} µs"
             )
+            k = int(np.argmax(np.where(slow_rows, fastest, 0.0)))
+            print(f"{case}: the longest slow step is sample {k} (t = {k * 25e-3:.3f} ms)")
         # memory, on case1's build
         d = dirs["case1"]
         sizes = subprocess.run(

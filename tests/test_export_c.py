@@ -266,7 +266,7 @@ def test_makefile_and_example_replay(built, tmp_path) -> None:
     assert "0 NMPC fallbacks, gates on" in run.stdout
     assert replay_difference(run.stdout) <= 1e-9
     duties = np.loadtxt(d / "duties.csv", delimiter=",", skiprows=1)
-    assert duties.shape == (4000, 9)
+    assert duties.shape == (4000, 10)
     # the abc duties are the dq duty at the middle of the period it acts in, |d| ≤ 1
     assert np.all(np.abs(duties[:, 1:4]) <= 1.0 + 1e-12)
 

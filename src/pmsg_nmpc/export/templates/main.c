@@ -1,6 +1,6 @@
 /* main.c: run the controller against a recorded input file and time it.
  *
- *   ./ctrl_main example_input.csv [duties.csv]
+ *   ./ctrl_main example_input.csv [duties.csv]   (duties and the time of each step)
  *
  * The input (written by `pmsg-nmpc export-c` from the Python closed loop of the
  * scenario) has one row per 25 us sample: t, i_a, i_b, i_c, theta, omega_r, v_dc,
@@ -78,7 +78,7 @@ int main(int argc, char** argv) {
       perror(argv[2]);
       return 2;
     }
-    fprintf(out, "t,d_a,d_b,d_c,d_d,d_q,i_d_ref,i_q_ref,gates_on\n");
+    fprintf(out, "t,d_a,d_b,d_c,d_d,d_q,i_d_ref,i_q_ref,gates_on,step_us\n");
   }
   ctrl_init(&state);
   {
@@ -119,9 +119,9 @@ int main(int argc, char** argv) {
       if (2 * r >= n && dd > max_diff_late) max_diff_late = dd;
     }
     if (out)
-      fprintf(out, "%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%d\n", rows[r][0],
+      fprintf(out, "%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%d,%.3f\n", rows[r][0],
               (double)o.d_abc[0], (double)o.d_abc[1], (double)o.d_abc[2], (double)o.d_dq[0],
-              (double)o.d_dq[1], (double)o.i_ref[0], (double)o.i_ref[1], o.gates_on);
+              (double)o.d_dq[1], (double)o.i_ref[0], (double)o.i_ref[1], o.gates_on, dt);
   }
   if (out) fclose(out);
   printf("%ld samples, %ld NMPC fallbacks, %s\n", n, state.fallback_count,
