@@ -1,16 +1,19 @@
 """Agreement of the exported C controller with the Python controller (docs/deployment.md).
 
-    python benchmarks/sil_agreement.py
+    python benchmarks/sil_agreement.py [--faults]
 
 For case1 and case2 on the averaged and switching models: the Python closed loop
 (``run_scenario``) and the same loop with the C controller (``export.sil.simulate_c``),
 double and float builds. Prints the largest difference over every sample of the duties
 (double vs Python) and of v_dc and the currents (float vs double), and the fallback
-counts (the comparison holds for runs without fallbacks).
+counts (the comparison holds for runs without fallbacks). With ``--faults``, also every
+scenario of the shipped fault library (double build): the duties, the load estimate
+(without a load sensor), the fallbacks and the trips of both.
 """
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 from pathlib import Path
 
@@ -19,7 +22,7 @@ import numpy as np
 from pmsg_nmpc.export import export_c
 from pmsg_nmpc.export.c_library import compile_shared
 from pmsg_nmpc.export.sil import simulate_c
-from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.scenario import load_scenario, shipped_faults
 from pmsg_nmpc.system import run_scenario
 
 
@@ -27,7 +30,30 @@ def largest(a, b, cols) -> float:
     return max(float(np.max(np.abs(a[c] - b[c]))) for c in cols)
 
 
+def faults(tmp: Path) -> None:
+    print(
+        "\n| fault | max |Δd| | max |Δi_L estimate| | fallbacks Python / C "
+        "| trips Python / C (cause, t ms) |"
+    )
+    print("| --- | ---: | ---: | --- | --- |")
+    for name in shipped_faults():
+        sc = load_scenario(name)
+        d = tmp / name.replace("/", "_")
+        export_c(sc, d, example=False)
+        py, c = run_scenario(sc), simulate_c(sc, compile_shared(d, d / "libctrl.so"))
+        estimate = "—" if sc.load_measured else f"{largest(py, c, ('i_load_ctrl',)):.1e}"
+        counts = [sum(s.fallback for s in r.outer_stats) for r in (py, c)]
+        trips = [", ".join(f"{t.cause} {1e3 * t.t_s:.3f}" for t in r.trips) or "—" for r in (py, c)]
+        print(
+            f"| {name} | {largest(py, c, ('d_d', 'd_q')):.1e} | {estimate} "
+            f"| {' / '.join(map(str, counts))} | {' / '.join(trips)} |"
+        )
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--faults", action="store_true", help="also the fault library")
+    args = ap.parse_args()
     print(
         "| case | model | max |Δd| C double vs Python | max |Δv_dc| float vs double (V) "
         "| max |Δi_d|, |Δi_q| float vs double (A) | fallbacks Python / C / C float |"
@@ -48,6 +74,8 @@ def main() -> None:
                     f"| {largest(c, f, ('v_dc',)):.1e} | {largest(c, f, ('i_d', 'i_q')):.1e} "
                     f"| {' / '.join(map(str, counts))} |"
                 )
+        if args.faults:
+            faults(Path(tmp))
 
 
 if __name__ == "__main__":

@@ -97,14 +97,20 @@ def test_sil_duties_match_python(built, case, model) -> None:
 
 
 @pytest.mark.parametrize(
-    "name", ["faults/short_circuit_load", "faults/speed_ramp_into_flux_weakening"]
+    "name",
+    [
+        "faults/short_circuit_load",
+        "faults/speed_ramp_into_flux_weakening",
+        "faults/unmeasured_load",
+    ],
 )
-def test_sil_protection_trip_and_speed_ramp(tmp_path, name) -> None:
+def test_sil_fault_scenarios(tmp_path, name) -> None:
     """A short circuit that trips the undervoltage protection (the NMPC's shifted plan
-    covers two steps before it), and a speed ramp into flux weakening (the current
-    loop's model recomputed at every new speed): the C trips at the same sample for the
-    same cause, applies the same fallbacks, and its duties are the Python's to 1e-9
-    (tolerance as in the SIL test; measured ≤ 2e-13)."""
+    covers two steps before it), a speed ramp into flux weakening (the current loop's
+    model recomputed at every new speed), and a load without a sensor (the load
+    observer): the C trips at the same sample for the same cause, applies the same
+    fallbacks, its load estimate and duties are the Python's to 1e-9 (tolerance as in
+    the SIL test; measured ≤ 4e-12)."""
     sc = load_scenario(name)
     d = tmp_path / "lib"
     export_c(sc, d, example=False)
@@ -115,7 +121,11 @@ def test_sil_protection_trip_and_speed_ramp(tmp_path, name) -> None:
     assert [s.applied for s in py.outer_stats] == [s.applied for s in c.outer_stats]
     assert [(t.t_s, t.cause) for t in py.trips] == [(t.t_s, t.cause) for t in c.trips]
     assert py.data.shape == c.data.shape
-    for col in ("d_d", "d_q"):
+    # i_load_ctrl is the observer's estimate without a sensor; with one it is the plant's
+    # load current, which after a trip the gates-off diode bridge makes sensitive to
+    # 1e-13 differences (measured 1e-6 A in the short circuit, the duties being 0 in both).
+    cols = ("d_d", "d_q") if sc.load_measured else ("d_d", "d_q", "i_load_ctrl")
+    for col in cols:
         assert np.max(np.abs(py[col] - c[col])) <= 1e-9, col
     if "short_circuit" in name:
         assert [t.cause for t in c.trips] == ["undervoltage"]
@@ -332,7 +342,6 @@ def test_unwritable_out(tmp_path, capsys, monkeypatch) -> None:
     ("change", "words"),
     [
         (('controller = "nmpc"', 'controller = "pi-id0"'), ("pi-id0", "only the NMPC")),
-        (('controller = "nmpc"', 'controller = "nmpc"\nload_measured = false'), ("load observer",)),
         (("[[load]]", "[protection]\nrestart_after_s = 0.01\n\n[[load]]"), ("restart",)),
     ],
 )

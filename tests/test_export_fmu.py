@@ -52,13 +52,14 @@ class FmuStepper:
         self.step_size = float(md.defaultExperiment.stepSize)
         self.t = 0.0
 
-    def start(self, i_dq, d_dq, e_int) -> None:
+    def start(self, start) -> None:
         f = self.fmu
         f.instantiate()
         f.setupExperiment(startTime=0.0)
         f.enterInitializationMode()
-        names = ("i_d0", "i_q0", "d_d0", "d_q0", "e_int0")
-        f.setReal([self.vr[n] for n in names], [*i_dq, *d_dq, e_int])
+        names = ("i_d0", "i_q0", "d_d0", "d_q0", "e_int0", "v_dc0", "i_load0")
+        values = [*start.i_dq, *start.d_dq, start.e_int, start.v_dc, start.i_load]
+        f.setReal([self.vr[n] for n in names], values)
         f.exitInitializationMode()
 
     def step(self, i_abc, theta, omega_r, v_dc, i_load):
@@ -135,10 +136,13 @@ def run_cli(args, capsys, monkeypatch) -> tuple[int, str]:
         (["export-fmu", "nosuch", "--out", "{tmp}/a.fmu"], ("nosuch",)),
         (["export-fmu", "case1", "--out", "{tmp}/a.zip"], (".fmu",)),
         (["export-fmu", "case1", "--out", "{tmp}/file/a.fmu"], ("cannot write",)),
+        (["export-fmu", "{tmp}/delay0.toml", "--out", "{tmp}/a.fmu"], ("delay = 0",)),
     ],
 )
 def test_bad_input(tmp_path, capsys, monkeypatch, args, words) -> None:
     (tmp_path / "file").write_text("")
+    case1 = Path(__file__).parent.parent / "src/pmsg_nmpc/scenarios/case1.toml"
+    (tmp_path / "delay0.toml").write_text(case1.read_text() + "\n[current_loop]\ndelay = 0\n")
     code, err = run_cli([a.format(tmp=tmp_path) for a in args], capsys, monkeypatch)
     lines = [line for line in err.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), err

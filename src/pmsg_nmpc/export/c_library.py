@@ -9,10 +9,9 @@ hand-written C (``ctrl.h``, ``ctrl.c``, ``main.c``, ``Makefile``); ``ctrl_params
 generated here with every parameter as ``static const`` data.
 
 What the C controller does not have is refused with the reason (``ExportError``): an
-outer controller other than the NMPC, a load observer (no load-current sensor), a
-protection that restarts. Where it differs from the Python controller (docs/deployment.md):
-the NMPC's cold start and its last fallback, which in Python use the static optimum
-(a nonlinear solve with scipy).
+outer controller other than the NMPC, a protection that restarts. Where it differs from
+the Python controller (docs/deployment.md): the NMPC's cold start and its last fallback,
+which in Python use the static optimum (a nonlinear solve with scipy).
 """
 
 from __future__ import annotations
@@ -23,13 +22,14 @@ import re
 import shutil
 import subprocess
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from pmsg_nmpc.control.load_observer import LoadObserver
 from pmsg_nmpc.control.nmpc.backends import sqp_options
 from pmsg_nmpc.control.nmpc.codegen import CodegenError, find_compiler, patch_source
 from pmsg_nmpc.control.nmpc.formulation import NmpcProblem, build_problem
@@ -65,11 +65,6 @@ def check_exportable(scenario: Scenario) -> None:
     if scenario.controller != "nmpc":
         raise ExportError(
             f"controller = {scenario.controller!r}: only the NMPC outer controller is exported"
-        )
-    if not scenario.load_measured:
-        raise ExportError(
-            "load_measured = false: the load observer is not part of the C controller "
-            "(it needs a load-current sensor)"
         )
     if scenario.protection.enabled and scenario.protection.restart_after_s is not None:
         raise ExportError(
@@ -145,6 +140,7 @@ def _template_values(scenario: Scenario, problem: NmpcProblem, solver: ca.Functi
         "T_S_SLOW": c_double(nmpc.T_s),
         "SLOW_RATIO": str(round(nmpc.T_s / cl.T_s)),
         "DELAY": str(cl.delay),
+        "LOAD_MEASURED": str(int(scenario.load_measured)),
         "N": str(nmpc.N),
         "NW": str(problem.n_w),
         "NG": str(problem.n_g),
@@ -179,6 +175,7 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
     tau = prot.overcurrent_filter_s
     alpha = 1.0 if tau == 0.0 else 1.0 - math.exp(-scenario.current_loop.T_s / tau)
     budget = nmpc.time_budget
+    observer = LoadObserver(bus, replace(scenario.load_observer, T_s=scenario.current_loop.T_s))
     lines = [
         f"/* ctrl_params.h: the designed controller of scenario {scenario.name!r} (generated",
         " * by `pmsg-nmpc export-c`; do not edit: export again). SI units. */",
@@ -234,6 +231,12 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
         _int_matrix("CTRL_IDX_U", problem.idx_u, "indices of u_0..u_N-1 = (i_d, i_q)"),
         _int_array("CTRL_SHIFT_W", problem.shift_w, "one-stage shift of the variables"),
         _int_array("CTRL_SHIFT_G", problem.shift_g, "one-stage shift of the constraints"),
+        "",
+        "/* Load observer (used without a load-current sensor): bus model and Kalman gains. */",
+        _scalar("ctrl_real", "CTRL_OBS_BUS_A", observer.a, "-, v_k+1 = a v_k + b (i_bridge - i_L)"),
+        _scalar("ctrl_real", "CTRL_OBS_BUS_B", observer.b, "V/A"),
+        _scalar("ctrl_real", "CTRL_OBS_GAIN_V", observer.gain[0], "-"),
+        _scalar("ctrl_real", "CTRL_OBS_GAIN_I", observer.gain[1], "A/V"),
         "",
         "/* Protection (trips on the measured phase currents and v_dc). */",
         _scalar("int", "CTRL_PROT_ENABLED", int(prot.enabled), "0: never trips"),

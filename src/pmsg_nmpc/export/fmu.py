@@ -16,7 +16,7 @@ import sys
 import tempfile
 import uuid
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from xml.sax.saxutils import escape
@@ -71,6 +71,8 @@ VARIABLES = (
     FmuVariable("d_d0", 22, "Real", "parameter", "1", "start: d duty being applied"),
     FmuVariable("d_q0", 23, "Real", "parameter", "1", "start: q duty being applied"),
     FmuVariable("e_int0", 24, "Real", "parameter", "V.s", "start: NMPC integral state"),
+    FmuVariable("v_dc0", 25, "Real", "parameter", "V", "start: load observer's v_dc, 0: v_ref"),
+    FmuVariable("i_load0", 26, "Real", "parameter", "A", "start: load observer's i_L"),
     FmuVariable("gates_on", 0, "Integer", "output", "", "0 after a protection trip"),
     FmuVariable("nmpc_fallbacks", 1, "Integer", "output", "", "NMPC steps not solved"),
     FmuVariable("nmpc_iterations", 2, "Integer", "output", "", "SQP iterations, last solve"),
@@ -156,6 +158,8 @@ def model_description(scenario: Scenario, guid: str) -> str:
     units = sorted({v.unit for v in VARIABLES if v.unit})
     rows = []
     for v in VARIABLES:
+        if v.name == "i_load" and not scenario.load_measured:
+            v = replace(v, description="DC load current: not used, the load observer estimates it")
         if v.causality == "input":
             attrs, start = 'variability="continuous"', ' start="0.0"'
         elif v.causality == "output":

@@ -1,8 +1,9 @@
 """Software in the loop: the exported C controller, loaded with ctypes, in the simulator.
 
-``CController`` owns one ``ctrl_state_t`` of a compiled library. Three thin adapters
-present it through the faces ``sim.simulate`` calls (``CurrentLoop``, ``OuterController``
-and the protection's ``reset``/``update``/``trips``), so that the project's simulator,
+``CController`` owns one ``ctrl_state_t`` of a compiled library. Thin adapters present
+it through the faces ``sim.simulate`` calls (``CurrentLoop``, ``OuterController``, the
+protection's ``reset``/``update``/``trips`` and the load observer's ``reset``/``update``/
+``i_L``), so that the project's simulator,
 plants and metrics run unchanged with the C controller in place of the Python one:
 ``simulate_c(scenario, library)`` is ``system.run_scenario`` with the C pieces.
 """
@@ -74,6 +75,15 @@ class CController:
         lib.ctrl_trip_cause.argtypes = [ptr]
         lib.ctrl_trip_value.argtypes = [ptr]
         lib.ctrl_trip_value.restype = ctypes.c_double
+        lib.ctrl_reset_load_observer.argtypes = [ptr, real, real]
+        lib.ctrl_load_observer_update.argtypes = [
+            ptr,
+            real,
+            ctypes.POINTER(real),
+            ctypes.POINTER(real),
+        ]
+        lib.ctrl_load_estimate.argtypes = [ptr]
+        lib.ctrl_load_estimate.restype = real
         self.d_buf = (real * 2)()
         self.abc_buf = (real * 3)()
         self.T_s_fast, self.T_s_slow, self.delay = T_s_fast, T_s_slow, delay
@@ -152,6 +162,27 @@ class CProtection:
         return on
 
 
+class CLoadObserver:
+    """The C load observer behind the face ``simulate`` calls (``reset``, ``update``, ``i_L``)."""
+
+    def __init__(self, c: CController) -> None:
+        self.c = c
+        self._i = (c.real * 2)()
+        self._d = (c.real * 2)()
+
+    def reset(self, v_dc: float, i_L: float = 0.0) -> None:
+        self.c.lib.ctrl_reset_load_observer(self.c.state, v_dc, i_L)
+
+    def update(self, v_dc_measured: float, i_dq_measured, d_dq_applied) -> None:
+        self._i[0], self._i[1] = i_dq_measured
+        self._d[0], self._d[1] = d_dq_applied
+        self.c.lib.ctrl_load_observer_update(self.c.state, v_dc_measured, self._i, self._d)
+
+    @property
+    def i_L(self) -> float:
+        return float(self.c.lib.ctrl_load_estimate(self.c.state))
+
+
 def simulate_c(scenario: Scenario, library: Path) -> SimResult:
     """``system.run_scenario`` with the C controller of ``library`` in place of the Python
     controller (the scenario must be the one the library was exported from)."""
@@ -175,6 +206,7 @@ def simulate_c(scenario: Scenario, library: Path) -> SimResult:
         T_s_inner=T_s,
         record_switching=scenario.model == "switching",
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
+        load_observer=None if scenario.load_measured else CLoadObserver(c),  # type: ignore[arg-type]
         protection=CProtection(c),  # type: ignore[arg-type]
         start_v_dc=scenario.start_v_dc,
     )
@@ -211,11 +243,12 @@ class CStepper:
         self._meas_ptr = ctypes.cast(ctypes.pointer(self.meas), ctypes.c_void_p)
         self._out_ptr = ctypes.cast(ctypes.pointer(self.out), ctypes.c_void_p)
 
-    def start(self, i_dq: tuple[float, float], d_dq: tuple[float, float], e_int: float) -> None:
+    def start(self, start: StepwiseStart) -> None:
         lib, state = self.c.lib, self.c.state
         lib.ctrl_init(state)
-        lib.ctrl_reset_current(state, i_dq[0], i_dq[1], d_dq[0], d_dq[1])
-        lib.ctrl_reset_outer(state, e_int)
+        lib.ctrl_reset_current(state, *start.i_dq, *start.d_dq)
+        lib.ctrl_reset_outer(state, start.e_int)
+        lib.ctrl_reset_load_observer(state, start.v_dc, start.i_load)
 
     def step(self, i_abc, theta: float, omega_r: float, v_dc: float, i_load: float):
         m = self.meas
@@ -232,13 +265,14 @@ class CStepper:
 
 @dataclass(frozen=True)
 class StepwiseStart:
-    """Where a stepwise run starts: bus voltage (V), currents (A), the duty being applied
-    and the NMPC's integral state (V·s)."""
+    """Where a stepwise run starts: bus voltage (V), currents (A), the duty being applied,
+    the NMPC's integral state (V·s) and the load current (A, the load observer's start)."""
 
     v_dc: float
     i_dq: tuple[float, float]
     d_dq: tuple[float, float]
     e_int: float
+    i_load: float
 
 
 def steady_start(scenario: Scenario, library: Path) -> StepwiseStart:
@@ -259,7 +293,8 @@ def steady_start(scenario: Scenario, library: Path) -> StepwiseStart:
     i_dq = (float(pre.i_d_ref[-1]), float(pre.i_q_ref[-1]))
     omega = sc.plant_machine.omega_r(sc.speed.rpm(0.0))
     d_dq = steady_state_duty(i_dq[0], i_dq[1], omega, pre.v_dc_end, sc.plant_machine)
-    return StepwiseStart(pre.v_dc_end, i_dq, d_dq, float(pre.stats[-1].e_int))
+    i_load = first.at(0.0).current(pre.v_dc_end)
+    return StepwiseStart(pre.v_dc_end, i_dq, d_dq, float(pre.stats[-1].e_int), i_load)
 
 
 def run_stepwise(scenario: Scenario, controller, start: StepwiseStart, duration: float):
@@ -276,7 +311,7 @@ def run_stepwise(scenario: Scenario, controller, start: StepwiseStart, duration:
     T_s = sc.current_loop.T_s
     ratio = round(sc.nmpc.T_s / T_s)
     n = round(duration / T_s)
-    controller.start(start.i_dq, start.d_dq, start.e_int)
+    controller.start(start)
     x = np.array([start.v_dc, *start.i_dq])
     d_pending = start.d_dq
     theta, omega = 0.0, 0.0

@@ -445,6 +445,47 @@ int ctrl_protection_update(ctrl_state_t* s, const ctrl_real i_abc[3], ctrl_real 
   return s->gates_on;
 }
 
+/* ---- load observer (LoadObserver.update): steady-state Kalman filter on (v_dc, i_L) ---- */
+
+void ctrl_reset_load_observer(ctrl_state_t* s, ctrl_real v_dc, ctrl_real i_load) {
+  s->obs_v = v_dc;
+  s->obs_i = i_load;
+  s->obs_started = 0; /* no previous sample: the first update only corrects */
+  s->obs_i_dq[0] = s->obs_i_dq[1] = s->obs_d[0] = s->obs_d[1] = 0.0f;
+  s->obs_i_bridge = 0.0f;
+  s->obs_skipped = 0;
+}
+
+void ctrl_load_observer_update(ctrl_state_t* s, ctrl_real v_dc, const ctrl_real i_dq[2],
+                               const ctrl_real d[2]) {
+  ctrl_real innovation;
+  int good = i_dq[0] - i_dq[0] == 0.0f && i_dq[1] - i_dq[1] == 0.0f && d[0] - d[0] == 0.0f &&
+             d[1] - d[1] == 0.0f; /* x - x == 0 is false exactly for nan and inf */
+  if (s->obs_started) {
+    if (good) /* the interval [t_k-1, t_k]: its duty and both end currents (trapezoid) */
+      s->obs_i_bridge = -0.375f * (s->obs_d[0] * (s->obs_i_dq[0] + i_dq[0]) +
+                                   s->obs_d[1] * (s->obs_i_dq[1] + i_dq[1]));
+    s->obs_v = CTRL_OBS_BUS_A * s->obs_v + CTRL_OBS_BUS_B * (s->obs_i_bridge - s->obs_i);
+  }
+  if (good) {
+    s->obs_i_dq[0] = i_dq[0];
+    s->obs_i_dq[1] = i_dq[1];
+    s->obs_d[0] = d[0];
+    s->obs_d[1] = d[1];
+    s->obs_started = 1;
+  }
+  innovation = v_dc - s->obs_v;
+  if (innovation - innovation == 0.0f) {
+    s->obs_v += CTRL_OBS_GAIN_V * innovation;
+    s->obs_i += CTRL_OBS_GAIN_I * innovation;
+  } else {
+    good = 0;
+  }
+  if (!good) s->obs_skipped++;
+}
+
+ctrl_real ctrl_load_estimate(const ctrl_state_t* s) { return s->obs_i; }
+
 /* ---- frames ---- */
 
 void ctrl_abc_to_dq(const ctrl_real x[3], ctrl_real theta, ctrl_real out[2]) {
@@ -471,6 +512,7 @@ void ctrl_init(ctrl_state_t* s) {
   ctrl_reset_current(s, 0.0f, 0.0f, 0.0f, 0.0f);
   ctrl_reset_outer(s, 0.0);
   ctrl_reset_protection(s);
+  ctrl_reset_load_observer(s, (ctrl_real)CTRL_V_REF, 0.0f);
 }
 
 /* Protection and the speed held for the slow period: the first half of a fast step. */
@@ -481,14 +523,23 @@ static int fast_begin(ctrl_state_t* s, const ctrl_meas_t* m) {
 
 /* The current loop and the outputs: the second half. */
 static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t* out) {
-  const double* ref = s->ref_buf[s->ref_idx];
-  ctrl_real i_dq[2], theta;
+  const double* ref;
+  ctrl_real i_dq[2], theta, d_now[2] = {0.0f, 0.0f};
+  ctrl_abc_to_dq(m->i_abc, m->theta, i_dq);
   if (gates) {
-    ctrl_abc_to_dq(m->i_abc, m->theta, i_dq);
+    /* the duty applied over this interval: computed last sample (delay 1) or now */
+    d_now[0] = s->d_applied[0];
+    d_now[1] = s->d_applied[1];
     ctrl_current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, out->d_dq);
+    if (!CTRL_DELAY) {
+      d_now[0] = out->d_dq[0];
+      d_now[1] = out->d_dq[1];
+    }
   } else {
     out->d_dq[0] = out->d_dq[1] = 0.0f;
   }
+  if (!CTRL_LOAD_MEASURED) ctrl_load_observer_update(s, m->v_dc, i_dq, d_now);
+  ref = s->ref_buf[s->ref_idx];
   /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period */
   theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
   ctrl_dq_to_abc(out->d_dq, theta, out->d_abc);
@@ -500,10 +551,16 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t
   return gates;
 }
 
+/* The load current the NMPC uses: measured, or the observer's estimate of the previous
+ * sample (the duty of this sample is not known before the NMPC step). */
+static double load_current(const ctrl_state_t* s, const ctrl_meas_t* m) {
+  return CTRL_LOAD_MEASURED ? (double)m->i_load : (double)s->obs_i;
+}
+
 int ctrl_step(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
   int gates = fast_begin(s, m);
   if (s->phase == 0 && gates)
-    ctrl_outer_step(s, (double)m->v_dc, (double)m->i_load, (double)s->omega_hold);
+    ctrl_outer_step(s, (double)m->v_dc, load_current(s, m), (double)s->omega_hold);
   return fast_end(s, m, gates, out);
 }
 
@@ -512,7 +569,7 @@ int ctrl_step_fast(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
 }
 
 void ctrl_step_slow(ctrl_state_t* s, const ctrl_meas_t* m) {
-  if (s->gates_on) ctrl_outer_step(s, (double)m->v_dc, (double)m->i_load, (double)m->omega_r);
+  if (s->gates_on) ctrl_outer_step(s, (double)m->v_dc, load_current(s, m), (double)m->omega_r);
 }
 
 unsigned long ctrl_state_size(void) { return (unsigned long)sizeof(ctrl_state_t); }

@@ -29,6 +29,7 @@ typedef CTRL_FLOAT ctrl_real;
 #define CTRL_T_S_SLOW @T_S_SLOW@        /* s: period of the NMPC (ctrl_step_slow) */
 #define CTRL_SLOW_RATIO @SLOW_RATIO@           /* fast steps per slow step */
 #define CTRL_DELAY @DELAY@                /* samples between a measurement and its duty */
+#define CTRL_LOAD_MEASURED @LOAD_MEASURED@        /* 0: the NMPC uses the load observer's i_L */
 
 /* Sizes of the NMPC's NLP and of its generated solver's work arrays. */
 #define CTRL_NMPC_N @N@
@@ -64,7 +65,7 @@ typedef struct {
   ctrl_real theta;    /* rad: electrical angle of the sample */
   ctrl_real omega_r;  /* rad/s: electrical speed */
   ctrl_real v_dc;     /* V: bus voltage */
-  ctrl_real i_load;   /* A: DC load current */
+  ctrl_real i_load;   /* A: DC load current (not read when CTRL_LOAD_MEASURED is 0) */
 } ctrl_meas_t;
 
 /* What a fast step produces: load d_abc into the PWM (shadow) registers; with
@@ -116,6 +117,12 @@ typedef struct {
   double solver_w[CTRL_SOLVER_SZ_W];
   long fallback_count;
   ctrl_outer_result_t outer;
+  /* load observer (used when CTRL_LOAD_MEASURED is 0) */
+  ctrl_real obs_v, obs_i;          /* V, A: filtered v_dc and the estimate of i_L */
+  ctrl_real obs_i_dq[2], obs_d[2]; /* A, -: currents and duty of the last good sample */
+  ctrl_real obs_i_bridge;          /* A: bridge current of the last interval */
+  int obs_started;
+  long obs_skipped;                /* samples with a non-finite value */
   /* protection */
   int gates_on;
   int uv_armed;
@@ -125,7 +132,8 @@ typedef struct {
   ctrl_real trip_value;   /* A or V: the value that tripped */
 } ctrl_state_t;
 
-/* Start: zero currents, zero duty applied, NMPC cold, protection armed, gates on. */
+/* Start: zero currents, zero duty applied, NMPC cold, protection armed, gates on, the
+ * load observer at v_ref and 0 A. */
 void ctrl_init(ctrl_state_t* s);
 
 /* The whole controller every CTRL_T_S_FAST: protection, then on every CTRL_SLOW_RATIO-th
@@ -147,6 +155,12 @@ void ctrl_reset_current(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real
                         ctrl_real d_q);
 void ctrl_reset_outer(ctrl_state_t* s, double e_int);
 void ctrl_reset_protection(ctrl_state_t* s);
+void ctrl_reset_load_observer(ctrl_state_t* s, ctrl_real v_dc, ctrl_real i_load);
+/* The load observer's sample at t_k: v_dc, dq currents, and the duty applied over
+ * [t_k, t_k + T_s]; ctrl_load_estimate is then i_L at t_k. */
+void ctrl_load_observer_update(ctrl_state_t* s, ctrl_real v_dc, const ctrl_real i_dq[2],
+                               const ctrl_real d_applied[2]);
+ctrl_real ctrl_load_estimate(const ctrl_state_t* s);
 int ctrl_protection_update(ctrl_state_t* s, const ctrl_real i_abc[3], ctrl_real v_dc);
 void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r);
 void ctrl_current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real v_dc,

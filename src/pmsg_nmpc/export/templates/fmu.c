@@ -18,7 +18,7 @@
 enum {
   VR_I_A = 0, VR_I_B, VR_I_C, VR_THETA, VR_OMEGA_R, VR_V_DC, VR_I_LOAD,
   VR_D_A = 10, VR_D_B, VR_D_C, VR_D_D, VR_D_Q, VR_I_D_REF, VR_I_Q_REF,
-  VR_I_D0 = 20, VR_I_Q0, VR_D_D0, VR_D_Q0, VR_E_INT0
+  VR_I_D0 = 20, VR_I_Q0, VR_D_D0, VR_D_Q0, VR_E_INT0, VR_V_DC0, VR_I_LOAD0
 };
 /* Integer value references */
 enum { VR_GATES_ON = 0, VR_FALLBACKS, VR_ITERATIONS };
@@ -27,7 +27,7 @@ typedef struct {
   ctrl_state_t st;
   ctrl_meas_t meas;
   ctrl_out_t out;
-  double start[5]; /* i_d0, i_q0, d_d0, d_q0, e_int0 */
+  double start[7]; /* i_d0, i_q0, d_d0, d_q0, e_int0, v_dc0, i_load0 */
   fmi2CallbackFunctions cb;
   char name[64];
 } Instance;
@@ -93,6 +93,8 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
   ctrl_reset_current(&inst->st, (ctrl_real)inst->start[0], (ctrl_real)inst->start[1],
                      (ctrl_real)inst->start[2], (ctrl_real)inst->start[3]);
   ctrl_reset_outer(&inst->st, inst->start[4]);
+  if (inst->start[5] > 0.0) /* the load observer's start (without a load sensor) */
+    ctrl_reset_load_observer(&inst->st, (ctrl_real)inst->start[5], (ctrl_real)inst->start[6]);
   inst->out.d_dq[0] = (ctrl_real)inst->start[2];
   inst->out.d_dq[1] = (ctrl_real)inst->start[3];
   ctrl_dq_to_abc(inst->out.d_dq, inst->meas.theta, inst->out.d_abc);
@@ -127,7 +129,8 @@ static int get_real(const Instance* inst, fmi2ValueReference vr, fmi2Real* v) {
     case VR_D_A: case VR_D_B: case VR_D_C: *v = o->d_abc[vr - VR_D_A]; return 1;
     case VR_D_D: case VR_D_Q: *v = o->d_dq[vr - VR_D_D]; return 1;
     case VR_I_D_REF: case VR_I_Q_REF: *v = o->i_ref[vr - VR_I_D_REF]; return 1;
-    case VR_I_D0: case VR_I_Q0: case VR_D_D0: case VR_D_Q0: case VR_E_INT0:
+    case VR_I_D0: case VR_I_Q0: case VR_D_D0: case VR_D_Q0: case VR_E_INT0: case VR_V_DC0:
+    case VR_I_LOAD0:
       *v = inst->start[vr - VR_I_D0];
       return 1;
     default: return 0;
@@ -159,7 +162,8 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
       case VR_OMEGA_R: m->omega_r = v; break;
       case VR_V_DC: m->v_dc = v; break;
       case VR_I_LOAD: m->i_load = v; break;
-      case VR_I_D0: case VR_I_Q0: case VR_D_D0: case VR_D_Q0: case VR_E_INT0:
+      case VR_I_D0: case VR_I_Q0: case VR_D_D0: case VR_D_Q0: case VR_E_INT0: case VR_V_DC0:
+      case VR_I_LOAD0:
         inst->start[vr[i] - VR_I_D0] = value[i];
         break;
       default:

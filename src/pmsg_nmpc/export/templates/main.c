@@ -4,7 +4,7 @@
  *
  * The input (written by `pmsg-nmpc export-c` from the Python closed loop of the
  * scenario) has one row per 25 us sample: t, i_a, i_b, i_c, theta, omega_r, v_dc,
- * i_load and the duty d_d, d_q the Python controller applied over that sample; an
+ * i_load (measured, or the Python observer's estimate) and the duty d_d, d_q the Python controller applied over that sample; an
  * optional first line "#e_int0=<V s>" gives the NMPC's integral state at the first row.
  * main.c starts the controller from that state (currents and duty of the first row),
  * calls ctrl_step on every row, compares its duties with the recorded ones and prints
@@ -87,6 +87,8 @@ int main(int argc, char** argv) {
     ctrl_abc_to_dq(i_abc, (ctrl_real)rows[0][4], i_dq);
     ctrl_reset_current(&state, i_dq[0], i_dq[1], (ctrl_real)rows[0][8], (ctrl_real)rows[0][9]);
     ctrl_reset_outer(&state, e_int0);
+    /* without a load sensor: the observer from the first sample's bus and estimate */
+    ctrl_reset_load_observer(&state, (ctrl_real)rows[0][6], (ctrl_real)rows[0][7]);
   }
   for (r = 0; r < n; ++r) {
     ctrl_meas_t m;
