@@ -361,3 +361,22 @@ def test_export_c_command_writes_the_library(tmp_path, capsys, monkeypatch) -> N
     assert end.value.code in (0, None)
     for name in ("ctrl.h", "ctrl.c", "ctrl_params.h", "nmpc_solver.c", "main.c", "Makefile"):
         assert (tmp_path / name).is_file()
+
+
+def test_a_tuning_field_the_export_does_not_know_is_refused(monkeypatch) -> None:
+    """A field of the Python controller's tuning that the C does not implement (as a
+    field added later would be; here one made unknown) cannot be exported unless it is
+    at its default."""
+    from dataclasses import replace
+
+    from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+    from pmsg_nmpc.export import ExportError, c_library, check_exportable
+
+    known = dict(c_library._KNOWN_FIELDS)
+    known[NmpcParams] = known[NmpcParams] - {"voltage_margin"}
+    monkeypatch.setattr(c_library, "_KNOWN_FIELDS", known)
+    sc = load_scenario("case1")
+    check_exportable(sc)  # at its default: fine
+    changed = replace(sc, nmpc=replace(sc.nmpc, voltage_margin=0.05))
+    with pytest.raises(ExportError, match="NmpcParams.voltage_margin: not implemented"):
+        check_exportable(changed)

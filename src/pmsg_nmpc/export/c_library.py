@@ -22,17 +22,19 @@ import re
 import shutil
 import subprocess
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from pmsg_nmpc.control.current_loop import CurrentLoopParams
 from pmsg_nmpc.control.load_observer import LoadObserver
 from pmsg_nmpc.control.nmpc.backends import sqp_options
 from pmsg_nmpc.control.nmpc.codegen import CodegenError, find_compiler, patch_source
-from pmsg_nmpc.control.nmpc.formulation import NmpcProblem, build_problem
+from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem, build_problem
+from pmsg_nmpc.control.protection import ProtectionParams
 from pmsg_nmpc.errors import PmsgNmpcError
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.system import design_current_loop
@@ -60,8 +62,37 @@ class ExportedLibrary:
     files: tuple[Path, ...]
 
 
+# The tuning fields the C controller implements (ctrl_params.h bakes them or they choose
+# how the NLP is built or solved the same way). A field added to the Python controller
+# later is refused when it is not at its default, until the export implements it.
+_KNOWN_FIELDS = {
+    NmpcParams: {
+        "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "backend",
+        "warm_start", "time_budget", "max_iter", "tol", "ipopt_tol", "voltage_margin",
+    },
+    CurrentLoopParams: {
+        "T_s", "delay", "pole_radius", "pole_center", "gain_bound", "integral_action",
+        "current_noise_std", "process_noise_std", "disturbance_noise_std", "decoupling",
+        "d_max",
+    },
+    ProtectionParams: {
+        "enabled", "overcurrent_factor", "overcurrent_filter_s", "overvoltage_factor",
+        "undervoltage_factor", "restart_after_s",
+    },
+}  # fmt: skip
+
+
 def check_exportable(scenario: Scenario) -> None:
     """``ExportError`` naming what the C controller does not implement, if anything."""
+    for params in (scenario.nmpc, scenario.current_loop, scenario.protection):
+        default = type(params)()
+        for f in fields(params):
+            known = f.name in _KNOWN_FIELDS[type(params)]
+            if not known and getattr(params, f.name) != getattr(default, f.name):
+                raise ExportError(
+                    f"{type(params).__name__}.{f.name}: not implemented in the C "
+                    "controller (only its default can be exported)"
+                )
     if scenario.controller != "nmpc":
         raise ExportError(
             f"controller = {scenario.controller!r}: only the NMPC outer controller is exported"
