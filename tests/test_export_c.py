@@ -343,6 +343,7 @@ def test_unwritable_out(tmp_path, capsys, monkeypatch) -> None:
     [
         (('controller = "nmpc"', 'controller = "pi-id0"'), ("pi-id0", "only the NMPC")),
         (("[[load]]", "[protection]\nrestart_after_s = 0.01\n\n[[load]]"), ("restart",)),
+        (("[[load]]", "[nmpc]\nlearn_voltage = true\n\n[[load]]"), ("learn_voltage",)),
     ],
 )
 def test_configuration_that_cannot_be_exported(tmp_path, capsys, monkeypatch, change, words):

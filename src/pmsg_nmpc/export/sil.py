@@ -84,11 +84,19 @@ class CController:
         ]
         lib.ctrl_load_estimate.argtypes = [ptr]
         lib.ctrl_load_estimate.restype = real
+        lib.ctrl_current_reference.argtypes = [ptr, real, ctypes.POINTER(ctypes.c_double)]
+        lib.ctrl_reset_feedforward.argtypes = [ptr]
+        self.ref_buf = (ctypes.c_double * 2)()
         self.d_buf = (real * 2)()
         self.abc_buf = (real * 3)()
         self.T_s_fast, self.T_s_slow, self.delay = T_s_fast, T_s_slow, delay
         lib.ctrl_init(self.state)
         self.outer_result = lib.ctrl_outer_result(self.state).contents
+
+    def current_reference(self, v_dc: float) -> tuple[float, float]:
+        """The references the C current loop uses at this sample (A)."""
+        self.lib.ctrl_current_reference(self.state, v_dc, self.ref_buf)
+        return float(self.ref_buf[0]), float(self.ref_buf[1])
 
 
 class CCurrentLoop:
@@ -102,11 +110,12 @@ class CCurrentLoop:
         self.c.lib.ctrl_reset_current(self.c.state, i_dq[0], i_dq[1], d_dq[0], d_dq[1])
 
     def step(self, i_dq, v_dc: float, omega_r: float, i_dq_ref) -> tuple[float, float]:
-        # The C loop uses the references its NMPC published; the simulator passes the
-        # same ones (those the outer adapter returned): a difference is a wiring error.
-        published = tuple(self.c.outer_result.i_ref)
-        if tuple(float(x) for x in i_dq_ref) != published:
-            raise AssertionError(f"references {i_dq_ref} differ from the C's {published}")
+        # The C loop uses the references its NMPC published (with the load feed-forward);
+        # the simulator passes the same ones (those the adapters returned): a difference
+        # is a wiring error.
+        in_use = self.c.current_reference(v_dc)
+        if tuple(float(x) for x in i_dq_ref) != in_use:
+            raise AssertionError(f"references {i_dq_ref} differ from the C's {in_use}")
         d = self.c.d_buf
         self.c.lib.ctrl_current_step(self.c.state, i_dq[0], i_dq[1], v_dc, omega_r, d)
         return float(d[0]), float(d[1])
@@ -183,6 +192,23 @@ class CLoadObserver:
         return float(self.c.lib.ctrl_load_estimate(self.c.state))
 
 
+class CLoadFeedforward:
+    """The C load feed-forward behind the face ``simulate`` calls (``reset``, ``latch``,
+    ``reference``)."""
+
+    def __init__(self, c: CController) -> None:
+        self.c = c
+
+    def reset(self) -> None:
+        self.c.lib.ctrl_reset_feedforward(self.c.state)
+
+    def latch(self, i_L_estimate: float, i_d_ref: float, omega_r: float) -> None:
+        pass  # the C NMPC step latches its own references and estimate
+
+    def reference(self, i_ref, i_L_estimate: float, v_dc: float) -> tuple[float, float]:
+        return self.c.current_reference(v_dc)
+
+
 def simulate_c(scenario: Scenario, library: Path) -> SimResult:
     """``system.run_scenario`` with the C controller of ``library`` in place of the Python
     controller (the scenario must be the one the library was exported from)."""
@@ -207,6 +233,7 @@ def simulate_c(scenario: Scenario, library: Path) -> SimResult:
         record_switching=scenario.model == "switching",
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
         load_observer=None if scenario.load_measured else CLoadObserver(c),  # type: ignore[arg-type]
+        load_feedforward=None if scenario.load_measured else CLoadFeedforward(c),  # type: ignore[arg-type]
         protection=CProtection(c),  # type: ignore[arg-type]
         start_v_dc=scenario.start_v_dc,
     )

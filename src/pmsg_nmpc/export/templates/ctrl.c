@@ -161,12 +161,13 @@ static void predict(const ctrl_state_t* s, const ctrl_real x[2], const ctrl_real
 
 void ctrl_current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real v_dc,
                        ctrl_real omega_r, ctrl_real d_dq[2]) {
-  const double* ref_d = s->ref_buf[s->ref_idx];
+  double ref_d[2];
   ctrl_real ref[2], y[2], x_f[2], delta[2], i_pred[2], u_eff[2], u_cmd[2], u_hold[2];
   ctrl_real half_vdc, du0, du1, h0, h1, g0, g1, v_limit, alpha, v_d, v_q;
   int j;
   if (!s->model_valid || (double)omega_r != s->model_omega) current_model(s, (double)omega_r);
   half_vdc = 0.5f * (v_dc > 1.0f ? v_dc : 1.0f); /* guard a dead bus */
+  ctrl_current_reference(s, v_dc, ref_d);
   ref[0] = (ctrl_real)ref_d[0];
   ref[1] = (ctrl_real)ref_d[1];
   y[0] = i_d;
@@ -342,6 +343,7 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
   s->p[1] = s->e_int;
   s->p[2] = i_load;
   s->p[3] = omega_r;
+  s->p[4] = 1.0; /* kappa: the model's own voltage ellipse */
   s->outer.iterations = -1;
   s->outer.solve_time_us = 0.0;
   if (!(finite_d(v_dc) && finite_d(s->e_int) && finite_d(i_load) && finite_d(omega_r))) {
@@ -398,6 +400,12 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
   s->outer.i_ref[1] = u[1];
   s->outer.e_int = s->e_int;
   s->outer.fallback = s->outer.applied != CTRL_APPLIED_SOLUTION;
+  if (!CTRL_LOAD_MEASURED) { /* latch the load feed-forward (LoadFeedforward.latch) */
+    double slope = -1.5 * omega_r * (CTRL_LAMBDA_M + (CTRL_L_D - CTRL_L_Q) * u[0]);
+    int ok = finite_d(slope) && finite_d(i_load);
+    s->ff_gain = ok && fabs(slope) > 1e-6 ? 1.0 / slope : 0.0;
+    s->ff_i_latched = i_load;
+  }
 }
 
 const ctrl_outer_result_t* ctrl_outer_result(const ctrl_state_t* s) { return &s->outer; }
@@ -486,6 +494,27 @@ void ctrl_load_observer_update(ctrl_state_t* s, ctrl_real v_dc, const ctrl_real 
 
 ctrl_real ctrl_load_estimate(const ctrl_state_t* s) { return s->obs_i; }
 
+/* ---- load feed-forward (LoadFeedforward.reference) ---- */
+
+void ctrl_reset_feedforward(ctrl_state_t* s) {
+  s->ff_gain = 0.0;
+  s->ff_i_latched = 0.0;
+}
+
+void ctrl_current_reference(const ctrl_state_t* s, ctrl_real v_dc, double ref[2]) {
+  const double* published = s->ref_buf[s->ref_idx];
+  double extra, room, i_q;
+  ref[0] = published[0];
+  ref[1] = published[1];
+  if (CTRL_LOAD_MEASURED || s->ff_gain == 0.0) return;
+  extra = s->ff_gain * (double)v_dc * ((double)s->obs_i - s->ff_i_latched);
+  if (!finite_d(extra)) return;
+  room = CTRL_I_PEAK * CTRL_I_PEAK - ref[0] * ref[0];
+  room = sqrt(room > 0.0 ? room : 0.0);
+  i_q = ref[1] + extra;
+  ref[1] = i_q < -room ? -room : (i_q > room ? room : i_q);
+}
+
 /* ---- frames ---- */
 
 void ctrl_abc_to_dq(const ctrl_real x[3], ctrl_real theta, ctrl_real out[2]) {
@@ -513,6 +542,7 @@ void ctrl_init(ctrl_state_t* s) {
   ctrl_reset_outer(s, 0.0);
   ctrl_reset_protection(s);
   ctrl_reset_load_observer(s, (ctrl_real)CTRL_V_REF, 0.0f);
+  ctrl_reset_feedforward(s);
 }
 
 /* Protection and the speed held for the slow period: the first half of a fast step. */
@@ -523,9 +553,10 @@ static int fast_begin(ctrl_state_t* s, const ctrl_meas_t* m) {
 
 /* The current loop and the outputs: the second half. */
 static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t* out) {
-  const double* ref;
+  double ref[2];
   ctrl_real i_dq[2], theta, d_now[2] = {0.0f, 0.0f};
   ctrl_abc_to_dq(m->i_abc, m->theta, i_dq);
+  ctrl_current_reference(s, m->v_dc, ref); /* the references in use at this sample */
   if (gates) {
     /* the duty applied over this interval: computed last sample (delay 1) or now */
     d_now[0] = s->d_applied[0];
@@ -539,7 +570,6 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t
     out->d_dq[0] = out->d_dq[1] = 0.0f;
   }
   if (!CTRL_LOAD_MEASURED) ctrl_load_observer_update(s, m->v_dc, i_dq, d_now);
-  ref = s->ref_buf[s->ref_idx];
   /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period */
   theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
   ctrl_dq_to_abc(out->d_dq, theta, out->d_abc);

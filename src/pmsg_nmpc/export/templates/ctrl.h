@@ -73,7 +73,7 @@ typedef struct {
 typedef struct {
   ctrl_real d_abc[3]; /* -: phase duties at the angle of the middle of the period they act in */
   ctrl_real d_dq[2];  /* -: the same duty in dq */
-  ctrl_real i_ref[2]; /* A: the current references in use (i_d*, i_q*) */
+  ctrl_real i_ref[2]; /* A: the current references in use (i_d*, i_q*), feed-forward included */
   int gates_on;       /* 0 after a protection trip: all switches off, duties 0 */
 } ctrl_out_t;
 
@@ -110,9 +110,9 @@ typedef struct {
   int plan_age;           /* slow steps since that plan was computed */
   double plan_x0[2];
   double w[CTRL_NMPC_NW], lam_w[CTRL_NMPC_NW], lam_g[CTRL_NMPC_NG];
-  double x0[CTRL_NMPC_NW], lam_x0[CTRL_NMPC_NW], lam_g0[CTRL_NMPC_NG], p[4];
+  double x0[CTRL_NMPC_NW], lam_x0[CTRL_NMPC_NW], lam_g0[CTRL_NMPC_NG], p[5];
   double sol_w[CTRL_NMPC_NW], sol_f, sol_g[CTRL_NMPC_NG];
-  double sol_lam_w[CTRL_NMPC_NW], sol_lam_g[CTRL_NMPC_NG], sol_lam_p[4];
+  double sol_lam_w[CTRL_NMPC_NW], sol_lam_g[CTRL_NMPC_NG], sol_lam_p[5];
   long long solver_iw[CTRL_SOLVER_SZ_IW];
   double solver_w[CTRL_SOLVER_SZ_W];
   long fallback_count;
@@ -123,6 +123,9 @@ typedef struct {
   ctrl_real obs_i_bridge;          /* A: bridge current of the last interval */
   int obs_started;
   long obs_skipped;                /* samples with a non-finite value */
+  /* load feed-forward (LoadFeedforward): the estimate's change since the NMPC's step */
+  double ff_i_latched;  /* A: the estimate the last NMPC step used */
+  double ff_gain;       /* A/W: di_q/dP_bus at its references; 0: none */
   /* protection */
   int gates_on;
   int uv_armed;
@@ -161,6 +164,11 @@ void ctrl_reset_load_observer(ctrl_state_t* s, ctrl_real v_dc, ctrl_real i_load)
 void ctrl_load_observer_update(ctrl_state_t* s, ctrl_real v_dc, const ctrl_real i_dq[2],
                                const ctrl_real d_applied[2]);
 ctrl_real ctrl_load_estimate(const ctrl_state_t* s);
+/* The current reference the current loop uses at this sample: the NMPC's, plus (without
+ * a load-current sensor) the q current that delivers the change of the load estimate
+ * since the NMPC's last step, within the current circle. */
+void ctrl_current_reference(const ctrl_state_t* s, ctrl_real v_dc, double ref[2]);
+void ctrl_reset_feedforward(ctrl_state_t* s);
 int ctrl_protection_update(ctrl_state_t* s, const ctrl_real i_abc[3], ctrl_real v_dc);
 void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r);
 void ctrl_current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real v_dc,
