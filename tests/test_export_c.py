@@ -102,15 +102,17 @@ def test_sil_duties_match_python(built, case, model) -> None:
         "faults/short_circuit_load",
         "faults/speed_ramp_into_flux_weakening",
         "faults/unmeasured_load",
+        "faults/mismatch_voltage_limit_learnt",
     ],
 )
 def test_sil_fault_scenarios(tmp_path, name) -> None:
     """A short circuit that trips the undervoltage protection (the NMPC's shifted plan
     covers two steps before it), a speed ramp into flux weakening (the current loop's
-    model recomputed at every new speed), and a load without a sensor (the load
-    observer): the C trips at the same sample for the same cause, applies the same
-    fallbacks, its load estimate and duties are the Python's to 1e-9 (tolerance as in
-    the SIL test; measured ≤ 4e-12)."""
+    model recomputed at every new speed), a load without a sensor (the load observer and
+    its feed-forward), and the learnt voltage requirement on the voltage limit: the C
+    trips at the same sample for the same cause, applies the same fallbacks, its load
+    estimate and duties are the Python's to 1e-9 (tolerance as in the SIL test; measured
+    ≤ 4e-12)."""
     sc = load_scenario(name)
     d = tmp_path / "lib"
     export_c(sc, d, example=False)
@@ -343,7 +345,6 @@ def test_unwritable_out(tmp_path, capsys, monkeypatch) -> None:
     [
         (('controller = "nmpc"', 'controller = "pi-id0"'), ("pi-id0", "only the NMPC")),
         (("[[load]]", "[protection]\nrestart_after_s = 0.01\n\n[[load]]"), ("restart",)),
-        (("[[load]]", "[nmpc]\nlearn_voltage = true\n\n[[load]]"), ("learn_voltage",)),
     ],
 )
 def test_configuration_that_cannot_be_exported(tmp_path, capsys, monkeypatch, change, words):

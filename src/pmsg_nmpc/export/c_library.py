@@ -35,6 +35,8 @@ from pmsg_nmpc.control.nmpc.backends import sqp_options
 from pmsg_nmpc.control.nmpc.codegen import CodegenError, find_compiler, patch_source
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem, build_problem
 from pmsg_nmpc.control.protection import ProtectionParams
+from pmsg_nmpc.control.voltage_scale import KAPPA_RANGE
+from pmsg_nmpc.control.voltage_scale import TIME_CONSTANT_S as VS_TIME_CONSTANT_S
 from pmsg_nmpc.errors import PmsgNmpcError
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.system import design_current_loop
@@ -69,6 +71,7 @@ _KNOWN_FIELDS = {
     NmpcParams: {
         "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "backend",
         "warm_start", "time_budget", "max_iter", "tol", "ipopt_tol", "voltage_margin",
+        "learn_voltage",
     },
     CurrentLoopParams: {
         "T_s", "delay", "pole_radius", "pole_center", "gain_bound", "integral_action",
@@ -172,6 +175,7 @@ def _template_values(scenario: Scenario, problem: NmpcProblem, solver: ca.Functi
         "SLOW_RATIO": str(round(nmpc.T_s / cl.T_s)),
         "DELAY": str(cl.delay),
         "LOAD_MEASURED": str(int(scenario.load_measured)),
+        "LEARN_VOLTAGE": str(int(nmpc.learn_voltage)),
         "N": str(nmpc.N),
         "NW": str(problem.n_w),
         "NG": str(problem.n_g),
@@ -206,6 +210,7 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
     tau = prot.overcurrent_filter_s
     alpha = 1.0 if tau == 0.0 else 1.0 - math.exp(-scenario.current_loop.T_s / tau)
     budget = nmpc.time_budget
+    vs_alpha = -math.expm1(-scenario.current_loop.T_s / VS_TIME_CONSTANT_S)
     observer = LoadObserver(bus, replace(scenario.load_observer, T_s=scenario.current_loop.T_s))
     lines = [
         f"/* ctrl_params.h: the designed controller of scenario {scenario.name!r} (generated",
@@ -243,6 +248,11 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
             "1: exact ZOH decoupling, 0: eq. (ctrlmods)",
         ),
         _scalar("double", "CTRL_SQRT3_2", math.sqrt(3.0) / 2.0, "-"),
+        "",
+        "/* The learnt voltage requirement kappa (VoltageScale), with CTRL_LEARN_VOLTAGE. */",
+        _scalar("double", "CTRL_VS_ALPHA", vs_alpha, "-, first-order step per fast sample"),
+        _scalar("double", "CTRL_VS_MIN", KAPPA_RANGE[0], "-, kappa's range"),
+        _scalar("double", "CTRL_VS_MAX", KAPPA_RANGE[1], "-"),
         "",
         "/* NMPC: solver settings, the NLP's bounds and layout (formulation.build_problem). */",
         _scalar("double", "CTRL_NMPC_TOL", nmpc.tol, "primal and dual infeasibility"),

@@ -86,6 +86,16 @@ class CController:
         lib.ctrl_load_estimate.restype = real
         lib.ctrl_current_reference.argtypes = [ptr, real, ctypes.POINTER(ctypes.c_double)]
         lib.ctrl_reset_feedforward.argtypes = [ptr]
+        lib.ctrl_voltage_scale_update.argtypes = [
+            ptr,
+            ctypes.POINTER(real),
+            real,
+            ctypes.POINTER(real),
+            real,
+        ]
+        lib.ctrl_voltage_scale.argtypes = [ptr]
+        lib.ctrl_voltage_scale.restype = ctypes.c_double
+        lib.ctrl_reset_voltage_scale.argtypes = [ptr]
         self.ref_buf = (ctypes.c_double * 2)()
         self.d_buf = (real * 2)()
         self.abc_buf = (real * 3)()
@@ -209,6 +219,28 @@ class CLoadFeedforward:
         return self.c.current_reference(v_dc)
 
 
+class CVoltageScale:
+    """The C estimate of κ behind the face ``simulate`` calls (``reset``, ``update``)."""
+
+    def __init__(self, c: CController) -> None:
+        self.c = c
+        self._i = (c.real * 2)()
+        self._d = (c.real * 2)()
+
+    def reset(self) -> None:
+        self.c.lib.ctrl_reset_voltage_scale(self.c.state)
+
+    def update(self, i_dq_measured, v_dc_measured: float, d_dq_applied, omega_r: float) -> None:
+        self._i[0], self._i[1] = i_dq_measured
+        self._d[0], self._d[1] = d_dq_applied
+        lib = self.c.lib
+        lib.ctrl_voltage_scale_update(self.c.state, self._i, v_dc_measured, self._d, omega_r)
+
+    @property
+    def value(self) -> float:
+        return float(self.c.lib.ctrl_voltage_scale(self.c.state))
+
+
 def simulate_c(scenario: Scenario, library: Path) -> SimResult:
     """``system.run_scenario`` with the C controller of ``library`` in place of the Python
     controller (the scenario must be the one the library was exported from)."""
@@ -234,6 +266,7 @@ def simulate_c(scenario: Scenario, library: Path) -> SimResult:
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
         load_observer=None if scenario.load_measured else CLoadObserver(c),  # type: ignore[arg-type]
         load_feedforward=None if scenario.load_measured else CLoadFeedforward(c),  # type: ignore[arg-type]
+        voltage_scale=CVoltageScale(c) if scenario.nmpc.learn_voltage else None,  # type: ignore[arg-type]
         protection=CProtection(c),  # type: ignore[arg-type]
         start_v_dc=scenario.start_v_dc,
     )

@@ -343,7 +343,7 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
   s->p[1] = s->e_int;
   s->p[2] = i_load;
   s->p[3] = omega_r;
-  s->p[4] = 1.0; /* kappa: the model's own voltage ellipse */
+  s->p[4] = CTRL_LEARN_VOLTAGE ? s->vs_kappa : 1.0; /* kappa; 1: the model's ellipse */
   s->outer.iterations = -1;
   s->outer.solve_time_us = 0.0;
   if (!(finite_d(v_dc) && finite_d(s->e_int) && finite_d(i_load) && finite_d(omega_r))) {
@@ -494,6 +494,29 @@ void ctrl_load_observer_update(ctrl_state_t* s, ctrl_real v_dc, const ctrl_real 
 
 ctrl_real ctrl_load_estimate(const ctrl_state_t* s) { return s->obs_i; }
 
+/* ---- learnt voltage requirement (VoltageScale.update) ---- */
+
+void ctrl_reset_voltage_scale(ctrl_state_t* s) {
+  s->vs_kappa = 1.0;
+  s->vs_d_before[0] = s->vs_d_before[1] = 0.0f;
+}
+
+void ctrl_voltage_scale_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v_dc,
+                               const ctrl_real d_before[2], ctrl_real omega_r) {
+  double i_d = i_dq[0], i_q = i_dq[1], w = omega_r, v = v_dc, kappa, v_model, v_applied;
+  double v_d = CTRL_R_S * i_d - w * CTRL_L_Q * i_q;
+  double v_q = CTRL_R_S * i_q + w * CTRL_L_D * i_d + w * CTRL_LAMBDA_M;
+  v_model = hypot(v_d, v_q);
+  v_applied = 0.5 * v * hypot((double)d_before[0], (double)d_before[1]);
+  /* near standstill the ratio measures the bridge's drops; skip non-finite samples */
+  if (!(v_model > 0.05 * v && finite_d(v_applied))) return;
+  kappa = v_applied / v_model;
+  kappa = kappa < CTRL_VS_MIN ? CTRL_VS_MIN : (kappa > CTRL_VS_MAX ? CTRL_VS_MAX : kappa);
+  s->vs_kappa += CTRL_VS_ALPHA * (kappa - s->vs_kappa);
+}
+
+double ctrl_voltage_scale(const ctrl_state_t* s) { return s->vs_kappa; }
+
 /* ---- load feed-forward (LoadFeedforward.reference) ---- */
 
 void ctrl_reset_feedforward(ctrl_state_t* s) {
@@ -543,6 +566,7 @@ void ctrl_init(ctrl_state_t* s) {
   ctrl_reset_protection(s);
   ctrl_reset_load_observer(s, (ctrl_real)CTRL_V_REF, 0.0f);
   ctrl_reset_feedforward(s);
+  ctrl_reset_voltage_scale(s);
 }
 
 /* Protection and the speed held for the slow period: the first half of a fast step. */
@@ -570,6 +594,8 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t
     out->d_dq[0] = out->d_dq[1] = 0.0f;
   }
   if (!CTRL_LOAD_MEASURED) ctrl_load_observer_update(s, m->v_dc, i_dq, d_now);
+  s->vs_d_before[0] = d_now[0]; /* the next sample's "interval before" */
+  s->vs_d_before[1] = d_now[1];
   /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period */
   theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
   ctrl_dq_to_abc(out->d_dq, theta, out->d_abc);
@@ -587,15 +613,26 @@ static double load_current(const ctrl_state_t* s, const ctrl_meas_t* m) {
   return CTRL_LOAD_MEASURED ? (double)m->i_load : (double)s->obs_i;
 }
 
+/* kappa's sample (before the NMPC step of the same sample, as in the simulator). */
+static void learn_voltage(ctrl_state_t* s, const ctrl_meas_t* m, int gates) {
+  ctrl_real i_dq[2];
+  if (!CTRL_LEARN_VOLTAGE || !gates) return;
+  ctrl_abc_to_dq(m->i_abc, m->theta, i_dq);
+  ctrl_voltage_scale_update(s, i_dq, m->v_dc, s->vs_d_before, s->omega_hold);
+}
+
 int ctrl_step(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
   int gates = fast_begin(s, m);
+  learn_voltage(s, m, gates);
   if (s->phase == 0 && gates)
     ctrl_outer_step(s, (double)m->v_dc, load_current(s, m), (double)s->omega_hold);
   return fast_end(s, m, gates, out);
 }
 
 int ctrl_step_fast(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
-  return fast_end(s, m, fast_begin(s, m), out);
+  int gates = fast_begin(s, m);
+  learn_voltage(s, m, gates);
+  return fast_end(s, m, gates, out);
 }
 
 void ctrl_step_slow(ctrl_state_t* s, const ctrl_meas_t* m) {

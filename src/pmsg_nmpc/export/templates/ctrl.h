@@ -29,6 +29,7 @@ typedef CTRL_FLOAT ctrl_real;
 #define CTRL_T_S_SLOW @T_S_SLOW@        /* s: period of the NMPC (ctrl_step_slow) */
 #define CTRL_SLOW_RATIO @SLOW_RATIO@           /* fast steps per slow step */
 #define CTRL_DELAY @DELAY@                /* samples between a measurement and its duty */
+#define CTRL_LEARN_VOLTAGE @LEARN_VOLTAGE@        /* 1: the NMPC plans on the learnt ellipse */
 #define CTRL_LOAD_MEASURED @LOAD_MEASURED@        /* 0: the NMPC uses the load observer's i_L */
 
 /* Sizes of the NMPC's NLP and of its generated solver's work arrays. */
@@ -126,6 +127,9 @@ typedef struct {
   /* load feed-forward (LoadFeedforward): the estimate's change since the NMPC's step */
   double ff_i_latched;  /* A: the estimate the last NMPC step used */
   double ff_gain;       /* A/W: di_q/dP_bus at its references; 0: none */
+  /* learnt voltage requirement (VoltageScale, used when CTRL_LEARN_VOLTAGE is 1) */
+  double vs_kappa;           /* -: |v applied| / |v model(i)|, low-pass filtered */
+  ctrl_real vs_d_before[2];  /* -: duty applied over the interval that ended now */
   /* protection */
   int gates_on;
   int uv_armed;
@@ -169,6 +173,12 @@ ctrl_real ctrl_load_estimate(const ctrl_state_t* s);
  * since the NMPC's last step, within the current circle. */
 void ctrl_current_reference(const ctrl_state_t* s, ctrl_real v_dc, double ref[2]);
 void ctrl_reset_feedforward(ctrl_state_t* s);
+/* kappa's sample at t_k: measured dq currents and v_dc, the duty applied over
+ * [t_k - T_s, t_k] and the speed; the NMPC reads it with CTRL_LEARN_VOLTAGE. */
+void ctrl_voltage_scale_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v_dc,
+                               const ctrl_real d_before[2], ctrl_real omega_r);
+double ctrl_voltage_scale(const ctrl_state_t* s);
+void ctrl_reset_voltage_scale(ctrl_state_t* s);
 int ctrl_protection_update(ctrl_state_t* s, const ctrl_real i_abc[3], ctrl_real v_dc);
 void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r);
 void ctrl_current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real v_dc,
