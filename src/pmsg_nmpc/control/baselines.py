@@ -6,7 +6,10 @@ two differently tuned regulators:
 
 - ``pi-id0``: i_d* = 0 and i_q* from the power balance — the conventional scheme;
 - ``pi-mtpa``: the static optimum of eq. (optstatic) (MTPA inside the limits, the
-  voltage-limited optimum beyond), from :func:`optimal_currents` with the copper loss.
+  voltage-limited optimum beyond) with the copper loss, in real time
+  (:mod:`pmsg_nmpc.control.optimum_table`);
+- ``pi-mtpa-exact``: the same optimum by the global search :func:`optimal_currents`
+  every step (milliseconds: for studies; the two agree within 1e-5 A).
 
 The loop regulates the stored energy W = ½ C v_dc², whose dynamics are linear in the
 delivered power whatever the operating point, dW/dt = P - v_dc²/R - v_dc i_L, including a
@@ -39,6 +42,7 @@ from functools import lru_cache
 from typing import Protocol
 
 from pmsg_nmpc.control.optimal import deliverable_optimum
+from pmsg_nmpc.control.optimum_table import optimum_table
 from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 from pmsg_nmpc.plant.machine import voltage_magnitude
@@ -179,12 +183,34 @@ def _deliverable_optimum(
     return deliverable_optimum(machine, speed_rpm, power, v_dc, include_rs)
 
 
-@dataclass(frozen=True)
 class MtpaAllocation:
-    """The static optimum (eq. optstatic, copper loss included) at the measured v_dc.
+    """The static optimum (eq. optstatic, copper loss included) at the measured v_dc, in
+    real time: :class:`~pmsg_nmpc.control.optimum_table.OptimumTable` (tables built once
+    per machine, then a few Newton steps on the exact equations; ≈ 10 µs a call).
 
-    Beyond the deliverable maximum the power is cut to just below it
-    (:func:`deliverable_optimum`).
+    Beyond the deliverable maximum the power is cut to it.
+    """
+
+    def __init__(self, machine: MachineParams, include_rs: bool = True) -> None:
+        self.machine = machine
+        self.include_rs = include_rs
+        self._r_s = machine.r_s if include_rs else 0.0
+        self._table = optimum_table(machine)
+
+    def currents(self, power: float, v_dc: float, omega_r: float) -> CurrentAllocation:
+        if power <= 0.0 or not (v_dc > 0.0 and omega_r > 0.0):
+            return CurrentAllocation(0.0, 0.0, 0.0, power != 0.0)
+        found = self._table.solve(float(power), float(v_dc), float(omega_r), self._r_s)
+        if found is None:  # nothing deliverable (e.g. v_dc collapsed below the back-emf)
+            return CurrentAllocation(0.0, 0.0, 0.0, True)
+        return CurrentAllocation(found.i_d, found.i_q, found.power, found.limited)
+
+
+@dataclass(frozen=True)
+class ExactMtpaAllocation:
+    """The static optimum by the global search of :func:`optimal_currents` every step
+    (milliseconds a solve: for studies, not real time). Beyond the deliverable maximum
+    the power is cut to just below it (:func:`deliverable_optimum`).
     """
 
     machine: MachineParams
@@ -211,7 +237,7 @@ class PiBaseline:
     Parameters
     ----------
     name : str
-        Label ("pi-id0", "pi-mtpa").
+        Label ("pi-id0", "pi-mtpa", "pi-mtpa-exact").
     allocation : PowerToCurrents
         Power-to-currents map; its limits set the saturation.
     bus : BusParams

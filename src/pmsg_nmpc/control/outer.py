@@ -20,7 +20,8 @@ if TYPE_CHECKING:
     from pmsg_nmpc.control.baselines import PiParams
     from pmsg_nmpc.control.nmpc.formulation import NmpcParams
 
-OUTER_CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa")
+# pi-mtpa-exact: the global static-optimum search every step (for studies, not real time)
+OUTER_CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa", "pi-mtpa-exact")
 
 
 @dataclass(frozen=True)
@@ -87,9 +88,15 @@ def make_outer_controller(
         from pmsg_nmpc.control.nmpc.controller import Nmpc
 
         return Nmpc(machine, bus, nmpc)
-    if name in ("pi-id0", "pi-mtpa"):
-        from pmsg_nmpc.control.baselines import Id0Allocation, MtpaAllocation, PiBaseline
+    if name in ("pi-id0", "pi-mtpa", "pi-mtpa-exact"):
+        from pmsg_nmpc.control import baselines as bl
 
-        allocation = Id0Allocation(machine) if name == "pi-id0" else MtpaAllocation(machine)
-        return PiBaseline(name, allocation, bus, pi, nmpc.T_s)
+        allocation: bl.PowerToCurrents
+        if name == "pi-id0":
+            allocation = bl.Id0Allocation(machine)
+        elif name == "pi-mtpa":
+            allocation = bl.MtpaAllocation(machine)
+        else:
+            allocation = bl.ExactMtpaAllocation(machine)
+        return bl.PiBaseline(name, allocation, bus, pi, nmpc.T_s)
     raise ParameterError(f"controller = {name!r}: unknown; known: {', '.join(OUTER_CONTROLLERS)}")
