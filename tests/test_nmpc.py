@@ -49,14 +49,17 @@ def cpl(power: float) -> ConstantPowerLoad:
     return ConstantPowerLoad(power - BUS.v_ref**2 / BUS.R)
 
 
+# The tests of the NLP's solution start cold at hard points (8000 rpm, 81 kW: ≈ 200 µs
+# to converge from a cold start); they ask for the converged solution, so without the
+# solver's deadline (its tests are below, "bounded solve time").
 @pytest.fixture(scope="module")
 def nmpc() -> Nmpc:
-    return Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    return Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None))
 
 
 @pytest.fixture(scope="module")
 def nmpc_lossless() -> Nmpc:
-    return Nmpc(LOSSLESS, BUS, NmpcParams(backend=FAST))
+    return Nmpc(LOSSLESS, BUS, NmpcParams(backend=FAST, deadline_share=None))
 
 
 # --- parameters ---
@@ -121,12 +124,13 @@ def test_shift_moves_every_stage_one_step_earlier():
 @pytest.mark.parametrize("speed, power", [(7000.0, 62.25e3), (8000.0, 81e3)])
 def test_backends_agree_with_ipopt_within_1mA(speed, power):
     # A transient state (below v_ref, integral state charged): all backends converge to
-    # the same solution; the target is |Δu| ≤ 1e-3 A against the IPOPT reference.
+    # the same solution; the target is |Δu| ≤ 1e-3 A against the IPOPT reference. A cold
+    # start, without the deadline: at 8000 rpm it takes ≈ 200 µs, near the deadline.
     v, e, w = 530.0, 0.05, MACHINE.omega_r(speed)
     i_load = load_current(power, v)
     answers = {}
     for name in ("ipopt", "sqp", FAST):
-        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=name))
+        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=name, deadline_share=None))
         ctrl.reset(e_int=e)
         i_d, i_q, st = ctrl.step(v, i_load, w)
         assert isinstance(st, OuterStats)
@@ -174,25 +178,29 @@ def test_soft_bounds_keep_an_unreachable_bound_feasible(nmpc):
 def test_first_step_without_plan_falls_back_to_the_static_optimum():
     # A budget no solver can meet forces the fallback; without a plan it is the static
     # optimum (with r_s) of the measured load P = v i_L + v²/R at the measured v_dc.
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, time_budget=1e-12))
+    # (no deadline: the solver would stop first, with its own status)
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, time_budget=1e-12, deadline_share=None))
     v, speed = 535.0, 7000.0
     i_load = 40e3 / v
     i_d, i_q, st = ctrl.step(v, i_load, MACHINE.omega_r(speed))
     opt = optimal_currents(MACHINE, speed, v * i_load + v**2 / BUS.R, v, include_rs=True)
     assert st.fallback and st.applied == "static_optimum" and "time budget" in st.status
-    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-9)
+    # the real-time static optimum against the global search: both to ≈ 1e-6 A
+    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-5)
     assert ctrl.fallback_count == 1
 
 
 def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypatch):
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None))
     speed, power = 7000.0, 43.5e3
     meas = (BUS.v_ref, load_current(power, BUS.v_ref), MACHINE.omega_r(speed))
     ctrl.step(*meas)
     planned_u = ctrl.plan.u.copy()
 
-    def failing(start, p):
-        return SolveOutcome(start.w, start.lam_w, start.lam_g, 20, "Max_Iter", False, 1.0)
+    def failing(start, p):  # start: None after a solution (the backend's own)
+        pb = ctrl.problem
+        zeros = np.zeros(pb.n_w), np.zeros(pb.n_w), np.zeros(pb.n_g)
+        return SolveOutcome(*zeros, 20, "Max_Iter", False, 1.0)
 
     monkeypatch.setattr(ctrl.backend, "solve", failing)
     for j in range(1, ctrl.params.N):
@@ -202,12 +210,12 @@ def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypa
     i_d, i_q, st = ctrl.step(*meas)  # plan exhausted
     opt = optimal_currents(MACHINE, speed, power, BUS.v_ref, include_rs=True)
     assert st.applied == "static_optimum"
-    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-6)
+    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-5)
     assert ctrl.fallback_count == ctrl.params.N
 
 
 def test_no_exception_escapes_step(monkeypatch):
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None))
     w = MACHINE.omega_r(7000.0)
     ctrl.step(BUS.v_ref, 80.0, w)
 

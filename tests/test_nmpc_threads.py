@@ -40,7 +40,9 @@ def closed_loop(ctrl: Nmpc) -> tuple[np.ndarray, np.ndarray, list[int], int]:
 
 
 def new_controller() -> Nmpc:
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend="codegen"))
+    # Without the solver's deadline: where it binds (the loop's cold first step, a
+    # preempted thread) the iterate returned depends on the wall clock, not the inputs.
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend="codegen", deadline_share=None))
     assert ctrl.backend_name == "codegen"
     return ctrl
 

@@ -11,8 +11,7 @@ and is called every ``T_s`` with what it measures:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 
@@ -24,9 +23,9 @@ if TYPE_CHECKING:
 OUTER_CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa", "pi-mtpa-exact")
 
 
-@dataclass(frozen=True)
-class OuterStats:
-    """What one step of an outer controller did.
+class OuterStats(NamedTuple):
+    """What one step of an outer controller did (immutable; a NamedTuple because one is
+    built every step and a frozen dataclass costs ≈ 1.3 µs more, measured).
 
     Attributes
     ----------
@@ -48,6 +47,9 @@ class OuterStats:
         energy error instead).
     power_ref : float
         Power reference after the limits (W); NaN for a controller without one (NMPC).
+    early_return : bool
+        True when the NMPC's solver stopped before convergence (its deadline or its
+        iteration cap) and its best iterate was applied.
     """
 
     solve_time_us: float
@@ -57,6 +59,7 @@ class OuterStats:
     applied: str = "solution"
     e_int: float = math.nan
     power_ref: float = math.nan
+    early_return: bool = False
 
 
 class OuterController(Protocol):

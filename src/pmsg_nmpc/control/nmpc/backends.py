@@ -1,10 +1,14 @@
-"""Solvers of the NMPC's NLP behind one face: ``solve(guess, p) -> SolveOutcome``.
+"""Solvers of the NMPC's NLP behind one face: ``solve(start, p) -> SolveOutcome``.
 
 - ``IpoptBackend``: CasADi + IPOPT to a tight tolerance, the reference.
 - ``SqpBackend``: CasADi sqpmethod with qrqp and the exact Hessian, warm-started with the
   primal and dual guess (the controller passes the shifted previous solution).
 - ``CodegenBackend``: the same sqpmethod generated as C, compiled and cached
-  (``codegen.py``), called through ctypes on preallocated buffers.
+  (``codegen.py``), called through ctypes on preallocated buffers, with a deadline.
+
+``solve(None, p)`` starts from the last solution the controller kept (``accept``), the
+controller's every-step path: the codegen backend then copies nothing but the four
+parameters. ``p`` is the sequence (v_dc, e_int, i_L, ω_r).
 
 Solve time is the wall time around the solver call only (for the CasADi-called backends
 it includes CasADi's argument conversion, which is part of calling them from Python).
@@ -14,9 +18,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
+from collections.abc import Callable, Sequence
+from typing import NamedTuple, Protocol
 
 import casadi as ca
 import numpy as np
@@ -32,10 +35,15 @@ from pmsg_nmpc.control.nmpc.codegen import (
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem
 
 SUCCESS = "Solve_Succeeded"
+EARLY_DEADLINE = "Early_Return_Deadline"
+EARLY_ITERATIONS = "Early_Return_Max_Iter"
+
+# Statuses and outcomes are NamedTuples, not frozen dataclasses: built every step, and a
+# frozen dataclass costs ≈ 1.3 µs more to construct (measured), a quarter of the step's
+# Python budget.
 
 
-@dataclass(frozen=True)
-class WarmStart:
+class WarmStart(NamedTuple):
     """Primal and dual starting point of a solve (arrays of the NLP's layout)."""
 
     w: np.ndarray
@@ -43,13 +51,16 @@ class WarmStart:
     lam_g: np.ndarray
 
 
-@dataclass(frozen=True)
-class SolveOutcome:
+class SolveOutcome(NamedTuple):
     """What a backend returns: solution, multipliers and solver statistics.
 
-    ``w``, ``lam_w`` and ``lam_g`` are fresh arrays (not views of solver buffers).
+    ``w``, ``lam_w`` and ``lam_g`` may be the backend's own buffers: valid until the
+    second solve after this one (copy them to keep them longer). ``u0`` is the first
+    input (i_d, i_q) (A); ``objective`` the cost at ``w`` (NaN anywhere in w makes it NaN).
     ``solve_time_us`` is the wall time (µs) of the solver call; ``status`` the solver's
-    return status; ``success`` whether it reports convergence to its tolerance.
+    return status; ``success`` whether the answer may be applied: converged to the
+    tolerance, or (``early`` > 0) stopped at the deadline (1) or the iteration cap (2)
+    with an iterate within ``early_tol`` of feasibility.
     """
 
     w: np.ndarray
@@ -59,12 +70,17 @@ class SolveOutcome:
     status: str
     success: bool
     solve_time_us: float
+    u0: tuple[float, float] = (math.nan, math.nan)
+    objective: float = math.nan
+    early: int = 0
 
 
 class SolverBackend(Protocol):
     name: str
 
-    def solve(self, start: WarmStart, p: np.ndarray) -> SolveOutcome: ...
+    def solve(self, start: WarmStart | None, p: Sequence[float]) -> SolveOutcome: ...
+
+    def accept(self, outcome: SolveOutcome) -> None: ...
 
 
 def sqp_options(params: NmpcParams) -> dict:
@@ -121,23 +137,35 @@ class _CasadiBackend:
             "lbg": ca.DM(problem.lbg),
             "ubg": ca.DM(problem.ubg),
         }
+        self._u0 = (int(problem.idx_u[0, 0]), int(problem.idx_u[0, 1]))
+        self._kept: SolveOutcome | None = None
 
-    def solve(self, start: WarmStart, p: np.ndarray) -> SolveOutcome:
-        args = dict(self._bounds, x0=start.w, p=p)
+    def accept(self, outcome: SolveOutcome) -> None:
+        self._kept = outcome
+
+    def solve(self, start: WarmStart | None, p: Sequence[float]) -> SolveOutcome:
+        if start is None:
+            if self._kept is None:
+                raise ValueError("no kept solution to start from")
+            start = WarmStart(self._kept.w, self._kept.lam_w, self._kept.lam_g)
+        args = dict(self._bounds, x0=start.w, p=ca.DM(list(p)))
         if self.warm_duals:
             args.update(lam_x0=start.lam_w, lam_g0=start.lam_g)
         t0 = time.perf_counter_ns()
         sol = self.solver(**args)  # type: ignore[call-overload]
         t1 = time.perf_counter_ns()
         stats = self.solver.stats()
+        w = np.asarray(sol["x"]).ravel()
         return SolveOutcome(
-            w=np.asarray(sol["x"]).ravel(),
+            w=w,
             lam_w=np.asarray(sol["lam_x"]).ravel(),
             lam_g=np.asarray(sol["lam_g"]).ravel(),
             iterations=int(stats.get("iter_count", -1)),
             status=str(stats.get("return_status", "unknown")),
             success=bool(stats.get("success", False)),
             solve_time_us=(t1 - t0) * 1e-3,
+            u0=(float(w[self._u0[0]]), float(w[self._u0[1]])),
+            objective=float(sol["f"]),
         )
 
 
@@ -168,6 +196,12 @@ class CodegenBackend:
     every solver memory of the library is in use. Each instance owns its solver memory and
     buffers (released when it is garbage collected), so backends in different threads
     solve concurrently with the results of a serial run.
+
+    Bounded solve time: the C code stops iterating before an SQP iteration that would end
+    past ``deadline_s`` (``set_deadline``; the longest iteration of the call so far, at
+    least the estimate, predicts the next one) and at ``max_iter``, and returns its
+    latest iterate; the outcome is a success (applied) when that iterate's primal
+    infeasibility is within ``early_tol``.
     """
 
     name = "codegen"
@@ -183,7 +217,7 @@ class CodegenBackend:
             lambda: ca.nlpsol(FUNCTION_NAME, "sqpmethod", problem.nlp, options), key, compiler
         )
         self._tol = params.tol
-        self._max_iter = params.max_iter
+        self._early_tol = params.early_tol
         self._c = CompiledSolver(
             library,
             problem.n_w,
@@ -192,36 +226,64 @@ class CodegenBackend:
             (problem.lbw, problem.ubw, problem.lbg, problem.ubg),
         )
         self.library = library
-        inp, out = self._c.inputs, self._c.outputs
-        self._x0, self._p, self._lam_x0, self._lam_g0 = inp[0], inp[1], inp[6], inp[7]
-        self._x, self._lam_x, self._lam_g = out[0], out[3], out[4]
+        inp = self._c.inputs
+        self._x0, self._lam_x0, self._lam_g0 = inp[0], inp[6], inp[7]
+        self._p = memoryview(inp[1])  # item writes from Python floats, no array
+        out = self._c.outputs
+        self._sets = [(o[0], o[3], o[4]) for o in out]  # (x, lam_x, lam_g) of each set
+        self._x_views = [memoryview(o[0]) for o in out]
+        self._f_views = [memoryview(o[1]) for o in out]
+        self._u0 = (int(problem.idx_u[0, 0]), int(problem.idx_u[0, 1]))
+        self._stats = self._c._stats
+        self._kept: int | None = None  # output set holding the kept solution
+        self._last = 0  # output set the last solve wrote
 
-    def solve(self, start: WarmStart, p: np.ndarray) -> SolveOutcome:
-        self._x0[:] = start.w
-        self._p[:] = p
-        self._lam_x0[:] = start.lam_w
-        self._lam_g0[:] = start.lam_g
-        rc, elapsed_us = self._c()
-        iterations = self._c.iterations
-        pr_inf, du_inf = self._c.infeasibility
-        converged = pr_inf < self._tol and du_inf < self._tol
-        if rc != 0:
-            status = f"Evaluation_Failed (code {rc})"
-        elif converged:
-            status = SUCCESS
-        elif iterations >= self._max_iter:
-            status = "Maximum_Iterations_Exceeded"
+    def set_deadline(self, deadline_s: float, iteration_s: float) -> None:
+        """Wall-time bound of a solve (s; ≤ 0: none) and a first estimate of one SQP
+        iteration (s) (``CompiledSolver.set_deadline``)."""
+        self._c.set_deadline(deadline_s, iteration_s)
+
+    def accept(self, outcome: SolveOutcome) -> None:
+        # the outcome is the last solve's (its arrays are the buffers of set self._last)
+        self._kept = self._last
+
+    def solve(self, start: WarmStart | None, p: Sequence[float]) -> SolveOutcome:
+        if start is None:
+            warm_from = self._kept
+            if warm_from is None:
+                raise ValueError("no kept solution to start from")
         else:
-            status = "Search_Direction_Becomes_Too_Small"
-        success = rc == 0 and converged and math.isfinite(pr_inf + du_inf)
+            warm_from = None
+            self._x0[:] = start.w
+            self._lam_x0[:] = start.lam_w
+            self._lam_g0[:] = start.lam_g
+        into = 1 if self._kept == 0 else 0  # never overwrite the kept solution
+        self._last = into
+        pv = self._p
+        pv[0], pv[1], pv[2], pv[3] = p
+        rc, elapsed_us = self._c(into, warm_from)
+        st = self._stats
+        iterations, early, pr_inf, du_inf = st.iterations, st.early, st.pr_inf, st.du_inf
+        x = self._x_views[into]
+        u0 = (x[self._u0[0]], x[self._u0[1]])
+        objective = self._f_views[into][0]
+        if rc != 0:
+            status, success = f"Evaluation_Failed (code {rc})", False
+        elif pr_inf < self._tol and du_inf < self._tol:
+            status, success = SUCCESS, True
+        elif early:
+            success = pr_inf <= self._early_tol
+            if early == 1:
+                status = EARLY_DEADLINE if success else "Deadline_Infeasible_Iterate"
+            else:
+                status = EARLY_ITERATIONS if success else "Maximum_Iterations_Exceeded"
+        else:
+            status, success = "Search_Direction_Becomes_Too_Small", False
+        if not math.isfinite(pr_inf + du_inf):
+            success = False
+        w, lam_w, lam_g = self._sets[into]
         return SolveOutcome(
-            w=self._x.copy(),
-            lam_w=self._lam_x.copy(),
-            lam_g=self._lam_g.copy(),
-            iterations=iterations,
-            status=status,
-            success=success,
-            solve_time_us=elapsed_us,
+            w, lam_w, lam_g, iterations, status, success, elapsed_us, u0, objective, early
         )
 
 

@@ -76,14 +76,58 @@ MAX_MEMORIES = 1024
 # The statistics, one record per solver memory (indexed by CasADi's memory id), padded to
 # 64 bytes so that concurrent solvers do not write to the same cache line.
 _EXPORTS = """
+#include <time.h>
 struct pmsg_nmpc_stats {
   casadi_int iterations, qp_failures;
   casadi_real pr_inf, du_inf;
-  casadi_real pad[4];
+  casadi_real deadline_s;  /* in: wall time a call may take (s); <= 0: none */
+  casadi_real iteration_s; /* in: a first estimate of one SQP iteration's wall time (s) */
+  casadi_int early;        /* out: 0 converged or stopped, 1 deadline, 2 iteration cap */
+  casadi_real pad[1];
 };
 CASADI_SYMBOL_EXPORT struct pmsg_nmpc_stats pmsg_nmpc_stats[CASADI_MAX_NUM_THREADS];
 CASADI_SYMBOL_EXPORT const int pmsg_nmpc_stats_bytes = sizeof(struct pmsg_nmpc_stats);
+/* the absolute deadline of the running call in this thread (0: none), for the QP */
+static _Thread_local double pmsg_nmpc_deadline_at;
+static _Thread_local int pmsg_nmpc_qp_cut;
+static double pmsg_nmpc_now(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
 """
+
+# The SQP loop's early return, before an iteration that would end past the deadline
+# (predicted by the longest iteration of the call, at least the estimate): the loop stops
+# with its current iterate, evaluated (pr_inf, du_inf of it are recorded). The latest
+# iterate, not the least infeasible one: a warm-started guess (iterate 0) is often less
+# infeasible than the first step that moves it, and returning it would make no progress
+# from one call to the next.
+_DEADLINE_DECLARE = (
+    "  pmsg_st->early = 0;\n"
+    "  const double pmsg_t0 = pmsg_nmpc_now();\n"
+    "  double pmsg_t_last = pmsg_t0, pmsg_est = pmsg_st->iteration_s;\n"
+    "  pmsg_nmpc_deadline_at = pmsg_st->deadline_s > 0 ? pmsg_t0 + pmsg_st->deadline_s : 0;\n"
+    "  pmsg_nmpc_qp_cut = 0;\n"
+)
+# The QP cannot take the deadline's prediction (its iterations are cheap and many): it
+# stops at the deadline itself, and the SQP loop then returns the iterate before that
+# QP's step (evaluated; its pr_inf and du_inf are the recorded ones).
+_QP_DEADLINE = (
+    "    if (pmsg_nmpc_deadline_at > 0 && pmsg_nmpc_now() > pmsg_nmpc_deadline_at) {\n"
+    "      d.status = QP_MAX_ITER; pmsg_nmpc_qp_cut = 1; break;\n"
+    "    }\n"
+)
+_DEADLINE = (
+    "    if (pmsg_st->deadline_s > 0) {\n"
+    "      double pmsg_now = pmsg_nmpc_now();\n"
+    "      if (iter_count > 0 && pmsg_now - pmsg_t_last > pmsg_est) pmsg_est = pmsg_now - pmsg_t_last;\n"
+    "      pmsg_t_last = pmsg_now;\n"
+    "      if (pmsg_now - pmsg_t0 + pmsg_est > pmsg_st->deadline_s) {\n"
+    "        pmsg_st->early = 1; break;\n"
+    "      }\n"
+    "    }\n"
+)
 
 # Inserted before qrqp_reset. The KKT row of z_i is that of an inactive (lam_i == 0) or
 # an active bound/constraint; kkt_inactive records the pattern factorised. The cache
@@ -111,16 +155,30 @@ _PATCHES = (
     (
         r"(static int casadi_f\d+\([^)]*, int mem\) \{\n  casadi_int iter_count=0[^;]*;\n)",
         r"\1  struct pmsg_nmpc_stats* const pmsg_st = pmsg_nmpc_stats + mem;\n"
-        r"  pmsg_st->iterations = 0; pmsg_st->qp_failures = 0;\n",
+        r"  pmsg_st->iterations = 0; pmsg_st->qp_failures = 0;\n" + _DEADLINE_DECLARE,
     ),
     (
         r"(    du_inf = casadi_norm_inf\(\d+, d->gLag\);\n)",
         r"\1    pmsg_st->pr_inf = pr_inf; pmsg_st->du_inf = du_inf;\n",
     ),
+    # --- early return: at the iteration cap and at the deadline ---
+    (
+        r"    if \(iter_count >= (\d+)\) break;\n",
+        r"    if (iter_count >= \1) { pmsg_st->early = 2; break; }\n",
+    ),
+    (
+        r"(    if \(iter_count >= 1 && iter_count >= 0 && dx_norminf <= [^\n]*\) break;\n)",
+        r"\1" + _DEADLINE,
+    ),
     (r"(    iter_count\+\+;\n)", r"\1    pmsg_st->iterations = iter_count;\n"),
     (
         r"(    ret = casadi_f\d+\(d->arg, d->res, d->iw, d->w, 0\);\n)",
-        r"\1    if (ret) pmsg_st->qp_failures++;\n",
+        r"\1    if (ret) pmsg_st->qp_failures++;\n"
+        r"    if (pmsg_nmpc_qp_cut) { pmsg_st->early = 1; break; }\n",
+    ),
+    (
+        r"(    if \(flag \|\| casadi_qrqp_iterate\(&d\)\) break;\n)",
+        r"\1" + _QP_DEADLINE,
     ),
     # --- qrqp: keep the KKT factorisation while the active set is unchanged ---
     (
@@ -196,7 +254,8 @@ def cache_key(problem_data: dict, solver_options: dict, compiler: str) -> str:
 
 
 def patch_source(source: str) -> str:
-    """Add the exported statistics and the KKT reuse to CasADi's generated source."""
+    """Add the exported statistics, the early return and the KKT reuse to CasADi's
+    generated source."""
     for pattern, replacement in _PATCHES:
         source, count = re.subn(pattern, replacement, source)
         if count != 1:
@@ -313,9 +372,14 @@ _PR_SET_PDEATHSIG = 1
 class CompiledSolver:
     """The generated sqpmethod solver, loaded with ctypes, with buffers allocated once.
 
-    ``inputs`` are the solver's arguments (x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0),
-    ``outputs`` its results (x, f, g, lam_x, lam_g, lam_p), as numpy arrays the C code
-    reads and writes in place. The bound buffers are filled once at construction.
+    ``inputs`` are the solver's arguments (x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0) for
+    a call from a given starting point, ``outputs[k]`` (k = 0, 1) two sets of its
+    results (x, f, g, lam_x, lam_g, lam_p), as numpy arrays the C code reads and writes in
+    place. The bound buffers are filled once at construction. A call writes one output
+    set and starts either from ``inputs`` or from the other output set (``warm_from``):
+    the generated code copies x0, lam_x0 and lam_g0 into its work vector before it
+    writes any result, so the last solution is the next starting point without a copy,
+    and it survives a failed call that wrote the other set.
 
     Each instance checks out one of the library's MAX_MEMORIES solver memories (CasADi's
     checkout/release; the statistics are kept per memory) and releases it when it is
@@ -347,11 +411,21 @@ class CompiledSolver:
             np.zeros(n_w),
             np.zeros(n_g),
         ]
-        self.outputs = [np.zeros(n_w), np.zeros(1), np.zeros(n_g), np.zeros(n_w)]
-        self.outputs += [np.zeros(n_g), np.zeros(n_p)]
+        self.outputs = [
+            [np.zeros(n_w), np.zeros(1), np.zeros(n_g), np.zeros(n_w), np.zeros(n_g), np.zeros(n_p)]
+            for _ in range(2)
+        ]
         ptr = ctypes.c_void_p
-        self._arg = (ptr * n_arg)(*[a.ctypes.data for a in self.inputs])
-        self._res = (ptr * n_res)(*[a.ctypes.data for a in self.outputs])
+
+        def arg_array(start: list[np.ndarray]) -> ctypes.Array:
+            return (ptr * n_arg)(*[a.ctypes.data for a in start])
+
+        cold = self.inputs
+        # from output set k: x0 = x, lam_x0 = lam_x, lam_g0 = lam_g of that set
+        warm = [[o[0], *cold[1:6], o[3], o[4]] for o in self.outputs]
+        self._arg_cold = arg_array(cold)
+        self._arg_warm = [arg_array(w) for w in warm]
+        self._res = [(ptr * n_res)(*[a.ctypes.data for a in o]) for o in self.outputs]
         self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
         self._wk = np.zeros(max(n_wk, 1))
         self._iw_ptr = ptr(self._iw.ctypes.data)
@@ -377,12 +451,16 @@ class CompiledSolver:
             raise CodegenError(f"all {MAX_MEMORIES} memories of the compiled solver are in use")
         self.mem = mem
         self._stats = stats[mem]  # a view of the record of this memory
+        self.set_deadline(0.0, 0.0)
         self._finalizer = weakref.finalize(self, _release_memory, release, mem)
 
-    def __call__(self) -> tuple[int, float]:
-        """Run the solver on the current input buffers: (return code, wall time in µs)."""
+    def __call__(self, into: int = 0, warm_from: int | None = None) -> tuple[int, float]:
+        """Run the solver into output set ``into`` from ``inputs`` (``warm_from`` None)
+        or from output set ``warm_from``: (return code, wall time in µs)."""
+        arg = self._arg_cold if warm_from is None else self._arg_warm[warm_from]
+        res = self._res[into]
         t0 = time.perf_counter_ns()
-        rc = self._fn(self._arg, self._res, self._iw_ptr, self._wk_ptr, self.mem)
+        rc = self._fn(arg, res, self._iw_ptr, self._wk_ptr, self.mem)
         t1 = time.perf_counter_ns()
         return rc, (t1 - t0) * 1e-3
 
@@ -395,6 +473,20 @@ class CompiledSolver:
     def qp_failures(self) -> int:
         """QP subproblems that did not succeed in the last call."""
         return int(self._stats.qp_failures)
+
+    @property
+    def early(self) -> int:
+        """Why the last call stopped before convergence: 0 it did not (converged, or the
+        step became too small), 1 the deadline, 2 the iteration cap."""
+        return int(self._stats.early)
+
+    def set_deadline(self, deadline_s: float, iteration_s: float) -> None:
+        """Wall time (s) a call may take (≤ 0: none) and a first estimate of one SQP
+        iteration's wall time (s): the solver stops before an iteration that would end
+        past the deadline, predicted by the longest iteration of the call, at least the
+        estimate."""
+        self._stats.deadline_s = deadline_s
+        self._stats.iteration_s = iteration_s
 
     @property
     def infeasibility(self) -> tuple[float, float]:
@@ -410,7 +502,10 @@ class _Stats(ctypes.Structure):
         ("qp_failures", ctypes.c_longlong),
         ("pr_inf", ctypes.c_double),
         ("du_inf", ctypes.c_double),
-        ("pad", ctypes.c_double * 4),
+        ("deadline_s", ctypes.c_double),
+        ("iteration_s", ctypes.c_double),
+        ("early", ctypes.c_longlong),
+        ("pad", ctypes.c_double * 1),
     ]
 
 

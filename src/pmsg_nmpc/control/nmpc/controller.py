@@ -6,16 +6,24 @@ Euler, e_int += T_s (v* - v_dc), as in its prediction model. Every step solves t
 with the previous solution (``NmpcParams.warm_start``; cold start: the measured state and the
 static optimum at every stage), and applies the first input u_0.
 
-Always an answer. A solve counts as failed when the solver does not report convergence,
-its result is not finite, it raises, or it takes longer than ``time_budget``. Then the
-controller applies, in this order (and counts a fallback):
+Construction loads the solver and solves once (and, for the codegen backend, measures
+an SQP iteration to seed its deadline), so the first control step costs what any
+other does. With ``warm_start = "previous"`` a step after a solution hands the solver
+only the four parameters (the solution stays in the backend's buffers).
+
+Real-time bound (codegen backend): the solver stops before an iteration that would end
+past ``deadline_share`` · T_s and at ``max_iter``, and returns its best iterate, which is
+applied when it is within ``early_tol`` of feasibility (``OuterStats.early_return``).
+
+Always an answer. A solve counts as failed when the solver neither converges nor returns
+a feasible early iterate, its result is not finite, it raises, or it takes longer than
+``time_budget``. Then the controller applies, in this order (and counts a fallback):
 
 1. the shifted previous plan: the input the last successful plan scheduled for now
    (u_j, j steps after that plan, while j < N);
-2. else the static optimum (eq. optstatic with r_s, ``optimal_currents(...,
-   include_rs=True)``) for the measured load P = v_dc i_L + v_dc²/R and the measured
-   v_dc; if that power is not deliverable, the optimum just below the largest
-   deliverable power (``deliverable_optimum``);
+2. else the static optimum (eq. optstatic with r_s, in real time:
+   ``optimum_table.OptimumTable``) for the measured load P = v_dc i_L + v_dc²/R and the
+   measured v_dc; if that power is not deliverable, the deliverable maximum;
 3. else (inputs not finite, speed not positive) the last applied references, or zero
    currents before any were applied.
 
@@ -39,7 +47,7 @@ from pmsg_nmpc.control.nmpc.backends import (
 )
 from pmsg_nmpc.control.nmpc.codegen import CodegenError
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem, build_problem
-from pmsg_nmpc.control.optimal import deliverable_optimum
+from pmsg_nmpc.control.optimum_table import optimum_table
 from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams
 
@@ -105,14 +113,41 @@ class Nmpc:
         self.problem: NmpcProblem = _problem(machine, bus, self.params)
         self.backend: SolverBackend = _backend_with_fallback(self.problem, self.params)
         self.backend_name = self.backend.name
+        self._previous = self.params.warm_start == "previous"
+        self._v_ref = bus.v_ref
+        self._optimum = optimum_table(machine)
         self.reset()
+        self._first_solves()
+        self.reset()
+
+    def _first_solves(self) -> None:
+        """Solve a few steps at a generic operating point (half the maximum speed, a
+        load step from none to a fifth of the machine's rated power): the library's
+        first-call costs happen here, not at the first control step, and the codegen
+        backend's deadline is set, with the SQP iteration time of the warm-started
+        steps as the solver's first estimate of an iteration (it corrects it by the
+        iterations it runs)."""
+        omega_r = self.machine.omega_r(0.5 * self.machine.n_max_rpm)
+        i_load = 0.2 * self.machine.p_max / self._v_ref
+        per_iteration = []
+        for k in range(5):
+            _, _, st = self.step(self._v_ref, i_load if k else 0.0, omega_r)
+            if k and st.iterations > 0:  # the first is a cold start
+                per_iteration.append(st.solve_time_us / st.iterations)
+        set_deadline = getattr(self.backend, "set_deadline", None)
+        if set_deadline is not None:
+            estimate = 1e-6 * float(np.median(per_iteration)) if per_iteration else 0.0
+            share = self.params.deadline_share
+            set_deadline(0.0 if share is None else share * self.T_s, estimate)
 
     def reset(self, e_int: float = 0.0) -> None:
         """Start again from the integral state ``e_int`` (V·s): forget the warm start, the
         plan, the last references and the fallback count."""
         self.e_int = float(e_int)
-        self._start: WarmStart | None = None
-        self._plan_x0 = np.zeros(2)  # the state x_0 the plan in self._start starts from
+        # the last plan (a solve's outcome, or a shifted copy of one)
+        self._start: WarmStart | SolveOutcome | None = None
+        self._fresh = False  # self._start is the last solve's outcome, kept by the backend
+        self._plan_x0 = (0.0, 0.0)  # the state x_0 the plan in self._start starts from
         self._plan_age = 0  # steps since the plan in self._start was computed
         self._last_u: tuple[float, float] = (0.0, 0.0)
         self.fallback_count = 0
@@ -120,40 +155,62 @@ class Nmpc:
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
         """Current references (A) for the measured bus voltage v_dc (V), load current
         i_L (A) and electrical speed omega_r (rad/s); then e_int is integrated."""
-        meas = np.array([v_dc, self.e_int, i_L, omega_r], dtype=float)  # the NLP's p
-        i_d, i_q, outcome, status, applied = self._solve(meas)
-        if math.isfinite(v_dc):  # a bad sample must not poison the integral state
-            self.e_int += self.T_s * (self.bus.v_ref - v_dc)
-        self._last_u = (i_d, i_q)
-        stats = OuterStats(
-            solve_time_us=outcome.solve_time_us if outcome is not None else 0.0,
-            iterations=outcome.iterations if outcome is not None else -1,
-            status=status,
-            fallback=applied != "solution",
-            applied=applied,
-            e_int=self.e_int,
-        )
-        return i_d, i_q, stats
-
-    def _solve(self, meas: np.ndarray) -> _Answer:
+        e_int = self.e_int
+        p = (v_dc, e_int, i_L, omega_r)  # the NLP's parameters
         outcome: SolveOutcome | None = None
         try:
-            if not np.isfinite(meas).all():
-                raise ValueError(f"measurement not finite: {meas.tolist()}")
-            start = self._warm_start(meas)
-            outcome = self.backend.solve(start, meas)
+            if not math.isfinite(v_dc + i_L + omega_r):  # inf - inf is NaN too
+                raise ValueError(f"measurement not finite: {[v_dc, i_L, omega_r]}")
+            # After a solution, "previous" starts from it where the backend keeps it.
+            start = None if self._fresh else self._warm_start(p)
+            outcome = self.backend.solve(start, p)
             failure = self._failure(outcome)
         except (ArithmeticError, ValueError, RuntimeError) as exc:
             failure = f"{type(exc).__name__}: {exc}"
         if failure is None:
             assert outcome is not None
-            self._start = WarmStart(outcome.w, outcome.lam_w, outcome.lam_g)
-            self._plan_x0 = meas[:2].copy()
+            self.backend.accept(outcome)
+            self._start = outcome
+            self._fresh = self._previous
+            self._plan_x0 = (v_dc, e_int)
             self._plan_age = 0
-            u = outcome.w[self.problem.idx_u[0]]
-            return float(u[0]), float(u[1]), outcome, outcome.status, "solution"
-        self.fallback_count += 1
-        return self._fallback(meas, outcome, failure)
+            i_d, i_q = outcome.u0
+            status, applied = outcome.status, "solution"
+        else:
+            self.fallback_count += 1
+            # An iterate returned early but not feasible enough to apply is still the
+            # best starting point of the next solve (real-time iterations: each step
+            # continues the last), while the fallback applies the plan's references.
+            progress = (
+                self._previous
+                and outcome is not None
+                and outcome.early > 0
+                and math.isfinite(outcome.objective)
+            )
+            if progress:
+                assert outcome is not None
+                self.backend.accept(outcome)
+            self._fresh = progress
+            i_d, i_q, status, applied = self._fallback(p, failure)
+        if v_dc == v_dc and abs(v_dc) != math.inf:  # a bad sample must not poison e_int
+            self.e_int = e_int + self.T_s * (self._v_ref - v_dc)
+        self._last_u = (i_d, i_q)
+        if outcome is None:
+            return i_d, i_q, OuterStats(0.0, -1, status, True, applied, self.e_int)
+        return (
+            i_d,
+            i_q,
+            OuterStats(
+                outcome.solve_time_us,
+                outcome.iterations,
+                status,
+                applied != "solution",
+                applied,
+                self.e_int,
+                math.nan,
+                outcome.early > 0 and applied == "solution",
+            ),
+        )
 
     @property
     def plan(self) -> NmpcPlan | None:
@@ -161,68 +218,62 @@ class Nmpc:
         if self._start is None:
             return None
         pb, w = self.problem, self._start.w
-        x = np.vstack([self._plan_x0, w[pb.idx_x]])
+        x = np.vstack([np.array(self._plan_x0), w[pb.idx_x]])
         return NmpcPlan(x, w[pb.idx_u].copy(), w[pb.idx_s].copy(), self._plan_age)
 
     # --- internals ---
 
-    def _warm_start(self, meas: np.ndarray) -> WarmStart:
+    def _warm_start(self, p: tuple[float, float, float, float]) -> WarmStart:
         pb = self.problem
         if self._start is None or self._plan_age >= self.params.N:
-            u = self._static_optimum(meas) or self._last_u
-            w = pb.initial_guess(meas[0], meas[1], u)
+            u = self._static_optimum(p) or self._last_u
+            w = pb.initial_guess(p[0], p[1], u)
             return WarmStart(w, np.zeros(pb.n_w), np.zeros(pb.n_g))
         s = self._start
         if self.params.warm_start == "shift":
-            w, lam_w, lam_g = s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g]
-        else:
-            w, lam_w, lam_g = s.w, s.lam_w, s.lam_g
-        return WarmStart(w, lam_w, lam_g)
+            return WarmStart(s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g])
+        return WarmStart(s.w, s.lam_w, s.lam_g)
 
     def _failure(self, out: SolveOutcome) -> str | None:
         if not out.success:
             return out.status
-        if not np.isfinite(out.w).all():
+        if not math.isfinite(out.objective + out.u0[0] + out.u0[1]):  # NaN in w: in f
             return "solution not finite"
         budget = self.params.time_budget
         if budget is not None and out.solve_time_us > budget * 1e6:
             return f"time budget exceeded ({out.solve_time_us:.1f} µs > {budget * 1e6:g} µs)"
         return None
 
-    def _fallback(self, meas: np.ndarray, outcome: SolveOutcome | None, failure: str) -> _Answer:
+    def _fallback(
+        self, p: tuple[float, float, float, float], failure: str
+    ) -> tuple[float, float, str, str]:
         pb = self.problem
         if self._start is not None and self._plan_age + 1 < self.params.N:
             # Age the stored plan by one stage: its u_0 is now the old plan's u_{age}.
             s = self._start
-            self._plan_x0 = s.w[pb.idx_x[0]].copy()  # the predicted x_1 is now x_0
+            x1 = s.w[pb.idx_x[0]]
+            self._plan_x0 = (float(x1[0]), float(x1[1]))  # the predicted x_1 is now x_0
             self._start = WarmStart(s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g])
             self._plan_age += 1
             u = self._start.w[pb.idx_u[0]]
-            return float(u[0]), float(u[1]), outcome, failure, "shifted_plan"
+            return float(u[0]), float(u[1]), failure, "shifted_plan"
         self._start = None  # the plan is exhausted: cold start next time
-        optimum = self._static_optimum(meas)
+        optimum = self._static_optimum(p)
         if optimum is not None:
-            return *optimum, outcome, failure, "static_optimum"
-        return *self._last_u, outcome, failure, "hold"
+            return *optimum, failure, "static_optimum"
+        return *self._last_u, failure, "hold"
 
-    def _static_optimum(self, meas: np.ndarray) -> tuple[float, float] | None:
-        v_dc, _, i_load, omega_r = (float(x) for x in meas)
-        if not (np.isfinite(meas).all() and omega_r > 0 and v_dc > 0):
+    def _static_optimum(self, p: tuple[float, float, float, float]) -> tuple[float, float] | None:
+        v_dc, _, i_load, omega_r = (float(x) for x in p)
+        if not (math.isfinite(v_dc + i_load + omega_r) and omega_r > 0 and v_dc > 0):
             return None
         power = v_dc * i_load + v_dc**2 / self.bus.R
-        try:
-            found = deliverable_optimum(
-                self.machine, self.machine.speed_rpm(omega_r), power, v_dc, include_rs=True
-            )
-        except (ArithmeticError, ValueError):
-            return None
+        if not power > 0.0:
+            return 0.0, 0.0
+        found = self._optimum.solve(power, v_dc, omega_r, self.machine.r_s)
         if found is None:
             return None
-        return found[0].i_d, found[0].i_q
-
-
-# (i_d, i_q, the solver's outcome if it ran, status, what was applied)
-_Answer = tuple[float, float, SolveOutcome | None, str, str]
+        return found.i_d, found.i_q
 
 
 @functools.lru_cache(maxsize=32)

@@ -84,6 +84,15 @@ class NmpcParams:
     time_budget : float or None
         Wall time (s) a solve may take; a solve that takes longer is treated as failed
         and the fallback is applied. None: no budget.
+    deadline_share : float or None
+        The codegen solver's deadline as a share of T_s (0 < share ≤ 1; 0.5: 250 µs at
+        the paper's T_s): it stops iterating before an SQP iteration that would end past
+        it and returns its latest iterate (applied if within ``early_tol`` of
+        feasibility, else the fallback). None: no deadline (studies of convergence).
+        The CasADi-called backends cannot be interrupted; ``max_iter`` bounds them.
+    early_tol : float
+        Primal infeasibility (unscaled, as ``tol``) up to which an iterate returned
+        early (deadline or ``max_iter``) is applied.
     max_iter : int
         Iteration limit of the SQP backends.
     tol : float
@@ -108,6 +117,8 @@ class NmpcParams:
     backend: str = "codegen"
     warm_start: str = "previous"
     time_budget: float | None = None
+    deadline_share: float | None = 0.5
+    early_tol: float = 1e-4
     max_iter: int = 20
     tol: float = 1e-6
     ipopt_tol: float = 1e-10
@@ -120,7 +131,7 @@ class NmpcParams:
         def positive(x: object) -> bool:
             return is_number(x) and x > 0
 
-        for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol"):
+        for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol", "early_tol"):
             if not positive(getattr(self, name)):
                 raise bad(name, "a positive number")
         for name, largest in (("N", MAX_HORIZON), ("max_iter", 1000)):
@@ -142,6 +153,9 @@ class NmpcParams:
             raise bad("warm_start", f"one of {', '.join(WARM_STARTS)}")
         if not (is_number(self.voltage_margin) and 0.0 <= self.voltage_margin < 0.5):
             raise bad("voltage_margin", "in [0, 0.5)")
+        share = self.deadline_share
+        if share is not None and not (is_number(share) and 0.0 < share <= 1.0):
+            raise bad("deadline_share", "None or in (0, 1]")
         if self.time_budget is not None and not positive(self.time_budget):
             raise bad("time_budget", "None or a positive number (s)")
 
