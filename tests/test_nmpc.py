@@ -298,6 +298,86 @@ def test_without_compiler_codegen_falls_back_to_sqp_with_one_warning(monkeypatch
     assert not st.fallback
 
 
+def test_a_patch_that_no_longer_matches_falls_back_to_sqp_with_a_warning(
+    monkeypatch, tmp_path
+):
+    # A CasADi version whose generated source a patch does not match: no library is
+    # built from unpatched code, the controller says so once and runs on "sqp".
+    monkeypatch.setenv("PMSG_NMPC_CACHE", str(tmp_path))
+    unmatched = (r"this line is in no generated solver\n", "")
+    monkeypatch.setattr(codegen_module, "_PATCHES", (*codegen_module._PATCHES, unmatched))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend="codegen", N=3))
+    ours = [w for w in caught if issubclass(w.category, NmpcBackendWarning)]
+    assert len(ours) == 1 and "not supported" in str(ours[0].message)
+    assert ctrl.backend_name == "sqp" and not list(tmp_path.glob("*.so"))
+    assert not ctrl.step(BUS.v_ref, 80.0, MACHINE.omega_r(7000.0))[2].fallback
+
+
+# --- bounded solve time ---
+
+
+def converged_controller(**tuning) -> tuple[Nmpc, tuple[float, float, float]]:
+    """A codegen controller converged at case 1's first load, and that measurement."""
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None, **tuning))
+    meas = (BUS.v_ref, load_current(43.5e3, BUS.v_ref), MACHINE.omega_r(7000.0))
+    for _ in range(3):
+        ctrl.step(*meas)
+    return ctrl, meas
+
+
+def test_at_the_deadline_the_latest_iterate_is_applied_and_reported():
+    # A deadline no iteration fits: the solver returns iterate 0, the warm start (the
+    # last plan) with the new measurement; its u_0 is within the limits: applied, as an
+    # early return, and the next solve (here without the deadline) goes on from it.
+    ctrl, (v, i_load, w) = converged_controller()
+    planned = ctrl.plan.u[0].copy()
+    ctrl.backend.set_deadline(1e-9, 0.0)
+    i_d, i_q, st = ctrl.step(v - 5.0, load_current(62.25e3, v), w)  # a load step
+    assert st.status == backends_module.EARLY_DEADLINE and st.iterations == 0
+    assert st.early_return and not st.fallback and st.applied == "solution"
+    assert (i_d, i_q) == (planned[0], planned[1])
+    assert ctrl._fresh  # the next solve starts from the returned iterate
+    ctrl.backend.set_deadline(0.0, 0.0)
+    _, _, st = ctrl.step(v - 5.0, load_current(62.25e3, v), w)
+    assert st.status == "Solve_Succeeded" and not st.early_return
+
+
+def test_an_early_iterate_beyond_the_limits_is_pulled_back_to_them():
+    # The plan of 7000 rpm / 43.5 kW needs |v| = 210 V; at 400 V the ellipse's reach is
+    # 200 V: the early u_0 is outside. It is pulled back along the segment to the
+    # static optimum of the measured load, to the ellipse (1e-6 relative: the bisection).
+    ctrl, (v, i_load, w) = converged_controller()
+    u0 = ctrl.plan.u[0].copy()
+    ctrl.backend.set_deadline(1e-9, 0.0)
+    v_low = 400.0
+    i_d, i_q, st = ctrl.step(v_low, i_load, w)
+    assert st.applied == "limited_iterate" and st.early_return and not st.fallback
+    flux = math.hypot(MACHINE.L_q * i_q, MACHINE.L_d * i_d + MACHINE.lambda_m)
+    assert flux == pytest.approx(0.5 * v_low / w, rel=1e-6)
+    target = ctrl._static_optimum((v_low, 0.0, i_load, w))
+    cross = (u0[0] - target[0]) * (i_q - target[1]) - (u0[1] - target[1]) * (i_d - target[0])
+    assert abs(cross) < 1e-6 * np.hypot(*(u0 - np.array(target))) ** 2  # on the segment
+
+
+def test_the_iteration_cap_returns_the_last_iterate_if_feasible():
+    # One SQP iteration from 0.05 V off the converged state: the Newton step leaves an
+    # infeasibility of ≈ 2e-6 (measured), above the tolerance (1e-6); u_0 is applied.
+    ctrl, (v, i_load, w) = converged_controller(max_iter=1)
+    _, _, st = ctrl.step(v - 0.05, i_load, w)
+    assert st.status == backends_module.EARLY_ITERATIONS and st.iterations == 1
+    assert st.early_return and not st.fallback
+
+
+def test_construction_solves_first():
+    # The first control step is warm in the library: construction has called it.
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    assert ctrl.backend._c._stats.deadline_s == pytest.approx(0.5 * ctrl.T_s)
+    assert ctrl.backend._c._stats.iteration_s > 0.0  # measured on the first solves
+    assert ctrl.plan is None and ctrl.fallback_count == 0 and ctrl.e_int == 0.0
+
+
 # --- closed loop on the reduced model ---
 
 OPERATING_POINTS = [

@@ -58,9 +58,9 @@ class SolveOutcome(NamedTuple):
     second solve after this one (copy them to keep them longer). ``u0`` is the first
     input (i_d, i_q) (A); ``objective`` the cost at ``w`` (NaN anywhere in w makes it NaN).
     ``solve_time_us`` is the wall time (µs) of the solver call; ``status`` the solver's
-    return status; ``success`` whether the answer may be applied: converged to the
-    tolerance, or (``early`` > 0) stopped at the deadline (1) or the iteration cap (2)
-    with an iterate within ``early_tol`` of feasibility.
+    return status; ``success`` whether it converged to its tolerance; ``early`` > 0 when
+    it stopped before, at the deadline (1) or the iteration cap (2), with its latest
+    iterate (status EARLY_DEADLINE or EARLY_ITERATIONS).
     """
 
     w: np.ndarray
@@ -199,9 +199,8 @@ class CodegenBackend:
 
     Bounded solve time: the C code stops iterating before an SQP iteration that would end
     past ``deadline_s`` (``set_deadline``; the longest iteration of the call so far, at
-    least the estimate, predicts the next one) and at ``max_iter``, and returns its
-    latest iterate; the outcome is a success (applied) when that iterate's primal
-    infeasibility is within ``early_tol``.
+    least the estimate, predicts the next one), inside a QP at the deadline itself, and
+    at ``max_iter``, and returns its latest iterate (``SolveOutcome.early``).
     """
 
     name = "codegen"
@@ -217,7 +216,6 @@ class CodegenBackend:
             lambda: ca.nlpsol(FUNCTION_NAME, "sqpmethod", problem.nlp, options), key, compiler
         )
         self._tol = params.tol
-        self._early_tol = params.early_tol
         self._c = CompiledSolver(
             library,
             problem.n_w,
@@ -272,11 +270,8 @@ class CodegenBackend:
         elif pr_inf < self._tol and du_inf < self._tol:
             status, success = SUCCESS, True
         elif early:
-            success = pr_inf <= self._early_tol
-            if early == 1:
-                status = EARLY_DEADLINE if success else "Deadline_Infeasible_Iterate"
-            else:
-                status = EARLY_ITERATIONS if success else "Maximum_Iterations_Exceeded"
+            # stopped early: the controller decides whether its first input may be applied
+            status, success = (EARLY_DEADLINE if early == 1 else EARLY_ITERATIONS), False
         else:
             status, success = "Search_Direction_Becomes_Too_Small", False
         if not math.isfinite(pr_inf + du_inf):

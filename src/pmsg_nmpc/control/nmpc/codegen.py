@@ -112,7 +112,8 @@ _DEADLINE_DECLARE = (
 )
 # The QP cannot take the deadline's prediction (its iterations are cheap and many): it
 # stops at the deadline itself, and the SQP loop then returns the iterate before that
-# QP's step (evaluated; its pr_inf and du_inf are the recorded ones).
+# QP's step (evaluated; its pr_inf and du_inf are the recorded ones) with the QP's
+# multipliers so far.
 _QP_DEADLINE = (
     "    if (pmsg_nmpc_deadline_at > 0 && pmsg_nmpc_now() > pmsg_nmpc_deadline_at) {\n"
     "      d.status = QP_MAX_ITER; pmsg_nmpc_qp_cut = 1; break;\n"
@@ -172,9 +173,14 @@ _PATCHES = (
     ),
     (r"(    iter_count\+\+;\n)", r"\1    pmsg_st->iterations = iter_count;\n"),
     (
-        r"(    ret = casadi_f\d+\(d->arg, d->res, d->iw, d->w, 0\);\n)",
+        r"(    ret = casadi_f\d+\(d->arg, d->res, d->iw, d->w, 0\);\n)"
+        r"(    if \(ret == -1000\) return -1000;\n    /\* Full step \*/\n"
+        r"    casadi_copy\(d->dlam, (\d+), d_nlp\.lam\);\n)",
         r"\1    if (ret) pmsg_st->qp_failures++;\n"
-        r"    if (pmsg_nmpc_qp_cut) { pmsg_st->early = 1; break; }\n",
+        # A QP cut at the deadline: no primal step, but its multipliers (its active set
+        # so far) are kept, so that the next call's QP goes on from where this one was.
+        r"    if (pmsg_nmpc_qp_cut) {"
+        r" casadi_copy(d->dlam, \3, d_nlp.lam); pmsg_st->early = 1; break; }\n\2",
     ),
     (
         r"(    if \(flag \|\| casadi_qrqp_iterate\(&d\)\) break;\n)",

@@ -12,12 +12,15 @@ other does. With ``warm_start = "previous"`` a step after a solution hands the s
 only the four parameters (the solution stays in the backend's buffers).
 
 Real-time bound (codegen backend): the solver stops before an iteration that would end
-past ``deadline_share`` · T_s and at ``max_iter``, and returns its best iterate, which is
-applied when it is within ``early_tol`` of feasibility (``OuterStats.early_return``).
+past ``deadline_share`` · T_s (inside a QP at the deadline itself) and at ``max_iter``,
+and returns its latest iterate, real-time-iteration style: its u_0 is applied when it
+lies in the current circle and the voltage ellipse at the measured v_dc
+(``OuterStats.early_return``), and the next step's solve continues from that iterate in
+any case.
 
 Always an answer. A solve counts as failed when the solver neither converges nor returns
-a feasible early iterate, its result is not finite, it raises, or it takes longer than
-``time_budget``. Then the controller applies, in this order (and counts a fallback):
+an early iterate with an applicable u_0, its result is not finite, it raises, or it takes
+longer than ``time_budget``. Then the controller applies, in this order (and counts a fallback):
 
 1. the shifted previous plan: the input the last successful plan scheduled for now
    (u_j, j steps after that plan, while j < N);
@@ -164,23 +167,31 @@ class Nmpc:
             # After a solution, "previous" starts from it where the backend keeps it.
             start = None if self._fresh else self._warm_start(p)
             outcome = self.backend.solve(start, p)
-            failure = self._failure(outcome)
+            failure = self._failure(outcome, p)
         except (ArithmeticError, ValueError, RuntimeError) as exc:
             failure = f"{type(exc).__name__}: {exc}"
+        u = None
         if failure is None:
             assert outcome is not None
+            u = outcome.u0
+            if outcome.early and not self._applicable(u, p):
+                u = self._pulled_back(u, p)
+                failure = None if u is not None else f"{outcome.status}: u_0 outside the limits"
+        if failure is None:
+            assert outcome is not None and u is not None
             self.backend.accept(outcome)
             self._start = outcome
             self._fresh = self._previous
             self._plan_x0 = (v_dc, e_int)
             self._plan_age = 0
-            i_d, i_q = outcome.u0
-            status, applied = outcome.status, "solution"
+            i_d, i_q = u
+            status = outcome.status
+            applied = "solution" if u is outcome.u0 else "limited_iterate"
         else:
             self.fallback_count += 1
-            # An iterate returned early but not feasible enough to apply is still the
-            # best starting point of the next solve (real-time iterations: each step
-            # continues the last), while the fallback applies the plan's references.
+            # An iterate returned early is still the best starting point of the next
+            # solve (real-time iterations: each step continues the last), while the
+            # fallback applies the plan's references.
             progress = (
                 self._previous
                 and outcome is not None
@@ -204,11 +215,11 @@ class Nmpc:
                 outcome.solve_time_us,
                 outcome.iterations,
                 status,
-                applied != "solution",
+                applied not in ("solution", "limited_iterate"),
                 applied,
                 self.e_int,
                 math.nan,
-                outcome.early > 0 and applied == "solution",
+                outcome.early > 0 and applied in ("solution", "limited_iterate"),
             ),
         )
 
@@ -234,8 +245,8 @@ class Nmpc:
             return WarmStart(s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g])
         return WarmStart(s.w, s.lam_w, s.lam_g)
 
-    def _failure(self, out: SolveOutcome) -> str | None:
-        if not out.success:
+    def _failure(self, out: SolveOutcome, p: tuple[float, float, float, float]) -> str | None:
+        if not (out.success or out.early):
             return out.status
         if not math.isfinite(out.objective + out.u0[0] + out.u0[1]):  # NaN in w: in f
             return "solution not finite"
@@ -243,6 +254,38 @@ class Nmpc:
         if budget is not None and out.solve_time_us > budget * 1e6:
             return f"time budget exceeded ({out.solve_time_us:.1f} µs > {budget * 1e6:g} µs)"
         return None
+
+    def _applicable(self, u: tuple[float, float], p: tuple[float, float, float, float]) -> bool:
+        """Whether an early iterate's first input lies in the current circle and the
+        voltage ellipse at the measured v_dc (the constraints of the applied input; the
+        plan's later stages may still be inconsistent). Tolerance 1e-6 relative, the
+        solver's."""
+        m, (i_d, i_q), v_dc, omega_r = self.machine, u, p[0], p[3]
+        if i_d * i_d + i_q * i_q > m.i_peak**2 * (1.0 + 1e-6):
+            return False
+        flux = (m.L_q * i_q) ** 2 + (m.L_d * i_d + m.lambda_m) ** 2
+        reach = (1.0 - self.params.voltage_margin) * 0.5 * v_dc / omega_r
+        return flux <= reach * reach * (1.0 + 1e-6)
+
+    def _pulled_back(
+        self, u: tuple[float, float], p: tuple[float, float, float, float]
+    ) -> tuple[float, float] | None:
+        """An early iterate's u_0 outside the limits, pulled back along the segment to the
+        static optimum of the measured load (inside them; circle ∩ ellipse is convex) to
+        the last point within them (bisection, 30 halvings: 1e-9 of the segment). None
+        without a static optimum."""
+        target = self._static_optimum(p)
+        if target is None or not self._applicable(target, p):
+            return None
+        lo, hi = 0.0, 1.0  # lo: within the limits
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            point = (target[0] + mid * (u[0] - target[0]), target[1] + mid * (u[1] - target[1]))
+            if self._applicable(point, p):
+                lo = mid
+            else:
+                hi = mid
+        return target[0] + lo * (u[0] - target[0]), target[1] + lo * (u[1] - target[1])
 
     def _fallback(
         self, p: tuple[float, float, float, float], failure: str

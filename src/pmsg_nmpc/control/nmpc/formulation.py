@@ -87,12 +87,11 @@ class NmpcParams:
     deadline_share : float or None
         The codegen solver's deadline as a share of T_s (0 < share ≤ 1; 0.5: 250 µs at
         the paper's T_s): it stops iterating before an SQP iteration that would end past
-        it and returns its latest iterate (applied if within ``early_tol`` of
-        feasibility, else the fallback). None: no deadline (studies of convergence).
-        The CasADi-called backends cannot be interrupted; ``max_iter`` bounds them.
-    early_tol : float
-        Primal infeasibility (unscaled, as ``tol``) up to which an iterate returned
-        early (deadline or ``max_iter``) is applied.
+        it (and inside a QP at the deadline) and returns its latest iterate, whose first
+        input is applied if it lies in the current circle and the voltage ellipse at
+        the measured v_dc (else the fallback). None: no deadline (studies of
+        convergence, bit-reproducible runs). The CasADi-called backends cannot be
+        interrupted; ``max_iter`` bounds them.
     max_iter : int
         Iteration limit of the SQP backends.
     tol : float
@@ -118,7 +117,6 @@ class NmpcParams:
     warm_start: str = "previous"
     time_budget: float | None = None
     deadline_share: float | None = 0.5
-    early_tol: float = 1e-4
     max_iter: int = 20
     tol: float = 1e-6
     ipopt_tol: float = 1e-10
@@ -131,7 +129,7 @@ class NmpcParams:
         def positive(x: object) -> bool:
             return is_number(x) and x > 0
 
-        for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol", "early_tol"):
+        for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol"):
             if not positive(getattr(self, name)):
                 raise bad(name, "a positive number")
         for name, largest in (("N", MAX_HORIZON), ("max_iter", 1000)):
