@@ -1,12 +1,14 @@
-"""Solve time and accuracy of the NMPC backends, and of do-mpc + IPOPT, on one closed loop.
+"""Solve time and accuracy of the NMPC backends, and of do-mpc + IPOPT, on closed loops.
 
     python benchmarks/nmpc_solvers.py [--steps K] [--repeats R] [--json]
 
-The loop (``pmsg_nmpc.solver_benchmark.benchmark_nmpc``): the reduced model as
-plant, 7000 rpm, 43.5 kW stepping to 62.25 kW halfway, K outer steps (default 40). The
-plant is driven by the ``ipopt`` reference; every backend solves the same recorded
-measurements. Per backend: median, p99 and max solve time (µs, wall, around the solver
-call), SQP/IPOPT iterations and the largest |Δu| from IPOPT (A). do-mpc is included when
+The loops (``pmsg_nmpc.solver_benchmark.benchmark_nmpc``): the reduced model as
+plant, 7000 rpm, 43.5 kW stepping to 62.25 kW halfway, and 8000 rpm, 34 → 81 kW, K outer
+steps each (default 40). The plant is driven by the ``ipopt`` reference; every backend
+solves the same recorded measurements. Per backend: median, p99 and max solve time (µs,
+wall, around the solver call), SQP/IPOPT iterations, the largest |Δu| from IPOPT (A),
+solves past the deadline (0.5 T_s), early returns and the median Python time of the step
+around the solver call. do-mpc is included when
 importable (extra ``[bench]``). With R > 1 the loop is repeated and each row reports the
 median over the repeats of the per-run statistics (the machine is shared).
 """
@@ -43,6 +45,10 @@ def combine(runs: list[list[BackendTiming]]) -> list[BackendTiming]:
                 iterations_max=max(r.iterations_max for r in rows),
                 max_du_A=max(r.max_du_A for r in rows),
                 failures=max(r.failures for r in rows),
+                deadline_misses=max(r.deadline_misses for r in rows),
+                early_returns=max(r.early_returns for r in rows),
+                python_us_median=statistics.median(r.python_us_median for r in rows),
+                max_du_converged_A=max(r.max_du_converged_A for r in rows),
             )
         )
     return combined
@@ -61,14 +67,16 @@ def main() -> None:
     if args.json:
         print(json.dumps([r.__dict__ for r in results], indent=2))
         return
-    print(f"NMPC solvers, closed loop of {args.steps} steps, median of {args.repeats} run(s)")
-    head = ("backend", "median µs", "p99 µs", "max µs", "iter", "max|Δu| A")
-    print("{:>10} {:>10} {:>9} {:>9} {:>6} {:>10}".format(*head))
+    print(f"NMPC solvers, closed loops of {args.steps} steps, median of {args.repeats} run(s)")
+    head = ("backend", "median µs", "p99 µs", "max µs", "iter", "max|Δu| A", "miss", "early")
+    head += ("Python µs",)
+    print("{:>10} {:>10} {:>9} {:>9} {:>6} {:>10} {:>5} {:>6} {:>10}".format(*head))
     for r in results:
         iters = f"{r.iterations_median:g}/{r.iterations_max}"
         print(
             f"{r.backend:>10} {r.median_us:10.1f} {r.p99_us:9.1f} {r.max_us:9.1f} "
-            f"{iters:>6} {r.max_du_A:10.2e}"
+            f"{iters:>6} {r.max_du_A:10.2e} {r.deadline_misses:5d} {r.early_returns:6d} "
+            f"{r.python_us_median:10.1f}"
         )
     ratio = median_ratio(results, "do-mpc", "codegen")
     print(f"do-mpc / codegen median ratio: {ratio:.1f}")

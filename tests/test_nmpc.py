@@ -54,12 +54,12 @@ def cpl(power: float) -> ConstantPowerLoad:
 # solver's deadline (its tests are below, "bounded solve time").
 @pytest.fixture(scope="module")
 def nmpc() -> Nmpc:
-    return Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None))
+    return Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
 
 
 @pytest.fixture(scope="module")
 def nmpc_lossless() -> Nmpc:
-    return Nmpc(LOSSLESS, BUS, NmpcParams(backend=FAST, deadline_share=None))
+    return Nmpc(LOSSLESS, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
 
 
 # --- parameters ---
@@ -130,7 +130,7 @@ def test_backends_agree_with_ipopt_within_1mA(speed, power):
     i_load = load_current(power, v)
     answers = {}
     for name in ("ipopt", "sqp", FAST):
-        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=name, deadline_share=None))
+        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=name, deadline_share=0.0))
         ctrl.reset(e_int=e)
         i_d, i_q, st = ctrl.step(v, i_load, w)
         assert isinstance(st, OuterStats)
@@ -179,7 +179,7 @@ def test_first_step_without_plan_falls_back_to_the_static_optimum():
     # A budget no solver can meet forces the fallback; without a plan it is the static
     # optimum (with r_s) of the measured load P = v i_L + v²/R at the measured v_dc.
     # (no deadline: the solver would stop first, with its own status)
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, time_budget=1e-12, deadline_share=None))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, time_budget=1e-12, deadline_share=0.0))
     v, speed = 535.0, 7000.0
     i_load = 40e3 / v
     i_d, i_q, st = ctrl.step(v, i_load, MACHINE.omega_r(speed))
@@ -191,7 +191,7 @@ def test_first_step_without_plan_falls_back_to_the_static_optimum():
 
 
 def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypatch):
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
     speed, power = 7000.0, 43.5e3
     meas = (BUS.v_ref, load_current(power, BUS.v_ref), MACHINE.omega_r(speed))
     ctrl.step(*meas)
@@ -215,7 +215,7 @@ def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypa
 
 
 def test_no_exception_escapes_step(monkeypatch):
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
     w = MACHINE.omega_r(7000.0)
     ctrl.step(BUS.v_ref, 80.0, w)
 
@@ -298,9 +298,7 @@ def test_without_compiler_codegen_falls_back_to_sqp_with_one_warning(monkeypatch
     assert not st.fallback
 
 
-def test_a_patch_that_no_longer_matches_falls_back_to_sqp_with_a_warning(
-    monkeypatch, tmp_path
-):
+def test_a_patch_that_no_longer_matches_falls_back_to_sqp_with_a_warning(monkeypatch, tmp_path):
     # A CasADi version whose generated source a patch does not match: no library is
     # built from unpatched code, the controller says so once and runs on "sqp".
     monkeypatch.setenv("PMSG_NMPC_CACHE", str(tmp_path))
@@ -320,35 +318,52 @@ def test_a_patch_that_no_longer_matches_falls_back_to_sqp_with_a_warning(
 
 def converged_controller(**tuning) -> tuple[Nmpc, tuple[float, float, float]]:
     """A codegen controller converged at case 1's first load, and that measurement."""
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=None, **tuning))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0, **tuning))
     meas = (BUS.v_ref, load_current(43.5e3, BUS.v_ref), MACHINE.omega_r(7000.0))
     for _ in range(3):
         ctrl.step(*meas)
     return ctrl, meas
 
 
-def test_at_the_deadline_the_latest_iterate_is_applied_and_reported():
+def test_at_the_deadline_a_nearly_feasible_iterate_is_applied():
     # A deadline no iteration fits: the solver returns iterate 0, the warm start (the
-    # last plan) with the new measurement; its u_0 is within the limits: applied, as an
-    # early return, and the next solve (here without the deadline) goes on from it.
+    # last plan) with the new measurement. 0.05 V off the converged state its
+    # infeasibility (≈ 0.05) is within early_tol (0.1): its u_0 is applied, reported as
+    # an early return, and the next solve (without the deadline) goes on from it.
     ctrl, (v, i_load, w) = converged_controller()
     planned = ctrl.plan.u[0].copy()
     ctrl.backend.set_deadline(1e-9, 0.0)
-    i_d, i_q, st = ctrl.step(v - 5.0, load_current(62.25e3, v), w)  # a load step
+    i_d, i_q, st = ctrl.step(v - 0.05, i_load, w)
     assert st.status == backends_module.EARLY_DEADLINE and st.iterations == 0
     assert st.early_return and not st.fallback and st.applied == "solution"
     assert (i_d, i_q) == (planned[0], planned[1])
     assert ctrl._fresh  # the next solve starts from the returned iterate
     ctrl.backend.set_deadline(0.0, 0.0)
-    _, _, st = ctrl.step(v - 5.0, load_current(62.25e3, v), w)
+    _, _, st = ctrl.step(v - 0.05, i_load, w)
+    assert st.status == "Solve_Succeeded" and not st.early_return
+
+
+def test_at_the_deadline_far_from_a_solution_the_static_optimum_is_applied():
+    # After a load step iterate 0 is 5 V off (infeasibility ≈ 5 > early_tol): the static
+    # optimum of the measured load is applied, not the plan made for the old load.
+    ctrl, (v, _, w) = converged_controller()
+    ctrl.backend.set_deadline(1e-9, 0.0)
+    i_load = load_current(62.25e3, v)
+    i_d, i_q, st = ctrl.step(v - 5.0, i_load, w)
+    assert st.early_return and st.fallback and st.applied == "static_optimum"
+    assert (i_d, i_q) == ctrl._static_optimum((v - 5.0, 0.0, i_load, w))
+    assert ctrl._fresh  # and the next solve continues from the iterate
+    ctrl.backend.set_deadline(0.0, 0.0)
+    _, _, st = ctrl.step(v - 5.0, i_load, w)
     assert st.status == "Solve_Succeeded" and not st.early_return
 
 
 def test_an_early_iterate_beyond_the_limits_is_pulled_back_to_them():
     # The plan of 7000 rpm / 43.5 kW needs |v| = 210 V; at 400 V the ellipse's reach is
-    # 200 V: the early u_0 is outside. It is pulled back along the segment to the
-    # static optimum of the measured load, to the ellipse (1e-6 relative: the bisection).
-    ctrl, (v, i_load, w) = converged_controller()
+    # 200 V: iterate 0's u_0 is outside. early_tol raised so that this (infeasible)
+    # iterate counts: u_0 is pulled back along the segment to the static optimum of the
+    # measured load, onto the ellipse (1e-6 relative: the bisection).
+    ctrl, (v, i_load, w) = converged_controller(early_tol=1e3)
     u0 = ctrl.plan.u[0].copy()
     ctrl.backend.set_deadline(1e-9, 0.0)
     v_low = 400.0

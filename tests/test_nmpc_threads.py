@@ -42,7 +42,7 @@ def closed_loop(ctrl: Nmpc) -> tuple[np.ndarray, np.ndarray, list[int], int]:
 def new_controller() -> Nmpc:
     # Without the solver's deadline: where it binds (the loop's cold first step, a
     # preempted thread) the iterate returned depends on the wall clock, not the inputs.
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend="codegen", deadline_share=None))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend="codegen", deadline_share=0.0))
     assert ctrl.backend_name == "codegen"
     return ctrl
 

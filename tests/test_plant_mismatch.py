@@ -107,7 +107,8 @@ def test_the_voltage_margin_keeps_the_plan_inside_the_smaller_ellipse():
     w = sc.machine.omega_r(8000.0)
     i_load = 81e3 / 540.0 - 540.0 / sc.bus.R
     for margin in (0.0, 0.1):
-        nmpc = Nmpc(sc.machine, sc.bus, NmpcParams(voltage_margin=margin))
+        # a cold start at 81 kW, converged (without the deadline: ≈ 200 µs here)
+        nmpc = Nmpc(sc.machine, sc.bus, NmpcParams(voltage_margin=margin, deadline_share=0.0))
         nmpc.step(540.0, i_load, w)
         u, x = nmpc.plan.u, nmpc.plan.x
         m = sc.machine

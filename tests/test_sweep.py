@@ -208,11 +208,14 @@ def cluster():
 
 
 def short_sweep(tmp_path: Path, powers=(45, 50, 55, 60), duration=0.01) -> Path:
+    # Without the NMPC's deadline: where it binds, a run depends on the machine's speed,
+    # and the rows of a run on a worker and in this process must be equal.
     text = f"""
 base = "case1"
 [set]
 duration_s = {duration}
 "load.1.t_s" = {duration / 2}
+"nmpc.deadline_share" = 0.0
 [grid]
 "load.1.bus_power_kw" = {list(powers)}
 controller = ["nmpc", "pi-mtpa"]

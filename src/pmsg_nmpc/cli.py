@@ -359,8 +359,10 @@ def comparison_table(comparison: Comparison) -> Table:
     table.add_column("v_dc min\n(V)", justify="right")
     table.add_column("v_dc max\n(V)", justify="right")
     for t in comparison.event_times_s:
+        table.add_column(f"dev (V)\n@{t:g} s", justify="right")
         table.add_column(f"settle (ms)\n@{t:g} s", justify="right")
     table.add_column("|d|\nmax", justify="right")
+    table.add_column("step µs\nmed/p99/max", justify="right")
     table.add_column("regulation\nlost")
     for r in comparison.rows:
         lost = _fmt(r.regulation_lost)
@@ -377,8 +379,16 @@ def comparison_table(comparison: Comparison) -> Table:
             _fmt(r.copper_loss_J, ".2f"),
             _fmt(r.v_dc_min_V),
             _fmt(r.v_dc_max_V),
-            *(_fmt(x, ".2f") for x in r.settling_time_ms),
+            *(
+                _fmt(x, f)
+                for dev, settle in zip(r.v_dc_dev_max_V, r.settling_time_ms, strict=True)
+                for x, f in ((dev, ".1f"), (settle, ".2f"))
+            ),
             _fmt(r.d_abs_max, ".3f"),
+            "/".join(
+                _fmt(x, ".0f")
+                for x in (r.outer_solve_us_median, r.outer_solve_us_p99, r.outer_solve_us_max)
+            ),
             lost,
         )
     return table
@@ -398,11 +408,12 @@ def bench_nmpc(
         typer.Option("--json", help="Print a JSON list (backend, median_us, p99_us, ...)."),
     ] = False,
 ) -> None:
-    """Time the NMPC backends (and do-mpc + IPOPT if installed) on one closed loop.
+    """Time the NMPC backends (and do-mpc + IPOPT if installed) on the two cases' loops.
 
-    Reduced model as plant, 7000 rpm, a 43.5 kW load (DC power to the bus) stepping to
-    62.25 kW halfway; every backend solves the same measurements. Reports median, p99 and
-    max solve time (µs), iterations and the largest |Δu| from IPOPT (A).
+    Reduced model as plant; 7000 rpm, 43.5 → 62.25 kW and 8000 rpm, 34 → 81 kW (DC power
+    to the bus), the step halfway; every backend solves the same measurements. Reports
+    median, p99 and max solve time (µs), iterations, the largest |Δu| from IPOPT (A),
+    the solves past the deadline (0.5 T_s), early returns and the Python around the solver.
     """
     if steps < 2:
         fail(f"--steps = {steps}: must be at least 2")
@@ -415,8 +426,13 @@ def bench_nmpc(
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"NMPC solvers, closed loop of {steps} steps (7000 rpm, 43.5 → 62.25 kW)")
-    for col in ("backend", "median µs", "p99 µs", "max µs", "iterations", "max |Δu| (A)"):
+    table = Table(
+        title=f"NMPC solvers, closed loops of {steps} steps "
+        "(7000 rpm, 43.5 → 62.25 kW; 8000 rpm, 34 → 81 kW)"
+    )
+    cols = ("backend", "median µs", "p99 µs", "max µs", "iterations", "max |Δu| (A)")
+    cols += ("deadline misses", "early returns", "Python µs")
+    for col in cols:
         table.add_column(col, justify="left" if col == "backend" else "right")
     for r in results:
         table.add_row(
@@ -426,6 +442,9 @@ def bench_nmpc(
             f"{r.max_us:.1f}",
             f"{r.iterations_median:g} (max {r.iterations_max})",
             f"{r.max_du_A:.2e}",
+            str(r.deadline_misses),
+            str(r.early_returns),
+            f"{r.python_us_median:.1f}",
         )
     console = Console()
     console.print(table)

@@ -1,12 +1,13 @@
 """Side-by-side comparison of outer controllers on one scenario and one plant.
 
-Each controller (``nmpc``, ``pi-id0``, ``pi-mtpa``) runs the same scenario — machine, bus,
+Each controller (``nmpc``, ``pi-id0``, ``pi-mtpa``, ``pi-mtpa-exact``) runs the same scenario — machine, bus,
 speed, load profile, inner current loop and plant model — through the multi-rate
 simulator, and each run is reduced by :func:`pmsg_nmpc.metrics.compute_metrics` to one
 row: per load level the steady-state |i_dq| (``i_abs_ss_A``), per event the settling time
 and the largest deviation of v_dc, the currents and losses over the run, the extremes of
 v_dc, the largest modulation index, whether regulation was lost, and the outer
-controller's solve times and fallbacks (the metrics' definitions are in
+controller's step times (median, p99, max), fallbacks and early returns (the NMPC's
+solver stopped at its deadline or iteration cap; the metrics' definitions are in
 ``pmsg_nmpc.metrics``). Levels and events a run did not reach are null.
 
 Losing regulation is a result: the row says so and the other controllers still run. A
@@ -72,6 +73,7 @@ class ControllerMetrics:
     wall_time_s: float | None
     trips: tuple[str, ...] = ()
     error: str | None = None
+    outer_early_returns: int = 0
 
 
 @dataclass(frozen=True)
@@ -143,6 +145,7 @@ def comparison_row(name: str, scenario: Scenario, result: SimResult) -> Controll
         outer_fallbacks=m["outer_fallbacks"],
         wall_time_s=m["wall_time_s"],
         trips=tuple(f"{tr['cause']}@{tr['t_s']:g}s" for tr in m["trips"]),
+        outer_early_returns=int(sum(s.early_return for s in result.outer_stats)),
     )
 
 
@@ -220,7 +223,7 @@ def csv_columns(comparison: Comparison) -> list[str]:
     cols += [
         "d_abs_max", "regulation_lost", "regulation_lost_at_s", "ended_early",
         "outer_solve_us_median", "outer_solve_us_p99", "outer_solve_us_max",
-        "outer_fallbacks", "wall_time_s", "trips", "error",
+        "outer_fallbacks", "wall_time_s", "trips", "error", "outer_early_returns",
     ]  # fmt: skip
     return cols
 
@@ -231,6 +234,7 @@ def _csv_values(row: ControllerMetrics) -> list:
     values += [row.d_abs_max, row.regulation_lost, row.regulation_lost_at_s, row.ended_early]
     values += [row.outer_solve_us_median, row.outer_solve_us_p99, row.outer_solve_us_max]
     values += [row.outer_fallbacks, row.wall_time_s, " ".join(row.trips), row.error]
+    values += [row.outer_early_returns]
     return ["" if v is None else v for v in values]
 
 

@@ -16,6 +16,8 @@ Every quantity is computed on the recorded run (SI units; names carry the unit):
   ``i_abs_max_A``, ``copper_loss_J`` (∫ (3/2) r_s |i|² dt), ``d_abs_max``;
 - outer controller: ``outer_solve_us`` (median, p99, max of the step computation time),
   ``outer_fallbacks`` (steps whose references were not the controller's regular answer),
+  ``outer_early_returns`` (steps whose NMPC solver stopped at its deadline or iteration
+  cap) and ``outer_early_fallbacks`` (those of them that applied the static optimum),
   ``outer_deadline_misses`` (steps whose computation took longer than the outer period);
 - protection: ``trips`` (time, cause, tripping value, restart time of each trip);
 - the run: ``steady_start`` (the pre-rolls reached the steady state the run starts in;
@@ -147,6 +149,10 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
             "max": float(solve_us.max()),
         },
         "outer_fallbacks": int(sum(s.fallback for s in result.outer_stats)),
+        "outer_early_returns": int(sum(s.early_return for s in result.outer_stats)),
+        "outer_early_fallbacks": int(
+            sum(s.fallback and s.early_return for s in result.outer_stats)
+        ),
         "outer_deadline_misses": int(np.sum(solve_us > 1e6 * result.T_s_outer)),
         "steady_start": result.steady_start,
         "trips": _trips(result),
@@ -179,6 +185,8 @@ def _no_sample_metrics(result: SimResult) -> dict:
         "copper_loss_J": None,
         "outer_solve_us": {"median": None, "p99": None, "max": None},
         "outer_fallbacks": 0,
+        "outer_early_returns": 0,
+        "outer_early_fallbacks": 0,
         "outer_deadline_misses": 0,
         "steady_start": result.steady_start,
         "trips": _trips(result),

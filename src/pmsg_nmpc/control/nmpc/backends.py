@@ -73,6 +73,7 @@ class SolveOutcome(NamedTuple):
     u0: tuple[float, float] = (math.nan, math.nan)
     objective: float = math.nan
     early: int = 0
+    pr_inf: float = math.nan
 
 
 class SolverBackend(Protocol):
@@ -278,7 +279,7 @@ class CodegenBackend:
             success = False
         w, lam_w, lam_g = self._sets[into]
         return SolveOutcome(
-            w, lam_w, lam_g, iterations, status, success, elapsed_us, u0, objective, early
+            w, lam_w, lam_g, iterations, status, success, elapsed_us, u0, objective, early, pr_inf
         )
 
 

@@ -110,19 +110,26 @@ _DEADLINE_DECLARE = (
     "  pmsg_nmpc_deadline_at = pmsg_st->deadline_s > 0 ? pmsg_t0 + pmsg_st->deadline_s : 0;\n"
     "  pmsg_nmpc_qp_cut = 0;\n"
 )
-# The QP cannot take the deadline's prediction (its iterations are cheap and many): it
-# stops at the deadline itself, and the SQP loop then returns the iterate before that
-# QP's step (evaluated; its pr_inf and du_inf are the recorded ones) with the QP's
+# The QP stops before an iteration that would end past the deadline (predicted by its
+# longest iteration so far), and the SQP loop then returns the iterate before that QP's
+# step (evaluated; its pr_inf and du_inf are the recorded ones) with the QP's
 # multipliers so far.
+_QP_START = "  double pmsg_qp_t = pmsg_nmpc_now(), pmsg_qp_est = 0;\n"
 _QP_DEADLINE = (
-    "    if (pmsg_nmpc_deadline_at > 0 && pmsg_nmpc_now() > pmsg_nmpc_deadline_at) {\n"
-    "      d.status = QP_MAX_ITER; pmsg_nmpc_qp_cut = 1; break;\n"
+    "    if (pmsg_nmpc_deadline_at > 0) {\n"
+    "      double pmsg_now = pmsg_nmpc_now();\n"
+    "      if (pmsg_now - pmsg_qp_t > pmsg_qp_est) pmsg_qp_est = pmsg_now - pmsg_qp_t;\n"
+    "      pmsg_qp_t = pmsg_now;\n"
+    "      if (pmsg_now + pmsg_qp_est > pmsg_nmpc_deadline_at) {\n"
+    "        d.status = QP_MAX_ITER; pmsg_nmpc_qp_cut = 1; break;\n"
+    "      }\n"
     "    }\n"
 )
 _DEADLINE = (
     "    if (pmsg_st->deadline_s > 0) {\n"
     "      double pmsg_now = pmsg_nmpc_now();\n"
-    "      if (iter_count > 0 && pmsg_now - pmsg_t_last > pmsg_est) pmsg_est = pmsg_now - pmsg_t_last;\n"
+    "      if (iter_count > 0 && pmsg_now - pmsg_t_last > pmsg_est)\n"
+    "        pmsg_est = pmsg_now - pmsg_t_last;\n"
     "      pmsg_t_last = pmsg_now;\n"
     "      if (pmsg_now - pmsg_t0 + pmsg_est > pmsg_st->deadline_s) {\n"
     "        pmsg_st->early = 1; break;\n"
@@ -183,8 +190,9 @@ _PATCHES = (
         r" casadi_copy(d->dlam, \3, d_nlp.lam); pmsg_st->early = 1; break; }\n\2",
     ),
     (
-        r"(    if \(flag \|\| casadi_qrqp_iterate\(&d\)\) break;\n)",
-        r"\1" + _QP_DEADLINE,
+        r"(  while \(1\) \{\n    flag = casadi_qrqp_prepare\(&d\);\n"
+        r"    if \(flag \|\| casadi_qrqp_iterate\(&d\)\) break;\n)",
+        _QP_START + r"\1" + _QP_DEADLINE,
     ),
     # --- qrqp: keep the KKT factorisation while the active set is unchanged ---
     (

@@ -11,16 +11,18 @@ an SQP iteration to seed its deadline), so the first control step costs what any
 other does. With ``warm_start = "previous"`` a step after a solution hands the solver
 only the four parameters (the solution stays in the backend's buffers).
 
-Real-time bound (codegen backend): the solver stops before an iteration that would end
-past ``deadline_share`` · T_s (inside a QP at the deadline itself) and at ``max_iter``,
-and returns its latest iterate, real-time-iteration style: its u_0 is applied when it
-lies in the current circle and the voltage ellipse at the measured v_dc
-(``OuterStats.early_return``), and the next step's solve continues from that iterate in
-any case.
+Real-time bound (codegen backend): the solver stops before an SQP or QP iteration that
+would end past ``deadline_share`` · T_s, and at ``max_iter``, and returns its latest
+iterate (``OuterStats.early_return``), real-time-iteration style: the next step's solve
+continues from it. Its u_0 is applied if the iterate's primal infeasibility is within
+``early_tol`` (pulled back towards the static optimum of the measured load into the
+current circle and the voltage ellipse at the measured v_dc if outside them); else the
+static optimum of the measured load is applied (a fallback: the solver has not caught up
+with an event, and the plan made before it is the wrong answer).
 
-Always an answer. A solve counts as failed when the solver neither converges nor returns
-an early iterate with an applicable u_0, its result is not finite, it raises, or it takes
-longer than ``time_budget``. Then the controller applies, in this order (and counts a fallback):
+Always an answer. A solve counts as failed when the solver neither converges nor stops
+early, its result is not finite, it raises, or it takes longer than ``time_budget``.
+Then the controller applies, in this order (and counts a fallback):
 
 1. the shifted previous plan: the input the last successful plan scheduled for now
    (u_j, j steps after that plan, while j < N);
@@ -140,8 +142,7 @@ class Nmpc:
         set_deadline = getattr(self.backend, "set_deadline", None)
         if set_deadline is not None:
             estimate = 1e-6 * float(np.median(per_iteration)) if per_iteration else 0.0
-            share = self.params.deadline_share
-            set_deadline(0.0 if share is None else share * self.T_s, estimate)
+            set_deadline(self.params.deadline_share * self.T_s, estimate)
 
     def reset(self, e_int: float = 0.0) -> None:
         """Start again from the integral state ``e_int`` (V·s): forget the warm start, the
@@ -174,7 +175,9 @@ class Nmpc:
         if failure is None:
             assert outcome is not None
             u = outcome.u0
-            if outcome.early and not self._applicable(u, p):
+            if outcome.early and outcome.pr_inf > self.params.early_tol:
+                failure = f"{outcome.status}: infeasibility {outcome.pr_inf:.2g}"
+            elif outcome.early and not self._applicable(u, p):
                 u = self._pulled_back(u, p)
                 failure = None if u is not None else f"{outcome.status}: u_0 outside the limits"
         if failure is None:
@@ -202,7 +205,15 @@ class Nmpc:
                 assert outcome is not None
                 self.backend.accept(outcome)
             self._fresh = progress
-            i_d, i_q, status, applied = self._fallback(p, failure)
+            optimum = self._static_optimum(p) if progress else None
+            if optimum is not None:
+                # Stopped early far from a solution (an event the solver has not caught
+                # up with): the static optimum of the measured load, not the plan made
+                # before the event.
+                i_d, i_q = optimum
+                status, applied = failure, "static_optimum"
+            else:
+                i_d, i_q, status, applied = self._fallback(p, failure)
         if v_dc == v_dc and abs(v_dc) != math.inf:  # a bad sample must not poison e_int
             self.e_int = e_int + self.T_s * (self._v_ref - v_dc)
         self._last_u = (i_d, i_q)
@@ -219,7 +230,7 @@ class Nmpc:
                 applied,
                 self.e_int,
                 math.nan,
-                outcome.early > 0 and applied in ("solution", "limited_iterate"),
+                outcome.early > 0,
             ),
         )
 

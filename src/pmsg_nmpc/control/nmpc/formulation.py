@@ -84,14 +84,18 @@ class NmpcParams:
     time_budget : float or None
         Wall time (s) a solve may take; a solve that takes longer is treated as failed
         and the fallback is applied. None: no budget.
-    deadline_share : float or None
-        The codegen solver's deadline as a share of T_s (0 < share ≤ 1; 0.5: 250 µs at
-        the paper's T_s): it stops iterating before an SQP iteration that would end past
-        it (and inside a QP at the deadline) and returns its latest iterate, whose first
-        input is applied if it lies in the current circle and the voltage ellipse at
-        the measured v_dc (else the fallback). None: no deadline (studies of
-        convergence, bit-reproducible runs). The CasADi-called backends cannot be
-        interrupted; ``max_iter`` bounds them.
+    deadline_share : float
+        The codegen solver's deadline as a share of T_s (0 ≤ share ≤ 1; 0.5: 250 µs at
+        the paper's T_s; 0: none): it stops iterating before an SQP (or QP) iteration
+        that would end past it and returns its latest iterate (docs/nmpc.md, "Bounded
+        solve time"). Where it binds, a run depends on the speed of the machine that
+        runs it; 0 for convergence studies and bit-reproducible runs. The CasADi-called
+        backends cannot be interrupted; ``max_iter`` bounds them.
+    early_tol : float
+        Largest primal infeasibility (unscaled, as ``tol``) of an iterate returned early
+        whose first input is applied (pulled back into the current circle and the
+        voltage ellipse if outside them); beyond it the static optimum of the measured
+        load is applied, and the next solve continues from the iterate.
     max_iter : int
         Iteration limit of the SQP backends.
     tol : float
@@ -116,7 +120,8 @@ class NmpcParams:
     backend: str = "codegen"
     warm_start: str = "previous"
     time_budget: float | None = None
-    deadline_share: float | None = 0.5
+    deadline_share: float = 0.5
+    early_tol: float = 0.1
     max_iter: int = 20
     tol: float = 1e-6
     ipopt_tol: float = 1e-10
@@ -129,7 +134,7 @@ class NmpcParams:
         def positive(x: object) -> bool:
             return is_number(x) and x > 0
 
-        for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol"):
+        for name in ("T_s", "slack_linear", "slack_quadratic", "tol", "ipopt_tol", "early_tol"):
             if not positive(getattr(self, name)):
                 raise bad(name, "a positive number")
         for name, largest in (("N", MAX_HORIZON), ("max_iter", 1000)):
@@ -151,9 +156,8 @@ class NmpcParams:
             raise bad("warm_start", f"one of {', '.join(WARM_STARTS)}")
         if not (is_number(self.voltage_margin) and 0.0 <= self.voltage_margin < 0.5):
             raise bad("voltage_margin", "in [0, 0.5)")
-        share = self.deadline_share
-        if share is not None and not (is_number(share) and 0.0 < share <= 1.0):
-            raise bad("deadline_share", "None or in (0, 1]")
+        if not (is_number(self.deadline_share) and 0.0 <= self.deadline_share <= 1.0):
+            raise bad("deadline_share", "in [0, 1] (0: no deadline)")
         if self.time_budget is not None and not positive(self.time_budget):
             raise bad("time_budget", "None or a positive number (s)")
 
