@@ -68,14 +68,15 @@ def main() -> None:
         print(json.dumps([r.__dict__ for r in results], indent=2))
         return
     print(f"NMPC solvers, closed loops of {args.steps} steps, median of {args.repeats} run(s)")
-    head = ("backend", "median µs", "p99 µs", "max µs", "iter", "max|Δu| A", "miss", "early")
-    head += ("Python µs",)
-    print("{:>10} {:>10} {:>9} {:>9} {:>6} {:>10} {:>5} {:>6} {:>10}".format(*head))
+    head = ("backend", "median µs", "p99 µs", "max µs", "iter", "max|Δu| A", "converged")
+    head += ("miss", "early", "Python µs")
+    print("{:>10} {:>10} {:>9} {:>9} {:>6} {:>10} {:>10} {:>5} {:>6} {:>10}".format(*head))
     for r in results:
         iters = f"{r.iterations_median:g}/{r.iterations_max}"
         print(
             f"{r.backend:>10} {r.median_us:10.1f} {r.p99_us:9.1f} {r.max_us:9.1f} "
-            f"{iters:>6} {r.max_du_A:10.2e} {r.deadline_misses:5d} {r.early_returns:6d} "
+            f"{iters:>6} {r.max_du_A:10.2e} {r.max_du_converged_A:10.2e} "
+            f"{r.deadline_misses:5d} {r.early_returns:6d} "
             f"{r.python_us_median:10.1f}"
         )
     ratio = median_ratio(results, "do-mpc", "codegen")

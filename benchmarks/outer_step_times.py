@@ -50,8 +50,8 @@ def step_overhead_us(repeats: int) -> float:
     idx = np.arange(0, len(t), every)
     meas = list(
         zip(
-            recorded["v_dc"][idx].tolist(),
-            recorded["i_L"][idx].tolist(),
+            recorded["v_dc_meas"][idx].tolist(),
+            recorded["i_load_ctrl"][idx].tolist(),
             sc.machine.omega_r(np.asarray(recorded["speed_rpm"])[idx]).tolist(),
             strict=True,
         )

@@ -67,6 +67,15 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 SHIPPED = ("case1", "case2")
 
 
+def shipped_limit_cases() -> tuple[str, ...]:
+    """Names of the scenarios where the limits bind in transients, ``limits/<name>``
+    (``scenarios/limits/*.toml``; docs/comparison.md)."""
+    folder = resources.files("pmsg_nmpc.scenarios") / "limits"
+    return tuple(
+        sorted(f"limits/{f.name[:-5]}" for f in folder.iterdir() if f.name.endswith(".toml"))
+    )
+
+
 def shipped_faults() -> tuple[str, ...]:
     """Names of the fault library, ``faults/<name>`` (``scenarios/faults/*.toml``)."""
     folder = resources.files("pmsg_nmpc.scenarios") / "faults"
@@ -325,8 +334,9 @@ def _changes(data: dict, table: str, where: str) -> ParameterChanges:
 
 
 def load_scenario(source: str | Path) -> Scenario:
-    """A shipped scenario by name ("case1", "case2", "faults/<name>") or a TOML file."""
-    if str(source) in SHIPPED or str(source) in shipped_faults():
+    """A shipped scenario by name ("case1", "case2", "faults/<name>", "limits/<name>") or
+    a TOML file."""
+    if str(source) in (*SHIPPED, *shipped_faults(), *shipped_limit_cases()):
         text_file = resources.files("pmsg_nmpc.scenarios") / f"{source}.toml"
         with resources.as_file(text_file) as path:
             return _scenario_from(read_toml(path), str(source))
