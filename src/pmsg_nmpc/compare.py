@@ -3,12 +3,13 @@
 Each controller (``nmpc``, ``pi-id0``, ``pi-mtpa``, ``pi-mtpa-exact``) runs the same
 scenario — machine, bus, speed, load profile, inner current loop and plant model — through
 the multi-rate simulator, and each run is reduced by
-:func:`pmsg_nmpc.metrics.compute_metrics` to one row: per load level the steady-state |i_dq| (``i_abs_ss_A``), per event the settling time
-and the largest deviation of v_dc, the currents and losses over the run, the extremes of
-v_dc, the largest modulation index, whether regulation was lost, and the outer
-controller's step times (median, p99, max), fallbacks and early returns (the NMPC's
-solver stopped at its deadline or iteration cap; the metrics' definitions are in
-``pmsg_nmpc.metrics``). Levels and events a run did not reach are null.
+:func:`pmsg_nmpc.metrics.compute_metrics` to one row: per load level the steady-state
+|i_dq| (``i_abs_ss_A``), per event the settling time and the largest deviation of v_dc,
+the currents and losses over the run, the extremes of v_dc, the largest modulation
+index, whether regulation was lost, and the outer controller's step times (median, p99,
+max), fallbacks and early returns (the NMPC's solver stopped at its deadline or
+iteration cap; the metrics' definitions are in ``pmsg_nmpc.metrics``). Levels and events
+a run did not reach are null.
 
 Losing regulation is a result: the row says so and the other controllers still run. A
 controller that cannot even be built or raises is reported in ``error`` the same way.
