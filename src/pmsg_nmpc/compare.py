@@ -242,13 +242,18 @@ def _csv_values(row: ControllerMetrics) -> list:
 def write_outputs(
     comparison: Comparison, out_dir: Path, scenario: Scenario | None = None
 ) -> list[Path]:
-    """comparison.csv, comparison.json and the overlay figures, all or none; the paths.
+    """comparison.csv, comparison.json and the overlay figures (with ``scenario``, also
+    the limits figure: circle, ellipse, bus bounds), all or none; the paths.
 
     ``out_dir`` is replaced whole (:func:`pmsg_nmpc.results.write_atomically`). Its
     manifest records the scenario as run when ``scenario`` is given, else what the
     comparison itself holds (scenario name, model, load levels and events).
     """
-    from pmsg_nmpc.plots import plot_comparison_currents, plot_comparison_v_dc
+    from pmsg_nmpc.plots import (
+        plot_comparison_currents,
+        plot_comparison_limits,
+        plot_comparison_v_dc,
+    )
 
     def write_csv(path: Path) -> None:
         with path.open("w", newline="") as fh:
@@ -264,6 +269,15 @@ def write_outputs(
             "comparison.json": json_writer(comparison.as_json()),
             "comparison_v_dc.png": lambda p: plot_comparison_v_dc(comparison, p),
             "comparison_currents.png": lambda p: plot_comparison_currents(comparison, p),
+            **(
+                {}
+                if scenario is None
+                else {
+                    "comparison_limits.png": lambda p: plot_comparison_limits(
+                        comparison, scenario.plant_machine, scenario.plant_bus, p
+                    )
+                }
+            ),
         },
         kind="compare",
         run={

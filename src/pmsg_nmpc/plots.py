@@ -174,6 +174,65 @@ def plot_comparison_currents(comparison: Comparison, path: Path) -> None:
     plt.close(fig)
 
 
+def plot_comparison_limits(comparison: Comparison, machine, bus, path: Path) -> None:
+    """What every compared controller does with its limits: left, the measured dq
+    currents in the plane with the current circle and the voltage ellipse at v_ref and
+    the highest speed of the run (the tightest ellipse the bus reference allows); right,
+    over time, the share of the circle |i_dq| / I_peak, the share of the voltage
+    ω_r √((L_q i_q)² + (L_d i_d + λ_m)²) / (v_dc/2) (the paper's ellipse: 1 is its edge)
+    and v_dc with its bounds."""
+    runs = _compared_runs(comparison)
+    fig = plt.figure(figsize=(12, 6.5), constrained_layout=True)
+    grid = fig.add_gridspec(3, 2, width_ratios=(1.0, 1.3))
+    plane = fig.add_subplot(grid[:, 0])
+    circle_ax = fig.add_subplot(grid[0, 1])
+    ellipse_ax = fig.add_subplot(grid[1, 1], sharex=circle_ax)
+    bus_ax = fig.add_subplot(grid[2, 1], sharex=circle_ax)
+    m = machine
+    angle = np.linspace(0.0, 2.0 * np.pi, 721)
+    plane.plot(m.i_peak * np.cos(angle), m.i_peak * np.sin(angle), "k-", lw=1.0, label="I_peak")
+    speeds = [float(np.max(r["speed_rpm"])) for r in runs.values()]
+    if speeds:
+        w = m.omega_r(max(speeds))
+        reach = 0.5 * bus.v_ref / w
+        plane.plot(
+            (reach * np.cos(angle) - m.lambda_m) / m.L_d,
+            reach * np.sin(angle) / m.L_q,
+            "k--",
+            lw=1.0,
+            label=f"ellipse, {bus.v_ref:g} V, {max(speeds):g} rpm",
+        )
+    for k, (name, r) in enumerate(runs.items()):
+        color = f"C{k}"
+        t_ms = 1e3 * r["t"]
+        i_d, i_q = r["i_d"], r["i_q"]
+        w_t = m.omega_r(r["speed_rpm"])
+        v_use = w_t * np.hypot(m.L_q * i_q, m.L_d * i_d + m.lambda_m) / (0.5 * r["v_dc"])
+        plane.plot(i_d, i_q, color=color, lw=0.9, label=name)
+        circle_ax.plot(t_ms, np.hypot(i_d, i_q) / m.i_peak, color=color, lw=0.9, label=name)
+        ellipse_ax.plot(t_ms, v_use, color=color, lw=0.9)
+        bus_ax.plot(t_ms, r["v_dc"], color=color, lw=0.9)
+    plane.set_xlim(-1.1 * m.i_peak, 0.3 * m.i_peak)
+    plane.set_ylim(-1.1 * m.i_peak, 0.3 * m.i_peak)
+    plane.set_aspect("equal")
+    plane.set_xlabel("i_d (A)")
+    plane.set_ylabel("i_q (A)")
+    plane.legend(fontsize=7, loc="upper left")
+    for ax, label in ((circle_ax, "|i| / I_peak"), (ellipse_ax, "|v| / (v_dc/2)")):
+        ax.axhline(1.0, color="k", ls="--", lw=0.8)
+        ax.set_ylabel(label)
+    for level in (bus.v_min, bus.v_max):
+        bus_ax.axhline(level, color="C3", ls="--", lw=0.8)
+    bus_ax.set_ylabel("v_dc (V)")
+    bus_ax.set_xlabel("t (ms)")
+    circle_ax.legend(fontsize=7)
+    for ax in (plane, circle_ax, ellipse_ax, bus_ax):
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{_comparison_title(comparison)}: current circle, voltage ellipse, bus bounds")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _mark_trips(ax, result: SimResult) -> None:
     for k, trip in enumerate(result.trips):
         label = "trip" if k == 0 else None
