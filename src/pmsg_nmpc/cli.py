@@ -430,8 +430,8 @@ def bench_nmpc(
         title=f"NMPC solvers, closed loops of {steps} steps "
         "(7000 rpm, 43.5 → 62.25 kW; 8000 rpm, 34 → 81 kW)"
     )
-    cols = ("backend", "median µs", "p99 µs", "max µs", "iterations", "max |Δu| (A)")
-    cols += ("deadline misses", "early returns", "Python µs")
+    cols: tuple[str, ...] = ("backend", "median µs", "p99 µs", "max µs", "iterations")
+    cols += ("max |Δu| (A)", "deadline misses", "early returns", "Python µs")
     for col in cols:
         table.add_column(col, justify="left" if col == "backend" else "right")
     for r in results:

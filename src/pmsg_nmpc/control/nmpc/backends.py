@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import casadi as ca
 import numpy as np
@@ -227,11 +227,12 @@ class CodegenBackend:
         self.library = library
         inp = self._c.inputs
         self._x0, self._lam_x0, self._lam_g0 = inp[0], inp[6], inp[7]
-        self._p = memoryview(inp[1])  # item writes from Python floats, no array
+        # memoryviews of the buffers: item reads and writes as Python floats, no arrays
+        self._p: Any = inp[1].data
         out = self._c.outputs
         self._sets = [(o[0], o[3], o[4]) for o in out]  # (x, lam_x, lam_g) of each set
-        self._x_views = [memoryview(o[0]) for o in out]
-        self._f_views = [memoryview(o[1]) for o in out]
+        self._x_views: list[Any] = [o[0].data for o in out]
+        self._f_views: list[Any] = [o[1].data for o in out]
         self._u0 = (int(problem.idx_u[0, 0]), int(problem.idx_u[0, 1]))
         self._stats = self._c._stats
         self._kept: int | None = None  # output set holding the kept solution

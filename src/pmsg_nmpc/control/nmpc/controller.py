@@ -56,6 +56,8 @@ from pmsg_nmpc.control.optimum_table import optimum_table
 from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams
 
+_CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
+
 
 class NmpcBackendWarning(RuntimeWarning):
     """The requested backend is not available; another one is used."""
@@ -142,7 +144,10 @@ class Nmpc:
         set_deadline = getattr(self.backend, "set_deadline", None)
         if set_deadline is not None:
             estimate = 1e-6 * float(np.median(per_iteration)) if per_iteration else 0.0
-            set_deadline(self.params.deadline_share * self.T_s, estimate)
+            # The C code checks its own clock; the call's entry and exit around it (the
+            # ctypes call, the copy of the results: 1–3 µs measured) come on top.
+            deadline = self.params.deadline_share * self.T_s
+            set_deadline(max(deadline - _CALL_MARGIN_S, 0.0) if deadline > 0 else 0.0, estimate)
 
     def reset(self, e_int: float = 0.0) -> None:
         """Start again from the integral state ``e_int`` (V·s): forget the warm start, the
