@@ -80,20 +80,46 @@ _EXPORTS = """
 struct pmsg_nmpc_stats {
   casadi_int iterations, qp_failures;
   casadi_real pr_inf, du_inf;
-  casadi_real deadline_s;  /* in: wall time a call may take (s); <= 0: none */
-  casadi_real iteration_s; /* in: a first estimate of one SQP iteration's wall time (s) */
+  casadi_real deadline_s;  /* in: time a call may run (s); <= 0: none */
+  casadi_real iteration_s; /* in: a first estimate of one SQP iteration (s) */
   casadi_int early;        /* out: 0 converged or stopped, 1 deadline, 2 iteration cap */
   casadi_real pad[1];
 };
 CASADI_SYMBOL_EXPORT struct pmsg_nmpc_stats pmsg_nmpc_stats[CASADI_MAX_NUM_THREADS];
 CASADI_SYMBOL_EXPORT const int pmsg_nmpc_stats_bytes = sizeof(struct pmsg_nmpc_stats);
-/* the absolute deadline of the running call in this thread (0: none), for the QP */
+/* The running call of this thread: its start (wall and thread CPU clocks), its deadline
+   on the wall clock (0: none; moved later by the time the thread was found preempted),
+   and whether a QP was cut. */
+static _Thread_local double pmsg_nmpc_t0, pmsg_nmpc_c0, pmsg_nmpc_budget;
 static _Thread_local double pmsg_nmpc_deadline_at;
 static _Thread_local int pmsg_nmpc_qp_cut;
-static double pmsg_nmpc_now(void) {
+static double pmsg_nmpc_clock(clockid_t id) {
   struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
+  clock_gettime(id, &ts);
   return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+static void pmsg_nmpc_start(double budget) {
+  pmsg_nmpc_t0 = pmsg_nmpc_clock(CLOCK_MONOTONIC);
+  pmsg_nmpc_c0 = budget > 0 ? pmsg_nmpc_clock(CLOCK_THREAD_CPUTIME_ID) : 0;
+  pmsg_nmpc_budget = budget;
+  pmsg_nmpc_deadline_at = budget > 0 ? pmsg_nmpc_t0 + budget : 0;
+  pmsg_nmpc_qp_cut = 0;
+}
+/* Whether work of *est more, from now (wall clock), would end past the deadline, counting
+   only the time this thread ran: a wall-clock test (cheap), confirmed on the thread's CPU
+   clock (≈ 0.2 µs) when it fails. Time the thread was preempted moves the deadline and
+   is taken off *est (an iteration it fell in looks that much longer). */
+static int pmsg_nmpc_late(double now, double* est) {
+  if (now + *est <= pmsg_nmpc_deadline_at) return 0;
+  double ran = pmsg_nmpc_clock(CLOCK_THREAD_CPUTIME_ID) - pmsg_nmpc_c0;
+  double waited = (now - pmsg_nmpc_t0) - ran;
+  double counted = pmsg_nmpc_deadline_at - pmsg_nmpc_t0 - pmsg_nmpc_budget;
+  if (waited > counted) {
+    double more = waited - counted;
+    pmsg_nmpc_deadline_at += more;
+    *est = *est > more ? *est - more : 0;
+  }
+  return now + *est > pmsg_nmpc_deadline_at;
 }
 """
 
@@ -102,36 +128,36 @@ static double pmsg_nmpc_now(void) {
 # with its current iterate, evaluated (pr_inf, du_inf of it are recorded). The latest
 # iterate, not the least infeasible one: a warm-started guess (iterate 0) is often less
 # infeasible than the first step that moves it, and returning it would make no progress
-# from one call to the next.
+# from one call to the next. The deadline counts the time the solver's thread ran (the
+# thread CPU clock): on a dedicated core that is the wall time; on a shared machine a
+# solve is not cut for the time the operating system gave the core to others.
 _DEADLINE_DECLARE = (
     "  pmsg_st->early = 0;\n"
-    "  const double pmsg_t0 = pmsg_nmpc_now();\n"
-    "  double pmsg_t_last = pmsg_t0, pmsg_est = pmsg_st->iteration_s;\n"
-    "  pmsg_nmpc_deadline_at = pmsg_st->deadline_s > 0 ? pmsg_t0 + pmsg_st->deadline_s : 0;\n"
-    "  pmsg_nmpc_qp_cut = 0;\n"
+    "  pmsg_nmpc_start(pmsg_st->deadline_s);\n"
+    "  double pmsg_t_last = pmsg_nmpc_t0, pmsg_est = pmsg_st->iteration_s;\n"
 )
 # The QP stops before an iteration that would end past the deadline (predicted by its
 # longest iteration so far), and the SQP loop then returns the iterate before that QP's
 # step (evaluated; its pr_inf and du_inf are the recorded ones) with the QP's
 # multipliers so far.
-_QP_START = "  double pmsg_qp_t = pmsg_nmpc_now(), pmsg_qp_est = 0;\n"
+_QP_START = "  double pmsg_qp_t = pmsg_nmpc_clock(CLOCK_MONOTONIC), pmsg_qp_est = 0;\n"
 _QP_DEADLINE = (
     "    if (pmsg_nmpc_deadline_at > 0) {\n"
-    "      double pmsg_now = pmsg_nmpc_now();\n"
+    "      double pmsg_now = pmsg_nmpc_clock(CLOCK_MONOTONIC);\n"
     "      if (pmsg_now - pmsg_qp_t > pmsg_qp_est) pmsg_qp_est = pmsg_now - pmsg_qp_t;\n"
     "      pmsg_qp_t = pmsg_now;\n"
-    "      if (pmsg_now + pmsg_qp_est > pmsg_nmpc_deadline_at) {\n"
+    "      if (pmsg_nmpc_late(pmsg_now, &pmsg_qp_est)) {\n"
     "        d.status = QP_MAX_ITER; pmsg_nmpc_qp_cut = 1; break;\n"
     "      }\n"
     "    }\n"
 )
 _DEADLINE = (
-    "    if (pmsg_st->deadline_s > 0) {\n"
-    "      double pmsg_now = pmsg_nmpc_now();\n"
+    "    if (pmsg_nmpc_deadline_at > 0) {\n"
+    "      double pmsg_now = pmsg_nmpc_clock(CLOCK_MONOTONIC);\n"
     "      if (iter_count > 0 && pmsg_now - pmsg_t_last > pmsg_est)\n"
     "        pmsg_est = pmsg_now - pmsg_t_last;\n"
     "      pmsg_t_last = pmsg_now;\n"
-    "      if (pmsg_now - pmsg_t0 + pmsg_est > pmsg_st->deadline_s) {\n"
+    "      if (pmsg_nmpc_late(pmsg_now, &pmsg_est)) {\n"
     "        pmsg_st->early = 1; break;\n"
     "      }\n"
     "    }\n"
