@@ -309,7 +309,7 @@ def test_manifest_of_compare_and_map(tmp_path, short_scenario):
     write_outputs(comparison, tmp_path / "cmp", scenario=sc)
     run = _check_manifest(tmp_path / "cmp", "compare")["run"]
     assert run["controllers"] == ["pi-mtpa"] and run["scenario"]["duration"] == 0.02
-    assert len(os.listdir(tmp_path / "cmp")) == 5
+    assert len(os.listdir(tmp_path / "cmp")) == 6  # csv, json, manifest, three figures
 
     m = bmw_i3()
     speeds, powers = np.linspace(1000.0, 5000.0, 2), np.linspace(5.0, 50.0, 2)
