@@ -60,15 +60,20 @@ def figures(row, result, scenario) -> dict:
     }
 
 
+def same_steady_state(nmpc: dict, pi: dict) -> bool:
+    """Every level's steady |i| within 0.5 A of the PI's."""
+    return all(
+        a is not None and b is not None and abs(a - b) <= 0.5
+        for a, b in zip(nmpc["ss"], pi["ss"], strict=True)
+    )
+
+
 def beats(nmpc: dict, pi: dict) -> bool:
     """Smaller dip, shorter settling, the same steady states (0.5 A), no more copper loss
     (1e-3 J: the runs' own resolution)."""
     if nmpc["lost"] or nmpc["dip"] is None or nmpc["settle"] is None or pi["settle"] is None:
         return False
-    same = all(
-        a is not None and b is not None and abs(a - b) <= 0.5
-        for a, b in zip(nmpc["ss"], pi["ss"], strict=True)
-    )
+    same = same_steady_state(nmpc, pi)
     return (
         nmpc["dip"] < pi["dip"]
         and nmpc["settle"] < pi["settle"]
@@ -102,11 +107,13 @@ def main() -> None:
             tuned = replace(sc, nmpc=replace(sc.nmpc, Q_diag=(q_v, q_e), R_diag=(r, r), N=n))
             comparison = run_comparison(tuned, ("nmpc",))
             per[sc.name] = figures(comparison.rows[0], comparison.results["nmpc"], tuned)
-        rows.append(((q_v, q_e, r, n), per, all(beats(per[k], pi[k]) for k in per)))
+        same = all(same_steady_state(per[k], pi[k]) for k in per)
+        rows.append(((q_v, q_e, r, n), per, same, all(beats(per[k], pi[k]) for k in per)))
     names = [sc.name for sc in scenarios]
     head = " | ".join(f"{k}: dip (V) / settle (ms) / Cu (J) / |Δu| (A)" for k in names)
-    print(f"| Q_v | Q_e | R | N | {head} | beats pi-mtpa everywhere |")
-    print("|" + "---|" * (5 + len(names)))
+    tail = "steady states = PI's (0.5 A) | beats pi-mtpa everywhere"
+    print(f"| Q_v | Q_e | R | N | {head} | {tail} |")
+    print("|" + "---|" * (6 + len(names)))
 
     def cell(f: dict) -> str:
         def fmt(x, spec):
@@ -117,16 +124,17 @@ def main() -> None:
             f"/ {f['du']:.0f}"
         )
 
-    print(f"| pi-mtpa | | | | {' | '.join(cell(pi[k]) for k in names)} | |")
-    for (q_v, q_e, r, n), per, ok in rows:
+    print(f"| pi-mtpa | | | | {' | '.join(cell(pi[k]) for k in names)} | | |")
+    for (q_v, q_e, r, n), per, same, ok in rows:
         cells = " | ".join(cell(per[k]) for k in names)
-        print(f"| {q_v:g} | {q_e:g} | {r:g} | {n} | {cells} | {'yes' if ok else 'no'} |")
+        flags = f"{'yes' if same else 'no'} | {'yes' if ok else 'no'}"
+        print(f"| {q_v:g} | {q_e:g} | {r:g} | {n} | {cells} | {flags} |")
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), constrained_layout=True)
     axes = np.atleast_1d(axes)
-    du_all = [per[k]["du"] for _, per, _ in rows for k in names]
+    du_all = [per[k]["du"] for _, per, _, _ in rows for k in names]
     norm = plt.Normalize(min(du_all), max(du_all))
     for ax, k in zip(axes, names, strict=True):
-        pts = [(per[k]["settle"], per[k]["dip"], per[k]["du"]) for _, per, _ in rows]
+        pts = [(per[k]["settle"], per[k]["dip"], per[k]["du"]) for _, per, _, _ in rows]
         pts = [p for p in pts if p[0] is not None and p[1] is not None]
         sc_plot = ax.scatter(
             *zip(*[(p[0], p[1]) for p in pts], strict=True),
