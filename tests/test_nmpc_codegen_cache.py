@@ -82,7 +82,9 @@ SOLVE_SCRIPT = textwrap.dedent(
     while not os.path.exists(sys.argv[1]):
         time.sleep(0.005)
     machine, bus = bmw_i3(), BusParams()
-    ctrl = Nmpc(machine, bus, NmpcParams(N=3, backend="codegen"))
+    # (a cold first step, converged: without the solver's deadline, near which a cold
+    # start in a process building a library next door can end)
+    ctrl = Nmpc(machine, bus, NmpcParams(N=3, backend="codegen", deadline_share=0.0))
     _, _, st = ctrl.step(bus.v_ref, 80.0, machine.omega_r(7000.0))
     print(json.dumps({
         "backend": ctrl.backend_name,
