@@ -173,7 +173,7 @@ class Nmpc:
             # After a solution, "previous" starts from it where the backend keeps it.
             start = None if self._fresh else self._warm_start(p)
             outcome = self.backend.solve(start, p)
-            failure = self._failure(outcome, p)
+            failure = self._failure(outcome)
         except (ArithmeticError, ValueError, RuntimeError) as exc:
             failure = f"{type(exc).__name__}: {exc}"
         u = None
@@ -210,15 +210,14 @@ class Nmpc:
                 assert outcome is not None
                 self.backend.accept(outcome)
             self._fresh = progress
-            optimum = self._static_optimum(p) if progress else None
+            i_d, i_q, status, applied = self._fallback(p, failure)  # ages the plan
+            optimum = self._static_optimum(p) if progress and applied != "hold" else None
             if optimum is not None:
                 # Stopped early far from a solution (an event the solver has not caught
                 # up with): the static optimum of the measured load, not the plan made
                 # before the event.
                 i_d, i_q = optimum
-                status, applied = failure, "static_optimum"
-            else:
-                i_d, i_q, status, applied = self._fallback(p, failure)
+                applied = "static_optimum"
         if v_dc == v_dc and abs(v_dc) != math.inf:  # a bad sample must not poison e_int
             self.e_int = e_int + self.T_s * (self._v_ref - v_dc)
         self._last_u = (i_d, i_q)
@@ -261,7 +260,7 @@ class Nmpc:
             return WarmStart(s.w[pb.shift_w], s.lam_w[pb.shift_w], s.lam_g[pb.shift_g])
         return WarmStart(s.w, s.lam_w, s.lam_g)
 
-    def _failure(self, out: SolveOutcome, p: tuple[float, float, float, float]) -> str | None:
+    def _failure(self, out: SolveOutcome) -> str | None:
         if not (out.success or out.early):
             return out.status
         if not math.isfinite(out.objective + out.u0[0] + out.u0[1]):  # NaN in w: in f
