@@ -174,8 +174,13 @@ class OptimumTable:
                 return TableOptimum(i_d, i_q, delivered, True, False)
             return TableOptimum(i_d, i_q, power, False, False)
         # On the ellipse: F(θ) = T(θ) - c |i(θ)|² - target on [0, θ_end], F(0) < 0.
-        theta_end = self._arc_top(psi, c, self.arc_end(psi))
+        theta_end = self.arc_end(psi)
         f_end = self._arc_residual(psi, theta_end, c, target)[0]
+        if f_end < 0.0 and c > 0.0:
+            # Short of the end: beyond the power's maximum (the copper loss can put it
+            # just before the end), or between it and the end; only then is it needed.
+            theta_end = self._arc_top(psi, c, theta_end)
+            f_end = self._arc_residual(psi, theta_end, c, target)[0]
         if f_end <= 0.0:
             delivered = 1.5 * omega_r * (f_end + target)
             if delivered <= 0.0:
