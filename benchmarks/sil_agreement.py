@@ -21,13 +21,15 @@ import numpy as np
 
 from pmsg_nmpc.export import export_c
 from pmsg_nmpc.export.c_library import compile_shared
-from pmsg_nmpc.export.sil import simulate_c
+from pmsg_nmpc.export.sil import python_reference, simulate_c
 from pmsg_nmpc.scenario import load_scenario, shipped_faults
-from pmsg_nmpc.system import run_scenario
 
 
 def largest(a, b, cols) -> float:
-    return max(float(np.max(np.abs(a[c] - b[c]))) for c in cols)
+    """Largest difference over the samples both runs have (a run that trips or loses the
+    bus earlier ends earlier)."""
+    n = min(len(a.data), len(b.data))
+    return max(float(np.max(np.abs(a[c][:n] - b[c][:n]))) for c in cols)
 
 
 def faults(tmp: Path) -> None:
@@ -40,9 +42,16 @@ def faults(tmp: Path) -> None:
         sc = load_scenario(name)
         d = tmp / name.replace("/", "_")
         export_c(sc, d, example=False)
-        py, c = run_scenario(sc), simulate_c(sc, compile_shared(d, d / "libctrl.so"))
+        py, c = python_reference(sc), simulate_c(sc, compile_shared(d, d / "libctrl.so"))
         estimate = "—" if sc.load_measured else f"{largest(py, c, ('i_load_ctrl',)):.1e}"
-        counts = [sum(s.fallback for s in r.outer_stats) for r in (py, c)]
+        counts = [
+            "+".join(
+                f"{sum(s.applied == a for s in r.outer_stats)} {a}"
+                for a in sorted({s.applied for s in r.outer_stats if s.fallback})
+            )
+            or "0"
+            for r in (py, c)
+        ]
         trips = [", ".join(f"{t.cause} {1e3 * t.t_s:.3f}" for t in r.trips) or "—" for r in (py, c)]
         print(
             f"| {name} | {largest(py, c, ('d_d', 'd_q')):.1e} | {estimate} "
@@ -67,7 +76,7 @@ def main() -> None:
             lib_f = compile_shared(d, d / "libctrl_f.so", precision="float")
             for model in ("averaged", "switching"):
                 sc = load_scenario(case).with_options(model=model)
-                py, c, f = run_scenario(sc), simulate_c(sc, lib), simulate_c(sc, lib_f)
+                py, c, f = python_reference(sc), simulate_c(sc, lib), simulate_c(sc, lib_f)
                 counts = [sum(s.fallback for s in r.outer_stats) for r in (py, c, f)]
                 print(
                     f"| {case} | {model} | {largest(py, c, ('d_d', 'd_q')):.1e} "

@@ -25,10 +25,15 @@ from pmsg_nmpc.export.c_library import (
     compile_shared,
     export_c,
 )
-from pmsg_nmpc.export.sil import CStepper, run_stepwise, simulate_c, steady_start
+from pmsg_nmpc.export.sil import (
+    CStepper,
+    python_reference,
+    run_stepwise,
+    simulate_c,
+    steady_start,
+)
 from pmsg_nmpc.metrics import compute_metrics
 from pmsg_nmpc.scenario import load_scenario
-from pmsg_nmpc.system import run_scenario
 
 CC = shutil.which("cc") or shutil.which("gcc")
 pytestmark = pytest.mark.skipif(CC is None, reason="needs a C compiler (cc or gcc)")
@@ -80,7 +85,7 @@ def test_sil_duties_match_python(built, case, model) -> None:
     both to rounding) and the NMPC's cold-start guess, washed out in the pre-roll
     (measured ≤ 5e-12)."""
     sc = load_scenario(case).with_options(model=model)
-    py = run_scenario(sc)
+    py = python_reference(sc)
     c = simulate_c(sc, built[case][1])
     # The comparison is only valid without fallbacks (Python's second one is the static
     # optimum, C's is hold): both runs must have none.
@@ -99,25 +104,24 @@ def test_sil_duties_match_python(built, case, model) -> None:
 @pytest.mark.parametrize(
     "name",
     [
-        "faults/short_circuit_load",
+        "faults/weak_bus_collapse",
         "faults/speed_ramp_into_flux_weakening",
         "faults/unmeasured_load",
         "faults/mismatch_voltage_limit_learnt",
     ],
 )
 def test_sil_fault_scenarios(tmp_path, name) -> None:
-    """A short circuit that trips the undervoltage protection (the NMPC's shifted plan
-    covers two steps before it), a speed ramp into flux weakening (the current loop's
-    model recomputed at every new speed), a load without a sensor (the load observer and
-    its feed-forward), and the learnt voltage requirement on the voltage limit: the C
-    trips at the same sample for the same cause, applies the same fallbacks, its load
-    estimate and duties are the Python's to 1e-9 (tolerance as in the SIL test; measured
-    ≤ 4e-12)."""
+    """A weak bus collapsing under its load into the undervoltage trip, a speed ramp
+    into flux weakening (the current loop's model recomputed at every new speed), a load
+    without a sensor (the load observer and its feed-forward), and the learnt voltage
+    requirement on the voltage limit: the C trips at the same sample for the same cause,
+    applies the same fallbacks, its load estimate and duties are the Python's to 1e-9
+    (tolerance as in the SIL test; measured ≤ 4e-12)."""
     sc = load_scenario(name)
     d = tmp_path / "lib"
     export_c(sc, d, example=False)
     c = simulate_c(sc, compile_shared(d, d / "libctrl.so"))
-    py = run_scenario(sc)
+    py = python_reference(sc)
     # Python's second fallback (static optimum) has no C counterpart: none may occur.
     assert "static_optimum" not in {s.applied for s in py.outer_stats}
     assert [s.applied for s in py.outer_stats] == [s.applied for s in c.outer_stats]
@@ -125,11 +129,11 @@ def test_sil_fault_scenarios(tmp_path, name) -> None:
     assert py.data.shape == c.data.shape
     # i_load_ctrl is the observer's estimate without a sensor; with one it is the plant's
     # load current, which after a trip the gates-off diode bridge makes sensitive to
-    # 1e-13 differences (measured 1e-6 A in the short circuit, the duties being 0 in both).
+    # 1e-13 differences (measured 1e-6 A after a trip, the duties being 0 in both).
     cols = ("d_d", "d_q") if sc.load_measured else ("d_d", "d_q", "i_load_ctrl")
     for col in cols:
         assert np.max(np.abs(py[col] - c[col])) <= 1e-9, col
-    if "short_circuit" in name:
+    if "weak_bus" in name:
         assert [t.cause for t in c.trips] == ["undervoltage"]
 
 
@@ -303,7 +307,7 @@ def test_user_machine_file(tmp_path) -> None:
     export_c(sc, d, example=False)
     assert "static const double CTRL_L_Q = 0.0002;" in (d / "ctrl_params.h").read_text()
     c = simulate_c(sc, compile_shared(d, d / "libctrl.so"))
-    py = run_scenario(sc)
+    py = python_reference(sc)
     assert sum(s.fallback for s in py.outer_stats) == sum(s.fallback for s in c.outer_stats) == 0
     assert np.max(np.abs(py["d_q"] - c["d_q"])) <= 1e-9
     assert np.max(np.abs(py["d_d"] - c["d_d"])) <= 1e-9

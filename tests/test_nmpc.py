@@ -49,14 +49,17 @@ def cpl(power: float) -> ConstantPowerLoad:
     return ConstantPowerLoad(power - BUS.v_ref**2 / BUS.R)
 
 
+# The tests of the NLP's solution start cold at hard points (8000 rpm, 81 kW: ≈ 200 µs
+# to converge from a cold start); they ask for the converged solution, so without the
+# solver's deadline (its tests are below, "bounded solve time").
 @pytest.fixture(scope="module")
 def nmpc() -> Nmpc:
-    return Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    return Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
 
 
 @pytest.fixture(scope="module")
 def nmpc_lossless() -> Nmpc:
-    return Nmpc(LOSSLESS, BUS, NmpcParams(backend=FAST))
+    return Nmpc(LOSSLESS, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
 
 
 # --- parameters ---
@@ -121,12 +124,13 @@ def test_shift_moves_every_stage_one_step_earlier():
 @pytest.mark.parametrize("speed, power", [(7000.0, 62.25e3), (8000.0, 81e3)])
 def test_backends_agree_with_ipopt_within_1mA(speed, power):
     # A transient state (below v_ref, integral state charged): all backends converge to
-    # the same solution; the target is |Δu| ≤ 1e-3 A against the IPOPT reference.
+    # the same solution; the target is |Δu| ≤ 1e-3 A against the IPOPT reference. A cold
+    # start, without the deadline: at 8000 rpm it takes ≈ 200 µs, near the deadline.
     v, e, w = 530.0, 0.05, MACHINE.omega_r(speed)
     i_load = load_current(power, v)
     answers = {}
     for name in ("ipopt", "sqp", FAST):
-        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=name))
+        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=name, deadline_share=0.0))
         ctrl.reset(e_int=e)
         i_d, i_q, st = ctrl.step(v, i_load, w)
         assert isinstance(st, OuterStats)
@@ -174,25 +178,29 @@ def test_soft_bounds_keep_an_unreachable_bound_feasible(nmpc):
 def test_first_step_without_plan_falls_back_to_the_static_optimum():
     # A budget no solver can meet forces the fallback; without a plan it is the static
     # optimum (with r_s) of the measured load P = v i_L + v²/R at the measured v_dc.
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, time_budget=1e-12))
+    # (no deadline: the solver would stop first, with its own status)
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, time_budget=1e-12, deadline_share=0.0))
     v, speed = 535.0, 7000.0
     i_load = 40e3 / v
     i_d, i_q, st = ctrl.step(v, i_load, MACHINE.omega_r(speed))
     opt = optimal_currents(MACHINE, speed, v * i_load + v**2 / BUS.R, v, include_rs=True)
     assert st.fallback and st.applied == "static_optimum" and "time budget" in st.status
-    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-9)
+    # the real-time static optimum against the global search: both to ≈ 1e-6 A
+    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-5)
     assert ctrl.fallback_count == 1
 
 
 def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypatch):
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
     speed, power = 7000.0, 43.5e3
     meas = (BUS.v_ref, load_current(power, BUS.v_ref), MACHINE.omega_r(speed))
     ctrl.step(*meas)
     planned_u = ctrl.plan.u.copy()
 
-    def failing(start, p):
-        return SolveOutcome(start.w, start.lam_w, start.lam_g, 20, "Max_Iter", False, 1.0)
+    def failing(start, p):  # start: None after a solution (the backend's own)
+        pb = ctrl.problem
+        zeros = np.zeros(pb.n_w), np.zeros(pb.n_w), np.zeros(pb.n_g)
+        return SolveOutcome(*zeros, 20, "Max_Iter", False, 1.0)
 
     monkeypatch.setattr(ctrl.backend, "solve", failing)
     for j in range(1, ctrl.params.N):
@@ -202,12 +210,12 @@ def test_failed_solves_consume_the_shifted_plan_then_the_static_optimum(monkeypa
     i_d, i_q, st = ctrl.step(*meas)  # plan exhausted
     opt = optimal_currents(MACHINE, speed, power, BUS.v_ref, include_rs=True)
     assert st.applied == "static_optimum"
-    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-6)
+    assert (i_d, i_q) == pytest.approx((opt.i_d, opt.i_q), abs=1e-5)
     assert ctrl.fallback_count == ctrl.params.N
 
 
 def test_no_exception_escapes_step(monkeypatch):
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0))
     w = MACHINE.omega_r(7000.0)
     ctrl.step(BUS.v_ref, 80.0, w)
 
@@ -288,6 +296,101 @@ def test_without_compiler_codegen_falls_back_to_sqp_with_one_warning(monkeypatch
     assert ctrl.backend_name == "sqp"
     _, _, st = ctrl.step(BUS.v_ref, 80.0, MACHINE.omega_r(7000.0))
     assert not st.fallback
+
+
+def test_a_patch_that_no_longer_matches_falls_back_to_sqp_with_a_warning(monkeypatch, tmp_path):
+    # A CasADi version whose generated source a patch does not match: no library is
+    # built from unpatched code, the controller says so once and runs on "sqp".
+    monkeypatch.setenv("PMSG_NMPC_CACHE", str(tmp_path))
+    unmatched = (r"this line is in no generated solver\n", "")
+    monkeypatch.setattr(codegen_module, "_PATCHES", (*codegen_module._PATCHES, unmatched))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend="codegen", N=3))
+    ours = [w for w in caught if issubclass(w.category, NmpcBackendWarning)]
+    assert len(ours) == 1 and "not supported" in str(ours[0].message)
+    assert ctrl.backend_name == "sqp" and not list(tmp_path.glob("*.so"))
+    assert not ctrl.step(BUS.v_ref, 80.0, MACHINE.omega_r(7000.0))[2].fallback
+
+
+# --- bounded solve time ---
+
+
+def converged_controller(**tuning) -> tuple[Nmpc, tuple[float, float, float]]:
+    """A codegen controller converged at case 1's first load, and that measurement."""
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.0, **tuning))
+    meas = (BUS.v_ref, load_current(43.5e3, BUS.v_ref), MACHINE.omega_r(7000.0))
+    for _ in range(3):
+        ctrl.step(*meas)
+    return ctrl, meas
+
+
+def test_at_the_deadline_a_nearly_feasible_iterate_is_applied():
+    # A deadline no iteration fits: the solver returns iterate 0, the warm start (the
+    # last plan) with the new measurement. 0.05 V off the converged state its
+    # infeasibility (≈ 0.05) is within early_tol (0.1): its u_0 is applied, reported as
+    # an early return, and the next solve (without the deadline) goes on from it.
+    ctrl, (v, i_load, w) = converged_controller()
+    planned = ctrl.plan.u[0].copy()
+    ctrl.backend.set_deadline(1e-9, 0.0)
+    i_d, i_q, st = ctrl.step(v - 0.05, i_load, w)
+    assert st.status == backends_module.EARLY_DEADLINE and st.iterations == 0
+    assert st.early_return and not st.fallback and st.applied == "solution"
+    assert (i_d, i_q) == (planned[0], planned[1])
+    assert ctrl._fresh  # the next solve starts from the returned iterate
+    ctrl.backend.set_deadline(0.0, 0.0)
+    _, _, st = ctrl.step(v - 0.05, i_load, w)
+    assert st.status == "Solve_Succeeded" and not st.early_return
+
+
+def test_at_the_deadline_far_from_a_solution_the_static_optimum_is_applied():
+    # After a load step iterate 0 is 5 V off (infeasibility ≈ 5 > early_tol): the static
+    # optimum of the measured load is applied, not the plan made for the old load.
+    ctrl, (v, _, w) = converged_controller()
+    ctrl.backend.set_deadline(1e-9, 0.0)
+    i_load = load_current(62.25e3, v)
+    i_d, i_q, st = ctrl.step(v - 5.0, i_load, w)
+    assert st.early_return and st.fallback and st.applied == "static_optimum"
+    assert (i_d, i_q) == ctrl._static_optimum((v - 5.0, 0.0, i_load, w))
+    assert ctrl._fresh  # and the next solve continues from the iterate
+    ctrl.backend.set_deadline(0.0, 0.0)
+    _, _, st = ctrl.step(v - 5.0, i_load, w)
+    assert st.status == "Solve_Succeeded" and not st.early_return
+
+
+def test_an_early_iterate_beyond_the_limits_is_pulled_back_to_them():
+    # The plan of 7000 rpm / 43.5 kW needs |v| = 210 V; at 400 V the ellipse's reach is
+    # 200 V: iterate 0's u_0 is outside. early_tol raised so that this (infeasible)
+    # iterate counts: u_0 is pulled back along the segment to the static optimum of the
+    # measured load, onto the ellipse (1e-6 relative: the bisection).
+    ctrl, (v, i_load, w) = converged_controller(early_tol=1e3)
+    u0 = ctrl.plan.u[0].copy()
+    ctrl.backend.set_deadline(1e-9, 0.0)
+    v_low = 400.0
+    i_d, i_q, st = ctrl.step(v_low, i_load, w)
+    assert st.applied == "limited_iterate" and st.early_return and not st.fallback
+    flux = math.hypot(MACHINE.L_q * i_q, MACHINE.L_d * i_d + MACHINE.lambda_m)
+    assert flux == pytest.approx(0.5 * v_low / w, rel=1e-6)
+    target = ctrl._static_optimum((v_low, 0.0, i_load, w))
+    cross = (u0[0] - target[0]) * (i_q - target[1]) - (u0[1] - target[1]) * (i_d - target[0])
+    assert abs(cross) < 1e-6 * np.hypot(*(u0 - np.array(target))) ** 2  # on the segment
+
+
+def test_the_iteration_cap_returns_the_last_iterate_if_feasible():
+    # One SQP iteration from 0.05 V off the converged state: the Newton step leaves an
+    # infeasibility of ≈ 2e-6 (measured), above the tolerance (1e-6); u_0 is applied.
+    ctrl, (v, i_load, w) = converged_controller(max_iter=1)
+    _, _, st = ctrl.step(v - 0.05, i_load, w)
+    assert st.status == backends_module.EARLY_ITERATIONS and st.iterations == 1
+    assert st.early_return and not st.fallback
+
+
+def test_construction_solves_first():
+    # The first control step is warm in the library: construction has called it.
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    assert ctrl.backend._c._stats.deadline_s == pytest.approx(0.5 * ctrl.T_s - 5e-6)
+    assert ctrl.backend._c._stats.iteration_s > 0.0  # measured on the first solves
+    assert ctrl.plan is None and ctrl.fallback_count == 0 and ctrl.e_int == 0.0
 
 
 # --- closed loop on the reduced model ---

@@ -1,13 +1,15 @@
 """Side-by-side comparison of outer controllers on one scenario and one plant.
 
-Each controller (``nmpc``, ``pi-id0``, ``pi-mtpa``) runs the same scenario — machine, bus,
-speed, load profile, inner current loop and plant model — through the multi-rate
-simulator, and each run is reduced by :func:`pmsg_nmpc.metrics.compute_metrics` to one
-row: per load level the steady-state |i_dq| (``i_abs_ss_A``), per event the settling time
-and the largest deviation of v_dc, the currents and losses over the run, the extremes of
-v_dc, the largest modulation index, whether regulation was lost, and the outer
-controller's solve times and fallbacks (the metrics' definitions are in
-``pmsg_nmpc.metrics``). Levels and events a run did not reach are null.
+Each controller (``nmpc``, ``pi-id0``, ``pi-mtpa``, ``pi-mtpa-exact``) runs the same
+scenario — machine, bus, speed, load profile, inner current loop and plant model — through
+the multi-rate simulator, and each run is reduced by
+:func:`pmsg_nmpc.metrics.compute_metrics` to one row: per load level the steady-state
+|i_dq| (``i_abs_ss_A``), per event the settling time and the largest deviation of v_dc,
+the currents and losses over the run, the extremes of v_dc, the largest modulation
+index, whether regulation was lost, and the outer controller's step times (median, p99,
+max), fallbacks and early returns (the NMPC's solver stopped at its deadline or
+iteration cap; the metrics' definitions are in ``pmsg_nmpc.metrics``). Levels and events
+a run did not reach are null.
 
 Losing regulation is a result: the row says so and the other controllers still run. A
 controller that cannot even be built or raises is reported in ``error`` the same way.
@@ -72,6 +74,7 @@ class ControllerMetrics:
     wall_time_s: float | None
     trips: tuple[str, ...] = ()
     error: str | None = None
+    outer_early_returns: int = 0
 
 
 @dataclass(frozen=True)
@@ -143,6 +146,7 @@ def comparison_row(name: str, scenario: Scenario, result: SimResult) -> Controll
         outer_fallbacks=m["outer_fallbacks"],
         wall_time_s=m["wall_time_s"],
         trips=tuple(f"{tr['cause']}@{tr['t_s']:g}s" for tr in m["trips"]),
+        outer_early_returns=int(sum(s.early_return for s in result.outer_stats)),
     )
 
 
@@ -220,7 +224,7 @@ def csv_columns(comparison: Comparison) -> list[str]:
     cols += [
         "d_abs_max", "regulation_lost", "regulation_lost_at_s", "ended_early",
         "outer_solve_us_median", "outer_solve_us_p99", "outer_solve_us_max",
-        "outer_fallbacks", "wall_time_s", "trips", "error",
+        "outer_fallbacks", "wall_time_s", "trips", "error", "outer_early_returns",
     ]  # fmt: skip
     return cols
 
@@ -231,19 +235,25 @@ def _csv_values(row: ControllerMetrics) -> list:
     values += [row.d_abs_max, row.regulation_lost, row.regulation_lost_at_s, row.ended_early]
     values += [row.outer_solve_us_median, row.outer_solve_us_p99, row.outer_solve_us_max]
     values += [row.outer_fallbacks, row.wall_time_s, " ".join(row.trips), row.error]
+    values += [row.outer_early_returns]
     return ["" if v is None else v for v in values]
 
 
 def write_outputs(
     comparison: Comparison, out_dir: Path, scenario: Scenario | None = None
 ) -> list[Path]:
-    """comparison.csv, comparison.json and the overlay figures, all or none; the paths.
+    """comparison.csv, comparison.json and the overlay figures (with ``scenario``, also
+    the limits figure: circle, ellipse, bus bounds), all or none; the paths.
 
     ``out_dir`` is replaced whole (:func:`pmsg_nmpc.results.write_atomically`). Its
     manifest records the scenario as run when ``scenario`` is given, else what the
     comparison itself holds (scenario name, model, load levels and events).
     """
-    from pmsg_nmpc.plots import plot_comparison_currents, plot_comparison_v_dc
+    from pmsg_nmpc.plots import (
+        plot_comparison_currents,
+        plot_comparison_limits,
+        plot_comparison_v_dc,
+    )
 
     def write_csv(path: Path) -> None:
         with path.open("w", newline="") as fh:
@@ -259,6 +269,15 @@ def write_outputs(
             "comparison.json": json_writer(comparison.as_json()),
             "comparison_v_dc.png": lambda p: plot_comparison_v_dc(comparison, p),
             "comparison_currents.png": lambda p: plot_comparison_currents(comparison, p),
+            **(
+                {}
+                if scenario is None
+                else {
+                    "comparison_limits.png": lambda p: plot_comparison_limits(
+                        comparison, scenario.plant_machine, scenario.plant_bus, p
+                    )
+                }
+            ),
         },
         kind="compare",
         run={

@@ -72,6 +72,10 @@ _KNOWN_FIELDS = {
         "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "backend",
         "warm_start", "time_budget", "max_iter", "tol", "ipopt_tol", "voltage_margin",
         "learn_voltage",
+        # The host-clock deadline: the exported solver has no host clock and is bounded
+        # by the iteration cap (and ctrl.c's optional CTRL_NOW_US budget) instead.
+        "deadline_share",
+        "early_tol",
     },
     CurrentLoopParams: {
         "T_s", "delay", "pole_radius", "pole_center", "gain_bound", "integral_action",
@@ -148,9 +152,38 @@ def solver_source(solver: ca.Function, scratch: Path) -> str:
         "#define CASADI_MAX_NUM_THREADS 1\n"
     )
     try:
-        return header + patch_source(source)
+        return header + without_host_clock(patch_source(source))
     except CodegenError as exc:  # a CasADi version whose generated code is not the known one
         raise ExportError(str(exc)) from None
+
+
+# The codegen backend's deadline reads the host's POSIX clocks (a thread's CPU time) and
+# keeps its call state _Thread_local (C11): neither exists on a bare-metal board nor in
+# C99. The exported solver keeps the patch's code paths with a clock that always reads 0
+# and a deadline that is never set (its statistics record is zero-initialised), so only
+# the iteration cap bounds it; ctrl.c enforces the optional CTRL_NOW_US budget.
+_HOST_CLOCK = (
+    ("#include <time.h>\n", ""),
+    ("static _Thread_local ", "static "),
+    (
+        "static double pmsg_nmpc_clock(clockid_t id) {\n"
+        "  struct timespec ts;\n"
+        "  clock_gettime(id, &ts);\n"
+        "  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;\n"
+        "}\n",
+        "#define CLOCK_MONOTONIC 0\n#define CLOCK_THREAD_CPUTIME_ID 0\n"
+        "static double pmsg_nmpc_clock(int id) { (void)id; return 0.0; }\n",
+    ),
+)
+
+
+def without_host_clock(source: str) -> str:
+    """The patched solver source without the host clock (see ``_HOST_CLOCK``)."""
+    for old, new in _HOST_CLOCK:
+        if old not in source:
+            raise ExportError(f"the solver's deadline code changed: {old.strip()!r} not found")
+        source = source.replace(old, new)
+    return source
 
 
 def _template(name: str) -> str:

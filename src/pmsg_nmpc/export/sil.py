@@ -241,6 +241,18 @@ class CVoltageScale:
         return float(self.c.lib.ctrl_voltage_scale(self.c.state))
 
 
+def python_reference(scenario: Scenario) -> SimResult:
+    """``system.run_scenario`` of the Python controller the C one mirrors: the same
+    scenario with the solver's host-clock deadline off. The exported solver has no host
+    clock (its solves are bounded by the iteration cap), and without the deadline the
+    Python run does not depend on this machine's speed either."""
+    from dataclasses import replace
+
+    from pmsg_nmpc.system import run_scenario
+
+    return run_scenario(scenario.with_options(nmpc=replace(scenario.nmpc, deadline_share=0.0)))
+
+
 def simulate_c(scenario: Scenario, library: Path) -> SimResult:
     """``system.run_scenario`` with the C controller of ``library`` in place of the Python
     controller (the scenario must be the one the library was exported from)."""
