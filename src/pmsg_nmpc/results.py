@@ -48,7 +48,6 @@ from pathlib import Path
 from types import FrameType
 
 import numpy as np
-from scipy.io import savemat
 
 from pmsg_nmpc.metrics import phase_quantities
 from pmsg_nmpc.params import MachineParams, ParameterError
@@ -97,6 +96,8 @@ def timeseries_writers(
         )
 
     def mat(path: Path) -> None:
+        from scipy.io import savemat  # ≈ 0.2 s to import: only when a .mat file is written
+
         savemat(
             path,
             {name: table[:, k] for k, name in enumerate(TIMESERIES_COLUMNS)}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
 from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
@@ -12,6 +13,7 @@ from pmsg_nmpc.control.load_observer import LoadObserver
 from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_power
 from pmsg_nmpc.control.outer import OuterController, make_outer_controller
 from pmsg_nmpc.control.protection import Protection
+from pmsg_nmpc.disk_cache import cached
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
 from pmsg_nmpc.params import MachineParams
 from pmsg_nmpc.plant.averaged import AveragedPlant
@@ -22,7 +24,8 @@ from pmsg_nmpc.sim import Plant, SimResult, simulate
 # Per-process memos of the per-problem work that does not depend on the run: the inputs
 # are frozen (hashable) dataclasses and the results are only read. A sweep's worker runs
 # many scenarios with the same machine, tuning or speed: the SDP design (≈ 60 ms) and the
-# capability search (≈ 60 ms) are done once per distinct input instead of once per run.
+# capability search (≈ 60 ms) are done once per distinct input instead of once per run
+# (and both are kept on disk between processes).
 
 
 @functools.lru_cache(maxsize=64)
@@ -35,8 +38,17 @@ def design_current_loop(machine: MachineParams, params: CurrentLoopParams) -> Cu
 def max_deliverable_power(
     machine: MachineParams, speed_rpm: float, v_dc: float, include_rs: bool = False
 ) -> float:
-    """``control.optimal.max_deliverable_power``, memoised per process."""
-    return _max_deliverable_power(machine, speed_rpm, v_dc, include_rs)
+    """``control.optimal.max_deliverable_power``, memoised per process and on disk
+    (``pmsg_nmpc.disk_cache``: a warm run's start-up check does not import scipy.optimize)."""
+    from pmsg_nmpc.control import optimal
+
+    return cached(
+        "max_power",
+        (machine, float(speed_rpm), float(v_dc), bool(include_rs)),
+        lambda: _max_deliverable_power(machine, speed_rpm, v_dc, include_rs),
+        sources=[Path(optimal.__file__)],
+        libraries=("numpy", "scipy"),
+    )
 
 
 def make_plant(scenario: Scenario) -> Plant:

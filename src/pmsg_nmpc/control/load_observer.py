@@ -28,7 +28,6 @@ import math
 from dataclasses import dataclass, fields
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 from pmsg_nmpc.params import BusParams, ParameterError, is_number
 
@@ -168,6 +167,8 @@ class LoadObserver:
         sigma_b = _BRIDGE_GAIN * p.sigma_i
         Q = np.diag([(self.b * sigma_b) ** 2, self.q**2 * T])
         Rm = np.array([[p.sigma_v**2]])
+        from scipy.linalg import solve_discrete_are  # ≈ 0.25 s to import: only with an observer
+
         P_prior = solve_discrete_are(A.T, H.T, Q, Rm)
         K = P_prior @ H.T / float((H @ P_prior @ H.T + Rm)[0, 0])
         self.gain = (float(K[0, 0]), float(K[1, 0]))

@@ -26,7 +26,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq, minimize, minimize_scalar
 
 from pmsg_nmpc.errors import InfeasibleOperatingPoint, ParameterError
 from pmsg_nmpc.params import MachineParams, is_number
@@ -107,6 +106,8 @@ class _Problem:
 
 def _candidates(problem: _Problem, grid: np.ndarray) -> list[tuple[float, float]]:
     """All local minima of |i|² on the feasible part of every branch over an i_d grid."""
+    from scipy.optimize import brentq, minimize_scalar  # ≈ 0.4 s to import: only when used
+
     found: list[tuple[float, float]] = []
     for branch, i_q in enumerate(problem.i_q_branches(grid)):
         obj = grid**2 + i_q**2
@@ -185,6 +186,8 @@ def _max_power_point(
     sampled densely in polar coordinates (radius and angle, boundary included) and the best
     sample is polished with a local constrained solve (SLSQP) started from it.
     """
+    from scipy.optimize import minimize  # ≈ 0.4 s to import: only when used
+
     m = machine
     w = m.omega_r(speed_rpm)
     r = m.r_s if include_rs else 0.0

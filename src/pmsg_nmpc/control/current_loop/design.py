@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_are
 
 from pmsg_nmpc.control.current_loop.output_regulation import (
     RegulatorSolution,
@@ -210,6 +210,8 @@ def _observer_gains(a: float, params: CurrentLoopParams):
     else:
         A_o = np.array([[a]])
         Q_o = np.array([[params.process_noise_std**2]])
+    from scipy.linalg import solve_discrete_are  # design time only (≈ 0.25 s to import)
+
     C_o = np.zeros((1, A_o.shape[0]))
     C_o[0, 0] = 1.0
     P = solve_discrete_are(A_o.T, C_o.T, Q_o, r)
@@ -267,8 +269,25 @@ def design_current_loop(
     With discrete decoupling the per-axis models are exact at every speed, so one design
     serves 0–n_max; the speed-dependent decoupling matrices are computed by the
     controller (and cached per speed).
+
+    The design is kept on disk (``pmsg_nmpc.disk_cache``) under a hash of the machine,
+    the parameters, the design's source and the versions of the libraries it uses: a
+    design made once is read back (≈ 1 ms) without importing cvxpy.
     """
+    from pmsg_nmpc.disk_cache import cached
+
     params = params or CurrentLoopParams()
+    here = Path(__file__).parent
+    return cached(
+        "current_loop",
+        (machine, params),
+        lambda: _compute_design(machine, params),
+        sources=[here / n for n in ("design.py", "sdp_tuning.py", "output_regulation.py")],
+        libraries=("numpy", "scipy", "cvxpy", "clarabel", "scs"),
+    )
+
+
+def _compute_design(machine: MachineParams, params: CurrentLoopParams) -> CurrentLoopDesign:
     return CurrentLoopDesign(
         machine=machine,
         params=params,
@@ -293,6 +312,8 @@ def coupled_zoh_model(machine: MachineParams, omega_r: float, T_s: float):
     M = np.zeros((4, 4))
     M[:2, :2] = A_c * T_s
     M[:2, 2:] = B_c * T_s
+    from scipy.linalg import expm  # only where a controller meets a new speed
+
     E = expm(M)
     return E[:2, :2], E[:2, 2:], np.array([0.0, -omega_r * m.lambda_m])
 
