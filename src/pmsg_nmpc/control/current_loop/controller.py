@@ -21,12 +21,18 @@ Structure, per sample k with the measured currents i(k):
 
 Design (``design.design_current_loop``) runs once: LMI disk pole placement (cvxpy) and
 the regulator equations; the controller's ``step`` uses plain floats and cached 2×2
-matrices.
+matrices. ``step`` runs the compiled ``pmsg_nmpc.kernels.current_step`` (the same
+arithmetic on arrays, ≈ 30× faster) unless ``kernels.enabled()`` is false at
+construction; ``_step_python`` below is its readable reference.
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
+
+from pmsg_nmpc import kernels
 
 from pmsg_nmpc.control.current_loop.design import (
     CurrentLoopDesign,
@@ -63,6 +69,17 @@ class CurrentController:
         self._k_i = (float(ax[0].K[0, 0]), float(ax[1].K[0, 0]))
         self._k_u = (float(ax[0].K[0, 1]), float(ax[1].K[0, 1])) if self.delay else (0.0, 0.0)
         self._omega_cached: float | None = None
+        self._compiled = kernels.enabled()
+        # The compiled step's gains (and the per-speed model, filled by _model) and state.
+        self._gains = np.zeros(kernels.N_GAINS)
+        self._gains[:2] = self._d_max, float(self.delay)
+        for j in range(2):
+            k = kernels.GAIN_AXIS + 8 * j
+            self._gains[k : k + 8] = (
+                self._a[j], self._b[j], self._hold[j], self._l_i[j], self._l_delta[j],
+                self._T[j], self._k_i[j], self._k_u[j],
+            )  # fmt: skip
+        self._state = np.zeros(6)
         self.reset()
 
     def reset(self, i_dq=(0.0, 0.0), d_dq=(0.0, 0.0)) -> None:
@@ -70,6 +87,7 @@ class CurrentController:
         self._prior = [float(i_dq[0]), float(i_dq[1])]
         self._delta = [0.0, 0.0]  # disturbance estimate (A per sample)
         self._d_applied = [float(d_dq[0]), float(d_dq[1])]
+        self._state[:] = (*self._prior, *self._delta, *self._d_applied)
         self.saturated = False
 
     def _model(self, omega_r: float):
@@ -78,11 +96,31 @@ class CurrentController:
             Phi, Gamma, e = coupled_zoh_model(self.machine, omega_r, self.design.params.T_s)
             D_u, D_x, v_0 = decoupling_matrices(self.design, omega_r)
             self._cache = tuple(x.tolist() for x in (Phi, Gamma, e, D_u, D_x, v_0))
+            self._gains[kernels.MODEL :] = np.concatenate(
+                [np.ravel(x) for x in (Phi, Gamma, e, D_u, D_x, v_0)]
+            )
             self._omega_cached = omega_r
         return self._cache
 
     def step(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref) -> tuple[float, float]:
         """Duty (d_d, d_q) for the measured currents (A), bus voltage (V), speed (rad/s)."""
+        if not self._compiled:
+            return self._step_python(i_dq_measured, v_dc, omega_r, i_dq_ref)
+        if omega_r != self._omega_cached:
+            self._model(omega_r)
+        d_d, d_q, self.saturated = kernels.current_step(
+            self._gains,
+            self._state,
+            float(i_dq_measured[0]),
+            float(i_dq_measured[1]),
+            float(v_dc),
+            float(i_dq_ref[0]),
+            float(i_dq_ref[1]),
+        )
+        return d_d, d_q
+
+    def _step_python(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref):
+        """The reference of ``kernels.current_step``: ``step`` in Python on lists."""
         Phi, Gamma, e, D_u, D_x, v_0 = self._model(omega_r)
         half_vdc = 0.5 * max(float(v_dc), 1.0)  # guard a dead bus: no division by ~0
         y = (float(i_dq_measured[0]), float(i_dq_measured[1]))

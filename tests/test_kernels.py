@@ -1,0 +1,113 @@
+"""The compiled kernels against their Python references: whole closed loops and single
+controller steps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopParams
+from pmsg_nmpc.params import bmw_i3
+from pmsg_nmpc.plant.averaged import AveragedPlant
+from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
+from pmsg_nmpc.params import BusParams
+from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.system import run_scenario
+
+# The kernels do the reference's floating-point operations in the same order, so the
+# trajectories should agree to rounding; 1e-9 relative (of max(|x|, 1) per column) is the
+# bound the project promises, far below the 9 significant digits the files keep.
+RTOL = 1e-9
+
+
+def _run(monkeypatch, scenario, compiled: bool):
+    monkeypatch.setenv("PMSG_NMPC_COMPILED", "1" if compiled else "0")
+    return run_scenario(scenario)
+
+
+def _assert_same_run(fast, reference):
+    assert fast.data.shape == reference.data.shape
+    scale = np.maximum(np.abs(reference.data), 1.0)
+    both_nan = np.isnan(fast.data) & np.isnan(reference.data)
+    err = np.where(both_nan, 0.0, np.abs(fast.data - reference.data) / scale)
+    assert np.nanmax(err) <= RTOL and not np.isnan(err).any()
+    assert fast.trips == reference.trips
+    assert fast.regulation_lost_at == reference.regulation_lost_at
+
+
+@pytest.mark.parametrize(
+    ("name", "changes"),
+    [
+        ("case1", {}),
+        ("case2", {"duration": 0.06}),
+        # speed change (the per-speed model), flux weakening (duty limited)
+        ("faults/speed_ramp_into_flux_weakening", {"duration": 0.05}),
+        # noisy sensors, an estimated load current
+        ("faults/sensor_noise_12bit", {"duration": 0.03}),
+        ("faults/unmeasured_load", {"duration": 0.03}),
+        # a resistive short: protection trips, gates off (the diode-bridge path)
+        ("faults/short_circuit_load", {"duration": 0.03}),
+        ("case1", {"model": "switching", "duration": 0.03}),
+    ],
+)
+def test_closed_loop_matches_the_python_reference(monkeypatch, name, changes):
+    scenario = load_scenario(name).with_options(**changes)
+    reference = _run(monkeypatch, scenario, compiled=False)
+    fast = _run(monkeypatch, scenario, compiled=True)
+    _assert_same_run(fast, reference)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        CurrentLoopParams(),
+        CurrentLoopParams(integral_action=True),
+        CurrentLoopParams(delay=0),
+        CurrentLoopParams(decoupling="continuous", d_max=0.9),
+    ],
+)
+def test_controller_step_matches_the_python_reference(monkeypatch, params):
+    from pmsg_nmpc.system import design_current_loop
+
+    machine = bmw_i3()
+    design = design_current_loop(machine, params)
+    monkeypatch.setenv("PMSG_NMPC_COMPILED", "0")
+    reference = CurrentController(design)
+    monkeypatch.setenv("PMSG_NMPC_COMPILED", "1")
+    fast = CurrentController(design)
+    rng = np.random.default_rng(1)
+    saturated = 0
+    for _ in range(300):
+        # References far from the currents reach the voltage limit (alpha < 1 and the
+        # radial-shortening branch), near ones do not; low v_dc hits the dead-bus guard.
+        i_dq = tuple(rng.uniform(-200, 200, 2))
+        far = rng.uniform() < 0.3
+        ref = tuple(rng.uniform(-500, 500, 2) if far else np.add(i_dq, rng.uniform(-5, 5, 2)))
+        v_dc = float(rng.choice([0.5, 300.0, 540.0, 700.0]))
+        omega = float(rng.choice([0.0, 1000.0, 4398.0, 7000.0]))
+        a = reference.step(i_dq, v_dc, omega, ref)
+        b = fast.step(i_dq, v_dc, omega, ref)
+        np.testing.assert_allclose(b, a, rtol=RTOL, atol=1e-12)
+        assert fast.saturated == reference.saturated
+        saturated += reference.saturated
+    assert 0 < saturated < 300  # both branches of the voltage limit were compared
+
+
+@pytest.mark.parametrize(
+    "load",
+    [ConstantPowerLoad(43.5e3), ConstantPowerLoad(43.5e3, v_knee=600.0), ResistiveLoad(5.0),
+     ConstantCurrentLoad(80.0)],
+)  # fmt: skip
+def test_plant_step_matches_the_python_reference(monkeypatch, load):
+    machine, bus = bmw_i3(), BusParams()
+    monkeypatch.setenv("PMSG_NMPC_COMPILED", "0")
+    reference = AveragedPlant(machine, bus)
+    monkeypatch.setenv("PMSG_NMPC_COMPILED", "1")
+    fast = AveragedPlant(machine, bus)
+    x = np.array([540.0, -62.0, -135.3])
+    for k in range(200):
+        d = (0.3 * np.cos(k), -0.8 + 0.1 * np.sin(k))
+        a = reference.advance(x, d, 0.0, 4398.0, load.current, 25e-6)
+        b = fast.advance(x, d, 0.0, 4398.0, load.current, 25e-6)
+        np.testing.assert_allclose(b, a, rtol=RTOL)
+        x = a
