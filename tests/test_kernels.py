@@ -33,6 +33,14 @@ def _assert_same_run(fast, reference):
     assert np.nanmax(err) <= RTOL and not np.isnan(err).any()
     assert fast.trips == reference.trips
     assert fast.regulation_lost_at == reference.regulation_lost_at
+    assert (fast.switching is None) == (reference.switching is None)
+    # Every switching interval and the ripple; atol 1e-9 (s, rad, V, A) for the values
+    # that cross zero, where a relative bound means nothing.
+    if reference.switching is not None:
+        for part in ("waveform", "ripple"):
+            a, b = getattr(fast.switching, part), getattr(reference.switching, part)
+            for name, column in vars(b).items():
+                np.testing.assert_allclose(getattr(a, name), column, rtol=RTOL, atol=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -48,6 +56,8 @@ def _assert_same_run(fast, reference):
         # a resistive short: protection trips, gates off (the diode-bridge path)
         ("faults/short_circuit_load", {"duration": 0.03}),
         ("case1", {"model": "switching", "duration": 0.03}),
+        ("faults/dead_time_3us", {"model": "switching", "duration": 0.02}),
+        ("faults/short_circuit_load", {"model": "switching", "duration": 0.02}),
     ],
 )
 def test_closed_loop_matches_the_python_reference(monkeypatch, name, changes):

@@ -1,197 +1,148 @@
-"""Compiled per-sample kernels: the averaged plant's RK4 step and the current controller.
+"""Compiled per-sample kernels: the plants' steps and the current controller's step.
 
-The readable reference of each kernel is the Python implementation it mirrors
-(``plant.averaged.AveragedPlant.advance`` with ``plant.machine.current_derivative`` and
-``plant.bus``, ``control.current_loop.controller.CurrentController.step``); the kernels
-do the same arithmetic on plain floats, compiled by numba (``cache=True``: compiled
-once per machine into numba's on-disk cache next to this file, or ``$NUMBA_CACHE_DIR``).
-tests/test_kernels.py runs closed loops both ways and compares the trajectories.
+``kernels.c`` (beside this file) holds C versions of the per-sample work, each the same
+floating-point operations in the same order as its Python reference, which stays the
+readable definition:
 
-``enabled()`` says whether the plant and the controller use them: yes unless the
-environment sets ``PMSG_NMPC_COMPILED=0`` (then, and wherever a kernel does not apply,
-e.g. a load type of your own, the Python implementation runs).
+- ``averaged_advance``: ``plant.averaged.AveragedPlant.advance`` under PWM;
+- ``switching_advance``: ``plant.switching.SwitchingPlant.advance`` under PWM;
+- ``current_step``: ``control.current_loop.controller.CurrentController.step``.
 
-Cost (the project's 2-core VM): importing numba ≈ 0.2 s CPU per process; a kernel's
-first call in a fresh cache compiles it (≈ 2 s for both); later processes load them from
-the cache (≈ 20 ms).
+The objects call them when ``library()`` has them; tests/test_kernels.py runs closed
+loops and single steps both ways and compares. The source is compiled on first use with
+the system C compiler (the NMPC's: ``$CC``, else ``cc``, else ``gcc``) into the cache
+directory of the NMPC's solvers, under a hash of the source, the compiler and its flags,
+and loaded with ctypes; a build takes ≈ 0.3 s once per machine, a later process loads the
+library in ≈ 1 ms and imports nothing. Without a compiler, with a failing build or with
+``PMSG_NMPC_COMPILED=0`` in the environment, the Python implementations run (a failed
+build logs one warning).
 """
 
 from __future__ import annotations
 
-import math
+import contextlib
+import ctypes
+import functools
+import hashlib
+import logging
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
-import numba
-import numpy as np
+from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
 
-# Load kinds of ``averaged_advance``: i_L = v/R, a constant current, P/v (resistive
-# below the knee), as in ``plant.loads``.
+logger = logging.getLogger("pmsg_nmpc")
+
+SOURCE = Path(__file__).with_name("kernels.c")
+# No contraction into fused multiply-adds: the C code must round like Python does.
+CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
+
+# Load kinds (plant.loads): i_L = v/R, a constant current, P/v (resistive below the knee).
 LOAD_RESISTIVE, LOAD_CURRENT, LOAD_POWER = 0, 1, 2
 
-
-def enabled() -> bool:
-    """True unless ``PMSG_NMPC_COMPILED=0``: use the compiled kernels."""
-    return os.environ.get("PMSG_NMPC_COMPILED", "1") != "0"
-
-
-@numba.njit(cache=True)
-def _load_current(kind: int, value: float, v_knee: float, v_dc: float) -> float:
-    if kind == LOAD_RESISTIVE:
-        return v_dc / value
-    if kind == LOAD_CURRENT:
-        return value
-    if v_dc >= v_knee:
-        return value / v_dc
-    return value * v_dc / v_knee**2
-
-
-@numba.njit(cache=True)
-def _derivative(v, i_d, i_q, d_d, d_q, omega, i_load, r_s, L_d, L_q, lam, R, C):
-    v_d = 0.5 * d_d * v
-    v_q = 0.5 * d_q * v
-    di_d = (-r_s * i_d + omega * L_q * i_q + v_d) / L_d
-    di_q = (-r_s * i_q - omega * L_d * i_d - omega * lam + v_q) / L_q
-    i_bridge = -0.75 * (d_d * i_d + d_q * i_q)
-    dv = (i_bridge - v / R - i_load) / C
-    return dv, di_d, di_q
-
-
-@numba.njit(cache=True)
-def averaged_advance(
-    v: float,
-    i_d: float,
-    i_q: float,
-    d_d: float,
-    d_q: float,
-    omega: float,
-    load_kind: int,
-    load_value: float,
-    v_knee: float,
-    plant: np.ndarray,
-    dt: float,
-    substeps: int,
-) -> tuple[float, float, float]:
-    """(v_dc, i_d, i_q) after dt (s) of the averaged plant with the duties held: RK4 on
-    ``substeps`` steps; ``plant`` = (r_s, L_d, L_q, λ_m, R, C) in SI units."""
-    r_s, L_d, L_q, lam, R, C = plant[0], plant[1], plant[2], plant[3], plant[4], plant[5]
-    h = dt / substeps
-    for _ in range(substeps):
-        il = _load_current(load_kind, load_value, v_knee, v)
-        a0, a1, a2 = _derivative(v, i_d, i_q, d_d, d_q, omega, il, r_s, L_d, L_q, lam, R, C)
-        v1, d1, q1 = v + 0.5 * h * a0, i_d + 0.5 * h * a1, i_q + 0.5 * h * a2
-        il = _load_current(load_kind, load_value, v_knee, v1)
-        b0, b1, b2 = _derivative(v1, d1, q1, d_d, d_q, omega, il, r_s, L_d, L_q, lam, R, C)
-        v2, d2, q2 = v + 0.5 * h * b0, i_d + 0.5 * h * b1, i_q + 0.5 * h * b2
-        il = _load_current(load_kind, load_value, v_knee, v2)
-        c0, c1, c2 = _derivative(v2, d2, q2, d_d, d_q, omega, il, r_s, L_d, L_q, lam, R, C)
-        v3, d3, q3 = v + h * c0, i_d + h * c1, i_q + h * c2
-        il = _load_current(load_kind, load_value, v_knee, v3)
-        e0, e1, e2 = _derivative(v3, d3, q3, d_d, d_q, omega, il, r_s, L_d, L_q, lam, R, C)
-        v = v + h / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + e0)
-        i_d = i_d + h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + e1)
-        i_q = i_q + h / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + e2)
-    return v, i_d, i_q
-
-
-# Layout of the current controller's arrays (``CurrentController``):
-# gains: d_max, delay, then per axis j = 0 (d), 1 (q): a, b, hold, l_i, l_delta, T, k_i, k_u
-#   at 2 + 8 j ...; then the per-speed model at MODEL: Φ (4, row-major), Γ (4), e (2),
-#   D_u (4), D_x (4), v_0 (2).
-# state: prior (2), delta (2), d_applied (2).
+# Layout of the current controller's gain array: d_max, delay, then per axis j (d: 0,
+# q: 1) at GAIN_AXIS + 8 j: a, b, hold, l_i, l_delta, T, k_i, k_u; the per-speed model
+# at MODEL: Φ (4, row-major), Γ (4), e (2), D_u (4), D_x (4), v_0 (2).
 GAIN_AXIS = 2
 MODEL = 18
 N_GAINS = MODEL + 20
+# Rows the switching kernel reports per carrier period (start + at most 6 edges).
+MAX_EVENTS = 8
+
+_double, _int, _ptr = ctypes.c_double, ctypes.c_int, ctypes.c_void_p
+_SIGNATURES = {
+    "pmsg_averaged_advance": (None, [_ptr, _ptr, *[_double] * 3, _int, _double, _double,
+                                     _double, _int]),
+    "pmsg_switching_advance": (_int, [_ptr, _ptr, *[_double] * 4, _int, _double, _double,
+                                      _ptr]),
+    "pmsg_current_step": (None, [_ptr, _ptr, *[_double] * 5, _ptr]),
+}  # fmt: skip
 
 
-@numba.njit(cache=True)
-def current_step(
-    g: np.ndarray,
-    s: np.ndarray,
-    y0: float,
-    y1: float,
-    v_dc: float,
-    ref0: float,
-    ref1: float,
-) -> tuple[float, float, bool]:
-    """One ``CurrentController.step`` on the arrays ``g`` (gains and model, read) and
-    ``s`` (state, updated): (d_d, d_q, saturated)."""
-    d_max, delay = g[0], g[1]
-    a0, b0, hold0, li0, ld0, T0, ki0, ku0 = g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9]
-    a1, b1, hold1, li1 = g[10], g[11], g[12], g[13]
-    ld1, T1, ki1, ku1 = g[14], g[15], g[16], g[17]
-    m = MODEL
-    P00, P01, P10, P11 = g[m], g[m + 1], g[m + 2], g[m + 3]
-    G00, G01, G10, G11 = g[m + 4], g[m + 5], g[m + 6], g[m + 7]
-    e0, e1 = g[m + 8], g[m + 9]
-    U00, U01, U10, U11 = g[m + 10], g[m + 11], g[m + 12], g[m + 13]
-    X00, X01, X10, X11 = g[m + 14], g[m + 15], g[m + 16], g[m + 17]
-    w00, w01 = g[m + 18], g[m + 19]
-    half_vdc = 0.5 * max(v_dc, 1.0)
+def kernel_load(load_current: Callable[[float], float]) -> tuple[int, float, float] | None:
+    """(kind, value, knee) of the kernels' load when ``load_current`` is the ``current``
+    method of a load of ``plant.loads``, else None (a load the kernels do not know)."""
+    if getattr(load_current, "__name__", "") != "current":
+        return None
+    load = getattr(load_current, "__self__", None)
+    if type(load) is ConstantPowerLoad:
+        return LOAD_POWER, float(load.power), float(load.v_knee)
+    if type(load) is ResistiveLoad:
+        return LOAD_RESISTIVE, float(load.resistance), 0.0
+    if type(load) is ConstantCurrentLoad:
+        return LOAD_CURRENT, float(load.current_A), 0.0
+    return None
 
-    inn0, inn1 = y0 - s[0], y1 - s[1]
-    xf0, xf1 = s[0] + li0 * inn0, s[1] + li1 * inn1
-    dl0, dl1 = s[2] + ld0 * inn0, s[3] + ld1 * inn1
 
-    if delay != 0.0:
-        w0 = s[4] * half_vdc + e0
-        w1 = s[5] * half_vdc + e1
-        p0 = P00 * xf0 + P01 * xf1 + G00 * w0 + G01 * w1 + dl0
-        p1 = P10 * xf0 + P11 * xf1 + G10 * w0 + G11 * w1 + dl1
-        up0 = (p0 - a0 * xf0) / b0
-        up1 = (p1 - a1 * xf1) / b1
-        ue0 = ki0 * xf0 + ku0 * up0 + T0 * ref0
-        ue1 = ki1 * xf1 + ku1 * up1 + T1 * ref1
-    else:
-        p0, p1 = xf0, xf1
-        ue0 = ki0 * xf0 + T0 * ref0
-        ue1 = ki1 * xf1 + T1 * ref1
-    uc0 = ue0 - dl0 / b0
-    uc1 = ue1 - dl1 / b1
-    uh0 = hold0 * p0 - dl0 / b0
-    uh1 = hold1 * p1 - dl1 / b1
+def enabled() -> bool:
+    """True unless the environment sets ``PMSG_NMPC_COMPILED=0``."""
+    return os.environ.get("PMSG_NMPC_COMPILED", "1") != "0"
 
-    du0, du1 = uc0 - uh0, uc1 - uh1
-    h0 = U00 * uh0 + U01 * uh1 + X00 * p0
-    h0 += X01 * p1 + w00
-    h1 = U10 * uh0 + U11 * uh1 + X10 * p0
-    h1 += X11 * p1 + w01
-    g0 = U00 * du0 + U01 * du1
-    g1 = U10 * du0 + U11 * du1
-    v_limit = d_max * half_vdc
-    # The largest α in [0, 1] with |h + α g| ≤ v_limit (0 if h is on or outside it).
-    hh = h0 * h0 + h1 * h1
-    r2 = v_limit * v_limit
-    end0, end1 = h0 + g0, h1 + g1
-    if hh >= r2:
-        alpha = 0.0
-    elif end0 * end0 + end1 * end1 <= r2:
-        alpha = 1.0
-    else:
-        gg = g0 * g0 + g1 * g1
-        hg = h0 * g0 + h1 * g1
-        alpha = (-hg + math.sqrt(hg * hg + gg * (r2 - hh))) / gg
-    saturated = alpha < 1.0
-    if alpha > 0.0:
-        vd = h0 + alpha * g0
-        vq = h1 + alpha * g1
-    else:
-        vd = h0 + g0
-        vq = h1 + g1
-        magnitude = math.hypot(vd, vq)
-        saturated = magnitude > v_limit
-        if saturated:
-            vd *= v_limit / magnitude
-            vq *= v_limit / magnitude
-    d_d = vd / half_vdc
-    d_q = vq / half_vdc
 
-    s[2], s[3] = dl0, dl1
-    s[4], s[5] = d_d, d_q
-    if delay != 0.0:
-        s[0], s[1] = p0, p1
-    else:
-        w0 = d_d * half_vdc + e0
-        w1 = d_q * half_vdc + e1
-        s[0] = P00 * xf0 + P01 * xf1 + G00 * w0 + G01 * w1 + dl0
-        s[1] = P10 * xf0 + P11 * xf1 + G10 * w0 + G11 * w1 + dl1
-    return d_d, d_q, saturated
+def library() -> ctypes.CDLL | None:
+    """The compiled kernels, or None (then the Python implementations run)."""
+    return _load() if enabled() else None
+
+
+@functools.cache
+def _load() -> ctypes.CDLL | None:
+    from pmsg_nmpc.control.nmpc.codegen import cache_dir, find_compiler
+
+    compiler = find_compiler()
+    if compiler is None:
+        logger.warning("no C compiler: the plant and current-loop steps run in Python")
+        return None
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + repr((compiler, CFLAGS)).encode()).hexdigest()[:32]
+    directory = cache_dir()
+    target = directory / f"kernels_{key}.so"
+    try:
+        if not target.exists():
+            _build(compiler, directory, target)
+        lib = ctypes.CDLL(str(target))
+    except (OSError, subprocess.CalledProcessError) as exc:
+        detail = getattr(exc, "stderr", None) or exc
+        logger.warning("the kernels did not build (%s): steps run in Python", str(detail)[:500])
+        return None
+    for name, (restype, argtypes) in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = restype, argtypes
+    return lib
+
+
+def _build(compiler: str, directory: Path, target: Path) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    with _lock(directory / ".kernels.lock"):
+        if target.exists():  # built by another process while this one waited
+            return
+        logger.info("compiling the simulation kernels (once; cached in %s)", directory)
+        tmp = Path(tempfile.mkdtemp(prefix=".kernels-", dir=directory))
+        try:
+            so = tmp / "kernels.so"
+            subprocess.run(
+                [compiler, *CFLAGS, str(SOURCE), "-o", str(so), "-lm"],
+                check=True,
+                capture_output=True,
+                text=True,
+            )
+            os.replace(so, target)  # atomic: readers see no library or a whole one
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _lock(path: Path) -> Iterator[None]:
+    """Exclusive lock between processes: processes building at once build once."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if sys.platform != "win32":
+            import fcntl
+
+            fcntl.flock(fd, fcntl.LOCK_EX)  # released when fd is closed
+        yield
+    finally:
+        os.close(fd)

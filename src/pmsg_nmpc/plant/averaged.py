@@ -14,7 +14,6 @@ from pmsg_nmpc import kernels
 from pmsg_nmpc.params import BusParams, MachineParams
 from pmsg_nmpc.plant.bus import averaged_bridge_current, bus_voltage_derivative
 from pmsg_nmpc.plant.diode_bridge import DEFAULT_MAX_STEP, DiodeBridge
-from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
 from pmsg_nmpc.plant.machine import current_derivative
 from pmsg_nmpc.plant.rk4 import rk4
 
@@ -45,9 +44,12 @@ class AveragedPlant:
     def __init__(self, machine: MachineParams, bus: BusParams) -> None:
         self.machine = machine
         self.bus = bus
-        self._compiled = kernels.enabled()
+        lib = kernels.library()
+        self._advance_c = None if lib is None else lib.pmsg_averaged_advance
         m = machine
         self._constants = np.array([m.r_s, m.L_d, m.L_q, m.lambda_m, bus.R, bus.C])
+        self._x = np.zeros(3)
+        self._addresses = (self._constants.ctypes.data, self._x.ctypes.data)
 
     def advance(
         self,
@@ -68,41 +70,24 @@ class AveragedPlant:
         same code and result as the switching plant's gates-off mode.
 
         Under PWM, when ``load_current`` is the ``current`` method of one of the loads of
-        ``plant.loads``, the compiled ``kernels.averaged_advance`` does the same RK4 steps
-        (unless ``kernels.enabled()`` was false at construction); the code below is its
-        reference and runs for any other load.
+        ``plant.loads``, the compiled ``pmsg_averaged_advance`` (``pmsg_nmpc.kernels``)
+        does the same RK4 steps when the library was there at construction; the code
+        below is its reference and runs for any other load.
         """
         if not gates_on:
             bridge = DiodeBridge(self.machine, self.bus, self.gates_off_max_step)
             return np.array(bridge.advance(x, theta, omega_r, load_current, dt))
-        load = getattr(load_current, "__self__", None) if self._compiled else None
-        kind = _LOAD_KINDS.get(type(load)) if getattr(load_current, "__name__", "") == "current" else None
-        if kind is not None:
-            value, knee = _load_args(load)
-            return np.array(
-                kernels.averaged_advance(
-                    float(x[0]), float(x[1]), float(x[2]), float(d_dq[0]), float(d_dq[1]),
-                    float(omega_r), kind, value, knee, self._constants, float(dt), self.substeps,
-                )
-            )  # fmt: skip
+        load = kernels.kernel_load(load_current) if self._advance_c is not None else None
+        if load is not None:
+            constants, state = self._addresses
+            self._x[:] = x
+            self._advance_c(
+                constants, state, d_dq[0], d_dq[1], omega_r, *load, dt, self.substeps
+            )
+            return self._x.copy()
 
         def f(s: np.ndarray) -> np.ndarray:
             return averaged_derivative(s, d_dq, omega_r, load_current(s[0]), self.machine, self.bus)
 
         return rk4(f, np.asarray(x, dtype=float), dt, self.substeps)
 
-
-_LOAD_KINDS = {
-    ResistiveLoad: kernels.LOAD_RESISTIVE,
-    ConstantCurrentLoad: kernels.LOAD_CURRENT,
-    ConstantPowerLoad: kernels.LOAD_POWER,
-}
-
-
-def _load_args(load) -> tuple[float, float]:
-    """(value, knee) of a load for ``kernels.averaged_advance``."""
-    if isinstance(load, ResistiveLoad):
-        return float(load.resistance), 0.0
-    if isinstance(load, ConstantCurrentLoad):
-        return float(load.current_A), 0.0
-    return float(load.power), float(load.v_knee)

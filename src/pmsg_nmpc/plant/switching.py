@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pmsg_nmpc import kernels
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 from pmsg_nmpc.plant.diode_bridge import DiodeBridge, Mode
 
@@ -184,6 +185,18 @@ class SwitchingPlant:
         self._inv_C = 1.0 / bus.C
         self._inv_R = 1.0 / bus.R
         self._recording: _Recorder | None = None
+        # The compiled period (kernels.c, pmsg_switching_advance): its constants, the
+        # state it updates and the switching events it reports.
+        lib = kernels.library()
+        self._advance_c = None if lib is None else lib.pmsg_switching_advance
+        self._constants = np.array(
+            [self._inv_L_d, self._inv_L_q, self._r_s, self._L_q, self._L_d, self._lambda_m,
+             self._inv_C, self._inv_R, self.period, self.dead_time, self.max_step]
+        )  # fmt: skip
+        self._x = np.zeros(3)
+        self._events = np.zeros((kernels.MAX_EVENTS, 8))
+        self._addresses = (self._constants.ctypes.data, self._x.ctypes.data)
+        self._events_address = self._events.ctypes.data
 
     # ----------------------------------------------------------------- recording
     @property
@@ -245,6 +258,9 @@ class SwitchingPlant:
             )
         if not gates_on:
             return self._advance_gates_off(x, theta, omega_r, load_current, T)
+        load = kernels.kernel_load(load_current) if self._advance_c is not None else None
+        if load is not None:
+            return self._advance_compiled(x, d_dq, float(theta), float(omega_r), load)
         v = float(x[0])
         i_d = float(x[1])
         i_q = float(x[2])
@@ -331,6 +347,24 @@ class SwitchingPlant:
         if rec is not None:
             rec.end_period(T, theta + omega * T, v, i_d, i_q)
         return np.array([v, i_d, i_q])
+
+    def _advance_compiled(self, x, d_dq, theta, omega, load) -> np.ndarray:
+        """``advance`` under PWM by the compiled kernel (the code above is its reference);
+        the recorder gets the same calls from the events the kernel reports."""
+        constants, state = self._addresses
+        self._x[:] = x
+        n = self._advance_c(  # type: ignore[misc]
+            constants, state, d_dq[0], d_dq[1], theta, omega, *load, self._events_address
+        )
+        rec = self._recording
+        if rec is not None:
+            rows = self._events[:n].tolist()
+            _, _, v, i_d, i_q, *legs = rows[0]
+            rec.begin_period(theta, omega, v, i_d, i_q, [int(s) for s in legs])
+            for t, angle, v, i_d, i_q, s_a, s_b, s_c in rows[1:]:
+                rec.add(t, angle, v, i_d, i_q, (int(s_a), int(s_b), int(s_c)))
+            rec.end_period(self.period, theta + omega * self.period, *self._x.tolist())
+        return self._x.copy()
 
     def _advance_gates_off(
         self,

@@ -21,13 +21,14 @@ Structure, per sample k with the measured currents i(k):
 
 Design (``design.design_current_loop``) runs once: LMI disk pole placement (cvxpy) and
 the regulator equations; the controller's ``step`` uses plain floats and cached 2×2
-matrices. ``step`` runs the compiled ``pmsg_nmpc.kernels.current_step`` (the same
-arithmetic on arrays, ≈ 30× faster) unless ``kernels.enabled()`` is false at
-construction; ``_step_python`` below is its readable reference.
+matrices. ``step`` runs the compiled ``pmsg_current_step`` of ``pmsg_nmpc.kernels`` (the same
+arithmetic in C, ≈ 30× faster) when ``kernels.library()`` has it at construction;
+``_step_python`` below is its readable reference.
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numpy as np
@@ -69,8 +70,10 @@ class CurrentController:
         self._k_i = (float(ax[0].K[0, 0]), float(ax[1].K[0, 0]))
         self._k_u = (float(ax[0].K[0, 1]), float(ax[1].K[0, 1])) if self.delay else (0.0, 0.0)
         self._omega_cached: float | None = None
-        self._compiled = kernels.enabled()
-        # The compiled step's gains (and the per-speed model, filled by _model) and state.
+        # The compiled step (kernels.current_step) reads the gains and the per-speed model
+        # (filled by _model) from one array and updates the state array in place.
+        lib = kernels.library()
+        self._step_c = None if lib is None else lib.pmsg_current_step
         self._gains = np.zeros(kernels.N_GAINS)
         self._gains[:2] = self._d_max, float(self.delay)
         for j in range(2):
@@ -80,6 +83,9 @@ class CurrentController:
                 self._T[j], self._k_i[j], self._k_u[j],
             )  # fmt: skip
         self._state = np.zeros(6)
+        self._out = (ctypes.c_double * 3)()
+        self._addresses = (self._gains.ctypes.data, self._state.ctypes.data)
+        self._out_address = ctypes.addressof(self._out)
         self.reset()
 
     def reset(self, i_dq=(0.0, 0.0), d_dq=(0.0, 0.0)) -> None:
@@ -104,20 +110,16 @@ class CurrentController:
 
     def step(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref) -> tuple[float, float]:
         """Duty (d_d, d_q) for the measured currents (A), bus voltage (V), speed (rad/s)."""
-        if not self._compiled:
+        if self._step_c is None:
             return self._step_python(i_dq_measured, v_dc, omega_r, i_dq_ref)
         if omega_r != self._omega_cached:
             self._model(omega_r)
-        d_d, d_q, self.saturated = kernels.current_step(
-            self._gains,
-            self._state,
-            float(i_dq_measured[0]),
-            float(i_dq_measured[1]),
-            float(v_dc),
-            float(i_dq_ref[0]),
-            float(i_dq_ref[1]),
-        )
-        return d_d, d_q
+        g, st = self._addresses
+        y, ref = i_dq_measured, i_dq_ref
+        self._step_c(g, st, y[0], y[1], v_dc, ref[0], ref[1], self._out_address)
+        out = self._out
+        self.saturated = out[2] != 0.0
+        return out[0], out[1]
 
     def _step_python(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref):
         """The reference of ``kernels.current_step``: ``step`` in Python on lists."""

@@ -1,0 +1,363 @@
+/* Per-sample kernels of the closed loop, compiled once into the package's cache and
+ * called through ctypes (pmsg_nmpc/kernels.py).
+ *
+ * Each function does the floating-point operations of its Python reference in the same
+ * order (compiled without contraction into fused multiply-adds, -ffp-contract=off), so
+ * the trajectories agree with the references to rounding, usually bit for bit:
+ *   pmsg_averaged_advance   plant/averaged.py   AveragedPlant.advance (RK4 of
+ *                           plant/machine.py current_derivative and plant/bus.py)
+ *   pmsg_switching_advance  plant/switching.py  SwitchingPlant.advance under PWM
+ *   pmsg_current_step       control/current_loop/controller.py  CurrentController.step
+ * The load is one of plant/loads.py: kind 0 resistive (value = R), 1 constant current
+ * (value = I), 2 constant power (value = P, knee = v_knee).
+ */
+#include <math.h>
+
+static double load_current(int kind, double value, double knee, double v) {
+    if (kind == 0) return v / value;
+    if (kind == 1) return value;
+    if (v >= knee) return value / v;
+    return value * v / (knee * knee);
+}
+
+/* ------------------------------------------------------------------ averaged plant */
+
+/* plant = (r_s, L_d, L_q, lambda_m, R, C). */
+static void averaged_derivative(const double *p, double v, double i_d, double i_q, double d_d,
+                                double d_q, double omega, double i_load, double *dx) {
+    double v_d = 0.5 * d_d * v, v_q = 0.5 * d_q * v;
+    dx[1] = (-p[0] * i_d + omega * p[2] * i_q + v_d) / p[1];
+    dx[2] = (-p[0] * i_q - omega * p[1] * i_d - omega * p[3] + v_q) / p[2];
+    double i_bridge = -0.75 * (d_d * i_d + d_q * i_q);
+    dx[0] = (i_bridge - v / p[4] - i_load) / p[5];
+}
+
+/* x = (v_dc, i_d, i_q), replaced by the state after dt with the duties held. */
+void pmsg_averaged_advance(const double *plant, double *x, double d_d, double d_q,
+                           double omega, int load_kind, double load_value, double v_knee,
+                           double dt, int substeps) {
+    double h = dt / substeps;
+    double s[3] = {x[0], x[1], x[2]};
+    for (int n = 0; n < substeps; n++) {
+        double k1[3], k2[3], k3[3], k4[3], y[3];
+        averaged_derivative(plant, s[0], s[1], s[2], d_d, d_q, omega,
+                            load_current(load_kind, load_value, v_knee, s[0]), k1);
+        for (int j = 0; j < 3; j++) y[j] = s[j] + 0.5 * h * k1[j];
+        averaged_derivative(plant, y[0], y[1], y[2], d_d, d_q, omega,
+                            load_current(load_kind, load_value, v_knee, y[0]), k2);
+        for (int j = 0; j < 3; j++) y[j] = s[j] + 0.5 * h * k2[j];
+        averaged_derivative(plant, y[0], y[1], y[2], d_d, d_q, omega,
+                            load_current(load_kind, load_value, v_knee, y[0]), k3);
+        for (int j = 0; j < 3; j++) y[j] = s[j] + h * k3[j];
+        averaged_derivative(plant, y[0], y[1], y[2], d_d, d_q, omega,
+                            load_current(load_kind, load_value, v_knee, y[0]), k4);
+        for (int j = 0; j < 3; j++)
+            s[j] = s[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+    }
+    x[0] = s[0];
+    x[1] = s[1];
+    x[2] = s[2];
+}
+
+/* ----------------------------------------------------------------- switching plant */
+
+#define SQRT3_2 0.8660254037844386 /* math.sqrt(3.0) / 2.0 */
+#define INV_SQRT3 0.5773502691896258 /* 1.0 / math.sqrt(3.0) */
+#define TWO_PI_3 2.0943951023931953 /* 2.0 * math.pi / 3.0 */
+
+/* sw = (1/L_d, 1/L_q, r_s, L_q, L_d, lambda_m, 1/C, 1/R, period, dead_time, max_step). */
+static void switching_integrate(const double *sw, double *x, double theta0, double omega,
+                                double t0, double t1, double S_alpha, double S_beta,
+                                int kind, double value, double knee) {
+    double inv_L_d = sw[0], inv_L_q = sw[1], r_s = sw[2];
+    double wLq = omega * sw[3], wLd = omega * sw[4], w_lam = omega * sw[5];
+    double inv_C = sw[6], inv_R = sw[7];
+    double v = x[0], i_d = x[1], i_q = x[2];
+    double span = t1 - t0;
+    int n = (int)ceil(span / sw[10] - 1e-9);
+    if (n < 1) n = 1;
+    double h = span / n, half = 0.5 * h, sixth = h / 6.0;
+    if (!(S_alpha != 0.0 || S_beta != 0.0)) {
+        for (int k = 0; k < n; k++) {
+            double k1v = -(v * inv_R + load_current(kind, value, knee, v)) * inv_C;
+            double k1d = (-r_s * i_d + wLq * i_q) * inv_L_d;
+            double k1q = (-r_s * i_q - wLd * i_d - w_lam) * inv_L_q;
+            double v2 = v + half * k1v, d2 = i_d + half * k1d, q2 = i_q + half * k1q;
+            double k2v = -(v2 * inv_R + load_current(kind, value, knee, v2)) * inv_C;
+            double k2d = (-r_s * d2 + wLq * q2) * inv_L_d;
+            double k2q = (-r_s * q2 - wLd * d2 - w_lam) * inv_L_q;
+            double v3 = v + half * k2v, d3 = i_d + half * k2d, q3 = i_q + half * k2q;
+            double k3v = -(v3 * inv_R + load_current(kind, value, knee, v3)) * inv_C;
+            double k3d = (-r_s * d3 + wLq * q3) * inv_L_d;
+            double k3q = (-r_s * q3 - wLd * d3 - w_lam) * inv_L_q;
+            double v4 = v + h * k3v, d4 = i_d + h * k3d, q4 = i_q + h * k3q;
+            double k4v = -(v4 * inv_R + load_current(kind, value, knee, v4)) * inv_C;
+            double k4d = (-r_s * d4 + wLq * q4) * inv_L_d;
+            double k4q = (-r_s * q4 - wLd * d4 - w_lam) * inv_L_q;
+            v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v);
+            i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d);
+            i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q);
+        }
+    } else {
+        double angle = theta0 + omega * t0;
+        double c0 = cos(angle), s0 = sin(angle);
+        for (int k = 0; k < n; k++) {
+            double cm = cos(angle + omega * half), sm = sin(angle + omega * half);
+            angle += omega * h;
+            double c1 = cos(angle), s1 = sin(angle);
+            double Sd0 = S_alpha * c0 + S_beta * s0, Sq0 = S_beta * c0 - S_alpha * s0;
+            double Sdm = S_alpha * cm + S_beta * sm, Sqm = S_beta * cm - S_alpha * sm;
+            double Sd1 = S_alpha * c1 + S_beta * s1, Sq1 = S_beta * c1 - S_alpha * s1;
+            double k1v = (-0.75 * (Sd0 * i_d + Sq0 * i_q) - v * inv_R
+                          - load_current(kind, value, knee, v)) * inv_C;
+            double k1d = (-r_s * i_d + wLq * i_q + 0.5 * v * Sd0) * inv_L_d;
+            double k1q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * Sq0) * inv_L_q;
+            double v2 = v + half * k1v, d2 = i_d + half * k1d, q2 = i_q + half * k1q;
+            double k2v = (-0.75 * (Sdm * d2 + Sqm * q2) - v2 * inv_R
+                          - load_current(kind, value, knee, v2)) * inv_C;
+            double k2d = (-r_s * d2 + wLq * q2 + 0.5 * v2 * Sdm) * inv_L_d;
+            double k2q = (-r_s * q2 - wLd * d2 - w_lam + 0.5 * v2 * Sqm) * inv_L_q;
+            double v3 = v + half * k2v, d3 = i_d + half * k2d, q3 = i_q + half * k2q;
+            double k3v = (-0.75 * (Sdm * d3 + Sqm * q3) - v3 * inv_R
+                          - load_current(kind, value, knee, v3)) * inv_C;
+            double k3d = (-r_s * d3 + wLq * q3 + 0.5 * v3 * Sdm) * inv_L_d;
+            double k3q = (-r_s * q3 - wLd * d3 - w_lam + 0.5 * v3 * Sqm) * inv_L_q;
+            double v4 = v + h * k3v, d4 = i_d + h * k3d, q4 = i_q + h * k3q;
+            double k4v = (-0.75 * (Sd1 * d4 + Sq1 * q4) - v4 * inv_R
+                          - load_current(kind, value, knee, v4)) * inv_C;
+            double k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1) * inv_L_d;
+            double k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1) * inv_L_q;
+            v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v);
+            i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d);
+            i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q);
+            c0 = c1;
+            s0 = s1;
+        }
+    }
+    x[0] = v;
+    x[1] = i_d;
+    x[2] = i_q;
+}
+
+typedef struct {
+    double t;
+    int leg, target;
+} Edge;
+
+/* Python's tuple order of (t, leg, target). */
+static int edge_less(const Edge *a, const Edge *b) {
+    if (a->t != b->t) return a->t < b->t;
+    if (a->leg != b->leg) return a->leg < b->leg;
+    return a->target < b->target;
+}
+
+static void edge_sort(Edge *e, int n) {
+    for (int i = 1; i < n; i++) {
+        Edge key = e[i];
+        int j = i - 1;
+        while (j >= 0 && edge_less(&key, &e[j])) {
+            e[j + 1] = e[j];
+            j--;
+        }
+        e[j + 1] = key;
+    }
+}
+
+static double phase_current(double i_d, double i_q, double angle, int leg) {
+    double shifted = leg < 2 ? angle - leg * TWO_PI_3 : angle + TWO_PI_3;
+    return i_d * cos(shifted) - i_q * sin(shifted);
+}
+
+/* One carrier period under PWM; x = (v_dc, i_d, i_q) replaced by the state at its end.
+ * events (rows of 8: t, theta, v, i_d, i_q, S_a, S_b, S_c; at most 7 rows) gets the
+ * period's start and every change of the leg states, as SwitchingPlant records them;
+ * returns the number of rows. */
+int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
+                           double theta, double omega, int kind, double value, double knee,
+                           double *events) {
+    double T = sw[8], dead = sw[9];
+    double theta_mid = theta + 0.5 * omega * T;
+    double c = cos(theta_mid), s = sin(theta_mid);
+    double c_b = -0.5 * c + SQRT3_2 * s, s_b = -0.5 * s - SQRT3_2 * c;
+    double c_c = -0.5 * c - SQRT3_2 * s, s_c = -0.5 * s + SQRT3_2 * c;
+    double duties[3] = {d_d * c - d_q * s, d_d * c_b - d_q * s_b, d_d * c_c - d_q * s_c};
+    int legs[3] = {-1, -1, -1};
+    Edge edges[6], delayed[6];
+    int n_edges = 0, n_delayed = 0, n_events = 0;
+    double quarter = 0.25 * T;
+    for (int k = 0; k < 3; k++) {
+        double dk = duties[k];
+        if (dk >= 1.0) {
+            legs[k] = 1;
+        } else if (dk > -1.0) {
+            double t_on = (1.0 - dk) * quarter;
+            edges[n_edges++] = (Edge){t_on, k, 1};
+            edges[n_edges++] = (Edge){T - t_on, k, -1};
+        }
+    }
+    edge_sort(edges, n_edges);
+#define EVENT(tt)                                                                 \
+    do {                                                                          \
+        double *r = events + 8 * n_events++;                                      \
+        r[0] = (tt);                                                              \
+        r[1] = theta + omega * (tt);                                              \
+        r[2] = x[0];                                                              \
+        r[3] = x[1];                                                              \
+        r[4] = x[2];                                                              \
+        r[5] = legs[0];                                                           \
+        r[6] = legs[1];                                                           \
+        r[7] = legs[2];                                                           \
+    } while (0)
+    EVENT(0.0);
+    events[1] = theta; /* the start's angle as given (theta + omega * 0 == theta) */
+    double t = 0.0;
+    int j = 0;
+    for (;;) {
+        double t_next;
+        int leg, target, from_delayed = 0;
+        if (j < n_edges) {
+            t_next = edges[j].t;
+            leg = edges[j].leg;
+            target = edges[j].target;
+        } else {
+            t_next = T;
+            leg = -1;
+            target = 0;
+        }
+        if (n_delayed > 0 && delayed[0].t < t_next) {
+            t_next = delayed[0].t;
+            leg = delayed[0].leg;
+            target = delayed[0].target;
+            from_delayed = 1;
+        }
+        if (t_next >= T) {
+            t_next = T;
+            leg = -1;
+        }
+        if (t_next > t) {
+            double S_alpha = (2.0 * legs[0] - legs[1] - legs[2]) / 3.0;
+            double S_beta = (legs[1] - legs[2]) * INV_SQRT3;
+            switching_integrate(sw, x, theta, omega, t, t_next, S_alpha, S_beta, kind, value,
+                                knee);
+            t = t_next;
+        }
+        if (leg < 0) break;
+        if (from_delayed) {
+            for (int k = 1; k < n_delayed; k++) delayed[k - 1] = delayed[k];
+            n_delayed--;
+            legs[leg] = target;
+        } else {
+            j++;
+            if (dead > 0.0) {
+                int kept = 0;
+                for (int k = 0; k < n_delayed; k++)
+                    if (delayed[k].leg != leg) delayed[kept++] = delayed[k];
+                n_delayed = kept;
+                double i_x = phase_current(x[1], x[2], theta + omega * t, leg);
+                int against = (target > 0 && i_x > 0.0) || (target < 0 && i_x < 0.0);
+                if (against) {
+                    if (t + dead < T) {
+                        delayed[n_delayed++] = (Edge){t + dead, leg, target};
+                        edge_sort(delayed, n_delayed);
+                    }
+                    continue;
+                }
+            }
+            legs[leg] = target;
+        }
+        EVENT(t);
+    }
+#undef EVENT
+    return n_events;
+}
+
+/* ------------------------------------------------------------- current controller */
+
+/* g: d_max, delay, per axis j (at 2 + 8 j): a, b, hold, l_i, l_delta, T, k_i, k_u; at 18
+ * the per-speed model: Phi (4, row-major), Gamma (4), e (2), D_u (4), D_x (4), v_0 (2).
+ * s: prior (2), delta (2), d_applied (2), updated. out: d_d, d_q, saturated (0 or 1). */
+void pmsg_current_step(const double *g, double *s, double y0, double y1, double v_dc,
+                       double ref0, double ref1, double *out) {
+    double d_max = g[0], delay = g[1];
+    double a0 = g[2], b0 = g[3], hold0 = g[4], li0 = g[5], ld0 = g[6], T0 = g[7];
+    double ki0 = g[8], ku0 = g[9];
+    double a1 = g[10], b1 = g[11], hold1 = g[12], li1 = g[13], ld1 = g[14], T1 = g[15];
+    double ki1 = g[16], ku1 = g[17];
+    const double *m = g + 18;
+    double P00 = m[0], P01 = m[1], P10 = m[2], P11 = m[3];
+    double G00 = m[4], G01 = m[5], G10 = m[6], G11 = m[7];
+    double e0 = m[8], e1 = m[9];
+    double U00 = m[10], U01 = m[11], U10 = m[12], U11 = m[13];
+    double X00 = m[14], X01 = m[15], X10 = m[16], X11 = m[17];
+    double w00 = m[18], w01 = m[19];
+    double half_vdc = 0.5 * (1.0 > v_dc ? 1.0 : v_dc); /* Python max(v_dc, 1.0), NaN too */
+
+    double inn0 = y0 - s[0], inn1 = y1 - s[1];
+    double xf0 = s[0] + li0 * inn0, xf1 = s[1] + li1 * inn1;
+    double dl0 = s[2] + ld0 * inn0, dl1 = s[3] + ld1 * inn1;
+    double p0, p1, ue0, ue1;
+    if (delay != 0.0) {
+        double w0 = s[4] * half_vdc + e0, w1 = s[5] * half_vdc + e1;
+        p0 = P00 * xf0 + P01 * xf1 + G00 * w0 + G01 * w1 + dl0;
+        p1 = P10 * xf0 + P11 * xf1 + G10 * w0 + G11 * w1 + dl1;
+        double up0 = (p0 - a0 * xf0) / b0, up1 = (p1 - a1 * xf1) / b1;
+        ue0 = ki0 * xf0 + ku0 * up0 + T0 * ref0;
+        ue1 = ki1 * xf1 + ku1 * up1 + T1 * ref1;
+    } else {
+        p0 = xf0;
+        p1 = xf1;
+        ue0 = ki0 * xf0 + T0 * ref0;
+        ue1 = ki1 * xf1 + T1 * ref1;
+    }
+    double uc0 = ue0 - dl0 / b0, uc1 = ue1 - dl1 / b1;
+    double uh0 = hold0 * p0 - dl0 / b0, uh1 = hold1 * p1 - dl1 / b1;
+    double du0 = uc0 - uh0, du1 = uc1 - uh1;
+    double h0 = U00 * uh0 + U01 * uh1 + X00 * p0;
+    h0 += X01 * p1 + w00;
+    double h1 = U10 * uh0 + U11 * uh1 + X10 * p0;
+    h1 += X11 * p1 + w01;
+    double g0 = U00 * du0 + U01 * du1, g1 = U10 * du0 + U11 * du1;
+    double v_limit = d_max * half_vdc;
+    /* The largest alpha in [0, 1] with |h + alpha g| <= v_limit (0 if h is outside). */
+    double hh = h0 * h0 + h1 * h1, r2 = v_limit * v_limit, alpha;
+    double end0 = h0 + g0, end1 = h1 + g1;
+    if (hh >= r2) {
+        alpha = 0.0;
+    } else if (end0 * end0 + end1 * end1 <= r2) {
+        alpha = 1.0;
+    } else {
+        double gg = g0 * g0 + g1 * g1, hg = h0 * g0 + h1 * g1;
+        alpha = (-hg + sqrt(hg * hg + gg * (r2 - hh))) / gg;
+    }
+    int saturated = alpha < 1.0;
+    double vd, vq;
+    if (alpha > 0.0) {
+        vd = h0 + alpha * g0;
+        vq = h1 + alpha * g1;
+    } else {
+        vd = h0 + g0;
+        vq = h1 + g1;
+        double magnitude = hypot(vd, vq);
+        saturated = magnitude > v_limit;
+        if (saturated) {
+            vd *= v_limit / magnitude;
+            vq *= v_limit / magnitude;
+        }
+    }
+    double d_d = vd / half_vdc, d_q = vq / half_vdc;
+    s[2] = dl0;
+    s[3] = dl1;
+    s[4] = d_d;
+    s[5] = d_q;
+    if (delay != 0.0) {
+        s[0] = p0;
+        s[1] = p1;
+    } else {
+        double w0 = d_d * half_vdc + e0, w1 = d_q * half_vdc + e1;
+        s[0] = P00 * xf0 + P01 * xf1 + G00 * w0 + G01 * w1 + dl0;
+        s[1] = P10 * xf0 + P11 * xf1 + G10 * w0 + G11 * w1 + dl1;
+    }
+    out[0] = d_d;
+    out[1] = d_q;
+    out[2] = saturated;
+}
