@@ -66,6 +66,15 @@ def level_windows(result: SimResult) -> list[tuple[float, float]]:
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
+def switching_windows(
+    event_times: tuple[float, ...], duration: float
+) -> list[tuple[float, float]]:
+    """(start, end) (s) of the windows the switching metrics read: the last
+    ``STEADY_WINDOW_S`` of each load level (``switching_metrics``)."""
+    edges = [0.0, *(t for t in event_times if t < duration), duration]
+    return [(max(a, b - STEADY_WINDOW_S), b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
 def _reached(result: SimResult, end: float) -> bool:
     """True if the run's samples cover [.., end) (it did not end before ``end``)."""
     t, dt = result["t"], result.T_s_inner
@@ -198,7 +207,7 @@ def switching_metrics(record, start: float, end: float) -> dict:
     switching record of the run. Both are null where the window has no PWM period (the
     gates were off) or less than one electrical period of record.
     """
-    lo = max(start, end - STEADY_WINDOW_S)
+    lo = max(start, end - STEADY_WINDOW_S)  # one of switching_windows
     rip = record.ripple
     per = (rip.t >= lo) & (rip.t < end)
     wf = record.waveform

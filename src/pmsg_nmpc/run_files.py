@@ -22,8 +22,11 @@ if TYPE_CHECKING:
     from pmsg_nmpc.plant.switching import SwitchingRecord
 
 
-def run_with_progress(scenario: Scenario, console: Console) -> SimResult:
-    """Run the scenario; a progress bar appears once the run has taken over a second."""
+def run_with_progress(
+    scenario: Scenario, console: Console, waveform_window: tuple[float, float] | None = None
+) -> SimResult:
+    """Run the scenario; a progress bar appears once the run has taken over a second.
+    The switching model also records ``waveform_window`` (s, s)."""
     with Progress(
         TextColumn(f"[bold]{scenario.name}[/] ({scenario.model})"),
         BarColumn(),
@@ -41,7 +44,7 @@ def run_with_progress(scenario: Scenario, console: Console) -> SimResult:
                 bar.update(task, completed=fraction, visible=True)
                 bar.refresh()
 
-        return run_scenario(scenario, progress=progress)
+        return run_scenario(scenario, progress=progress, waveform_window=waveform_window)
 
 
 def figure_writers(result: SimResult, scenario: Scenario) -> dict:
@@ -180,7 +183,7 @@ def run_and_write(
     check_target(out_dir)
     console = Console(stderr=False)
     wall0 = time.perf_counter()
-    result = run_with_progress(scenario, console)
+    result = run_with_progress(scenario, console, waveform_window)
     metrics = compute_metrics(result, scenario.plant_machine, scenario.plant_bus)
     metrics["wall_time_s"] = time.perf_counter() - wall0  # whole run: design, build, sim
     metrics["scenario"] = scenario.name

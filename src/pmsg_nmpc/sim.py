@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, cast
 
@@ -89,7 +89,9 @@ class Plant(Protocol):
 class RecordingPlant(Plant, Protocol):
     """A plant that can keep every switching interval of a window (the switching model)."""
 
-    def start_recording(self, t_start: float) -> None: ...
+    def start_recording(
+        self, t_start: float, windows: Sequence[tuple[float, float]] | None = None
+    ) -> None: ...
 
     def stop_recording(self) -> SwitchingRecord: ...
 
@@ -185,6 +187,7 @@ def simulate(
     load_observer: LoadObserver | None = None,
     protection: Protection | None = None,
     start_v_dc: float | None = None,
+    record_windows: Sequence[tuple[float, float]] | None = None,
 ) -> SimResult:
     """Run the closed loop for ``duration`` (s) after the discarded pre-rolls.
 
@@ -194,7 +197,8 @@ def simulate(
 
     ``speed_rpm(t)`` gives the mechanical speed (rpm); ``progress(fraction)`` is called
     now and then with the fraction of the run done. With ``record_switching`` the plant
-    (then a ``RecordingPlant``) keeps every switching interval of the run.
+    (then a ``RecordingPlant``) keeps every switching interval of the run, or with
+    ``record_windows`` ((start, end) in s) those of the carrier periods that overlap them.
 
     The controllers see what ``sensors`` report (None: the true signals). Without a
     load-current sensor, ``load_observer`` estimates i_L for the outer controller from the
@@ -297,7 +301,7 @@ def simulate(
         if load_observer is not None:
             load_observer.update(v_m, i_dq_m, d_apply)
         if k == 0 and record_switching:
-            cast(RecordingPlant, plant).start_recording(0.0)
+            cast(RecordingPlant, plant).start_recording(0.0, record_windows)
         if k >= 0:
             data[k] = (
                 t, v_dc, e_int, i_d, i_q, i_ref[0], i_ref[1], d_apply[0], d_apply[1],

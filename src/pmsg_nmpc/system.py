@@ -15,6 +15,7 @@ from pmsg_nmpc.control.outer import OuterController, make_outer_controller
 from pmsg_nmpc.control.protection import Protection
 from pmsg_nmpc.disk_cache import cached
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
+from pmsg_nmpc.metrics import switching_windows
 from pmsg_nmpc.params import MachineParams
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.scenario import Scenario
@@ -103,6 +104,7 @@ def run_scenario(
     scenario: Scenario,
     controller: str | None = None,
     progress: Callable[[float], None] | None = None,
+    waveform_window: tuple[float, float] | None = None,
 ) -> SimResult:
     """Simulate the scenario in closed loop.
 
@@ -110,7 +112,9 @@ def run_scenario(
     (``machine``, ``bus``), the plant from what it is (``plant_machine``, ``plant_bus``);
     the controllers see what the scenario's sensors report.
 
-    On the switching model every switching interval is recorded (``SimResult.switching``).
+    On the switching model the switching intervals are recorded (``SimResult.switching``)
+    over the windows the metrics read (``metrics.switching_windows``) and over
+    ``waveform_window`` (s, s): the record's memory is that of these windows.
     A first load the machine cannot deliver raises ``InfeasibleOperatingPoint`` before
     the run.
     """
@@ -132,6 +136,10 @@ def run_scenario(
         T_s_inner=scenario.current_loop.T_s,
         progress=progress,
         record_switching=scenario.model == "switching",
+        record_windows=[
+            *switching_windows(scenario.load.event_times, scenario.duration),
+            *([waveform_window] if waveform_window is not None else []),
+        ],
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
         load_observer=observer,
         protection=Protection(scenario.protection, machine, bus, T_s),

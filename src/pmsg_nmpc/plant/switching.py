@@ -35,7 +35,7 @@ current clamping at zero during the gap (discontinuous conduction) is not modell
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -204,12 +204,17 @@ class SwitchingPlant:
         """True between :meth:`start_recording` and :meth:`stop_recording`."""
         return self._recording is not None
 
-    def start_recording(self, t_start: float) -> None:
+    def start_recording(
+        self, t_start: float, windows: Sequence[tuple[float, float]] | None = None
+    ) -> None:
         """Keep every switching interval from now on; ``t_start`` (s) is the current time.
 
-        The plant's clock then advances by one period per :meth:`advance`.
+        The plant's clock then advances by one period per :meth:`advance`. With
+        ``windows`` ((start, end) in s), only the carrier periods that overlap one of
+        them are kept (whole periods: the record's rows in [start, end] are those of a
+        full recording), so the memory is that of the windows, not of the run.
         """
-        self._recording = _Recorder(float(t_start))
+        self._recording = _Recorder(float(t_start), windows)
 
     def stop_recording(self) -> SwitchingRecord:
         """End the recording window and return its waveform and per-period ripple."""
@@ -256,11 +261,12 @@ class SwitchingPlant:
             raise ParameterError(
                 f"dt = {dt!r}: the switching plant advances one carrier period, 1/f_sw = {T!r} s"
             )
+        rec = self._period_recorder()
         if not gates_on:
-            return self._advance_gates_off(x, theta, omega_r, load_current, T)
+            return self._advance_gates_off(x, theta, omega_r, load_current, T, rec)
         load = kernels.kernel_load(load_current) if self._advance_c is not None else None
         if load is not None:
-            return self._advance_compiled(x, d_dq, float(theta), float(omega_r), load)
+            return self._advance_compiled(x, d_dq, float(theta), float(omega_r), load, rec)
         v = float(x[0])
         i_d = float(x[1])
         i_q = float(x[2])
@@ -293,7 +299,6 @@ class SwitchingPlant:
                 edges.append((T - t_on, k, -1))
         edges.sort()
 
-        rec = self._recording
         if rec is not None:
             rec.begin_period(theta, omega, v, i_d, i_q, legs)
 
@@ -348,7 +353,16 @@ class SwitchingPlant:
             rec.end_period(T, theta + omega * T, v, i_d, i_q)
         return np.array([v, i_d, i_q])
 
-    def _advance_compiled(self, x, d_dq, theta, omega, load) -> np.ndarray:
+    def _period_recorder(self) -> _Recorder | None:
+        """The recorder if it keeps the period that starts now, else None (and a recorder
+        that skips it moves its clock on by one period)."""
+        rec = self._recording
+        if rec is not None and not rec.wants(self.period):
+            rec.t_period += self.period
+            return None
+        return rec
+
+    def _advance_compiled(self, x, d_dq, theta, omega, load, rec) -> np.ndarray:
         """``advance`` under PWM by the compiled kernel (the code above is its reference);
         the recorder gets the same calls from the events the kernel reports."""
         constants, state = self._addresses
@@ -356,7 +370,6 @@ class SwitchingPlant:
         n = self._advance_c(  # type: ignore[misc]
             constants, state, d_dq[0], d_dq[1], theta, omega, *load, self._events_address
         )
-        rec = self._recording
         if rec is not None:
             rows = self._events[:n].tolist()
             _, _, v, i_d, i_q, *legs = rows[0]
@@ -373,12 +386,12 @@ class SwitchingPlant:
         omega_r: float,
         load_current: Callable[[float], float],
         T: float,
+        rec: _Recorder | None,
     ) -> np.ndarray:
         """One carrier period with every gate off (diode rectifier)."""
         theta = float(theta)
         omega = float(omega_r)
         bridge = DiodeBridge(self.machine, self.bus, self.max_step)
-        rec = self._recording
         if rec is None:
             return np.array(bridge.advance(x, theta, omega, load_current, T))
 
@@ -509,8 +522,9 @@ def _phase_current(i_d: float, i_q: float, angle: float, leg: int) -> float:
 class _Recorder:
     """Collects switching intervals and per-period dq extremes while recording is on."""
 
-    def __init__(self, t_start: float) -> None:
+    def __init__(self, t_start: float, windows: Sequence[tuple[float, float]] | None) -> None:
         self.t_period = t_start
+        self.windows = None if windows is None else [(float(a), float(b)) for a, b in windows]
         self.rows: list[tuple[float, float, float, float, float, int, int, int]] = []
         self.period_t: list[float] = []
         self.d_pp: list[float] = []
@@ -518,6 +532,13 @@ class _Recorder:
         self._d: list[float] = []
         self._q: list[float] = []
         self._last_legs = (0, 0, 0)
+
+    def wants(self, T: float) -> bool:
+        """Does the period [t_period, t_period + T] overlap a window (closed ends)?"""
+        if self.windows is None:
+            return True
+        t = self.t_period
+        return any(a - T <= t <= b for a, b in self.windows)
 
     def begin_period(self, theta, omega, v, i_d, i_q, legs) -> None:
         self._d = [i_d]

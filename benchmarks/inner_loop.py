@@ -1,0 +1,77 @@
+"""Simulator cost per 25 µs sample and real-time factor, this tree against another.
+
+    python benchmarks/inner_loop.py --before DIR [--repeats 3] [--duration 1.0]
+
+For each model (averaged, switching) a fresh process runs case 1 for ``--duration``
+simulated seconds (caches warm, one short unmeasured run first) and reports the CPU time
+of the run (``time.process_time`` around ``run_scenario``, pre-rolls included), the
+simulator's loop time per recorded sample and the real-time factor (simulated seconds
+per CPU second). The trees run interleaved: ``--before`` (the ``src`` folder of another
+checkout), this tree, and this tree with ``PMSG_NMPC_COMPILED=0`` (its Python
+references). Medians over the repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+HERE_SRC = Path(__file__).resolve().parents[1] / "src"
+
+CHILD = """
+import json, sys, time
+from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.system import run_scenario
+sc = load_scenario("case1").with_options(model=sys.argv[1], duration=float(sys.argv[2]))
+run_scenario(sc.with_options(duration=0.005))
+c0 = time.process_time()
+r = run_scenario(sc)
+cpu = time.process_time() - c0
+print(json.dumps({"cpu": cpu, "loop_us": 1e6 * r.wall_time_s / len(r.data)}))
+"""
+
+
+def measure(src: Path, model: str, duration: float, compiled: bool = True) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(src), PMSG_NMPC_COMPILED="1" if compiled else "0")
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, model, str(duration)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--before", type=Path, help="src folder of the tree to compare with")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=1.0)
+    args = ap.parse_args()
+    variants = {"after": (HERE_SRC, True), "after, Python": (HERE_SRC, False)}
+    if args.before:
+        variants = {"before": (args.before.resolve(), True), **variants}
+    print(f"{'model':10} {'tree':14} {'CPU s':>7} {'µs/sample':>10} {'sim s / CPU s':>14}")
+    for model in ("averaged", "switching"):
+        runs: dict[str, list[dict]] = {k: [] for k in variants}
+        for _ in range(args.repeats):
+            for name, (src, compiled) in variants.items():
+                runs[name].append(measure(src, model, args.duration, compiled))
+        for name, rs in runs.items():
+            cpu = statistics.median(r["cpu"] for r in rs)
+            loop = statistics.median(r["loop_us"] for r in rs)
+            print(f"{model:10} {name:14} {cpu:7.2f} {loop:10.1f} {args.duration / cpu:14.2f}")
+        if "before" in runs:
+            b = statistics.median(r["loop_us"] for r in runs["before"])
+            a = statistics.median(r["loop_us"] for r in runs["after"])
+            print(f"{model:10} per-sample before/after: {b / a:.1f}×", flush=True)
+
+
+if __name__ == "__main__":
+    main()

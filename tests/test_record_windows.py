@@ -1,0 +1,53 @@
+"""The switching record kept only over the windows that are read: the same metrics and
+the same waveform rows as a record of the whole run, in a fraction of the memory."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pmsg_nmpc import system
+from pmsg_nmpc.metrics import compute_metrics
+from pmsg_nmpc.scenario import load_scenario
+from pmsg_nmpc.sensors import Sensors
+from pmsg_nmpc.sim import simulate
+
+
+def _full_record_run(scenario):
+    """run_scenario's loop, recording every switching interval of the run."""
+    T_s = scenario.current_loop.T_s
+    return simulate(
+        system.make_plant(scenario),
+        system.make_current_loop(scenario),
+        system.make_outer_loop(scenario),
+        scenario.plant_machine,
+        scenario.plant_bus,
+        scenario.speed.rpm,
+        scenario.load,
+        scenario.duration,
+        T_s_inner=T_s,
+        record_switching=True,
+        sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
+        protection=system.Protection(scenario.protection, scenario.machine, scenario.bus, T_s),
+    )
+
+
+def test_windowed_record_gives_the_full_records_metrics_and_waveform():
+    scenario = load_scenario("case1").with_options(model="switching", duration=0.06)
+    window = (0.039, 0.041)
+    windowed = system.run_scenario(scenario, waveform_window=window)
+    full = _full_record_run(scenario)
+    np.testing.assert_array_equal(windowed.data, full.data)  # the same run
+    m_w = compute_metrics(windowed, scenario.plant_machine, scenario.plant_bus)
+    m_f = compute_metrics(full, scenario.plant_machine, scenario.plant_bus)
+    for key in ("i_ripple_pp_A", "i_thd_pct"):
+        assert m_w[key] == m_f[key]  # the same rows in, the same arithmetic: exact
+    for lw, lf in zip(m_w["levels"], m_f["levels"], strict=True):
+        assert lw["i_ripple_pp_A"] == lf["i_ripple_pp_A"] and lw["i_thd_pct"] == lf["i_thd_pct"]
+    a, b = windowed.switching.waveform, full.switching.waveform
+    keep_a = (a.t >= window[0]) & (a.t <= window[1])
+    keep_b = (b.t >= window[0]) & (b.t <= window[1])
+    assert keep_b.sum() > 100
+    for name, column in b.columns().items():
+        np.testing.assert_array_equal(a.columns()[name][keep_a], column[keep_b])
+    # Kept: the two 5 ms metric windows and the 2 ms waveform window of a 60 ms run.
+    assert len(a.t) < 0.3 * len(b.t)
