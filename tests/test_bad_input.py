@@ -79,7 +79,7 @@ def test_folders_binary_and_unreadable_files(tmp_path, capsys, monkeypatch):
         (["--duration", "1e9"], ("duration_s", "60")),
         (["--duration", "1e-6"], ("duration_s", "0.0005")),
         (["--duration", "nan"], ("duration_s",)),
-        (["--model", "switching", "--duration", "10"], ("duration_s", "switching")),
+        (["--model", "switching", "--duration", "61"], ("duration_s", "switching", "60")),
     ],
 )
 def test_durations_outside_their_range(args, words, capsys, monkeypatch, tmp_path):

@@ -121,3 +121,30 @@ def test_plant_step_matches_the_python_reference(monkeypatch, load):
         b = fast.advance(x, d, 0.0, 4398.0, load.current, 25e-6)
         np.testing.assert_allclose(b, a, rtol=RTOL)
         x = a
+
+
+def test_csv_writer_writes_numpys_text(tmp_path):
+    """write_csv's compiled formatter against numpy.savetxt: byte for byte."""
+    from pmsg_nmpc.results import write_csv
+
+    rng = np.random.default_rng(2)
+    n = 60_000
+    values = np.concatenate(
+        [
+            10 ** rng.uniform(-300, 300, n) * rng.choice([-1, 1], n),  # every exponent
+            10 ** rng.uniform(-6, 10, n),  # the fixed/exponent switch of %g
+            rng.integers(-(10**12), 10**12, n).astype(float),
+            np.round(rng.uniform(-1000, 1000, n), 3),  # short decimals
+            # ties and near-ties of the 9th digit, boundaries, specials
+            [0.0, -0.0, np.inf, -np.inf, np.nan, -np.nan, 0.5, 2.5, 1e-5, 1e-4, 999999999.5,
+             999999998.5, 123456789.5, 1e9, 1e8, 99999999.95, 1.0000000005, 5e-324,
+             1.7976931348623157e308, 0.1, 540.0, -62.0000001, 1.00000000500000001],
+        ]
+    )  # fmt: skip
+    table = np.resize(values, (len(values) // 7, 7))
+    write_csv(tmp_path / "fast.csv", [f"c{k}" for k in range(7)], table)
+    np.savetxt(
+        tmp_path / "numpy.csv", table, delimiter=",", fmt="%.9g", comments="",
+        header=",".join(f"c{k}" for k in range(7)),
+    )  # fmt: skip
+    assert (tmp_path / "fast.csv").read_bytes() == (tmp_path / "numpy.csv").read_bytes()

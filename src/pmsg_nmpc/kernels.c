@@ -361,3 +361,98 @@ void pmsg_current_step(const double *g, double *s, double y0, double y1, double 
     out[1] = d_q;
     out[2] = saturated;
 }
+
+/* ------------------------------------------------------------------- CSV writing */
+
+#include <stdio.h>
+#include <string.h>
+
+/* "%.9g" of x into p (Python's formatting: NaN as "nan" whatever its sign bit); the
+ * number of bytes. The digits come from an 80-bit scaling; where that could round
+ * differently from the exact decimal value (within 1e-6 of a rounding tie, or outside
+ * 1e-290..1e290) snprintf does it, so the text is always the correctly rounded one. */
+static long double POW10[310]; /* 10^k, exact up to 10^27 */
+
+static int format_g9(double x, char *p) {
+    if (isnan(x)) {
+        memcpy(p, "nan", 3);
+        return 3;
+    }
+    if (x == 0.0 || isinf(x) || fabs(x) < 1e-290 || fabs(x) > 1e290)
+        return snprintf(p, 24, "%.9g", x);
+    char *start = p;
+    double original = x;
+    if (x < 0) {
+        *p++ = '-';
+        x = -x;
+    }
+    int e10 = (int)floor(log10(x));
+    int shift = 8 - e10;
+    long double scaled = shift >= 0 ? (long double)x * POW10[shift] : (long double)x / POW10[-shift];
+    if (scaled < 1e8L) {
+        scaled *= 10.0L;
+        e10 -= 1;
+    } else if (scaled >= 1e9L) {
+        scaled /= 10.0L;
+        e10 += 1;
+    }
+    long double fl = floorl(scaled);
+    long double frac = scaled - fl;
+    if (fabsl(frac - 0.5L) < 1e-6L) return snprintf(start, 24, "%.9g", original);
+    long m = (long)fl + (frac > 0.5L);
+    if (m >= 1000000000L) {
+        m /= 10;
+        e10 += 1;
+    }
+    char d[9];
+    for (int k = 8; k >= 0; k--) {
+        d[k] = (char)('0' + m % 10);
+        m /= 10;
+    }
+    int last = 8; /* the last significant digit kept (trailing zeros dropped) */
+    while (last > 0 && d[last] == '0') last--;
+    if (e10 < -4 || e10 >= 9) {
+        *p++ = d[0];
+        if (last > 0) {
+            *p++ = '.';
+            for (int k = 1; k <= last; k++) *p++ = d[k];
+        }
+        *p++ = 'e';
+        *p++ = e10 < 0 ? '-' : '+';
+        int e = e10 < 0 ? -e10 : e10;
+        if (e >= 100) *p++ = (char)('0' + e / 100);
+        *p++ = (char)('0' + (e / 10) % 10);
+        *p++ = (char)('0' + e % 10);
+    } else if (e10 >= 0) {
+        for (int k = 0; k <= e10; k++) *p++ = d[k];
+        if (last > e10) {
+            *p++ = '.';
+            for (int k = e10 + 1; k <= last; k++) *p++ = d[k];
+        }
+    } else {
+        *p++ = '0';
+        *p++ = '.';
+        for (int k = 0; k < -e10 - 1; k++) *p++ = '0';
+        for (int k = 0; k <= last; k++) *p++ = d[k];
+    }
+    return (int)(p - start);
+}
+
+/* Rows of `table` (row-major, rows x cols) as the CSV text numpy.savetxt(fmt="%.9g",
+ * delimiter=",") writes. `out` holds at least rows * cols * 24 bytes; returns the
+ * number of bytes written. */
+long pmsg_format_csv(const double *table, long rows, int cols, char *out) {
+    if (POW10[0] == 0.0L) {
+        POW10[0] = 1.0L;
+        for (int k = 1; k < 310; k++) POW10[k] = POW10[k - 1] * 10.0L;
+    }
+    char *p = out;
+    for (long r = 0; r < rows; r++) {
+        const double *row = table + r * cols;
+        for (int c = 0; c < cols; c++) {
+            p += format_g9(row[c], p);
+            *p++ = c + 1 < cols ? ',' : '\n';
+        }
+    }
+    return (long)(p - out);
+}

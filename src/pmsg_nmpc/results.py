@@ -41,7 +41,7 @@ import shutil
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
@@ -91,21 +91,48 @@ def timeseries_writers(
     table = timeseries_table(result, machine)
 
     def csv(path: Path) -> None:
-        np.savetxt(
-            path, table, delimiter=",", header=",".join(TIMESERIES_COLUMNS), comments="", fmt="%.9g"
-        )
+        write_csv(path, TIMESERIES_COLUMNS, table)
 
     def mat(path: Path) -> None:
         from scipy.io import savemat  # ≈ 0.2 s to import: only when a .mat file is written
 
+        # Uncompressed: zlib took 2.3 s of a 10 s run's 2.5 s of writing (the file is
+        # ≈ 3× larger, 8 MB per simulated second).
         savemat(
             path,
             {name: table[:, k] for k, name in enumerate(TIMESERIES_COLUMNS)}
             | {"run_json": json.dumps(plain_json(run))},
-            do_compression=True,
+            do_compression=False,
         )
 
     return {"timeseries.csv": csv, "timeseries.mat": mat}
+
+
+_CSV_CHUNK = 20_000  # rows formatted at a time: a bounded buffer (≈ 12 MB for 25 columns)
+
+
+def write_csv(path: Path, columns: Sequence[str], table: np.ndarray) -> None:
+    """A CSV file: the header line, then the rows of ``table`` with "%.9g" numbers.
+
+    The text of ``numpy.savetxt(path, table, fmt="%.9g", delimiter=",", header=...,
+    comments="")``, which it is where the compiled formatter is missing
+    (``pmsg_nmpc.kernels``); formatted in C it takes ≈ 65 ns per number instead of ≈ 230.
+    """
+    from pmsg_nmpc import kernels
+
+    table = np.asarray(table, dtype=float)
+    lib = kernels.library()
+    if lib is None or table.ndim != 2:
+        np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="", fmt="%.9g")
+        return
+    rows, cols = table.shape
+    buffer = np.empty(min(rows, _CSV_CHUNK) * cols * 24 + 1, dtype=np.uint8)
+    with open(path, "wb") as f:
+        f.write((",".join(columns) + "\n").encode())
+        for start in range(0, rows, _CSV_CHUNK):
+            part = np.ascontiguousarray(table[start : start + _CSV_CHUNK])
+            n = lib.pmsg_format_csv(part.ctypes.data, len(part), cols, buffer.ctypes.data)
+            f.write(memoryview(buffer)[:n])
 
 
 def json_safe(obj: object) -> object:

@@ -13,7 +13,13 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from pmsg_nmpc.metrics import compute_metrics, phase_quantities
-from pmsg_nmpc.results import check_target, json_writer, timeseries_writers, write_atomically
+from pmsg_nmpc.results import (
+    check_target,
+    json_writer,
+    timeseries_writers,
+    write_atomically,
+    write_csv,
+)
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.sim import SimResult
 from pmsg_nmpc.system import run_scenario
@@ -155,7 +161,7 @@ def waveform_writers(
     table = np.column_stack(list(cols.values()))
 
     def csv(path: Path) -> None:
-        np.savetxt(path, table, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+        write_csv(path, list(cols), table)
 
     writers: dict[str, Callable[[Path], None]] = {"waveform.csv": csv}
     if plots:

@@ -59,9 +59,9 @@ from pmsg_nmpc.sim import V_CEILING_FRACTION
 
 MODELS = ("averaged", "switching")
 INITIAL_STATES = ("steady", "discharged")
-# Longest run per model (s): the recorded data take ≈ 4 MB per simulated second, the
-# switching model's record of every switching interval ≈ 120 MB more.
-MAX_DURATION_S = {"averaged": 60.0, "switching": 5.0}
+# Longest run per model (s): the recorded data take ≈ 4 MB per simulated second (the
+# switching model keeps its switching intervals only over the metric and waveform windows).
+MAX_DURATION_S = {"averaged": 60.0, "switching": 60.0}
 MAX_PERIOD_RATIO = 100_000  # inner samples per outer period (the paper: 20)
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 SHIPPED = ("case1", "case2")
