@@ -81,5 +81,6 @@ def test_import_structure_runs_one_way():
         for module in _imports(path):
             if module.startswith("pmsg_nmpc.plant"):
                 assert module in physics, (path, module)
-            allowed = {"control", "plant", "params", "frames", "errors"}
+            # kernels: the compiled steps; disk_cache: the design cache (no physics there)
+            allowed = {"control", "plant", "params", "frames", "errors", "kernels", "disk_cache"}
             assert module.split(".")[1] in allowed, (path, module)

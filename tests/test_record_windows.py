@@ -51,3 +51,23 @@ def test_windowed_record_gives_the_full_records_metrics_and_waveform():
         np.testing.assert_array_equal(a.columns()[name][keep_a], column[keep_b])
     # Kept: the two 5 ms metric windows and the 2 ms waveform window of a 60 ms run.
     assert len(a.t) < 0.3 * len(b.t)
+
+
+def test_record_every_keeps_every_kth_sample_of_the_same_run():
+    scenario = load_scenario("case1").with_options(duration=0.02)
+    full = system.run_scenario(scenario)
+    every5 = system.run_scenario(scenario, record_every=5)
+    np.testing.assert_array_equal(every5.data, full.data[::5])  # the loop is unchanged
+    assert every5.T_record == 5 * full.T_s_inner
+    m = compute_metrics(every5, scenario.plant_machine, scenario.plant_bus)
+    assert m["simulated_s"] == scenario.duration  # the last kept row + one record period
+    assert m["levels"][0]["i_abs_ss_A"] is not None  # the level counts as reached
+
+
+def test_record_every_must_be_a_whole_number():
+    import pytest
+
+    from pmsg_nmpc.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="record_every"):
+        system.run_scenario(load_scenario("case1"), record_every=0)

@@ -188,6 +188,10 @@ def simulate(
         tuple[float, float] | None,
         typer.Option("--waveform-window", help="Window of waveform.csv (s s); implies --waveform."),
     ] = None,
+    record_every: Annotated[
+        int,
+        typer.Option("--record-every", help="Keep every K-th 25 µs sample (long runs)."),
+    ] = 1,
 ) -> None:
     """Closed-loop simulation: timeseries.csv/.mat, metrics.json and the paper's figures."""
     from pmsg_nmpc.run_files import default_waveform_window, run_and_write
@@ -207,8 +211,10 @@ def simulate(
                 f"--waveform-window {window[0]} {window[1]}: need 0 <= A < B <= the run's "
                 f"duration, {sc.duration:g} s"
             )
+    if record_every < 1:
+        fail(f"--record-every {record_every}: must be a whole number ≥ 1")
     out_dir = out / sc.name if out == Path("results") else out
-    run_and_write(sc, out_dir, plots=not no_plots, waveform_window=window)
+    run_and_write(sc, out_dir, plots=not no_plots, waveform_window=window, record_every=record_every)
 
 
 @app.command()

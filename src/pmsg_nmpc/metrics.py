@@ -77,7 +77,7 @@ def switching_windows(
 
 def _reached(result: SimResult, end: float) -> bool:
     """True if the run's samples cover [.., end) (it did not end before ``end``)."""
-    t, dt = result["t"], result.T_s_inner
+    t, dt = result["t"], result.T_record
     return len(t) > 0 and float(t[-1]) + dt >= end - 0.5 * dt
 
 
@@ -149,7 +149,7 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
         "d_abs_max": float(d_abs.max()),
         "i_abs_max_A": float(i_abs.max()),
         "i_rms_A": _finite_or_none(math.sqrt(np.mean(i_abs**2) / 2.0)),
-        "copper_loss_J": float(np.sum(copper_loss(i_d, i_q, machine)) * result.T_s_inner),
+        "copper_loss_J": float(np.sum(copper_loss(i_d, i_q, machine)) * result.T_record),
         "outer_solve_us": {
             "median": float(np.median(solve_us)),
             "p99": float(np.percentile(solve_us, 99)),
@@ -162,7 +162,7 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
         "regulation_lost": result.regulation_lost_at is not None,
         "regulation_lost_at_s": result.regulation_lost_at,
         "ended_early": result.ended_early,
-        "simulated_s": float(t[-1] + result.T_s_inner),
+        "simulated_s": float(t[-1] + result.T_record),
         "wall_time_s": result.wall_time_s,
     }
 

@@ -41,7 +41,7 @@ import shutil
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
@@ -62,22 +62,30 @@ TIMESERIES_COLUMNS = (
 )  # fmt: skip
 
 
-def timeseries_table(result: SimResult, machine: MachineParams) -> np.ndarray:
-    """The run on the inner sample grid, columns ``TIMESERIES_COLUMNS``.
+def timeseries_columns(result: SimResult, machine: MachineParams) -> dict[str, np.ndarray]:
+    """The run on the inner sample grid, one array per name of ``TIMESERIES_COLUMNS``
+    (views into ``result.data`` where a column is recorded, computed where derived).
 
     ``machine`` is what the plant is: it gives the air-gap power P_e and the torque
     (motor convention: both negative when generating).
     """
     i_abc, d_abc = phase_quantities(result)
-    names = ("t", "v_dc", "e_int", "i_d", "i_q", "i_d_ref", "i_q_ref", "d_d", "d_q")
     i_d, i_q = result["i_d"], result["i_q"]
     omega_r = machine.omega_r(result["speed_rpm"])
-    return np.column_stack(
+    names = ("t", "v_dc", "e_int", "i_d", "i_q", "i_d_ref", "i_q_ref", "d_d", "d_q")
+    measured = ("v_dc_meas", "i_d_meas", "i_q_meas", "i_load_ctrl", "gates_on")
+    arrays = (
         [result[n] for n in names]
-        + [i_abc, d_abc, result["i_load"], result["speed_rpm"], result["theta"]]
+        + [*i_abc.T, *d_abc.T, result["i_load"], result["speed_rpm"], result["theta"]]
         + [electrical_power(i_d, i_q, omega_r, machine), torque(i_d, i_q, machine)]
-        + [result[n] for n in ("v_dc_meas", "i_d_meas", "i_q_meas", "i_load_ctrl", "gates_on")]
+        + [result[n] for n in measured]
     )
+    return dict(zip(TIMESERIES_COLUMNS, arrays, strict=True))
+
+
+def timeseries_table(result: SimResult, machine: MachineParams) -> np.ndarray:
+    """``timeseries_columns`` as one array, one column per ``TIMESERIES_COLUMNS`` name."""
+    return np.column_stack(list(timeseries_columns(result, machine).values()))
 
 
 def timeseries_writers(
@@ -88,10 +96,10 @@ def timeseries_writers(
     The .mat file also carries ``run_json``, what was run (e.g. the scenario) as JSON
     text, so that a MATLAB user has the parameters beside the data (``jsondecode``).
     """
-    table = timeseries_table(result, machine)
+    columns = timeseries_columns(result, machine)
 
     def csv(path: Path) -> None:
-        write_csv(path, TIMESERIES_COLUMNS, table)
+        write_csv(path, columns)
 
     def mat(path: Path) -> None:
         from scipy.io import savemat  # ≈ 0.2 s to import: only when a .mat file is written
@@ -100,37 +108,39 @@ def timeseries_writers(
         # ≈ 3× larger, 8 MB per simulated second).
         savemat(
             path,
-            {name: table[:, k] for k, name in enumerate(TIMESERIES_COLUMNS)}
-            | {"run_json": json.dumps(plain_json(run))},
+            columns | {"run_json": json.dumps(plain_json(run))},
             do_compression=False,
         )
 
     return {"timeseries.csv": csv, "timeseries.mat": mat}
 
 
-_CSV_CHUNK = 20_000  # rows formatted at a time: a bounded buffer (≈ 12 MB for 25 columns)
+_CSV_CHUNK = 20_000  # rows formatted at a time: bounded buffers (≈ 16 MB for 25 columns)
 
 
-def write_csv(path: Path, columns: Sequence[str], table: np.ndarray) -> None:
-    """A CSV file: the header line, then the rows of ``table`` with "%.9g" numbers.
+def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
+    """A CSV file of equal-length columns: the header line, then "%.9g" numbers.
 
     The text of ``numpy.savetxt(path, table, fmt="%.9g", delimiter=",", header=...,
     comments="")``, which it is where the compiled formatter is missing
-    (``pmsg_nmpc.kernels``); formatted in C it takes ≈ 65 ns per number instead of ≈ 230.
+    (``pmsg_nmpc.kernels``); in C it takes ≈ 65 ns per number instead of ≈ 230, and the
+    rows are formatted a chunk at a time (no whole table in memory).
     """
-    from pmsg_nmpc import kernels
+    import pmsg_nmpc.kernels as kernels
 
-    table = np.asarray(table, dtype=float)
+    header = ",".join(columns)
+    arrays = [np.asarray(c, dtype=float) for c in columns.values()]
     lib = kernels.library()
-    if lib is None or table.ndim != 2:
-        np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="", fmt="%.9g")
+    if lib is None:
+        table = np.column_stack(arrays) if arrays else np.empty((0, 0))
+        np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.9g")
         return
-    rows, cols = table.shape
+    rows, cols = (len(arrays[0]) if arrays else 0), len(arrays)
     buffer = np.empty(min(rows, _CSV_CHUNK) * cols * 24 + 1, dtype=np.uint8)
     with open(path, "wb") as f:
-        f.write((",".join(columns) + "\n").encode())
+        f.write((header + "\n").encode())
         for start in range(0, rows, _CSV_CHUNK):
-            part = np.ascontiguousarray(table[start : start + _CSV_CHUNK])
+            part = np.column_stack([a[start : start + _CSV_CHUNK] for a in arrays])
             n = lib.pmsg_format_csv(part.ctypes.data, len(part), cols, buffer.ctypes.data)
             f.write(memoryview(buffer)[:n])
 

@@ -29,10 +29,14 @@ if TYPE_CHECKING:
 
 
 def run_with_progress(
-    scenario: Scenario, console: Console, waveform_window: tuple[float, float] | None = None
+    scenario: Scenario,
+    console: Console,
+    waveform_window: tuple[float, float] | None = None,
+    record_every: int = 1,
 ) -> SimResult:
     """Run the scenario; a progress bar appears once the run has taken over a second.
-    The switching model also records ``waveform_window`` (s, s)."""
+    The switching model also records ``waveform_window`` (s, s); the data keep every
+    ``record_every``-th inner sample."""
     with Progress(
         TextColumn(f"[bold]{scenario.name}[/] ({scenario.model})"),
         BarColumn(),
@@ -50,7 +54,9 @@ def run_with_progress(
                 bar.update(task, completed=fraction, visible=True)
                 bar.refresh()
 
-        return run_scenario(scenario, progress=progress, waveform_window=waveform_window)
+        return run_scenario(
+            scenario, progress=progress, waveform_window=waveform_window, record_every=record_every
+        )
 
 
 def figure_writers(result: SimResult, scenario: Scenario) -> dict:
@@ -158,10 +164,9 @@ def waveform_writers(
     wf = record.waveform
     keep = (wf.t >= window[0]) & (wf.t <= window[1])
     cols = {name: values[keep] for name, values in wf.columns().items()}
-    table = np.column_stack(list(cols.values()))
 
     def csv(path: Path) -> None:
-        write_csv(path, list(cols), table)
+        write_csv(path, cols)
 
     writers: dict[str, Callable[[Path], None]] = {"waveform.csv": csv}
     if plots:
@@ -178,18 +183,20 @@ def run_and_write(
     out_dir: Path,
     plots: bool = True,
     waveform_window: tuple[float, float] | None = None,
+    record_every: int = 1,
 ) -> dict:
     """Run, write timeseries.csv/.mat, metrics.json (and figures) atomically, print table.
 
     With ``waveform_window`` (s, s) and the switching model also waveform.csv and the
-    PWM phase-current figure of that window. ``out_dir`` is replaced whole (see
+    PWM phase-current figure of that window; ``record_every`` K keeps every K-th inner
+    sample in the time series (and the metrics computed from them). ``out_dir`` is replaced whole (see
     :func:`pmsg_nmpc.results.write_atomically`); it is checked before the run, so a bad
     folder is a ParameterError before any simulation time is spent.
     """
     check_target(out_dir)
     console = Console(stderr=False)
     wall0 = time.perf_counter()
-    result = run_with_progress(scenario, console, waveform_window)
+    result = run_with_progress(scenario, console, waveform_window, record_every)
     metrics = compute_metrics(result, scenario.plant_machine, scenario.plant_bus)
     metrics["wall_time_s"] = time.perf_counter() - wall0  # whole run: design, build, sim
     metrics["scenario"] = scenario.name
@@ -199,6 +206,7 @@ def run_and_write(
         "scenario": scenario,
         "plots": plots,
         "waveform_window_s": None if waveform_window is None else list(waveform_window),
+        "record_every": record_every,
     }
     writers = timeseries_writers(result, scenario.plant_machine, run)
     if plots:

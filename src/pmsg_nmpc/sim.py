@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Protocol, cast
 import numpy as np
 
 from pmsg_nmpc.control.outer import OuterController, OuterStats
-from pmsg_nmpc.params import BusParams, MachineParams
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 from pmsg_nmpc.plant.bus import reduced_bus_derivative
 from pmsg_nmpc.plant.loads import LoadProfile
 from pmsg_nmpc.plant.machine import steady_state_duty
@@ -137,7 +137,9 @@ class SimResult:
     ``steady_start`` tells whether the pre-rolls reached the steady state the run should
     start in (else a warning was logged; None for a run started from a pre-charged bus).
     ``trips`` lists the protection's trips. ``switching`` is the plant's record of every
-    switching interval over the run when it was asked for, else None.
+    switching interval over the run (or its windows) when it was asked for, else None.
+    ``record_every`` K: ``data`` keeps every K-th inner sample (1: all), ``T_record``
+    = K ``T_s_inner`` apart.
     """
 
     data: np.ndarray
@@ -152,6 +154,12 @@ class SimResult:
     steady_start: bool | None = True
     trips: tuple[Trip, ...] = ()
     switching: SwitchingRecord | None = None
+    record_every: int = 1
+
+    @property
+    def T_record(self) -> float:
+        """Time (s) between the rows of ``data``."""
+        return self.T_s_inner * self.record_every
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, COLUMNS.index(name)]
@@ -188,6 +196,7 @@ def simulate(
     protection: Protection | None = None,
     start_v_dc: float | None = None,
     record_windows: Sequence[tuple[float, float]] | None = None,
+    record_every: int = 1,
 ) -> SimResult:
     """Run the closed loop for ``duration`` (s) after the discarded pre-rolls.
 
@@ -208,7 +217,11 @@ def simulate(
     plant's diode-rectifier mode) and holds both controllers until it restarts them.
     ``start_v_dc`` (V) starts the run from a bus pre-charged to that voltage, currents
     zero, controllers fresh, no pre-roll (instead of the steady state of the first load).
+    ``record_every`` K keeps every K-th sample in ``data`` (long runs: 1/K of the memory
+    and of the files; the loop itself runs every sample as always).
     """
+    if not (isinstance(record_every, int) and record_every >= 1):
+        raise ParameterError(f"record_every = {record_every!r}: must be a whole number ≥ 1")
     wall0 = time.perf_counter()
     ratio = round(outer.T_s / T_s_inner)
     if ratio < 1 or abs(ratio * T_s_inner - outer.T_s) > 1e-12:
@@ -240,7 +253,7 @@ def simulate(
     rotate = sensors is not None and not sensors.params.angle.is_ideal
 
     v_pre = np.full(n_pre, np.nan)  # v_dc over the full pre-roll: did it settle?
-    data = np.full((n_run, len(COLUMNS)), np.nan)
+    data = np.full((-(-n_run // record_every), len(COLUMNS)), np.nan)
     stats = []
     theta = 0.0
     lost_at = None
@@ -302,13 +315,13 @@ def simulate(
             load_observer.update(v_m, i_dq_m, d_apply)
         if k == 0 and record_switching:
             cast(RecordingPlant, plant).start_recording(0.0, record_windows)
-        if k >= 0:
-            data[k] = (
+        if k >= 0 and k % record_every == 0:
+            data[k // record_every] = (
                 t, v_dc, e_int, i_d, i_q, i_ref[0], i_ref[1], d_apply[0], d_apply[1],
                 theta, i_load, rpm, v_m, i_dq_m[0], i_dq_m[1], i_ctrl, float(gates),
             )  # fmt: skip
-            if progress is not None and k % report_every == 0:
-                progress(k / n_run)
+        if k >= 0 and progress is not None and k % report_every == 0:
+            progress(k / n_run)
         if rotate:  # the modulator turns the duty into abc at the measured angle
             d_apply = _rotate(d_apply, theta_m - theta)
         x = plant.advance(x, d_apply, theta, omega, seg.current, T_s_inner, gates_on=gates)
@@ -343,6 +356,7 @@ def simulate(
         steady_start=steady,
         trips=tuple(protection.trips) if protection is not None else (),
         switching=record,
+        record_every=record_every,
     )
 
 

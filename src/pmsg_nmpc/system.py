@@ -105,6 +105,7 @@ def run_scenario(
     controller: str | None = None,
     progress: Callable[[float], None] | None = None,
     waveform_window: tuple[float, float] | None = None,
+    record_every: int = 1,
 ) -> SimResult:
     """Simulate the scenario in closed loop.
 
@@ -115,6 +116,7 @@ def run_scenario(
     On the switching model the switching intervals are recorded (``SimResult.switching``)
     over the windows the metrics read (``metrics.switching_windows``) and over
     ``waveform_window`` (s, s): the record's memory is that of these windows.
+    ``record_every`` K keeps every K-th inner sample in ``SimResult.data``.
     A first load the machine cannot deliver raises ``InfeasibleOperatingPoint`` before
     the run.
     """
@@ -144,4 +146,5 @@ def run_scenario(
         load_observer=observer,
         protection=Protection(scenario.protection, machine, bus, T_s),
         start_v_dc=scenario.start_v_dc,
+        record_every=record_every,
     )

@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from pmsg_nmpc import kernels
+import pmsg_nmpc.kernels as kernels
 
 from pmsg_nmpc.control.current_loop.design import (
     CurrentLoopDesign,
