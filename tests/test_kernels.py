@@ -142,7 +142,7 @@ def test_csv_writer_writes_numpys_text(tmp_path):
         ]
     )  # fmt: skip
     table = np.resize(values, (len(values) // 7, 7))
-    write_csv(tmp_path / "fast.csv", [f"c{k}" for k in range(7)], table)
+    write_csv(tmp_path / "fast.csv", {f"c{k}": table[:, k] for k in range(7)})
     np.savetxt(
         tmp_path / "numpy.csv", table, delimiter=",", fmt="%.9g", comments="",
         header=",".join(f"c{k}" for k in range(7)),
