@@ -1,21 +1,38 @@
-"""Figures (PNG, matplotlib's Agg backend: no display needed)."""
+"""Figures (PNG through matplotlib's Agg renderer: no display, no pyplot).
+
+Every figure has a fixed layout (margins in inches, ``_figure``): a layout engine
+(constrained layout) measured half of the drawing time, ≈ 0.2 s per figure. Labels are
+plain text (i_d, v_dc): the first mathtext label of a process costs ≈ 0.15 s. Import
+this module only where a figure is drawn (matplotlib costs ≈ 0.3 s to import).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from pmsg_nmpc.operating_map import MapPoint  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 if TYPE_CHECKING:
     from pmsg_nmpc.compare import Comparison
+    from pmsg_nmpc.operating_map import MapPoint
     from pmsg_nmpc.sim import SimResult
+
+
+def _figure(width: float, height: float, *, titles: int = 1, right: float = 0.25) -> Figure:
+    """A figure of width × height inches with fixed margins: 0.85 in on the left (tick
+    labels and the axis label), ``right`` in on the right (a twin axis or a colorbar
+    needs more), 0.55 in at the bottom and 0.3 in plus 0.3 in per title line on top."""
+    fig = Figure(figsize=(width, height))
+    fig.subplots_adjust(
+        left=0.85 / width,
+        right=1.0 - right / width,
+        bottom=0.55 / height,
+        top=1.0 - (0.3 + 0.3 * titles) / height,
+        hspace=0.12,
+    )
+    return fig
 
 
 def plot_operating_map(
@@ -33,7 +50,8 @@ def plot_operating_map(
     code = {"none": 0, "current": 1, "voltage": 2, "infeasible": 3}
     region = np.array([[code[index[(s, w)].binding] for s in speeds] for w in powers])
 
-    fig, ax = plt.subplots(figsize=(7.5, 5.0), constrained_layout=True)
+    fig = _figure(7.5, 5.0)
+    ax = fig.subplots()
     cs = ax.contourf(speeds, powers, i_abs, levels=20, cmap="viridis")
     fig.colorbar(cs, ax=ax, label="optimal |i| (A, peak)")
     for value, hatch, label in ((1, "//", "current limit binds"), (2, "..", "voltage limit binds")):
@@ -52,22 +70,22 @@ def plot_operating_map(
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_dq_and_bus(result, bus, path: Path, title: str) -> None:
     """Fig. 4a/5a: dq currents with their references (top), v_dc with its bounds (bottom)."""
     t_ms = 1e3 * result["t"]
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
-    top.plot(t_ms, result["i_d"], color="C0", lw=1.2, label="$i_d$")
-    top.plot(t_ms, result["i_d_ref"], "--", color="C0", lw=1.0, label="$i_d^*$")
-    top.plot(t_ms, result["i_q"], color="C1", lw=1.2, label="$i_q$")
-    top.plot(t_ms, result["i_q_ref"], "--", color="C1", lw=1.0, label="$i_q^*$")
+    fig = _figure(8, 6)
+    top, bottom = fig.subplots(2, 1, sharex=True)
+    top.plot(t_ms, result["i_d"], color="C0", lw=1.2, label="i_d")
+    top.plot(t_ms, result["i_d_ref"], "--", color="C0", lw=1.0, label="i_d*")
+    top.plot(t_ms, result["i_q"], color="C1", lw=1.2, label="i_q")
+    top.plot(t_ms, result["i_q_ref"], "--", color="C1", lw=1.0, label="i_q*")
     top.set_ylabel("dq currents (A)")
     top.legend(ncol=4, fontsize=8, loc="best")
     top.grid(alpha=0.3)
-    bottom.plot(t_ms, result["v_dc"], color="k", lw=1.2, label="$v_{dc}$")
-    bottom.axhline(bus.v_ref, ls="--", color="C2", lw=1.0, label="$v^*$")
+    bottom.plot(t_ms, result["v_dc"], color="k", lw=1.2, label="v_dc")
+    bottom.axhline(bus.v_ref, ls="--", color="C2", lw=1.0, label="v*")
     bottom.axhline(bus.v_min, ls="--", color="C3", lw=1.0, label="bounds")
     bottom.axhline(bus.v_max, ls="--", color="C3", lw=1.0)
     bottom.fill_between(
@@ -80,16 +98,16 @@ def plot_dq_and_bus(result, bus, path: Path, title: str) -> None:
     bottom.grid(alpha=0.3)
     fig.suptitle(title)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_phase(t, i_abc, d_abc, path: Path, title: str) -> None:
     """Fig. 4b/5b: phase currents (top) and abc modulation indices (bottom)."""
     t_ms = 1e3 * np.asarray(t)
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    fig = _figure(8, 6)
+    top, bottom = fig.subplots(2, 1, sharex=True)
     for k, name in enumerate("abc"):
-        top.plot(t_ms, i_abc[:, k], lw=0.8, label=f"$i_{name}$")
-        bottom.plot(t_ms, d_abc[:, k], lw=0.8, label=f"$d_{name}$")
+        top.plot(t_ms, i_abc[:, k], lw=0.8, label=f"i_{name}")
+        bottom.plot(t_ms, d_abc[:, k], lw=0.8, label=f"d_{name}")
     top.set_ylabel("phase currents (A)")
     bottom.axhline(1.0, ls="--", color="C3", lw=0.8)
     bottom.axhline(-1.0, ls="--", color="C3", lw=0.8)
@@ -100,7 +118,6 @@ def plot_phase(t, i_abc, d_abc, path: Path, title: str) -> None:
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_pwm_phase_currents(result, waveform: dict, path: Path, title: str) -> None:
@@ -112,9 +129,10 @@ def plot_pwm_phase_currents(result, waveform: dict, path: Path, title: str) -> N
     i_abc, _ = phase_quantities(result)
     t = 1e3 * result["t"]
     inside = (t >= t_w[0]) & (t <= t_w[-1])
-    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    fig = _figure(8, 4)
+    ax = fig.subplots()
     for k, name in enumerate("abc"):
-        ax.plot(t_w, waveform[f"i_{name}_A"], lw=0.7, color=f"C{k}", label=f"$i_{name}$ (PWM)")
+        ax.plot(t_w, waveform[f"i_{name}_A"], lw=0.7, color=f"C{k}", label=f"i_{name} (PWM)")
         ax.plot(
             t[inside], i_abc[inside, k], ".", ms=2.5, color="k", label="samples" if k == 0 else None
         )
@@ -124,7 +142,6 @@ def plot_pwm_phase_currents(result, waveform: dict, path: Path, title: str) -> N
     ax.grid(alpha=0.3)
     ax.set_title(title)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _compared_runs(comparison: Comparison) -> dict[str, SimResult]:
@@ -138,7 +155,8 @@ def _comparison_title(comparison: Comparison) -> str:
 def plot_comparison_v_dc(comparison: Comparison, path: Path) -> None:
     """v_dc of every compared controller overlaid, with the load events and the instant
     each lost regulation."""
-    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    fig = _figure(8, 4)
+    ax = fig.subplots()
     for k, (name, r) in enumerate(_compared_runs(comparison).items()):
         ax.plot(r["t"] * 1e3, r["v_dc"], color=f"C{k}", lw=1.0, label=name)
         if r.regulation_lost_at is not None:
@@ -153,12 +171,12 @@ def plot_comparison_v_dc(comparison: Comparison, path: Path) -> None:
     )
     ax.legend(fontsize=8)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_comparison_currents(comparison: Comparison, path: Path) -> None:
     """dq currents (solid) and references (dashed) of every compared controller."""
-    fig, (ax_d, ax_q) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    fig = _figure(8, 6)
+    ax_d, ax_q = fig.subplots(2, 1, sharex=True)
     for k, (name, r) in enumerate(_compared_runs(comparison).items()):
         color = f"C{k}"
         ax_d.plot(r["t"] * 1e3, r["i_d"], color=color, lw=1.0, label=name)
@@ -171,7 +189,6 @@ def plot_comparison_currents(comparison: Comparison, path: Path) -> None:
     ax_d.set_title(f"{_comparison_title(comparison)}: dq currents (solid) and references (dashed)")
     ax_d.legend(fontsize=8)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _mark_trips(ax, result: SimResult) -> None:
@@ -192,9 +209,8 @@ def plot_power_torque_speed(result: SimResult, machine, path: Path, title: str) 
     omega_r = machine.omega_r(result["speed_rpm"])
     speed_varies = len(t_ms) > 0 and np.ptp(result["speed_rpm"]) > 0.0
     rows = 3 if speed_varies else 2
-    fig, axes = plt.subplots(
-        rows, 1, figsize=(8, 2.4 * rows + 1), sharex=True, constrained_layout=True
-    )
+    fig = _figure(8, 2.4 * rows + 1, right=0.85)
+    axes = fig.subplots(rows, 1, sharex=True)
     power_ax, current_ax = axes[0], axes[1]
     power_ax.plot(t_ms, 1e-3 * electrical_power(i_d, i_q, omega_r, machine), color="C0")
     power_ax.set_ylabel("P_e (kW)", color="C0")
@@ -214,4 +230,3 @@ def plot_power_torque_speed(result: SimResult, machine, path: Path, title: str) 
     axes[-1].set_xlabel("time (ms)")
     fig.suptitle(title)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
