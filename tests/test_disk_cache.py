@@ -35,7 +35,7 @@ def test_computed_once_then_read_back(cache, tmp_path):
     assert len(calls) == 1
     cached("demo", (2.0, "a"), compute, [source])  # other inputs: another entry
     assert len(calls) == 2
-    source.write_text("x = 2\n")  # the code changed: computed anew
+    source.write_text("x = 22\n")  # the code changed: computed anew
     cached("demo", (1.0, "a"), compute, [source])
     assert len(calls) == 3
     assert len(list(cache.glob("demo_*.pkl"))) == 3

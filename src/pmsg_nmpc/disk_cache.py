@@ -20,6 +20,7 @@ never read half a file.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -42,6 +43,7 @@ def _jsonable(value: object) -> object:
     return repr(value)
 
 
+@functools.cache  # ≈ 2 ms per look-up; the installed versions do not change in a process
 def _version(distribution: str) -> str:
     try:
         return metadata.version(distribution)
@@ -64,8 +66,14 @@ def cache_key(
     ).encode()
     digest = hashlib.sha256(payload)
     for path in sources:
-        digest.update(hashlib.sha256(Path(path).read_bytes()).digest())
+        stat = Path(path).stat()
+        digest.update(_source_digest(Path(path), stat.st_mtime_ns, stat.st_size))
     return digest.hexdigest()
+
+
+@functools.cache  # read once per version of the file (its time stamp and size)
+def _source_digest(path: Path, mtime_ns: int, size: int) -> bytes:
+    return hashlib.sha256(path.read_bytes()).digest()
 
 
 def cached(

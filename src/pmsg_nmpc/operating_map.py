@@ -1,4 +1,10 @@
-"""The static optimum over a speed × power grid (the ``map`` command's data)."""
+"""The static optimum over a speed × power grid (the ``map`` command's data).
+
+The largest deliverable power at each speed (``system.max_deliverable_power``: memoised
+per process and on disk) is computed once per speed: it settles every grid point above
+it as infeasible without a search (the search would find nothing there and compute that
+same power again to say so), and it draws the figure's power-limit curve.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pmsg_nmpc.control.optimal import (
-    InfeasibleOperatingPoint,
-    max_deliverable_power,
-    optimal_currents,
-)
+from pmsg_nmpc.control.optimal import InfeasibleOperatingPoint, optimal_currents
 from pmsg_nmpc.params import MachineParams
 
 
@@ -40,10 +42,15 @@ def operating_map(
     progress=None,
 ) -> list[MapPoint]:
     """Static optimum at every (speed, power) pair; ``progress()`` is called per point."""
+    from pmsg_nmpc.system import max_deliverable_power
+
     points = []
     for n in speeds_rpm:
+        p_max = max_deliverable_power(machine, float(n), v_dc, include_rs)
         for p_kw in powers_kw:
             try:
+                if float(p_kw) * 1e3 > p_max:
+                    raise InfeasibleOperatingPoint(float(n), float(p_kw) * 1e3, v_dc, p_max)
                 o = optimal_currents(machine, float(n), float(p_kw) * 1e3, v_dc, include_rs)
                 points.append(
                     MapPoint(float(n), float(p_kw), o.i_d, o.i_q, o.i_abs, o.v_abs, o.binding)
@@ -69,6 +76,8 @@ def power_limit_curve(
     machine: MachineParams, speeds_rpm: np.ndarray, v_dc: float, include_rs: bool = False
 ) -> np.ndarray:
     """Largest deliverable power (kW) at each speed: the edge of the feasible region."""
+    from pmsg_nmpc.system import max_deliverable_power
+
     return np.array(
         [max_deliverable_power(machine, float(n), v_dc, include_rs) / 1e3 for n in speeds_rpm]
     )
