@@ -5,8 +5,10 @@
 For each model (averaged, switching) a fresh process runs case 1 for ``--duration``
 simulated seconds (caches warm, one short unmeasured run first) and reports the CPU time
 of the run (``time.process_time`` around ``run_scenario``, pre-rolls included), the
-simulator's loop time per recorded sample and the real-time factor (simulated seconds
-per CPU second). The trees run interleaved: ``--before`` (the ``src`` folder of another
+simulator's loop time per recorded sample (everything: pre-rolls and NMPC included), the
+inner loop's time per sample (plant, current loop, protection and the simulator's own
+work: the loop less its reduced-model pre-roll and its outer-controller steps, over the
+full-loop samples) and the real-time factor (simulated seconds per CPU second). The trees run interleaved: ``--before`` (the ``src`` folder of another
 checkout), this tree, and this tree with ``PMSG_NMPC_COMPILED=0`` (its Python
 references). Medians over the repeats.
 """
@@ -23,16 +25,44 @@ from pathlib import Path
 
 HERE_SRC = Path(__file__).resolve().parents[1] / "src"
 
+# The child times the simulator's loop apart from what is not the inner loop: the
+# reduced-model pre-roll (run_reduced_loop) and the outer controller's steps (the NMPC),
+# both wrapped with a timer (≈ 0.1 µs per call, once per 0.5 ms outer period).
 CHILD = """
 import json, sys, time
+from pmsg_nmpc import sim, system
 from pmsg_nmpc.scenario import load_scenario
-from pmsg_nmpc.system import run_scenario
+spent = {"reduced": 0.0, "outer": 0.0}
+reduced = sim.run_reduced_loop
+def timed_reduced(*a, **k):
+    t0 = time.perf_counter()
+    out = reduced(*a, **k)
+    spent["reduced"] += time.perf_counter() - t0
+    spent["outer"] = 0.0  # the reduced loop's outer steps are counted in it
+    return out
+sim.run_reduced_loop = timed_reduced
+make_outer = system.make_outer_loop
+def timed_outer(*a, **k):
+    outer = make_outer(*a, **k)
+    step = outer.step
+    def timed_step(*s):
+        t0 = time.perf_counter()
+        out = step(*s)
+        spent["outer"] += time.perf_counter() - t0
+        return out
+    outer.step = timed_step
+    return outer
+system.make_outer_loop = timed_outer
 sc = load_scenario("case1").with_options(model=sys.argv[1], duration=float(sys.argv[2]))
-run_scenario(sc.with_options(duration=0.005))
+system.run_scenario(sc.with_options(duration=0.005))
+spent.update(reduced=0.0, outer=0.0)
 c0 = time.process_time()
-r = run_scenario(sc)
+r = system.run_scenario(sc)
 cpu = time.process_time() - c0
-print(json.dumps({"cpu": cpu, "loop_us": 1e6 * r.wall_time_s / len(r.data)}))
+samples = len(r.data) + round(sim.PREROLL_FULL_S / r.T_s_inner)
+inner = r.wall_time_s - spent["reduced"] - spent["outer"]
+print(json.dumps({"cpu": cpu, "loop_us": 1e6 * r.wall_time_s / len(r.data),
+                  "inner_us": 1e6 * inner / samples}))
 """
 
 
@@ -57,7 +87,10 @@ def main() -> None:
     variants = {"after": (HERE_SRC, True), "after, Python": (HERE_SRC, False)}
     if args.before:
         variants = {"before": (args.before.resolve(), True), **variants}
-    print(f"{'model':10} {'tree':14} {'CPU s':>7} {'µs/sample':>10} {'sim s / CPU s':>14}")
+    print(
+        f"{'model':10} {'tree':14} {'CPU s':>7} {'loop µs/sample':>15} {'inner µs/sample':>16}"
+        f" {'sim s / CPU s':>14}"
+    )
     for model in ("averaged", "switching"):
         runs: dict[str, list[dict]] = {k: [] for k in variants}
         for _ in range(args.repeats):
@@ -66,11 +99,16 @@ def main() -> None:
         for name, rs in runs.items():
             cpu = statistics.median(r["cpu"] for r in rs)
             loop = statistics.median(r["loop_us"] for r in rs)
-            print(f"{model:10} {name:14} {cpu:7.2f} {loop:10.1f} {args.duration / cpu:14.2f}")
+            inner = statistics.median(r["inner_us"] for r in rs)
+            print(
+                f"{model:10} {name:14} {cpu:7.2f} {loop:15.1f} {inner:16.1f}"
+                f" {args.duration / cpu:14.2f}"
+            )
         if "before" in runs:
-            b = statistics.median(r["loop_us"] for r in runs["before"])
-            a = statistics.median(r["loop_us"] for r in runs["after"])
-            print(f"{model:10} per-sample before/after: {b / a:.1f}×", flush=True)
+            for key in ("loop_us", "inner_us"):
+                b = statistics.median(r[key] for r in runs["before"])
+                a = statistics.median(r[key] for r in runs["after"])
+                print(f"{model:10} {key} before/after: {b / a:.1f}×", flush=True)
 
 
 if __name__ == "__main__":

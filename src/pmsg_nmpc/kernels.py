@@ -71,7 +71,22 @@ def kernel_load(load_current: Callable[[float], float]) -> tuple[int, float, flo
     method of a load of ``plant.loads``, else None (a load the kernels do not know)."""
     if getattr(load_current, "__name__", "") != "current":
         return None
+    global _last
     load = getattr(load_current, "__self__", None)
+    last = _last  # one read: another thread may replace it (never half of it)
+    if load is last[0]:  # the same load as the last sample's (loads are frozen)
+        return last[1]
+    args = _load_args(load)
+    _last = (load, args)
+    return args
+
+
+# The last load kernel_load saw and its arguments (the reference keeps it alive, so the
+# identity test cannot match a new object at a recycled address).
+_last: tuple[object, tuple[int, float, float] | None] = (None, None)
+
+
+def _load_args(load: object) -> tuple[int, float, float] | None:
     if type(load) is ConstantPowerLoad:
         return LOAD_POWER, float(load.power), float(load.v_knee)
     if type(load) is ResistiveLoad:

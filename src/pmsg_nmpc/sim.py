@@ -33,6 +33,7 @@ not finite) the run ends there cleanly, with the data up to that instant.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import time
@@ -261,12 +262,17 @@ def simulate(
     gates = True
     in_band = start_v_dc is None  # has the bus been inside [v_min, v_max] yet?
     report_every = max(n_run // 100, 1)
+    starts = [s for s, _ in load.segments]
     for k in range(-n_pre, n_run):
         t = k * T_s_inner
         if k % ratio == 0:  # speed is mechanical, slow: sampled once per outer period
             rpm = speed_rpm(max(t, 0.0))
             omega = machine.omega_r(rpm)
-        seg = load.at(max(t + 0.5 * T_s_inner, 0.0)) if k >= 0 else first_load.at(0.0)
+        if k < 0:
+            seg = first_load.at(0.0)
+        else:  # load.at(t_mid) without rebuilding its list of start times every sample
+            t_mid = t + 0.5 * T_s_inner
+            seg = load.segments[max(bisect.bisect_right(starts, t_mid) - 1, 0)][1]
         v_dc, i_d, i_q = float(x[0]), float(x[1]), float(x[2])
         if k < 0:
             v_pre[k + n_pre] = v_dc
