@@ -257,3 +257,27 @@ def test_cli_tune_current_table_and_bad_speed():
     assert ok.exit_code == 0 and "spectral radius" in ok.output
     bad = runner.invoke(app, ["tune-current", "--speed-rpm", "20000"])
     assert bad.exit_code == 2
+
+
+def test_coupled_zoh_model_matches_scipy_expm():
+    """The design's own matrix exponential against scipy's over the machine's speed
+    range: 1e-13 of the matrix's largest entry is rounding (both are accurate to ≈ 1e-16
+    of it there). Far beyond it (scaling and squaring) 1e-11: each squaring doubles the
+    rounding error of both."""
+    from scipy.linalg import expm
+
+    from pmsg_nmpc.control.current_loop.design import _expm
+
+    machine = bmw_i3()
+    for rpm in (0.0, 1000.0, 7000.0, 11400.0, 22800.0):
+        omega = machine.omega_r(rpm)
+        Phi, Gamma, _ = coupled_zoh_model(machine, omega, 25e-6)
+        M = np.zeros((4, 4))
+        L_d, L_q, r_s = machine.L_d, machine.L_q, machine.r_s
+        M[0, :] = [-r_s / L_d, omega * L_q / L_d, 1 / L_d, 0]
+        M[1, :] = [-omega * L_d / L_q, -r_s / L_q, 0, 1 / L_q]
+        E = expm(M * 25e-6)
+        for ours, theirs in ((Phi, E[:2, :2]), (Gamma, E[:2, 2:])):
+            np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-13 * np.abs(theirs).max())
+    big = np.array([[1.0, 20.0], [-30.0, 2.0]])
+    np.testing.assert_allclose(_expm(big), expm(big), rtol=1e-11)

@@ -312,10 +312,28 @@ def coupled_zoh_model(machine: MachineParams, omega_r: float, T_s: float):
     M = np.zeros((4, 4))
     M[:2, :2] = A_c * T_s
     M[:2, 2:] = B_c * T_s
-    from scipy.linalg import expm  # only where a controller meets a new speed
-
-    E = expm(M)
+    E = _expm(M)
     return E[:2, :2], E[:2, 2:], np.array([0.0, -omega_r * m.lambda_m])
+
+
+def _expm(M: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring of a Taylor series, for the small
+    matrices of one sample (‖M‖₁ ≲ 1 at 25 µs): after scaling to ‖M‖₁ ≤ 1/2, 20 terms
+    leave a truncation error below 0.5²¹/21! ≈ 1e-26, under double rounding, so the
+    result is scipy.linalg.expm's to rounding (tests/test_current_loop.py). Written out
+    because importing scipy.linalg costs ≈ 0.25 s and a controller needs this at every
+    new speed."""
+    norm = float(np.max(np.sum(np.abs(M), axis=0)))
+    squarings = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    A = M / 2.0**squarings
+    term = np.eye(len(M))
+    E = term.copy()
+    for k in range(1, 21):
+        term = term @ A / k
+        E = E + term
+    for _ in range(squarings):
+        E = E @ E
+    return E
 
 
 def decoupling_matrices(design: CurrentLoopDesign, omega_r: float):
