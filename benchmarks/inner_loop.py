@@ -8,9 +8,10 @@ of the run (``time.process_time`` around ``run_scenario``, pre-rolls included), 
 simulator's loop time per recorded sample (everything: pre-rolls and NMPC included), the
 inner loop's time per sample (plant, current loop, protection and the simulator's own
 work: the loop less its reduced-model pre-roll and its outer-controller steps, over the
-full-loop samples) and the real-time factor (simulated seconds per CPU second). The trees run interleaved: ``--before`` (the ``src`` folder of another
-checkout), this tree, and this tree with ``PMSG_NMPC_COMPILED=0`` (its Python
-references). Medians over the repeats.
+full-loop samples) and the real-time factor (simulated seconds per CPU second). The
+trees run interleaved: ``--before`` (the ``src`` folder of another checkout), this
+tree, and this tree with ``PMSG_NMPC_COMPILED=0`` (its Python references). Medians
+over the repeats.
 """
 
 from __future__ import annotations

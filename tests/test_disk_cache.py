@@ -9,8 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from pmsg_nmpc.control.current_loop.design import _compute_design, design_current_loop
-from pmsg_nmpc.control.current_loop.design import CurrentLoopParams
+from pmsg_nmpc.control.current_loop.design import (
+    CurrentLoopParams,
+    _compute_design,
+    design_current_loop,
+)
 from pmsg_nmpc.disk_cache import cached
 from pmsg_nmpc.params import bmw_i3
 
@@ -76,7 +79,7 @@ def test_cached_design_equals_a_fresh_one(cache):
             # except for the solver's own floating-point path; 1e-9 relative is far
             # below anything the controller resolves.
             np.testing.assert_allclose(a.K, b.K, rtol=1e-9)
-            assert a.T == pytest.approx(b.T, rel=1e-9)
+            assert pytest.approx(b.T, rel=1e-9) == a.T
             assert a.observer_gain == pytest.approx(b.observer_gain, rel=1e-12)
     assert again.machine == machine and again.params == params
 

@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopParams
-from pmsg_nmpc.params import bmw_i3
+from pmsg_nmpc.params import BusParams, bmw_i3
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
-from pmsg_nmpc.params import BusParams
 from pmsg_nmpc.scenario import load_scenario
 from pmsg_nmpc.system import run_scenario
 

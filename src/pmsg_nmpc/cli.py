@@ -214,7 +214,9 @@ def simulate(
     if record_every < 1:
         fail(f"--record-every {record_every}: must be a whole number ≥ 1")
     out_dir = out / sc.name if out == Path("results") else out
-    run_and_write(sc, out_dir, plots=not no_plots, waveform_window=window, record_every=record_every)
+    run_and_write(
+        sc, out_dir, plots=not no_plots, waveform_window=window, record_every=record_every
+    )
 
 
 @app.command()

@@ -51,9 +51,7 @@ def _version(distribution: str) -> str:
         return "absent"
 
 
-def cache_key(
-    kind: str, inputs: object, sources: Sequence[Path], libraries: Sequence[str]
-) -> str:
+def cache_key(kind: str, inputs: object, sources: Sequence[Path], libraries: Sequence[str]) -> str:
     """SHA-256 (hex) of the inputs, the libraries' versions and the sources' bytes."""
     payload = json.dumps(
         {

@@ -66,9 +66,7 @@ def level_windows(result: SimResult) -> list[tuple[float, float]]:
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
-def switching_windows(
-    event_times: tuple[float, ...], duration: float
-) -> list[tuple[float, float]]:
+def switching_windows(event_times: tuple[float, ...], duration: float) -> list[tuple[float, float]]:
     """(start, end) (s) of the windows the switching metrics read: the last
     ``STEADY_WINDOW_S`` of each load level (``switching_metrics``)."""
     edges = [0.0, *(t for t in event_times if t < duration), duration]

@@ -142,7 +142,7 @@ def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
         for start in range(0, rows, _CSV_CHUNK):
             part = np.column_stack([a[start : start + _CSV_CHUNK] for a in arrays])
             n = lib.pmsg_format_csv(part.ctypes.data, len(part), cols, buffer.ctypes.data)
-            f.write(memoryview(buffer)[:n])
+            f.write(buffer.data[:n])
 
 
 def json_safe(obj: object) -> object:

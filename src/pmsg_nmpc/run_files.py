@@ -7,7 +7,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
@@ -189,9 +188,10 @@ def run_and_write(
 
     With ``waveform_window`` (s, s) and the switching model also waveform.csv and the
     PWM phase-current figure of that window; ``record_every`` K keeps every K-th inner
-    sample in the time series (and the metrics computed from them). ``out_dir`` is replaced whole (see
-    :func:`pmsg_nmpc.results.write_atomically`); it is checked before the run, so a bad
-    folder is a ParameterError before any simulation time is spent.
+    sample in the time series (and the metrics computed from them). ``out_dir`` is
+    replaced whole (see :func:`pmsg_nmpc.results.write_atomically`); it is checked
+    before the run, so a bad folder is a ParameterError before any simulation time is
+    spent.
     """
     check_target(out_dir)
     console = Console(stderr=False)

@@ -77,17 +77,15 @@ class AveragedPlant:
         if not gates_on:
             bridge = DiodeBridge(self.machine, self.bus, self.gates_off_max_step)
             return np.array(bridge.advance(x, theta, omega_r, load_current, dt))
-        load = kernels.kernel_load(load_current) if self._advance_c is not None else None
-        if load is not None:
+        compiled = self._advance_c
+        load = kernels.kernel_load(load_current) if compiled is not None else None
+        if compiled is not None and load is not None:
             constants, state = self._addresses
             self._x[:] = x
-            self._advance_c(
-                constants, state, d_dq[0], d_dq[1], omega_r, *load, dt, self.substeps
-            )
+            compiled(constants, state, d_dq[0], d_dq[1], omega_r, *load, dt, self.substeps)
             return self._x.copy()
 
         def f(s: np.ndarray) -> np.ndarray:
             return averaged_derivative(s, d_dq, omega_r, load_current(s[0]), self.machine, self.bus)
 
         return rk4(f, np.asarray(x, dtype=float), dt, self.substeps)
-

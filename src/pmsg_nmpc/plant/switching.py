@@ -264,9 +264,12 @@ class SwitchingPlant:
         rec = self._period_recorder()
         if not gates_on:
             return self._advance_gates_off(x, theta, omega_r, load_current, T, rec)
-        load = kernels.kernel_load(load_current) if self._advance_c is not None else None
-        if load is not None:
-            return self._advance_compiled(x, d_dq, float(theta), float(omega_r), load, rec)
+        compiled = self._advance_c
+        load = kernels.kernel_load(load_current) if compiled is not None else None
+        if compiled is not None and load is not None:
+            return self._advance_compiled(
+                compiled, x, d_dq, float(theta), float(omega_r), load, rec
+            )
         v = float(x[0])
         i_d = float(x[1])
         i_q = float(x[2])
@@ -362,14 +365,12 @@ class SwitchingPlant:
             return None
         return rec
 
-    def _advance_compiled(self, x, d_dq, theta, omega, load, rec) -> np.ndarray:
+    def _advance_compiled(self, compiled, x, d_dq, theta, omega, load, rec) -> np.ndarray:
         """``advance`` under PWM by the compiled kernel (the code above is its reference);
         the recorder gets the same calls from the events the kernel reports."""
         constants, state = self._addresses
         self._x[:] = x
-        n = self._advance_c(  # type: ignore[misc]
-            constants, state, d_dq[0], d_dq[1], theta, omega, *load, self._events_address
-        )
+        n = compiled(constants, state, d_dq[0], d_dq[1], theta, omega, *load, self._events_address)
         if rec is not None:
             rows = self._events[:n].tolist()
             _, _, v, i_d, i_q, *legs = rows[0]

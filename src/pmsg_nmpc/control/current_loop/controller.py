@@ -34,7 +34,6 @@ import math
 import numpy as np
 
 import pmsg_nmpc.kernels as kernels
-
 from pmsg_nmpc.control.current_loop.design import (
     CurrentLoopDesign,
     coupled_zoh_model,
