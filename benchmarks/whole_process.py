@@ -14,6 +14,7 @@ gives both medians and their ratio. Output folders go to a temporary directory.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import subprocess
@@ -35,6 +36,11 @@ LONG = {
     "10 s averaged": ["simulate", "case1", "--duration", "10", "--no-plots", "--out", "{out}"],
     "10 s switching": [
         "simulate", "case1", "--model", "switching", "--duration", "10", "--no-plots",
+        "--out", "{out}",
+    ],
+    # the commit before refuses switching runs over 5 s
+    "5 s switching": [
+        "simulate", "case1", "--model", "switching", "--duration", "5", "--no-plots",
         "--out", "{out}",
     ],
 }  # fmt: skip
@@ -83,7 +89,11 @@ def main() -> None:
             for _ in range(repeats):
                 for tree in ("before", "after"):
                     if tree in trees:
-                        c, m = run(trees[tree], cmd, out)
+                        try:
+                            c, m = run(trees[tree], cmd, out)
+                        except SystemExit as exc:  # e.g. a duration the tree refuses
+                            print(f"{name:22} {tree:7} {exc}", flush=True)
+                            c, m = math.nan, math.nan
                         cpu[tree].append(c)
                         rss[tree].append(m)
             for tree in trees:

@@ -33,3 +33,17 @@ def test_vectorised_over_arrays():
     theta = np.linspace(0, 1, 7).reshape(7, 1)
     x = np.ones((7, 4, 3))
     assert abc_to_dq0(x, theta * np.ones((7, 4))).shape == (7, 4, 3)
+
+
+def test_phase_quantities_are_the_inverse_park_transform():
+    """metrics.phase_quantities (written out per phase, for memory) against
+    frames.dq0_to_abc: the same operations, so equal to the last bit."""
+    from pmsg_nmpc.metrics import phase_quantities
+    from pmsg_nmpc.scenario import load_scenario
+    from pmsg_nmpc.system import run_scenario
+
+    r = run_scenario(load_scenario("case1").with_options(duration=0.005))
+    zeros = np.zeros_like(r["theta"])
+    i_abc, d_abc = phase_quantities(r)
+    for dq, abc in (((r["i_d"], r["i_q"]), i_abc), ((r["d_d"], r["d_q"]), d_abc)):
+        np.testing.assert_array_equal(abc, dq0_to_abc(np.stack([*dq, zeros], axis=-1), r["theta"]))

@@ -372,6 +372,9 @@ void pmsg_current_step(const double *g, double *s, double y0, double y1, double 
  * differently from the exact decimal value (within 1e-6 of a rounding tie, or outside
  * 1e-290..1e290) snprintf does it, so the text is always the correctly rounded one. */
 static long double POW10[310]; /* 10^k, exact up to 10^27 */
+static const double POW10D[23] = {1e0,  1e1,  1e2,  1e3,  1e4,  1e5,  1e6,  1e7,
+                                  1e8,  1e9,  1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
+                                  1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22}; /* exact */
 
 static int format_g9(double x, char *p) {
     if (isnan(x)) {
@@ -388,7 +391,15 @@ static int format_g9(double x, char *p) {
     }
     int e10 = (int)floor(log10(x));
     int shift = 8 - e10;
-    long double scaled = shift >= 0 ? (long double)x * POW10[shift] : (long double)x / POW10[-shift];
+    /* x 10^shift in [1e8, 1e9): one correctly rounded double operation by an exact
+     * power (error <= 0.5 ulp, < 1.2e-7 absolute) where |shift| <= 22, else in 80 bits. */
+    long double scaled;
+    if (shift >= 0 && shift <= 22)
+        scaled = x * POW10D[shift];
+    else if (shift < 0 && shift >= -22)
+        scaled = x / POW10D[-shift];
+    else
+        scaled = shift >= 0 ? (long double)x * POW10[shift] : (long double)x / POW10[-shift];
     if (scaled < 1e8L) {
         scaled *= 10.0L;
         e10 -= 1;
