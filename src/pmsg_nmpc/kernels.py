@@ -14,7 +14,7 @@ The objects call them when ``library()`` has them; tests/test_kernels.py runs cl
 loops and single steps both ways and compares. The source is compiled on first use with
 the system C compiler (the NMPC's: ``$CC``, else ``cc``, else ``gcc``) into the cache
 directory of the NMPC's solvers, under a hash of the source, the compiler and its flags,
-and loaded with ctypes; a build takes ≈ 0.3 s once per machine, a later process loads the
+and loaded with ctypes; a build takes ≈ 0.6 s once per machine, a later process loads the
 library in ≈ 1 ms and imports nothing. Without a compiler, with a failing build or with
 ``PMSG_NMPC_COMPILED=0`` in the environment, the Python implementations run (a failed
 build logs one warning).
