@@ -6,12 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import pmsg_nmpc.kernels as kernels
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopParams
 from pmsg_nmpc.params import BusParams, bmw_i3
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
 from pmsg_nmpc.scenario import load_scenario
 from pmsg_nmpc.system import run_scenario
+
+# Without a C compiler both sides would run the Python code: nothing to compare.
+pytestmark = pytest.mark.skipif(kernels.library() is None, reason="no C compiler")
 
 # The kernels do the reference's floating-point operations in the same order, so the
 # trajectories should agree to rounding; 1e-9 relative (of max(|x|, 1) per column) is the
