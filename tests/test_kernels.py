@@ -151,3 +151,10 @@ def test_csv_writer_writes_numpys_text(tmp_path):
         header=",".join(f"c{k}" for k in range(7)),
     )  # fmt: skip
     assert (tmp_path / "fast.csv").read_bytes() == (tmp_path / "numpy.csv").read_bytes()
+
+
+def test_csv_writer_refuses_ragged_columns(tmp_path):
+    from pmsg_nmpc.results import write_csv
+
+    with pytest.raises(ValueError, match="equal length"):
+        write_csv(tmp_path / "x.csv", {"a": np.zeros(3), "b": np.zeros(2)})

@@ -454,20 +454,20 @@ static int format_g9(double x, char *p) {
     return (int)(p - start);
 }
 
-/* Rows of `table` (row-major, rows x cols) as the CSV text numpy.savetxt(fmt="%.9g",
- * delimiter=",") writes. `out` holds at least rows * cols * 24 bytes; returns the
- * number of bytes written. */
-long pmsg_format_csv(const double *table, long rows, int cols, char *out) {
+/* Rows start .. start + rows - 1 of the columns cols[c][r * strides[c]] (in doubles) as
+ * the CSV text numpy.savetxt(fmt="%.9g", delimiter=",") writes for the table of these
+ * columns. `out` holds at least rows * ncols * 24 bytes; returns the bytes written. */
+long pmsg_format_columns(const double *const *cols, const long *strides, int ncols,
+                         long start, long rows, char *out) {
     if (POW10[0] == 0.0L) {
         POW10[0] = 1.0L;
         for (int k = 1; k < 310; k++) POW10[k] = POW10[k - 1] * 10.0L;
     }
     char *p = out;
-    for (long r = 0; r < rows; r++) {
-        const double *row = table + r * cols;
-        for (int c = 0; c < cols; c++) {
-            p += format_g9(row[c], p);
-            *p++ = c + 1 < cols ? ',' : '\n';
+    for (long r = start; r < start + rows; r++) {
+        for (int c = 0; c < ncols; c++) {
+            p += format_g9(cols[c][r * strides[c]], p);
+            *p++ = c + 1 < ncols ? ',' : '\n';
         }
     }
     return (long)(p - out);

@@ -7,7 +7,7 @@ readable definition:
 - ``averaged_advance``: ``plant.averaged.AveragedPlant.advance`` under PWM;
 - ``switching_advance``: ``plant.switching.SwitchingPlant.advance`` under PWM;
 - ``current_step``: ``control.current_loop.controller.CurrentController.step``;
-- ``format_csv``: ``numpy.savetxt(fmt="%.9g", delimiter=",")``, the same text
+- ``format_columns``: ``numpy.savetxt(fmt="%.9g", delimiter=",")``, the same text
   (``results.write_csv``).
 
 The objects call them when ``library()`` has them; tests/test_kernels.py runs closed
@@ -62,7 +62,9 @@ _SIGNATURES = {
     "pmsg_switching_advance": (_int, [_ptr, _ptr, *[_double] * 4, _int, _double, _double,
                                       _ptr]),
     "pmsg_current_step": (None, [_ptr, _ptr, *[_double] * 5, _ptr]),
-    "pmsg_format_csv": (ctypes.c_long, [_ptr, ctypes.c_long, _int, _ptr]),
+    "pmsg_format_columns": (
+        ctypes.c_long, [_ptr, _ptr, _int, ctypes.c_long, ctypes.c_long, _ptr]
+    ),
 }  # fmt: skip
 
 

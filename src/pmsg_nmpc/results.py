@@ -136,12 +136,19 @@ def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
         np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.9g")
         return
     rows, cols = (len(arrays[0]) if arrays else 0), len(arrays)
+    if any(a.ndim != 1 or len(a) != rows for a in arrays):
+        raise ValueError("write_csv: the columns must be 1-D and of equal length")
+    arrays = [a if a.strides[0] % a.itemsize == 0 else np.ascontiguousarray(a) for a in arrays]
+    # The columns in place (views into the run's data included): their addresses and
+    # strides in doubles.
+    pointers = (ctypes.c_void_p * cols)(*[a.ctypes.data for a in arrays])
+    strides = (ctypes.c_long * cols)(*[a.strides[0] // a.itemsize for a in arrays])
     buffer = np.empty(min(rows, _CSV_CHUNK) * cols * 24 + 1, dtype=np.uint8)
     with open(path, "wb") as f:
         f.write((header + "\n").encode())
         for start in range(0, rows, _CSV_CHUNK):
-            part = np.column_stack([a[start : start + _CSV_CHUNK] for a in arrays])
-            n = lib.pmsg_format_csv(part.ctypes.data, len(part), cols, buffer.ctypes.data)
+            count = min(_CSV_CHUNK, rows - start)
+            n = lib.pmsg_format_columns(pointers, strides, cols, start, count, buffer.ctypes.data)
             f.write(buffer.data[:n])
 
 
