@@ -115,7 +115,7 @@ def timeseries_writers(
     return {"timeseries.csv": csv, "timeseries.mat": mat}
 
 
-_CSV_CHUNK = 20_000  # rows formatted at a time: bounded buffers (≈ 16 MB for 25 columns)
+_CSV_CHUNK = 20_000  # rows formatted at a time: a bounded buffer (12 MB for 25 columns)
 
 
 def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
@@ -123,8 +123,8 @@ def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
 
     The text of ``numpy.savetxt(path, table, fmt="%.9g", delimiter=",", header=...,
     comments="")``, which it is where the compiled formatter is missing
-    (``pmsg_nmpc.kernels``); in C it takes ≈ 65 ns per number instead of ≈ 230, and the
-    rows are formatted a chunk at a time (no whole table in memory).
+    (``pmsg_nmpc.kernels``); in C it takes ≈ 60–80 ns per number instead of ≈ 240 (writing
+    included), reading the columns in place a chunk of rows at a time (no table copy).
     """
     import pmsg_nmpc.kernels as kernels
 
