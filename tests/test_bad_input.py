@@ -137,6 +137,14 @@ def test_waveform_window_beyond_the_run(tmp_path, capsys, monkeypatch):
     assert_one_line_error(result, "--waveform-window", "0.1 s")
 
 
+@pytest.mark.parametrize("k", ["0", "-3"])
+def test_record_every_below_one(k, tmp_path, capsys, monkeypatch):
+    args = ["simulate", "case1", "--record-every", k, "--out", tmp_path / "o"]
+    result = run_cli(args, capsys, monkeypatch)
+    assert_one_line_error(result, "--record-every", k)
+    assert not (tmp_path / "o").exists()
+
+
 # --- optimal ---
 
 
