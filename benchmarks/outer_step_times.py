@@ -25,6 +25,7 @@ import json
 import os
 import statistics
 import time
+from dataclasses import replace
 
 # One BLAS thread: spinning BLAS worker threads compete with the timed solver for the
 # cores. Set before numpy is imported.
@@ -33,6 +34,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from pmsg_nmpc.control.nmpc import Nmpc  # noqa: E402
+from pmsg_nmpc.control.nmpc.formulation import REAL_TIME_DEADLINE_SHARE  # noqa: E402
 from pmsg_nmpc.scenario import load_scenario  # noqa: E402
 from pmsg_nmpc.system import run_scenario  # noqa: E402
 
@@ -74,6 +76,8 @@ def run(scenarios, models, controllers, repeats) -> list[dict]:
     for name in scenarios:
         for model in models:
             sc = load_scenario(name).with_options(model=model)
+            # The controller as it runs in real time: with its deadline.
+            sc = sc.with_options(nmpc=replace(sc.nmpc, deadline_share=REAL_TIME_DEADLINE_SHARE))
             deadline_us = 1e6 * (sc.nmpc.deadline_share or 1.0) * sc.nmpc.T_s
             for controller in controllers:
                 times, early, fallbacks = [], 0, 0

@@ -79,7 +79,7 @@ def test_folders_binary_and_unreadable_files(tmp_path, capsys, monkeypatch):
         (["--duration", "1e9"], ("duration_s", "60")),
         (["--duration", "1e-6"], ("duration_s", "0.0005")),
         (["--duration", "nan"], ("duration_s",)),
-        (["--model", "switching", "--duration", "10"], ("duration_s", "switching")),
+        (["--model", "switching", "--duration", "61"], ("duration_s", "switching", "60")),
     ],
 )
 def test_durations_outside_their_range(args, words, capsys, monkeypatch, tmp_path):
@@ -135,6 +135,14 @@ def test_waveform_window_beyond_the_run(tmp_path, capsys, monkeypatch):
     args = ["simulate", "case1", "--model", "switching", "--waveform-window", 1, 2]
     result = run_cli([*args, "--out", tmp_path / "o"], capsys, monkeypatch)
     assert_one_line_error(result, "--waveform-window", "0.1 s")
+
+
+@pytest.mark.parametrize("k", ["0", "-3"])
+def test_record_every_below_one(k, tmp_path, capsys, monkeypatch):
+    args = ["simulate", "case1", "--record-every", k, "--out", tmp_path / "o"]
+    result = run_cli(args, capsys, monkeypatch)
+    assert_one_line_error(result, "--record-every", k)
+    assert not (tmp_path / "o").exists()
 
 
 # --- optimal ---

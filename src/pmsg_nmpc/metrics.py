@@ -32,7 +32,6 @@ import math
 
 import numpy as np
 
-from pmsg_nmpc.frames import dq0_to_abc
 from pmsg_nmpc.params import BusParams, MachineParams
 from pmsg_nmpc.plant.machine import copper_loss
 from pmsg_nmpc.sim import SimResult
@@ -42,12 +41,24 @@ STEADY_WINDOW_S = 5e-3  # the last 5 ms of a load level: its steady state
 
 
 def phase_quantities(result: SimResult) -> tuple[np.ndarray, np.ndarray]:
-    """Phase currents (A, peak-valued) and abc modulation indices, K⁻¹(·, ·, 0)."""
+    """Phase currents (A, peak-valued) and abc modulation indices, K⁻¹(·, ·, 0).
+
+    ``frames.dq0_to_abc`` written out one phase at a time (the same operations, so the
+    same numbers): a long run's temporaries stay one column long.
+    """
     theta = result["theta"]
-    zeros = np.zeros_like(theta)
-    i_abc = dq0_to_abc(np.stack([result["i_d"], result["i_q"], zeros], axis=-1), theta)
-    d_abc = dq0_to_abc(np.stack([result["d_d"], result["d_q"], zeros], axis=-1), theta)
+    i_d, i_q, d_d, d_q = result["i_d"], result["i_q"], result["d_d"], result["d_q"]
+    i_abc = np.empty((len(theta), 3))
+    d_abc = np.empty((len(theta), 3))
+    for k, shift in enumerate(_PHASE_SHIFTS):
+        angle = theta + shift
+        c, s = np.cos(angle), np.sin(angle)
+        i_abc[:, k] = c * i_d - s * i_q + 0.0
+        d_abc[:, k] = c * d_d - s * d_q + 0.0
     return i_abc, d_abc
+
+
+_PHASE_SHIFTS = (0.0, -2.0 * np.pi / 3.0, 2.0 * np.pi / 3.0)  # as frames._SHIFTS
 
 
 def settling_time(t: np.ndarray, v: np.ndarray, t_event: float, v_ref: float) -> float:
@@ -68,9 +79,16 @@ def level_windows(result: SimResult) -> list[tuple[float, float]]:
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
+def switching_windows(event_times: tuple[float, ...], duration: float) -> list[tuple[float, float]]:
+    """(start, end) (s) of the windows the switching metrics read: the last
+    ``STEADY_WINDOW_S`` of each load level (``switching_metrics``)."""
+    edges = [0.0, *(t for t in event_times if t < duration), duration]
+    return [(max(a, b - STEADY_WINDOW_S), b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
 def _reached(result: SimResult, end: float) -> bool:
     """True if the run's samples cover [.., end) (it did not end before ``end``)."""
-    t, dt = result["t"], result.T_s_inner
+    t, dt = result["t"], result.T_record
     return len(t) > 0 and float(t[-1]) + dt >= end - 0.5 * dt
 
 
@@ -142,7 +160,7 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
         "d_abs_max": float(d_abs.max()),
         "i_abs_max_A": float(i_abs.max()),
         "i_rms_A": _finite_or_none(math.sqrt(np.mean(i_abs**2) / 2.0)),
-        "copper_loss_J": float(np.sum(copper_loss(i_d, i_q, machine)) * result.T_s_inner),
+        "copper_loss_J": float(np.sum(copper_loss(i_d, i_q, machine)) * result.T_record),
         "outer_solve_us": {
             "median": float(np.median(solve_us)),
             "p99": float(np.percentile(solve_us, 99)),
@@ -159,7 +177,7 @@ def compute_metrics(result: SimResult, machine: MachineParams, bus: BusParams) -
         "regulation_lost": result.regulation_lost_at is not None,
         "regulation_lost_at_s": result.regulation_lost_at,
         "ended_early": result.ended_early,
-        "simulated_s": float(t[-1] + result.T_s_inner),
+        "simulated_s": float(t[-1] + result.T_record),
         "wall_time_s": result.wall_time_s,
     }
 
@@ -206,7 +224,7 @@ def switching_metrics(record, start: float, end: float) -> dict:
     switching record of the run. Both are null where the window has no PWM period (the
     gates were off) or less than one electrical period of record.
     """
-    lo = max(start, end - STEADY_WINDOW_S)
+    lo = max(start, end - STEADY_WINDOW_S)  # one of switching_windows
     rip = record.ripple
     per = (rip.t >= lo) & (rip.t < end)
     wf = record.waveform

@@ -41,14 +41,13 @@ import shutil
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from types import FrameType
 
 import numpy as np
-from scipy.io import savemat
 
 from pmsg_nmpc.metrics import phase_quantities
 from pmsg_nmpc.params import MachineParams, ParameterError
@@ -63,22 +62,30 @@ TIMESERIES_COLUMNS = (
 )  # fmt: skip
 
 
-def timeseries_table(result: SimResult, machine: MachineParams) -> np.ndarray:
-    """The run on the inner sample grid, columns ``TIMESERIES_COLUMNS``.
+def timeseries_columns(result: SimResult, machine: MachineParams) -> dict[str, np.ndarray]:
+    """The run on the inner sample grid, one array per name of ``TIMESERIES_COLUMNS``
+    (views into ``result.data`` where a column is recorded, computed where derived).
 
     ``machine`` is what the plant is: it gives the air-gap power P_e and the torque
     (motor convention: both negative when generating).
     """
     i_abc, d_abc = phase_quantities(result)
-    names = ("t", "v_dc", "e_int", "i_d", "i_q", "i_d_ref", "i_q_ref", "d_d", "d_q")
     i_d, i_q = result["i_d"], result["i_q"]
     omega_r = machine.omega_r(result["speed_rpm"])
-    return np.column_stack(
+    names = ("t", "v_dc", "e_int", "i_d", "i_q", "i_d_ref", "i_q_ref", "d_d", "d_q")
+    measured = ("v_dc_meas", "i_d_meas", "i_q_meas", "i_load_ctrl", "gates_on")
+    arrays = (
         [result[n] for n in names]
-        + [i_abc, d_abc, result["i_load"], result["speed_rpm"], result["theta"]]
+        + [*i_abc.T, *d_abc.T, result["i_load"], result["speed_rpm"], result["theta"]]
         + [electrical_power(i_d, i_q, omega_r, machine), torque(i_d, i_q, machine)]
-        + [result[n] for n in ("v_dc_meas", "i_d_meas", "i_q_meas", "i_load_ctrl", "gates_on")]
+        + [result[n] for n in measured]
     )
+    return dict(zip(TIMESERIES_COLUMNS, arrays, strict=True))
+
+
+def timeseries_table(result: SimResult, machine: MachineParams) -> np.ndarray:
+    """``timeseries_columns`` as one array, one column per ``TIMESERIES_COLUMNS`` name."""
+    return np.column_stack(list(timeseries_columns(result, machine).values()))
 
 
 def timeseries_writers(
@@ -89,22 +96,60 @@ def timeseries_writers(
     The .mat file also carries ``run_json``, what was run (e.g. the scenario) as JSON
     text, so that a MATLAB user has the parameters beside the data (``jsondecode``).
     """
-    table = timeseries_table(result, machine)
+    columns = timeseries_columns(result, machine)
 
     def csv(path: Path) -> None:
-        np.savetxt(
-            path, table, delimiter=",", header=",".join(TIMESERIES_COLUMNS), comments="", fmt="%.9g"
-        )
+        write_csv(path, columns)
 
     def mat(path: Path) -> None:
+        from scipy.io import savemat  # ≈ 0.2 s to import: only when a .mat file is written
+
+        # Uncompressed: zlib took 2.3 s of a 10 s run's 2.5 s of writing (the file is
+        # ≈ 3× larger, 8 MB per simulated second).
         savemat(
             path,
-            {name: table[:, k] for k, name in enumerate(TIMESERIES_COLUMNS)}
-            | {"run_json": json.dumps(plain_json(run))},
-            do_compression=True,
+            columns | {"run_json": json.dumps(plain_json(run))},
+            do_compression=False,
         )
 
     return {"timeseries.csv": csv, "timeseries.mat": mat}
+
+
+_CSV_CHUNK = 20_000  # rows formatted at a time: a bounded buffer (12 MB for 25 columns)
+
+
+def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
+    """A CSV file of equal-length columns: the header line, then "%.9g" numbers.
+
+    The text of ``numpy.savetxt(path, table, fmt="%.9g", delimiter=",", header=...,
+    comments="")``, which it is where the compiled formatter is missing
+    (``pmsg_nmpc.kernels``); in C it takes ≈ 60–80 ns per number instead of ≈ 240 (writing
+    included), reading the columns in place a chunk of rows at a time (no table copy).
+    """
+    import pmsg_nmpc.kernels as kernels
+
+    header = ",".join(columns)
+    arrays = [np.asarray(c, dtype=float) for c in columns.values()]
+    lib = kernels.library()
+    if lib is None:
+        table = np.column_stack(arrays) if arrays else np.empty((0, 0))
+        np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.9g")
+        return
+    rows, cols = (len(arrays[0]) if arrays else 0), len(arrays)
+    if any(a.ndim != 1 or len(a) != rows for a in arrays):
+        raise ValueError("write_csv: the columns must be 1-D and of equal length")
+    arrays = [a if a.strides[0] % a.itemsize == 0 else np.ascontiguousarray(a) for a in arrays]
+    # The columns in place (views into the run's data included): their addresses and
+    # strides in doubles.
+    pointers = (ctypes.c_void_p * cols)(*[a.ctypes.data for a in arrays])
+    strides = (ctypes.c_long * cols)(*[a.strides[0] // a.itemsize for a in arrays])
+    buffer = np.empty(min(rows, _CSV_CHUNK) * cols * 24 + 1, dtype=np.uint8)
+    with open(path, "wb") as f:
+        f.write((header + "\n").encode())
+        for start in range(0, rows, _CSV_CHUNK):
+            count = min(_CSV_CHUNK, rows - start)
+            n = lib.pmsg_format_columns(pointers, strides, cols, start, count, buffer.ctypes.data)
+            f.write(buffer.data[:n])
 
 
 def json_safe(obj: object) -> object:

@@ -33,17 +33,18 @@ not finite) the run ends there cleanly, with the data up to that instant.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, cast
 
 import numpy as np
 
 from pmsg_nmpc.control.outer import OuterController, OuterStats
-from pmsg_nmpc.params import BusParams, MachineParams
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 from pmsg_nmpc.plant.bus import reduced_bus_derivative
 from pmsg_nmpc.plant.loads import LoadProfile
 from pmsg_nmpc.plant.machine import steady_state_duty
@@ -90,7 +91,9 @@ class Plant(Protocol):
 class RecordingPlant(Plant, Protocol):
     """A plant that can keep every switching interval of a window (the switching model)."""
 
-    def start_recording(self, t_start: float) -> None: ...
+    def start_recording(
+        self, t_start: float, windows: Sequence[tuple[float, float]] | None = None
+    ) -> None: ...
 
     def stop_recording(self) -> SwitchingRecord: ...
 
@@ -136,7 +139,9 @@ class SimResult:
     ``steady_start`` tells whether the pre-rolls reached the steady state the run should
     start in (else a warning was logged; None for a run started from a pre-charged bus).
     ``trips`` lists the protection's trips. ``switching`` is the plant's record of every
-    switching interval over the run when it was asked for, else None.
+    switching interval over the run (or its windows) when it was asked for, else None.
+    ``record_every`` K: ``data`` keeps every K-th inner sample (1: all), ``T_record``
+    = K ``T_s_inner`` apart.
     """
 
     data: np.ndarray
@@ -151,6 +156,12 @@ class SimResult:
     steady_start: bool | None = True
     trips: tuple[Trip, ...] = ()
     switching: SwitchingRecord | None = None
+    record_every: int = 1
+
+    @property
+    def T_record(self) -> float:
+        """Time (s) between the rows of ``data``."""
+        return self.T_s_inner * self.record_every
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, COLUMNS.index(name)]
@@ -188,6 +199,8 @@ def simulate(
     voltage_scale: VoltageScale | None = None,
     protection: Protection | None = None,
     start_v_dc: float | None = None,
+    record_windows: Sequence[tuple[float, float]] | None = None,
+    record_every: int = 1,
 ) -> SimResult:
     """Run the closed loop for ``duration`` (s) after the discarded pre-rolls.
 
@@ -197,7 +210,8 @@ def simulate(
 
     ``speed_rpm(t)`` gives the mechanical speed (rpm); ``progress(fraction)`` is called
     now and then with the fraction of the run done. With ``record_switching`` the plant
-    (then a ``RecordingPlant``) keeps every switching interval of the run.
+    (then a ``RecordingPlant``) keeps every switching interval of the run, or with
+    ``record_windows`` ((start, end) in s) those of the carrier periods that overlap them.
 
     The controllers see what ``sensors`` report (None: the true signals). Without a
     load-current sensor, ``load_observer`` estimates i_L for the outer controller from the
@@ -211,7 +225,11 @@ def simulate(
     plant's diode-rectifier mode) and holds both controllers until it restarts them.
     ``start_v_dc`` (V) starts the run from a bus pre-charged to that voltage, currents
     zero, controllers fresh, no pre-roll (instead of the steady state of the first load).
+    ``record_every`` K keeps every K-th sample in ``data`` (long runs: 1/K of the memory
+    and of the files; the loop itself runs every sample as always).
     """
+    if not (isinstance(record_every, int) and record_every >= 1):
+        raise ParameterError(f"record_every = {record_every!r}: must be a whole number ≥ 1")
     wall0 = time.perf_counter()
     ratio = round(outer.T_s / T_s_inner)
     if ratio < 1 or abs(ratio * T_s_inner - outer.T_s) > 1e-12:
@@ -245,7 +263,7 @@ def simulate(
     d_before = d_pending  # the duty applied over the interval before the first sample
 
     v_pre = np.full(n_pre, np.nan)  # v_dc over the full pre-roll: did it settle?
-    data = np.full((n_run, len(COLUMNS)), np.nan)
+    data = np.full((-(-n_run // record_every), len(COLUMNS)), np.nan)
     stats = []
     theta = 0.0
     lost_at = None
@@ -253,12 +271,17 @@ def simulate(
     gates = True
     in_band = start_v_dc is None  # has the bus been inside [v_min, v_max] yet?
     report_every = max(n_run // 100, 1)
+    starts = [s for s, _ in load.segments]
     for k in range(-n_pre, n_run):
         t = k * T_s_inner
         if k % ratio == 0:  # speed is mechanical, slow: sampled once per outer period
             rpm = speed_rpm(max(t, 0.0))
             omega = machine.omega_r(rpm)
-        seg = load.at(max(t + 0.5 * T_s_inner, 0.0)) if k >= 0 else first_load.at(0.0)
+        if k < 0:
+            seg = first_load.at(0.0)
+        else:  # load.at(t_mid) without rebuilding its list of start times every sample
+            t_mid = t + 0.5 * T_s_inner
+            seg = load.segments[max(bisect.bisect_right(starts, t_mid) - 1, 0)][1]
         v_dc, i_d, i_q = float(x[0]), float(x[1]), float(x[2])
         if k < 0:
             v_pre[k + n_pre] = v_dc
@@ -317,14 +340,14 @@ def simulate(
         if load_observer is not None:
             load_observer.update(v_m, i_dq_m, d_apply)
         if k == 0 and record_switching:
-            cast(RecordingPlant, plant).start_recording(0.0)
-        if k >= 0:
-            data[k] = (
+            cast(RecordingPlant, plant).start_recording(0.0, record_windows)
+        if k >= 0 and k % record_every == 0:
+            data[k // record_every] = (
                 t, v_dc, e_int, i_d, i_q, i_ref_now[0], i_ref_now[1], d_apply[0], d_apply[1],
                 theta, i_load, rpm, v_m, i_dq_m[0], i_dq_m[1], i_ctrl, float(gates),
             )  # fmt: skip
-            if progress is not None and k % report_every == 0:
-                progress(k / n_run)
+        if k >= 0 and progress is not None and k % report_every == 0:
+            progress(k / n_run)
         if rotate:  # the modulator turns the duty into abc at the measured angle
             d_apply = _rotate(d_apply, theta_m - theta)
         x = plant.advance(x, d_apply, theta, omega, seg.current, T_s_inner, gates_on=gates)
@@ -359,6 +382,7 @@ def simulate(
         steady_start=steady,
         trips=tuple(protection.trips) if protection is not None else (),
         switching=record,
+        record_every=record_every,
     )
 
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from pmsg_nmpc.control.nmpc.controller import Nmpc
-from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+from pmsg_nmpc.control.nmpc.formulation import REAL_TIME_DEADLINE_SHARE, NmpcParams
 from pmsg_nmpc.control.outer import OuterController, OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams, bmw_i3
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, LoadProfile
@@ -131,7 +131,8 @@ def benchmark_nmpc(
     """
     machine = machine or bmw_i3()
     bus = bus or BusParams()
-    params = params or NmpcParams()
+    # The controller as it runs in real time: with its deadline.
+    params = params or NmpcParams(deadline_share=REAL_TIME_DEADLINE_SHARE)
     records: dict[str, list[_Row]] = {}
     references: list[_Row] = []
     for speed_rpm, powers in cases:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
 from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
@@ -13,7 +14,9 @@ from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_
 from pmsg_nmpc.control.outer import OuterController, make_outer_controller
 from pmsg_nmpc.control.protection import Protection
 from pmsg_nmpc.control.voltage_scale import VoltageScale
+from pmsg_nmpc.disk_cache import cached
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
+from pmsg_nmpc.metrics import switching_windows
 from pmsg_nmpc.params import MachineParams
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.scenario import Scenario
@@ -23,7 +26,8 @@ from pmsg_nmpc.sim import Plant, SimResult, simulate
 # Per-process memos of the per-problem work that does not depend on the run: the inputs
 # are frozen (hashable) dataclasses and the results are only read. A sweep's worker runs
 # many scenarios with the same machine, tuning or speed: the SDP design (≈ 60 ms) and the
-# capability search (≈ 60 ms) are done once per distinct input instead of once per run.
+# capability search (≈ 60 ms) are done once per distinct input instead of once per run
+# (and both are kept on disk between processes).
 
 
 @functools.lru_cache(maxsize=64)
@@ -36,8 +40,17 @@ def design_current_loop(machine: MachineParams, params: CurrentLoopParams) -> Cu
 def max_deliverable_power(
     machine: MachineParams, speed_rpm: float, v_dc: float, include_rs: bool = False
 ) -> float:
-    """``control.optimal.max_deliverable_power``, memoised per process."""
-    return _max_deliverable_power(machine, speed_rpm, v_dc, include_rs)
+    """``control.optimal.max_deliverable_power``, memoised per process and on disk
+    (``pmsg_nmpc.disk_cache``: a warm run's start-up check does not import scipy.optimize)."""
+    from pmsg_nmpc.control import optimal
+
+    return cached(
+        "max_power",
+        (machine, float(speed_rpm), float(v_dc), bool(include_rs)),
+        lambda: _max_deliverable_power(machine, speed_rpm, v_dc, include_rs),
+        sources=[Path(optimal.__file__)],
+        libraries=("numpy", "scipy"),
+    )
 
 
 def make_plant(scenario: Scenario) -> Plant:
@@ -96,6 +109,8 @@ def run_scenario(
     scenario: Scenario,
     controller: str | None = None,
     progress: Callable[[float], None] | None = None,
+    waveform_window: tuple[float, float] | None = None,
+    record_every: int = 1,
 ) -> SimResult:
     """Simulate the scenario in closed loop.
 
@@ -103,7 +118,10 @@ def run_scenario(
     (``machine``, ``bus``), the plant from what it is (``plant_machine``, ``plant_bus``);
     the controllers see what the scenario's sensors report.
 
-    On the switching model every switching interval is recorded (``SimResult.switching``).
+    On the switching model the switching intervals are recorded (``SimResult.switching``)
+    over the windows the metrics read (``metrics.switching_windows``) and over
+    ``waveform_window`` (s, s): the record's memory is that of these windows.
+    ``record_every`` K keeps every K-th inner sample in ``SimResult.data``.
     A first load the machine cannot deliver raises ``InfeasibleOperatingPoint`` before
     the run.
     """
@@ -130,10 +148,15 @@ def run_scenario(
         T_s_inner=scenario.current_loop.T_s,
         progress=progress,
         record_switching=scenario.model == "switching",
+        record_windows=[
+            *switching_windows(scenario.load.event_times, scenario.duration),
+            *([waveform_window] if waveform_window is not None else []),
+        ],
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
         load_observer=observer,
         load_feedforward=feedforward,
         voltage_scale=voltage_scale,
         protection=Protection(scenario.protection, machine, bus, T_s),
         start_v_dc=scenario.start_v_dc,
+        record_every=record_every,
     )

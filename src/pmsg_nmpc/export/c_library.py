@@ -361,11 +361,12 @@ def _wrap(items: list[str], width: int = 88) -> str:
 
 def example_input(scenario: Scenario) -> str:
     """A recorded input for main.c: the measurements of the Python closed loop of the
-    scenario (averaged model) and the duties its controller applied."""
+    scenario (averaged model) and the duties its controller applied (the controller the
+    C mirrors, ``sil.python_reference``)."""
+    from pmsg_nmpc.export.sil import python_reference
     from pmsg_nmpc.sensors import dq_to_abc
-    from pmsg_nmpc.system import run_scenario
 
-    result = run_scenario(scenario.with_options(model="averaged"))
+    result = python_reference(scenario.with_options(model="averaged"))
     m, bus, T_s = scenario.machine, scenario.bus, scenario.nmpc.T_s
     # e_int before the first step: the recorded e_int is the state after it.
     e_int0 = result["e_int"][0] - T_s * (bus.v_ref - result["v_dc_meas"][0])

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+import pmsg_nmpc.kernels as kernels
 from pmsg_nmpc.params import BusParams, MachineParams
 from pmsg_nmpc.plant.bus import averaged_bridge_current, bus_voltage_derivative
 from pmsg_nmpc.plant.diode_bridge import DEFAULT_MAX_STEP, DiodeBridge
@@ -43,6 +44,12 @@ class AveragedPlant:
     def __init__(self, machine: MachineParams, bus: BusParams) -> None:
         self.machine = machine
         self.bus = bus
+        lib = kernels.library()
+        self._advance_c = None if lib is None else lib.pmsg_averaged_advance
+        m = machine
+        self._constants = np.array([m.r_s, m.L_d, m.L_q, m.lambda_m, bus.R, bus.C])
+        self._x = np.zeros(3)
+        self._addresses = (self._constants.ctypes.data, self._x.ctypes.data)
 
     def advance(
         self,
@@ -61,10 +68,22 @@ class AveragedPlant:
         under PWM. With ``gates_on=False`` the duties are ignored and the bridge is a
         diode rectifier (``plant.diode_bridge``, steps ≤ ``gates_off_max_step``), the
         same code and result as the switching plant's gates-off mode.
+
+        Under PWM, when ``load_current`` is the ``current`` method of one of the loads of
+        ``plant.loads``, the compiled ``pmsg_averaged_advance`` (``pmsg_nmpc.kernels``)
+        does the same RK4 steps when the library was there at construction; the code
+        below is its reference and runs for any other load.
         """
         if not gates_on:
             bridge = DiodeBridge(self.machine, self.bus, self.gates_off_max_step)
             return np.array(bridge.advance(x, theta, omega_r, load_current, dt))
+        compiled = self._advance_c
+        load = kernels.kernel_load(load_current) if compiled is not None else None
+        if compiled is not None and load is not None:
+            constants, state = self._addresses
+            self._x[:] = x
+            compiled(constants, state, d_dq[0], d_dq[1], omega_r, *load, dt, self.substeps)
+            return self._x.copy()
 
         def f(s: np.ndarray) -> np.ndarray:
             return averaged_derivative(s, d_dq, omega_r, load_current(s[0]), self.machine, self.bus)

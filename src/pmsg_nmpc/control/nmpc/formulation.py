@@ -51,6 +51,9 @@ WARM_STARTS = ("shift", "previous")
 # Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
 # twenty times the paper's N = 10 and far beyond the 0.5 ms period).
 MAX_HORIZON = 100
+# The deadline of the controller run in real time (a share of T_s), what the real-time
+# benchmarks measure; simulations run without one (``NmpcParams.deadline_share``).
+REAL_TIME_DEADLINE_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -88,10 +91,14 @@ class NmpcParams:
         and the fallback is applied. None: no budget.
     deadline_share : float
         The codegen solver's deadline as a share of T_s (0 ≤ share ≤ 1; 0.5: 250 µs at
-        the paper's T_s; 0: none): it stops iterating before an SQP (or QP) iteration
-        that would end past it and returns its latest iterate (docs/nmpc.md, "Bounded
-        solve time"). Where it binds, a run depends on the speed of the machine that
-        runs it; 0 for convergence studies and bit-reproducible runs. The CasADi-called
+        the paper's T_s; 0: none, the default): it stops iterating before an SQP (or QP)
+        iteration that would end past it and returns its latest iterate (docs/nmpc.md,
+        "Bounded solve time"). Off by default because where it binds a simulation
+        depends on the speed and the load of the computer that runs it (measured: two
+        runs of case 1 differed by 2 % of a duty): simulations, sweeps and tests must
+        give the same numbers everywhere. Turn it on (0.5) to run the controller in
+        real time on this computer or to measure its real-time behaviour
+        (``pmsg-nmpc bench nmpc``, ``benchmarks/outer_step_times.py``). The CasADi-called
         backends cannot be interrupted; ``max_iter`` bounds them.
     early_tol : float
         Largest primal infeasibility (unscaled, as ``tol``) of an iterate returned early
@@ -128,7 +135,7 @@ class NmpcParams:
     backend: str = "codegen"
     warm_start: str = "previous"
     time_budget: float | None = None
-    deadline_share: float = 0.5
+    deadline_share: float = 0.0
     early_tol: float = 0.1
     max_iter: int = 20
     tol: float = 1e-6

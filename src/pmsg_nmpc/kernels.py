@@ -1,0 +1,168 @@
+"""Compiled per-sample kernels: the plants' steps and the current controller's step.
+
+``kernels.c`` (beside this file) holds C versions of the per-sample work, each the same
+floating-point operations in the same order as its Python reference, which stays the
+readable definition:
+
+- ``averaged_advance``: ``plant.averaged.AveragedPlant.advance`` under PWM;
+- ``switching_advance``: ``plant.switching.SwitchingPlant.advance`` under PWM;
+- ``current_step``: ``control.current_loop.controller.CurrentController.step``;
+- ``format_columns``: ``numpy.savetxt(fmt="%.9g", delimiter=",")``, the same text
+  (``results.write_csv``).
+
+The objects call them when ``library()`` has them; tests/test_kernels.py runs closed
+loops and single steps both ways and compares. The source is compiled on first use with
+the system C compiler (the NMPC's: ``$CC``, else ``cc``, else ``gcc``) into the cache
+directory of the NMPC's solvers, under a hash of the source, the compiler and its flags,
+and loaded with ctypes; a build takes ≈ 0.6 s once per machine, a later process loads the
+library in ≈ 1 ms and imports nothing. Without a compiler, with a failing build or with
+``PMSG_NMPC_COMPILED=0`` in the environment, the Python implementations run (a failed
+build logs one warning).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
+
+logger = logging.getLogger("pmsg_nmpc")
+
+SOURCE = Path(__file__).with_name("kernels.c")
+# No contraction into fused multiply-adds: the C code must round like Python does.
+CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
+
+# Load kinds (plant.loads): i_L = v/R, a constant current, P/v (resistive below the knee).
+LOAD_RESISTIVE, LOAD_CURRENT, LOAD_POWER = 0, 1, 2
+
+# Layout of the current controller's gain array: d_max, delay, then per axis j (d: 0,
+# q: 1) at GAIN_AXIS + 8 j: a, b, hold, l_i, l_delta, T, k_i, k_u; the per-speed model
+# at MODEL: Φ (4, row-major), Γ (4), e (2), D_u (4), D_x (4), v_0 (2).
+GAIN_AXIS = 2
+MODEL = 18
+N_GAINS = MODEL + 20
+# Rows the switching kernel reports per carrier period (start + at most 6 edges).
+MAX_EVENTS = 8
+
+_double, _int, _ptr = ctypes.c_double, ctypes.c_int, ctypes.c_void_p
+_SIGNATURES = {
+    "pmsg_averaged_advance": (None, [_ptr, _ptr, *[_double] * 3, _int, _double, _double,
+                                     _double, _int]),
+    "pmsg_switching_advance": (_int, [_ptr, _ptr, *[_double] * 4, _int, _double, _double,
+                                      _ptr]),
+    "pmsg_current_step": (None, [_ptr, _ptr, *[_double] * 5, _ptr]),
+    "pmsg_format_columns": (
+        ctypes.c_long, [_ptr, _ptr, _int, ctypes.c_long, ctypes.c_long, _ptr]
+    ),
+}  # fmt: skip
+
+
+def kernel_load(load_current: Callable[[float], float]) -> tuple[int, float, float] | None:
+    """(kind, value, knee) of the kernels' load when ``load_current`` is the ``current``
+    method of a load of ``plant.loads``, else None (a load the kernels do not know)."""
+    if getattr(load_current, "__name__", "") != "current":
+        return None
+    global _last
+    load = getattr(load_current, "__self__", None)
+    last = _last  # one read: another thread may replace it (never half of it)
+    if load is last[0]:  # the same load as the last sample's (loads are frozen)
+        return last[1]
+    args = _load_args(load)
+    _last = (load, args)
+    return args
+
+
+# The last load kernel_load saw and its arguments (the reference keeps it alive, so the
+# identity test cannot match a new object at a recycled address).
+_last: tuple[object, tuple[int, float, float] | None] = (None, None)
+
+
+def _load_args(load: object) -> tuple[int, float, float] | None:
+    if type(load) is ConstantPowerLoad:
+        return LOAD_POWER, float(load.power), float(load.v_knee)
+    if type(load) is ResistiveLoad:
+        return LOAD_RESISTIVE, float(load.resistance), 0.0
+    if type(load) is ConstantCurrentLoad:
+        return LOAD_CURRENT, float(load.current_A), 0.0
+    return None
+
+
+def enabled() -> bool:
+    """True unless the environment sets ``PMSG_NMPC_COMPILED=0``."""
+    return os.environ.get("PMSG_NMPC_COMPILED", "1") != "0"
+
+
+def library() -> ctypes.CDLL | None:
+    """The compiled kernels, or None (then the Python implementations run)."""
+    return _load() if enabled() else None
+
+
+@functools.cache
+def _load() -> ctypes.CDLL | None:
+    from pmsg_nmpc.control.nmpc.codegen import cache_dir, find_compiler
+
+    compiler = find_compiler()
+    if compiler is None:
+        logger.warning("no C compiler: the plant and current-loop steps run in Python")
+        return None
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + repr((compiler, CFLAGS)).encode()).hexdigest()[:32]
+    directory = cache_dir()
+    target = directory / f"kernels_{key}.so"
+    try:
+        if not target.exists():
+            _build(compiler, directory, target)
+        lib = ctypes.CDLL(str(target))
+    except (OSError, subprocess.CalledProcessError) as exc:
+        detail = getattr(exc, "stderr", None) or exc
+        logger.warning("the kernels did not build (%s): steps run in Python", str(detail)[:500])
+        return None
+    for name, (restype, argtypes) in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = restype, argtypes
+    return lib
+
+
+def _build(compiler: str, directory: Path, target: Path) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    with _lock(directory / ".kernels.lock"):
+        if target.exists():  # built by another process while this one waited
+            return
+        logger.info("compiling the simulation kernels (once; cached in %s)", directory)
+        tmp = Path(tempfile.mkdtemp(prefix=".kernels-", dir=directory))
+        try:
+            so = tmp / "kernels.so"
+            subprocess.run(
+                [compiler, *CFLAGS, str(SOURCE), "-o", str(so), "-lm"],
+                check=True,
+                capture_output=True,
+                text=True,
+            )
+            os.replace(so, target)  # atomic: readers see no library or a whole one
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _lock(path: Path) -> Iterator[None]:
+    """Exclusive lock between processes: processes building at once build once."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if sys.platform != "win32":
+            import fcntl
+
+            fcntl.flock(fd, fcntl.LOCK_EX)  # released when fd is closed
+        yield
+    finally:
+        os.close(fd)
