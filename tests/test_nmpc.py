@@ -387,10 +387,12 @@ def test_the_iteration_cap_returns_the_last_iterate_if_feasible():
 
 def test_construction_solves_first():
     # The first control step is warm in the library: construction has called it.
-    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST))
+    ctrl = Nmpc(MACHINE, BUS, NmpcParams(backend=FAST, deadline_share=0.5))
     assert ctrl.backend._c._stats.deadline_s == pytest.approx(0.5 * ctrl.T_s - 5e-6)
     assert ctrl.backend._c._stats.iteration_s > 0.0  # measured on the first solves
     assert ctrl.plan is None and ctrl.fallback_count == 0 and ctrl.e_int == 0.0
+    # Simulations run without the deadline (a run must not depend on the computer).
+    assert Nmpc(MACHINE, BUS, NmpcParams(backend=FAST)).backend._c._stats.deadline_s == 0.0
 
 
 # --- closed loop on the reduced model ---
