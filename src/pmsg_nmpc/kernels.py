@@ -22,7 +22,6 @@ build logs one warning).
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import functools
 import hashlib
@@ -30,9 +29,8 @@ import logging
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
@@ -136,7 +134,9 @@ def _load() -> ctypes.CDLL | None:
 
 def _build(compiler: str, directory: Path, target: Path) -> None:
     directory.mkdir(parents=True, exist_ok=True)
-    with _lock(directory / ".kernels.lock"):
+    from pmsg_nmpc.control.nmpc.codegen import build_lock
+
+    with build_lock(directory):
         if target.exists():  # built by another process while this one waited
             return
         logger.info("compiling the simulation kernels (once; cached in %s)", directory)
@@ -152,17 +152,3 @@ def _build(compiler: str, directory: Path, target: Path) -> None:
             os.replace(so, target)  # atomic: readers see no library or a whole one
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-
-
-@contextlib.contextmanager
-def _lock(path: Path) -> Iterator[None]:
-    """Exclusive lock between processes: processes building at once build once."""
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        if sys.platform != "win32":
-            import fcntl
-
-            fcntl.flock(fd, fcntl.LOCK_EX)  # released when fd is closed
-        yield
-    finally:
-        os.close(fd)

@@ -323,7 +323,7 @@ def compiled_library(build_solver: Callable[[], ca.Function], key: str, compiler
         return target
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        with _build_lock(directory):
+        with build_lock(directory):
             if target.exists():  # built by another process while this one waited
                 return target
             _remove_stale_builds(directory)
@@ -345,9 +345,10 @@ _BUILD_PREFIX = ".build-"
 
 
 @contextlib.contextmanager
-def _build_lock(directory: Path) -> Iterator[None]:
+def build_lock(directory: Path) -> Iterator[None]:
     """Exclusive lock of the cache directory between processes (and threads): one build
-    at a time, so a temporary build directory seen while holding it is a stale one."""
+    at a time (the NMPC solvers' and the simulation kernels'), so a temporary build
+    directory seen while holding it is a stale one."""
     fd = os.open(directory / _LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         if sys.platform != "win32":
