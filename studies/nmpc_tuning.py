@@ -5,7 +5,8 @@
         [--figure docs/figures/nmpc_tuning.png]
 
 Every combination of Q = diag(Q_v, Q_e), R = r I and the horizon N runs on every
-scenario (``run_comparison``, the NMPC with its deadline, as it runs); ``pi-mtpa`` runs
+scenario (``run_comparison``, the NMPC with its real-time deadline, as it runs in real
+time: ``REAL_TIME_DEADLINE_SHARE``); ``pi-mtpa`` runs
 once per scenario as the reference. Per candidate and scenario: the largest deviation of
 v_dc over the events (the dip), the slowest ±1 % settling, the copper loss, the largest
 step of the references between two outer periods (|Δu|, A) and the steady states
@@ -32,6 +33,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pmsg_nmpc.compare import run_comparison  # noqa: E402
+from pmsg_nmpc.control.nmpc.formulation import REAL_TIME_DEADLINE_SHARE  # noqa: E402
 from pmsg_nmpc.scenario import load_scenario  # noqa: E402
 
 
@@ -104,7 +106,9 @@ def main() -> None:
     for q_v, q_e, r, n in grid:
         per = {}
         for sc in scenarios:
-            tuned = replace(sc, nmpc=replace(sc.nmpc, Q_diag=(q_v, q_e), R_diag=(r, r), N=n))
+            weights = {"Q_diag": (q_v, q_e), "R_diag": (r, r), "N": n}
+            nmpc = replace(sc.nmpc, deadline_share=REAL_TIME_DEADLINE_SHARE, **weights)
+            tuned = replace(sc, nmpc=nmpc)
             comparison = run_comparison(tuned, ("nmpc",))
             per[sc.name] = figures(comparison.rows[0], comparison.results["nmpc"], tuned)
         same = all(same_steady_state(per[k], pi[k]) for k in per)
