@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
@@ -21,7 +21,7 @@ from pmsg_nmpc.params import MachineParams
 from pmsg_nmpc.plant.averaged import AveragedPlant
 from pmsg_nmpc.scenario import Scenario
 from pmsg_nmpc.sensors import Sensors
-from pmsg_nmpc.sim import Plant, SimResult, simulate
+from pmsg_nmpc.sim import CurrentLoop, Plant, SimResult, simulate
 
 # Per-process memos of the per-problem work that does not depend on the run: the inputs
 # are frozen (hashable) dataclasses and the results are only read. A sweep's worker runs
@@ -105,6 +105,40 @@ def check_initial_operating_point(scenario: Scenario) -> None:
         raise InfeasibleOperatingPoint(speed, power, bus.v_ref, p_max)
 
 
+@dataclass(frozen=True)
+class Controllers:
+    """Everything on the controller's side of a run: the current loop, the outer loop and
+    the blocks ``simulate`` calls beside them (None: not used)."""
+
+    current_loop: CurrentLoop
+    outer: OuterController
+    protection: Protection
+    load_observer: LoadObserver | None = None
+    load_feedforward: LoadFeedforward | None = None
+    voltage_scale: VoltageScale | None = None
+
+
+def make_controllers(scenario: Scenario, controller: str | None = None) -> Controllers:
+    """The Python controllers of the scenario, designed from its ``machine`` and ``bus``
+    (what their designer believes)."""
+    machine, bus, T_s = scenario.machine, scenario.bus, scenario.current_loop.T_s
+    observer = feedforward = None
+    if not scenario.load_measured:
+        observer = LoadObserver(bus, replace(scenario.load_observer, T_s=T_s))
+        feedforward = LoadFeedforward(machine)
+    voltage_scale = None
+    if (controller or scenario.controller) == "nmpc" and scenario.nmpc.learn_voltage:
+        voltage_scale = VoltageScale(machine, T_s)
+    return Controllers(
+        make_current_loop(scenario),
+        make_outer_loop(scenario, controller, voltage_scale),
+        Protection(scenario.protection, machine, bus, T_s),
+        observer,
+        feedforward,
+        voltage_scale,
+    )
+
+
 def run_scenario(
     scenario: Scenario,
     controller: str | None = None,
@@ -112,11 +146,28 @@ def run_scenario(
     waveform_window: tuple[float, float] | None = None,
     record_every: int = 1,
 ) -> SimResult:
-    """Simulate the scenario in closed loop.
+    """Simulate the scenario in closed loop with its Python controllers
+    (``make_controllers``; ``controller`` overrides the scenario's outer controller).
 
-    The controllers and the protection are built from what their designer believes
-    (``machine``, ``bus``), the plant from what it is (``plant_machine``, ``plant_bus``);
-    the controllers see what the scenario's sensors report.
+    See ``run_with`` for the plant, the records and the start-up check.
+    """
+    return run_with(
+        scenario, make_controllers(scenario, controller), progress, waveform_window, record_every
+    )
+
+
+def run_with(
+    scenario: Scenario,
+    controllers: Controllers,
+    progress: Callable[[float], None] | None = None,
+    waveform_window: tuple[float, float] | None = None,
+    record_every: int = 1,
+) -> SimResult:
+    """Simulate the scenario in closed loop with ``controllers`` (the Python ones, or
+    another implementation behind the same faces, e.g. the exported C controller).
+
+    The plant is built from what it is (``plant_machine``, ``plant_bus``); the
+    controllers see what the scenario's sensors report.
 
     On the switching model the switching intervals are recorded (``SimResult.switching``)
     over the windows the metrics read (``metrics.switching_windows``) and over
@@ -127,25 +178,18 @@ def run_scenario(
     """
     if scenario.initial_state == "steady":
         check_initial_operating_point(scenario)
-    machine, bus, T_s = scenario.machine, scenario.bus, scenario.current_loop.T_s
-    observer = feedforward = None
-    if not scenario.load_measured:
-        observer = LoadObserver(bus, replace(scenario.load_observer, T_s=T_s))
-        feedforward = LoadFeedforward(machine)
-    name = controller or scenario.controller
-    voltage_scale = None
-    if name == "nmpc" and scenario.nmpc.learn_voltage:
-        voltage_scale = VoltageScale(machine, T_s)
+    T_s = scenario.current_loop.T_s
+    c = controllers
     return simulate(
         make_plant(scenario),
-        make_current_loop(scenario),
-        make_outer_loop(scenario, controller, voltage_scale),
+        c.current_loop,
+        c.outer,
         scenario.plant_machine,
         scenario.plant_bus,
         scenario.speed.rpm,
         scenario.load,
         scenario.duration,
-        T_s_inner=scenario.current_loop.T_s,
+        T_s_inner=T_s,
         progress=progress,
         record_switching=scenario.model == "switching",
         record_windows=[
@@ -153,10 +197,10 @@ def run_scenario(
             *([waveform_window] if waveform_window is not None else []),
         ],
         sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
-        load_observer=observer,
-        load_feedforward=feedforward,
-        voltage_scale=voltage_scale,
-        protection=Protection(scenario.protection, machine, bus, T_s),
+        load_observer=c.load_observer,
+        load_feedforward=c.load_feedforward,
+        voltage_scale=c.voltage_scale,
+        protection=c.protection,
         start_v_dc=scenario.start_v_dc,
         record_every=record_every,
     )

@@ -23,7 +23,7 @@ from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.control.protection import Trip
 from pmsg_nmpc.export.c_library import check_exportable
 from pmsg_nmpc.scenario import Scenario
-from pmsg_nmpc.sim import SimResult, simulate
+from pmsg_nmpc.sim import SimResult
 
 APPLIED = ("solution", "shifted_plan", "hold")
 STATUS = (
@@ -256,32 +256,22 @@ def python_reference(scenario: Scenario) -> SimResult:
 def simulate_c(scenario: Scenario, library: Path) -> SimResult:
     """``system.run_scenario`` with the C controller of ``library`` in place of the Python
     controller (the scenario must be the one the library was exported from)."""
-    from pmsg_nmpc.sensors import Sensors
-    from pmsg_nmpc.system import check_initial_operating_point, make_plant
+    from pmsg_nmpc.system import Controllers, run_with
 
     check_exportable(scenario)
-    if scenario.initial_state == "steady":
-        check_initial_operating_point(scenario)
-    T_s = scenario.current_loop.T_s
-    c = CController(library, T_s, scenario.nmpc.T_s, scenario.current_loop.delay)
-    return simulate(
-        make_plant(scenario),
+    c = CController(
+        library, scenario.current_loop.T_s, scenario.nmpc.T_s, scenario.current_loop.delay
+    )
+    unmeasured = not scenario.load_measured
+    controllers = Controllers(
         CCurrentLoop(c),
         COuter(c),
-        scenario.plant_machine,
-        scenario.plant_bus,
-        scenario.speed.rpm,
-        scenario.load,
-        scenario.duration,
-        T_s_inner=T_s,
-        record_switching=scenario.model == "switching",
-        sensors=None if scenario.sensors.is_ideal else Sensors(scenario.sensors, T_s),
-        load_observer=None if scenario.load_measured else CLoadObserver(c),  # type: ignore[arg-type]
-        load_feedforward=None if scenario.load_measured else CLoadFeedforward(c),  # type: ignore[arg-type]
-        voltage_scale=CVoltageScale(c) if scenario.nmpc.learn_voltage else None,  # type: ignore[arg-type]
-        protection=CProtection(c),  # type: ignore[arg-type]
-        start_v_dc=scenario.start_v_dc,
+        CProtection(c),  # type: ignore[arg-type]
+        CLoadObserver(c) if unmeasured else None,  # type: ignore[arg-type]
+        CLoadFeedforward(c) if unmeasured else None,  # type: ignore[arg-type]
+        CVoltageScale(c) if scenario.nmpc.learn_voltage else None,  # type: ignore[arg-type]
     )
+    return run_with(scenario, controllers)
 
 
 def _struct_types(real: Any) -> tuple[Any, Any]:
