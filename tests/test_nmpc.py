@@ -93,15 +93,19 @@ def test_bad_parameters_are_rejected_with_their_name(field, value):
 # --- formulation ---
 
 
-def test_prediction_model_holds_the_static_optimum_in_equilibrium():
+@pytest.mark.parametrize("current_lag", [0.0, 66.6e-6])
+def test_prediction_model_holds_the_static_optimum_in_equilibrium(current_lag):
     # Energy consistency between the NLP's model and the static optimum (independent
     # code): at v_ref, with the r_s-inclusive optimum for P and the bleeder-inclusive load
     # convention, the forward-Euler step leaves v_dc unchanged. 1e-6 V over one step is
     # 2 mW of power imbalance, far below any modelling difference (copper loss ≈ 300 W).
+    # With the currents' transient modelled and last period's references equal to these,
+    # no current steps: nothing more is stored or delayed.
     speed, power = 7000.0, 62.25e3
-    pb = build_problem(MACHINE, BUS, NmpcParams())
+    pb = build_problem(MACHINE, BUS, NmpcParams(current_lag=current_lag))
     opt = optimal_currents(MACHINE, speed, power, BUS.v_ref, include_rs=True)
     p = [BUS.v_ref, 0.0, load_current(power, BUS.v_ref), MACHINE.omega_r(speed), 1.0]
+    p += [opt.i_d, opt.i_q]
     w = pb.initial_guess(BUS.v_ref, 0.0, (opt.i_d, opt.i_q))
     g = np.array(ca.Function("g", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["g"]])(w, p)).ravel()
     residual = np.maximum(pb.lbg - g, g - pb.ubg)

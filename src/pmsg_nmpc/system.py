@@ -7,6 +7,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
 from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
 from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
@@ -75,16 +77,41 @@ def make_current_loop(scenario: Scenario) -> CurrentController:
     )
 
 
+def current_loop_lag(scenario: Scenario) -> float:
+    """Lag of the scenario's current loop (s), the NMPC's ``current_lag``: the area
+    between a unit step of the q-current reference and the current's response,
+    Σ_k (1 - y_k) T_s over 200 samples, on the averaged plant at standstill and v_ref,
+    a step of a tenth of I_peak from zero. It is the designed loop's, wherever the
+    voltage leaves it headroom (measured: 66.6 µs for the shipped design at 0, 7000 and
+    8000 rpm from the cases' first loads); steps the voltage limit slows take longer."""
+    return _current_loop_lag(scenario.machine, scenario.current_loop, scenario.bus.v_ref)
+
+
+@functools.lru_cache(maxsize=64)
+def _current_loop_lag(machine: MachineParams, params: CurrentLoopParams, v_dc: float) -> float:
+    from pmsg_nmpc.step_response import reference_step_test
+
+    start, end = (0.0, 0.0), (0.0, -0.1 * machine.i_peak)
+    controller = CurrentController(design_current_loop(machine, params), machine)
+    response = reference_step_test(controller, 0.0, start, end, v_dc=v_dc)
+    return float(np.sum(1.0 - response.i_q / end[1]) * params.T_s)
+
+
 def make_outer_loop(
     scenario: Scenario, controller: str | None = None, voltage_scale: VoltageScale | None = None
 ) -> OuterController:
-    """The outer controller ("nmpc", "pi-id0" or "pi-mtpa"; default: the scenario's);
-    ``voltage_scale`` is the NMPC's estimate of κ when it learns the voltage."""
+    """The outer controller (one of ``OUTER_CONTROLLERS``; default: the scenario's);
+    ``voltage_scale`` is the NMPC's estimate of κ when it learns the voltage.
+    ``nmpc-tuned`` gets the lag of the scenario's current loop (``current_loop_lag``)."""
+    name = controller or scenario.controller
+    nmpc = scenario.nmpc
+    if name == "nmpc-tuned":
+        nmpc = replace(nmpc, current_lag=current_loop_lag(scenario))
     return make_outer_controller(
-        controller or scenario.controller,
+        name,
         scenario.machine,
         scenario.bus,
-        nmpc=scenario.nmpc,
+        nmpc=nmpc,
         pi=scenario.pi,
         voltage_scale=voltage_scale,
     )
@@ -127,7 +154,10 @@ def make_controllers(scenario: Scenario, controller: str | None = None) -> Contr
         observer = LoadObserver(bus, replace(scenario.load_observer, T_s=T_s))
         feedforward = LoadFeedforward(machine)
     voltage_scale = None
-    if (controller or scenario.controller) == "nmpc" and scenario.nmpc.learn_voltage:
+    if (controller or scenario.controller) in (
+        "nmpc",
+        "nmpc-tuned",
+    ) and scenario.nmpc.learn_voltage:
         voltage_scale = VoltageScale(machine, T_s)
     return Controllers(
         make_current_loop(scenario),

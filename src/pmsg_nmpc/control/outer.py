@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from pmsg_nmpc.control.voltage_scale import VoltageScale
 
 # pi-mtpa-exact: the global static-optimum search every step (for studies, not real time)
-OUTER_CONTROLLERS = ("nmpc", "pi-id0", "pi-mtpa", "pi-mtpa-exact")
+OUTER_CONTROLLERS = ("nmpc", "nmpc-tuned", "pi-id0", "pi-mtpa", "pi-mtpa-exact")
 
 
 class OuterStats(NamedTuple):
@@ -87,12 +87,19 @@ def make_outer_controller(
     baselines run at the same period); ``pi`` tunes the baselines; ``voltage_scale``
     is the NMPC's estimate of κ (with ``nmpc.learn_voltage``; the baselines do not use it).
     """
-    from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+    from pmsg_nmpc.control.nmpc.formulation import NmpcParams, tuned_params
 
     nmpc = nmpc if nmpc is not None else NmpcParams()
-    if name == "nmpc":
+    if name in ("nmpc", "nmpc-tuned"):
         from pmsg_nmpc.control.nmpc.controller import Nmpc
 
+        if name == "nmpc-tuned":
+            if not nmpc.current_lag > 0:
+                raise ParameterError(
+                    "nmpc-tuned needs nmpc.current_lag > 0, the current loop's lag "
+                    "(pmsg_nmpc.system.current_loop_lag measures it)"
+                )
+            nmpc = tuned_params(nmpc, nmpc.current_lag)
         return Nmpc(machine, bus, nmpc, voltage_scale)
     if name in ("pi-id0", "pi-mtpa", "pi-mtpa-exact"):
         from pmsg_nmpc.control import baselines as bl

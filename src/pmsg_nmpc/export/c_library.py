@@ -71,7 +71,7 @@ _KNOWN_FIELDS = {
     NmpcParams: {
         "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "backend",
         "warm_start", "time_budget", "max_iter", "tol", "ipopt_tol", "voltage_margin",
-        "learn_voltage",
+        "learn_voltage", "current_lag",
         # The host-clock deadline: the exported solver has no host clock and is bounded
         # by the iteration cap (and ctrl.c's optional CTRL_NOW_US budget) instead.
         "deadline_share",
@@ -102,7 +102,9 @@ def check_exportable(scenario: Scenario) -> None:
                 )
     if scenario.controller != "nmpc":
         raise ExportError(
-            f"controller = {scenario.controller!r}: only the NMPC outer controller is exported"
+            f"controller = {scenario.controller!r}: only the NMPC outer controller is "
+            'exported (for the tuned preset: controller = "nmpc" with its [nmpc] Q_diag, '
+            "R_diag and current_lag, docs/nmpc.md)"
         )
     if scenario.protection.enabled and scenario.protection.restart_after_s is not None:
         raise ExportError(

@@ -10,6 +10,15 @@ function the reduced closed loop integrates), discretised by forward Euler at T_
 Cost: Σ_{k<N} (x_k - x_ref)ᵀ Q (x_k - x_ref) + u_kᵀ R u_k + (x_N - x_ref)ᵀ Q (x_N - x_ref)
 plus the slack penalty; x_ref = (v*, 0).
 
+The currents' transient (``current_lag`` > 0; the paper's model has none): when the
+references step from u_{k-1} to u_k (u_{-1}: the references the NMPC gave last period,
+which the current loop has reached within a few of its samples), the bus also pays the
+energy the inductances store, (3/4)(L_d i_d² + L_q i_q²), and the power the current loop
+delivers late, τ (P(u_k) - P(u_{k-1})) with τ the loop's lag (the area between a unit
+reference step and its response). Both are taken from v_{k+1}, and the bus low point
+inside the period they cause, v_k - E_k / (C v_k), is penalised below v* like a sample
+(Q_v), so that the plan does not buy a fast recovery with a deeper first dip.
+
 Constraints, k = 0..N-1: current circle |u_k|² ≤ I_peak² and voltage ellipse
 κ² ((ω L_q u_2)² + (ω (L_d u_1 + λ_m))²) ≤ (x_{1,k}/2)² (the paper's, r_s neglected, with
 κ = 1; at k = 0 x_{1,0} is the measured v_dc). κ is the ratio of the voltage the machine
@@ -26,26 +35,28 @@ state, and whenever the hard-bounded problem is feasible (with bound multipliers
 Multiple shooting, variables ordered stage by stage (u_0 | s_1 x_1 u_1 | ... | s_N x_N),
 constraints likewise, so the KKT matrices are banded and the shift of a solution by one
 stage is a fixed permutation. x_0 is not a variable: the measured state enters through
-the parameter vector p = (v_dc, e_int, i_L, ω_r, κ), the only thing that changes from call
-to call. The circle and the ellipse are scaled to be O(1) (divided by I_peak² and
+the parameter vector p = (v_dc, e_int, i_L, ω_r, κ, i_d*_{-1}, i_q*_{-1}), the only thing that
+changes from call to call. The circle and the ellipse are scaled to be O(1) (divided by I_peak² and
 (v*/2)²).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import casadi as ca
 import numpy as np
 
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 from pmsg_nmpc.plant.bus import reduced_bus_derivative
+from pmsg_nmpc.plant.machine import copper_loss, electrical_power
 
 BACKENDS = ("codegen", "sqp", "ipopt")
 # The tuning fields that shape the NLP (the others choose how and how long it is solved).
 _NLP_FIELDS = (
     "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "voltage_margin",
+    "current_lag",
 )  # fmt: skip
 WARM_STARTS = ("shift", "previous")
 # Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
@@ -124,6 +135,12 @@ class NmpcParams:
         currents (``VoltageScale``), instead of κ = 1 (the paper's). With the current
         loop's integral action it holds the bus with 20 % errors of λ_m, L_d or L_q where
         the voltage limit binds (docs/robustness.md).
+    current_lag : float
+        Lag τ of the current loop (s): the area between a unit reference step and the
+        current's response. > 0 predicts the currents' transient between periods (the
+        inductances' energy and the lag, module docstring); 0, the paper's model: the
+        currents are at their references at once. ``system.current_loop_lag`` measures
+        it for a design; the ``nmpc-tuned`` controller sets it so.
     """
 
     T_s: float = 0.5e-3
@@ -142,6 +159,7 @@ class NmpcParams:
     ipopt_tol: float = 1e-10
     voltage_margin: float = 0.0
     learn_voltage: bool = False
+    current_lag: float = 0.0
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ParameterError:
@@ -172,6 +190,8 @@ class NmpcParams:
             raise bad("warm_start", f"one of {', '.join(WARM_STARTS)}")
         if not (is_number(self.voltage_margin) and 0.0 <= self.voltage_margin < 0.5):
             raise bad("voltage_margin", "in [0, 0.5)")
+        if not (is_number(self.current_lag) and 0.0 <= self.current_lag < self.T_s):
+            raise bad("current_lag", "in [0, T_s) (s; 0: the paper's instant currents)")
         if not isinstance(self.learn_voltage, bool):
             raise bad("learn_voltage", "true or false")
         if not (is_number(self.deadline_share) and 0.0 <= self.deadline_share <= 1.0):
@@ -240,8 +260,9 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     m, N, T_s = machine, params.N, params.T_s
     q_v, q_e = params.Q_diag
     r_d, r_q = params.R_diag
-    p = ca.SX.sym("p", 5)
+    p = ca.SX.sym("p", 7)
     v_meas, e_meas, i_load, omega_r, kappa = p[0], p[1], p[2], p[3], p[4]
+    u_before = ca.vertcat(p[5], p[6])
 
     w: list[ca.SX] = []
     lbw: list[float] = []
@@ -290,6 +311,13 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         ic = add_con(circle, -inf, 1.0)
         ie = add_con(ellipse, -inf, 0.0)
         dv = reduced_bus_derivative(x[0], u[0], u[1], omega_r, i_load, m, bus)
+        if params.current_lag > 0:
+            drop = current_step_energy(u_before, u, omega_r, m, params.current_lag) / (
+                bus.C * x[0]
+            )  # V
+            dv = dv - drop / T_s
+            cost += q_v * ca.fmin(x[0] - drop - bus.v_ref, 0.0) ** 2  # the low point
+        u_before = u
         x_next = ca.vertcat(x[0] + T_s * dv, x[1] + T_s * (bus.v_ref - x[0]))
 
         s = ca.SX.sym(f"s_{k + 1}")
@@ -326,6 +354,34 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         shift_g=_shift_permutation(len(lbg), list(g_kinds.values())),
         data=data,
     )
+
+
+# The tuned preset's weights (``tuned_params``; the search behind them:
+# studies/nmpc_tuning.py and docs/comparison.md). With them the NMPC predicts the
+# currents' transient, and its lag comes from the current loop it runs on.
+TUNED_WEIGHTS = {"Q_diag": (3.0, 9e4), "R_diag": (1.0, 1.0)}
+
+
+def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
+    """``params`` with the tuned preset's weights and the current loop's lag (s)."""
+    return replace(params, current_lag=current_lag, **TUNED_WEIGHTS)
+
+
+def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):
+    """Energy (J) the bus does not receive, beyond the reduced model's, when the current
+    references step from u_before to u (A) at the start of a period: the energy the
+    inductances store, (3/4)(L_d i_d² + L_q i_q²) (amplitude-invariant dq), plus the
+    power the current loop delivers late, lag · (P(u) - P(u_before)) with P the power
+    to the bus and ``lag`` (s) the area between a unit reference step and its response.
+    Negative when the currents fall (the inductances give their energy back)."""
+
+    def to_bus(i):
+        return -electrical_power(i[0], i[1], omega_r, m) - copper_loss(i[0], i[1], m)
+
+    stored = 0.75 * (
+        m.L_d * (u[0] ** 2 - u_before[0] ** 2) + m.L_q * (u[1] ** 2 - u_before[1] ** 2)
+    )
+    return stored + lag * (to_bus(u) - to_bus(u_before))
 
 
 def _shift_permutation(n: int, kinds: list[list[list[int]]]) -> np.ndarray:
