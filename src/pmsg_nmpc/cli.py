@@ -231,7 +231,7 @@ def compare(
     ] = None,
     controllers: Annotated[
         str, typer.Option("--controllers", help="Comma-separated outer controllers to compare.")
-    ] = "nmpc,pi-id0,pi-mtpa",
+    ] = "nmpc,nmpc-tuned,pi-id0,pi-mtpa",
 ) -> None:
     """Run outer controllers side by side: comparison.csv/.json, overlay figures, a table."""
     from rich.console import Console
