@@ -105,7 +105,7 @@ def test_prediction_model_holds_the_static_optimum_in_equilibrium(current_lag):
     pb = build_problem(MACHINE, BUS, NmpcParams(current_lag=current_lag))
     opt = optimal_currents(MACHINE, speed, power, BUS.v_ref, include_rs=True)
     p = [BUS.v_ref, 0.0, load_current(power, BUS.v_ref), MACHINE.omega_r(speed), 1.0]
-    p += [opt.i_d, opt.i_q]
+    p += [opt.i_d, opt.i_q, 0.0, 0.0]
     w = pb.initial_guess(BUS.v_ref, 0.0, (opt.i_d, opt.i_q))
     g = np.array(ca.Function("g", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["g"]])(w, p)).ravel()
     residual = np.maximum(pb.lbg - g, g - pb.ubg)

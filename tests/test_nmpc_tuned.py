@@ -92,3 +92,26 @@ def test_tuned_nmpc_beats_the_real_time_pi(case, model):
         assert ours is not None and theirs is not None and ours < theirs
     for ours, theirs in zip(tuned.i_abs_ss_A, pi.i_abs_ss_A, strict=True):
         assert abs(ours - theirs) <= 0.5
+
+
+@pytest.mark.parametrize("reference", ["zero", "static_optimum"])
+def test_input_reference_and_the_steady_state(reference):
+    # Held at v* with the load measured and e_int = 0, the NMPC that weighs its inputs
+    # about the static optimum gives that optimum (1e-3 A: the solver's tolerance leaves
+    # u within ~1e-5 A); the paper's weighting about zero asks for less current than the
+    # load needs (its integral state has to make up for it), here by more than 1 A.
+    from pmsg_nmpc.control.nmpc.controller import Nmpc
+    from pmsg_nmpc.control.optimal import optimal_currents
+
+    speed, power = 7000.0, 62.25e3
+    bus = CASE1.bus
+    i_load = (power - bus.v_ref**2 / bus.R) / bus.v_ref
+    nmpc = Nmpc(MACHINE, bus, NmpcParams(input_reference=reference))
+    for _ in range(3):
+        i_d, i_q, _ = nmpc.step(bus.v_ref, i_load, MACHINE.omega_r(speed))
+    optimum = optimal_currents(MACHINE, speed, power, bus.v_ref, include_rs=True)
+    gap = float(np.hypot(i_d - optimum.i_d, i_q - optimum.i_q))
+    if reference == "static_optimum":
+        assert gap < 1e-3
+    else:
+        assert gap > 1.0

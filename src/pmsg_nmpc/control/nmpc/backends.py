@@ -260,7 +260,7 @@ class CodegenBackend:
         into = 1 if self._kept == 0 else 0  # never overwrite the kept solution
         self._last = into
         pv = self._p
-        pv[0], pv[1], pv[2], pv[3], pv[4], pv[5], pv[6] = p
+        pv[0], pv[1], pv[2], pv[3], pv[4], pv[5], pv[6], pv[7], pv[8] = p
         rc, elapsed_us = self._c(into, warm_from)
         st = self._stats
         iterations, early, pr_inf, du_inf = st.iterations, st.early, st.pr_inf, st.du_inf

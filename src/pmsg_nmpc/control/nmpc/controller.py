@@ -58,7 +58,7 @@ from pmsg_nmpc.control.voltage_scale import VoltageScale
 from pmsg_nmpc.params import BusParams, MachineParams
 
 # The NLP's parameter vector p = (v_dc, e_int, i_L, ω_r, κ).
-NlpParams = tuple[float, float, float, float, float, float, float]
+NlpParams = tuple[float, ...]  # the NLP's p (formulation.py)
 
 _CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
 
@@ -134,6 +134,7 @@ class Nmpc:
         self.backend: SolverBackend = _backend_with_fallback(self.problem, self.params)
         self.backend_name = self.backend.name
         self._previous = self.params.warm_start == "previous"
+        self._rest_at_optimum = self.params.input_reference == "static_optimum"
         self._v_ref = bus.v_ref
         self._optimum = optimum_table(machine)
         self.reset()
@@ -179,7 +180,11 @@ class Nmpc:
         i_L (A) and electrical speed omega_r (rad/s); then e_int is integrated."""
         e_int = self.e_int
         kappa = self.voltage_scale.value if self.voltage_scale is not None else 1.0
-        p = (v_dc, e_int, i_L, omega_r, kappa, *self._last_u)  # the NLP's parameters
+        p = (v_dc, e_int, i_L, omega_r, kappa, *self._last_u, 0.0, 0.0)  # the NLP's parameters
+        if self._rest_at_optimum:
+            optimum = self._static_optimum(p)
+            if optimum is not None:
+                p = (*p[:7], *optimum)
         outcome: SolveOutcome | None = None
         try:
             if not math.isfinite(v_dc + i_L + omega_r):  # inf - inf is NaN too

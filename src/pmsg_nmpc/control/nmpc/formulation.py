@@ -7,8 +7,12 @@ function the reduced closed loop integrates), discretised by forward Euler at T_
 
     v_{k+1} = v_k + T_s f_v(v_k, u_k, i_L, ω_r),   e_{k+1} = e_k + T_s (v* - v_k).
 
-Cost: Σ_{k<N} (x_k - x_ref)ᵀ Q (x_k - x_ref) + u_kᵀ R u_k + (x_N - x_ref)ᵀ Q (x_N - x_ref)
-plus the slack penalty; x_ref = (v*, 0).
+Cost: Σ_{k<N} (x_k - x_ref)ᵀ Q (x_k - x_ref) + (u_k - u°)ᵀ R (u_k - u°)
++ (x_N - x_ref)ᵀ Q (x_N - x_ref) plus the slack penalty; x_ref = (v*, 0). u° = 0 is the
+paper's (``input_reference = "zero"``: R asks for small currents, and the integral state
+has to make up for the bias that puts on the steady state); "static_optimum" puts u° at
+the static optimum of the measured load, the smallest currents that deliver it, so that R
+shapes the transient and no longer biases the steady state.
 
 The currents' transient (``current_lag`` > 0; the paper's model has none): when the
 references step from u_{k-1} to u_k (u_{-1}: the references the NMPC gave last period,
@@ -35,9 +39,9 @@ state, and whenever the hard-bounded problem is feasible (with bound multipliers
 Multiple shooting, variables ordered stage by stage (u_0 | s_1 x_1 u_1 | ... | s_N x_N),
 constraints likewise, so the KKT matrices are banded and the shift of a solution by one
 stage is a fixed permutation. x_0 is not a variable: the measured state enters through
-the parameter vector p = (v_dc, e_int, i_L, ω_r, κ, i_d*_{-1}, i_q*_{-1}), the only thing that
-changes from call to call. The circle and the ellipse are scaled to be O(1) (divided by I_peak² and
-(v*/2)²).
+the parameter vector p = (v_dc, e_int, i_L, ω_r, κ, i_d*_{-1}, i_q*_{-1}, i_d°, i_q°), the
+only thing that changes from call to call. The circle and the ellipse are scaled to be
+O(1) (divided by I_peak² and (v*/2)²).
 """
 
 from __future__ import annotations
@@ -56,9 +60,10 @@ BACKENDS = ("codegen", "sqp", "ipopt")
 # The tuning fields that shape the NLP (the others choose how and how long it is solved).
 _NLP_FIELDS = (
     "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "voltage_margin",
-    "current_lag",
+    "current_lag", "input_reference",
 )  # fmt: skip
 WARM_STARTS = ("shift", "previous")
+INPUT_REFERENCES = ("zero", "static_optimum")
 # Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
 # twenty times the paper's N = 10 and far beyond the 0.5 ms period).
 MAX_HORIZON = 100
@@ -135,6 +140,10 @@ class NmpcParams:
         currents (``VoltageScale``), instead of κ = 1 (the paper's). With the current
         loop's integral action it holds the bus with 20 % errors of λ_m, L_d or L_q where
         the voltage limit binds (docs/robustness.md).
+    input_reference : str
+        What R weighs the inputs against: "zero" (the paper's: u_kᵀ R u_k) or
+        "static_optimum" ((u_k - u°)ᵀ R (u_k - u°) with u° the static optimum of the
+        measured load, ``OptimumTable``; where it has none, u° = 0).
     current_lag : float
         Lag τ of the current loop (s): the area between a unit reference step and the
         current's response. > 0 predicts the currents' transient between periods (the
@@ -160,6 +169,7 @@ class NmpcParams:
     voltage_margin: float = 0.0
     learn_voltage: bool = False
     current_lag: float = 0.0
+    input_reference: str = "zero"
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ParameterError:
@@ -192,6 +202,8 @@ class NmpcParams:
             raise bad("voltage_margin", "in [0, 0.5)")
         if not (is_number(self.current_lag) and 0.0 <= self.current_lag < self.T_s):
             raise bad("current_lag", "in [0, T_s) (s; 0: the paper's instant currents)")
+        if self.input_reference not in INPUT_REFERENCES:
+            raise bad("input_reference", f"one of {', '.join(INPUT_REFERENCES)}")
         if not isinstance(self.learn_voltage, bool):
             raise bad("learn_voltage", "true or false")
         if not (is_number(self.deadline_share) and 0.0 <= self.deadline_share <= 1.0):
@@ -260,9 +272,10 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     m, N, T_s = machine, params.N, params.T_s
     q_v, q_e = params.Q_diag
     r_d, r_q = params.R_diag
-    p = ca.SX.sym("p", 7)
+    p = ca.SX.sym("p", 9)
     v_meas, e_meas, i_load, omega_r, kappa = p[0], p[1], p[2], p[3], p[4]
     u_before = ca.vertcat(p[5], p[6])
+    u_rest = ca.vertcat(p[7], p[8])  # R weighs u - u_rest
 
     w: list[ca.SX] = []
     lbw: list[float] = []
@@ -301,7 +314,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         u = ca.SX.sym(f"u_{k}", 2)
         iu = add_var(u, -inf, inf)
         idx_u.append(iu)
-        cost += stage_cost(x) + r_d * u[0] ** 2 + r_q * u[1] ** 2
+        cost += stage_cost(x) + r_d * (u[0] - u_rest[0]) ** 2 + r_q * (u[1] - u_rest[1]) ** 2
         circle = (u[0] ** 2 + u[1] ** 2) * circle_scale
         ellipse = (
             (kappa * omega_r * m.L_q * u[1]) ** 2
@@ -356,15 +369,15 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     )
 
 
-# The tuned preset's weights (``tuned_params``; the search behind them:
-# studies/nmpc_tuning.py and docs/comparison.md). With them the NMPC predicts the
-# currents' transient, and its lag comes from the current loop it runs on.
-TUNED_WEIGHTS = {"Q_diag": (3.0, 9e4), "R_diag": (1.0, 1.0)}
+# The tuned preset (``tuned_params``; the search behind it: studies/nmpc_tuning.py,
+# docs/comparison.md): it predicts the currents' transient, with the lag of the current
+# loop it runs on, and weighs the inputs about the static optimum of the measured load.
+TUNED = {"Q_diag": (1.0, 9000.0), "R_diag": (3.0, 3.0), "input_reference": "static_optimum"}
 
 
 def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
-    """``params`` with the tuned preset's weights and the current loop's lag (s)."""
-    return replace(params, current_lag=current_lag, **TUNED_WEIGHTS)
+    """``params`` with the tuned preset and the current loop's lag (s)."""
+    return replace(params, current_lag=current_lag, **TUNED)
 
 
 def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):

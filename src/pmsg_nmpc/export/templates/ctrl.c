@@ -348,6 +348,7 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
   s->p[4] = CTRL_LEARN_VOLTAGE ? s->vs_kappa : 1.0; /* kappa; 1: the model's ellipse */
   s->p[5] = s->last_u[0]; /* A: the references of the last period (the currents' step) */
   s->p[6] = s->last_u[1];
+  s->p[7] = s->p[8] = 0.0; /* A: u°, what R weighs the inputs against (the paper's 0) */
   s->outer.iterations = -1;
   s->outer.solve_time_us = 0.0;
   if (!(finite_d(v_dc) && finite_d(s->e_int) && finite_d(i_load) && finite_d(omega_r))) {

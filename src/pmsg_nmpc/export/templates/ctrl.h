@@ -111,9 +111,9 @@ typedef struct {
   int plan_age;           /* slow steps since that plan was computed */
   double plan_x0[2];
   double w[CTRL_NMPC_NW], lam_w[CTRL_NMPC_NW], lam_g[CTRL_NMPC_NG];
-  double x0[CTRL_NMPC_NW], lam_x0[CTRL_NMPC_NW], lam_g0[CTRL_NMPC_NG], p[7];
+  double x0[CTRL_NMPC_NW], lam_x0[CTRL_NMPC_NW], lam_g0[CTRL_NMPC_NG], p[9];
   double sol_w[CTRL_NMPC_NW], sol_f, sol_g[CTRL_NMPC_NG];
-  double sol_lam_w[CTRL_NMPC_NW], sol_lam_g[CTRL_NMPC_NG], sol_lam_p[7];
+  double sol_lam_w[CTRL_NMPC_NW], sol_lam_g[CTRL_NMPC_NG], sol_lam_p[9];
   long long solver_iw[CTRL_SOLVER_SZ_IW];
   double solver_w[CTRL_SOLVER_SZ_W];
   long fallback_count;
