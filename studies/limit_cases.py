@@ -2,7 +2,7 @@
 
     python studies/limit_cases.py [--models averaged,switching] [--figures DIR]
 
-Runs ``nmpc``, ``pi-mtpa`` and ``pi-id0`` on the cases ``case1``, ``case2`` and the
+Runs ``nmpc``, ``nmpc-tuned``, ``pi-mtpa`` and ``pi-id0`` on the cases ``case1``, ``case2`` and the
 shipped ``limits/`` scenarios (``pmsg-nmpc compare`` for each), prints one Markdown
 table row per scenario, model and controller (bus range, largest deviation and slowest
 ±1 % settling over the events, largest share of the current circle and of the voltage
@@ -22,7 +22,7 @@ from pmsg_nmpc.compare import run_comparison
 from pmsg_nmpc.plots import plot_comparison_limits
 from pmsg_nmpc.scenario import load_scenario, shipped_limit_cases
 
-CONTROLLERS = ("nmpc", "pi-mtpa", "pi-id0")
+CONTROLLERS = ("nmpc", "nmpc-tuned", "pi-mtpa", "pi-id0")
 
 
 def shares(result, machine) -> tuple[float, float]:

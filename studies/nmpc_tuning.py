@@ -16,8 +16,8 @@ settling after each, the copper loss, the largest step of the references between
 outer periods (|Δu|, A) and the steady states. Printed: a Markdown table, each candidate
 marked where it beats the PI on every scenario (a smaller deviation and a shorter
 settling at every event, steady states within 0.5 A, no more copper loss); drawn: the
-largest deviation against the slowest settling per scenario, the colour |Δu|, the PI a
-star, the candidates that beat it ringed.
+deviation against the settling per scenario and event, the colour |Δu|, the PI a star,
+the candidates that beat it ringed.
 
 To re-tune for your machine, pass your own scenario files (``--scenarios my_case.toml``,
 their ``[machine]``, ``[bus]`` and ``[current_loop]``) and read the table: the search has
@@ -34,6 +34,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -161,29 +162,38 @@ def main() -> None:
             f"| {q_v:g} | {q_e:g} | {r:g} | {reference} | {transient} | {n} | {cells} "
             f"| {'**yes**' if won else 'no'} |"
         )
-    fig, axes = plt.subplots(1, len(names), figsize=(5.5 * len(names), 4.2), layout="constrained")
+    # One panel per scenario and event: its deviation against its settling, zoomed on the
+    # PI's neighbourhood (the candidates outside the frame are counted in the title).
+    panels = [(k, e) for k in names for e in range(len(pi[k]["devs"]))]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.2), layout="constrained")
     axes = np.atleast_1d(axes)
     du_all = [per[k]["du"] for _, per, _ in rows for k in names]
     norm = plt.Normalize(min(du_all), max(du_all))
-    for ax, k in zip(axes, names, strict=True):
-        pts = [
-            (largest(per[k]["settles"]), largest(per[k]["devs"]), per[k]["du"], won)
-            for _, per, won in rows
-        ]
+    for ax, (k, e) in zip(axes, panels, strict=True):
+        pts = [(per[k]["settles"][e], per[k]["devs"][e], per[k]["du"], won) for _, per, won in rows]
         pts = [p for p in pts if p[0] is not None and p[1] is not None]
-        dots = ax.scatter([p[0] for p in pts], [p[1] for p in pts], c=[p[2] for p in pts],
+        pi_settle, pi_dev = pi[k]["settles"][e], pi[k]["devs"][e]
+        top = 1.5 * pi_dev
+        shown = [p for p in pts if p[1] <= top]
+        dots = ax.scatter([p[0] for p in shown], [p[1] for p in shown], c=[p[2] for p in shown],
                           norm=norm, cmap="viridis", s=22)  # fmt: skip
-        winners = [p for p in pts if p[3]]
+        winners = [p for p in shown if p[3]]
         if winners:
             ax.scatter([p[0] for p in winners], [p[1] for p in winners], s=90,
                        facecolors="none", edgecolors="C3", label="beats pi-mtpa")  # fmt: skip
-        pi_settle, pi_dev = largest(pi[k]["settles"]), largest(pi[k]["devs"])
         if pi_settle is not None:
             ax.scatter([pi_settle], [pi_dev], marker="*", s=220, color="C3", label="pi-mtpa")
         ax.set_xscale("log")
-        ax.set_xlabel("slowest ±1 % settling (ms)")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_ylim(top=top)
+        ax.set_xlabel("±1 % settling (ms)")
         ax.set_ylabel("largest deviation of v_dc (V)")
-        ax.set_title(f"{k} ({args.model}), {len(pts)} candidates")
+        event = scenarios[names.index(k)].load.event_times[e]
+        hidden = len(rows) - len(shown)
+        ax.set_title(f"{k} ({args.model}), event at {1e3 * event:g} ms\n"
+                     f"{len(shown)} candidates shown, {hidden} beyond the frame or unsettled",
+                     fontsize=9)  # fmt: skip
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3, which="both")
     fig.colorbar(dots, ax=axes, label="largest reference step between periods |Δu| (A)")

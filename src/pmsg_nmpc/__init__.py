@@ -44,6 +44,7 @@ _EXPORTS = {
     "ResistiveLoad": "pmsg_nmpc.plant.loads",
     # running, results, metrics, comparison
     "run_scenario": "pmsg_nmpc.system",
+    "current_loop_lag": "pmsg_nmpc.system",
     "SimResult": "pmsg_nmpc.sim",
     "compute_metrics": "pmsg_nmpc.metrics",
     "run_comparison": "pmsg_nmpc.compare",
@@ -58,6 +59,7 @@ _EXPORTS = {
     "OuterStats": "pmsg_nmpc.control.outer",
     "make_outer_controller": "pmsg_nmpc.control.outer",
     "Nmpc": "pmsg_nmpc.control.nmpc.controller",
+    "tuned_params": "pmsg_nmpc.control.nmpc.formulation",
     "CurrentController": "pmsg_nmpc.control.current_loop.controller",
     "design_current_loop": "pmsg_nmpc.control.current_loop.design",
 }
@@ -86,6 +88,7 @@ __all__ = [
     "SpeedProfile",
     "bmw_i3",
     "compute_metrics",
+    "current_loop_lag",
     "design_current_loop",
     "load_machine",
     "load_scenario",
@@ -94,6 +97,7 @@ __all__ = [
     "optimal_currents",
     "run_comparison",
     "run_scenario",
+    "tuned_params",
 ]
 
 
@@ -115,7 +119,7 @@ if TYPE_CHECKING:
     from pmsg_nmpc.control.current_loop.controller import CurrentController
     from pmsg_nmpc.control.current_loop.design import CurrentLoopParams, design_current_loop
     from pmsg_nmpc.control.nmpc.controller import Nmpc
-    from pmsg_nmpc.control.nmpc.formulation import NmpcParams
+    from pmsg_nmpc.control.nmpc.formulation import NmpcParams, tuned_params
     from pmsg_nmpc.control.optimal import OptimalPoint, max_deliverable_power, optimal_currents
     from pmsg_nmpc.control.outer import OUTER_CONTROLLERS, OuterStats, make_outer_controller
     from pmsg_nmpc.errors import InfeasibleOperatingPoint, ParameterError, PmsgNmpcError
@@ -129,4 +133,4 @@ if TYPE_CHECKING:
     )
     from pmsg_nmpc.scenario import Scenario, SpeedProfile, load_scenario
     from pmsg_nmpc.sim import SimResult
-    from pmsg_nmpc.system import run_scenario
+    from pmsg_nmpc.system import current_loop_lag, run_scenario
