@@ -6,13 +6,18 @@ import math
 
 import numpy as np
 import pytest
-from scipy.io import loadmat
+from scipy.io import loadmat, savemat
 from typer.testing import CliRunner
 
 from pmsg_nmpc.cli import app
 from pmsg_nmpc.control.optimal import optimal_currents
 from pmsg_nmpc.metrics import compute_metrics
-from pmsg_nmpc.results import TIMESERIES_COLUMNS, write_atomically
+from pmsg_nmpc.results import (
+    TIMESERIES_COLUMNS,
+    timeseries_columns,
+    write_atomically,
+    write_mat,
+)
 from pmsg_nmpc.scenario import load_scenario
 from pmsg_nmpc.system import run_scenario
 
@@ -89,6 +94,25 @@ def test_case2_voltage_limit_binds_at_81kW_only():
     # the final 34 kW level: after the transient the modulation returns inside
     assert optimal_currents(sc.machine, 8000, 34e3, 540.0).binding == "none"
     assert optimal_currents(sc.machine, 8000, 81e3, 540.0).binding == "voltage"
+
+
+def test_mat_file_is_what_savemat_writes(tmp_path):
+    """Our MAT-file writer writes scipy.io.savemat's bytes (but the header's creation
+    time) for a run's columns, a JSON text and an empty column; loadmat reads them back."""
+    sc, result, _ = run_case("case1")
+    columns = timeseries_columns(result, sc.machine)
+    text = json.dumps({"scenario": sc.name, "levels_kW": [43.5, None]})
+    variables = columns | {"run_json": text, "empty": np.zeros(0)}
+    write_mat(tmp_path / "ours.mat", variables)
+    savemat(tmp_path / "scipy.mat", variables, do_compression=False)
+    ours, theirs = (tmp_path / "ours.mat").read_bytes(), (tmp_path / "scipy.mat").read_bytes()
+    assert ours.startswith(b"MATLAB 5.0 MAT-file") and len(ours) == len(theirs)
+    assert ours[116:] == theirs[116:]
+    mat = loadmat(tmp_path / "ours.mat")
+    for name, column in columns.items():
+        assert np.array_equal(mat[name], np.asarray(column, dtype=float)[None, :]), name
+    assert json.loads(mat["run_json"][0]) == json.loads(text)
+    assert mat["empty"].size == 0
 
 
 def test_simulate_cli_writes_every_file(tmp_path):

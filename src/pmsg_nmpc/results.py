@@ -41,6 +41,7 @@ import shutil
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -102,15 +103,7 @@ def timeseries_writers(
         write_csv(path, columns)
 
     def mat(path: Path) -> None:
-        from scipy.io import savemat  # ≈ 0.2 s to import: only when a .mat file is written
-
-        # Uncompressed: zlib took 2.3 s of a 10 s run's 2.5 s of writing (the file is
-        # ≈ 3× larger, 8 MB per simulated second).
-        savemat(
-            path,
-            columns | {"run_json": json.dumps(plain_json(run))},
-            do_compression=False,
-        )
+        write_mat(path, columns | {"run_json": json.dumps(plain_json(run))})
 
     return {"timeseries.csv": csv, "timeseries.mat": mat}
 
@@ -150,6 +143,58 @@ def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
             count = min(_CSV_CHUNK, rows - start)
             n = lib.pmsg_format_columns(pointers, strides, cols, start, count, buffer.ctypes.data)
             f.write(buffer.data[:n])
+
+
+# MAT-file level 5 (MATLAB 5.0 to 7.2 format): data types and array classes used here
+_MI_INT8, _MI_INT32, _MI_UINT32, _MI_DOUBLE, _MI_MATRIX, _MI_UTF8 = 1, 5, 6, 9, 14, 16
+_MX_CHAR, _MX_DOUBLE = 4, 6
+
+
+def write_mat(path: Path, variables: Mapping[str, np.ndarray | str]) -> None:
+    """A MAT-file (level 5, uncompressed) of 1-D arrays, stored as 1 × N double row
+    vectors, and ASCII strings, stored as 1 × L char arrays (``jsondecode`` reads JSON
+    text in MATLAB).
+
+    The bytes ``scipy.io.savemat(path, variables, do_compression=False)`` writes, apart
+    from the header's creation time (tests/test_sim.py), without importing scipy.io
+    (≈ 0.15 s of CPU and 10 MiB per process). Uncompressed: zlib took 2.3 s of a 10 s
+    run's 2.5 s of writing (the file is ≈ 3× larger, 8 MB per simulated second).
+    """
+
+    def element(data_type: int, data: bytes | memoryview) -> list[bytes | memoryview]:
+        # Up to 4 bytes go in the tag's second half ("small data element").
+        n = len(data)
+        if n <= 4:
+            return [np.array([data_type | n << 16], "<u4").tobytes(), bytes(data).ljust(4, b"\0")]
+        return [np.array([data_type, n], "<u4").tobytes(), data, b"\0" * (-n % 8)]
+
+    description = f"MATLAB 5.0 MAT-file Platform: {os.name}, Created on: {time.asctime()}"
+    with open(path, "wb") as f:
+        # 116 bytes of text, 8 of subsystem offset, version 0x0100, "IM": little-endian.
+        f.write(description.encode().ljust(116, b"\0") + bytes(8) + b"\x00\x01IM")
+        for name, value in variables.items():
+            if isinstance(value, str):
+                text = value.encode("ascii")
+                mx_class, length, data = _MX_CHAR, len(value), element(_MI_UTF8, text)
+            else:
+                column = np.ascontiguousarray(value, dtype="<f8")
+                if column.ndim != 1:
+                    raise ValueError(f"write_mat: {name} must be 1-D")
+                length, data = len(column), element(_MI_DOUBLE, column.data.cast("B"))
+                mx_class = _MX_DOUBLE
+            parts = [
+                *element(_MI_UINT32, np.array([mx_class, 0], "<u4").tobytes()),
+                # an empty value is 0 × 0, as savemat writes it
+                *element(_MI_INT32, np.array([1, length] if length else [0, 0], "<i4").tobytes()),
+                *element(_MI_INT8, name.encode("ascii")),
+                *data,
+            ]
+            size = sum(len(part) for part in parts)
+            if size >= 2**32:
+                raise ValueError(f"write_mat: {name} is too large for a MAT-file level 5")
+            f.write(np.array([_MI_MATRIX, size], "<u4").tobytes())
+            for part in parts:
+                f.write(part)
 
 
 def json_safe(obj: object) -> object:
