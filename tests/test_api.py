@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import os
 import runpy
 import subprocess
 import sys
@@ -30,6 +31,23 @@ def test_importing_the_package_loads_no_solver():
     code = "import sys, pmsg_nmpc; print('casadi' in sys.modules, 'cvxpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+@pytest.mark.parametrize("asked, used", [(None, "1"), ("2", "2")])
+def test_cli_uses_one_blas_thread_unless_asked(asked, used):
+    # The CLI sets OPENBLAS_NUM_THREADS, which BLAS reads once, when numpy is first
+    # imported: neither the package nor typer may import numpy before it.
+    code = (
+        "import os, sys, pmsg_nmpc, typer; before = 'numpy' in sys.modules; "
+        "import pmsg_nmpc.cli; print(before, os.environ.get('OPENBLAS_NUM_THREADS'))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if asked is not None:
+        env["OPENBLAS_NUM_THREADS"] = asked
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    )
+    assert out.stdout.split() == ["False", used]
 
 
 def test_result_to_dataframe_has_every_signal():

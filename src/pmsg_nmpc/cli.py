@@ -8,14 +8,26 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, NoReturn
 
-import typer
+# One BLAS thread unless the user asks for more, set before numpy is imported: the
+# commands' matrices are a few dozen rows, too small for BLAS to share out, and starting
+# and spinning the worker threads cost ≈ 0.1 s of CPU per command (two cores).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from pmsg_nmpc.errors import PmsgNmpcError
-from pmsg_nmpc.params import MachineParams, ParameterError, bmw_i3, is_number, load_machine
+import typer  # noqa: E402
+
+from pmsg_nmpc.errors import PmsgNmpcError  # noqa: E402
+from pmsg_nmpc.params import (  # noqa: E402
+    MachineParams,
+    ParameterError,
+    bmw_i3,
+    is_number,
+    load_machine,
+)
 
 if TYPE_CHECKING:
     from rich.table import Table
