@@ -33,21 +33,29 @@ def test_importing_the_package_loads_no_solver():
     assert out.stdout.split() == ["False", "False"]
 
 
-@pytest.mark.parametrize("asked, used", [(None, "1"), ("2", "2")])
-def test_cli_uses_one_blas_thread_unless_asked(asked, used):
-    # The CLI sets OPENBLAS_NUM_THREADS, which BLAS reads once, when numpy is first
-    # imported: neither the package nor typer may import numpy before it.
-    code = (
-        "import os, sys, pmsg_nmpc, typer; before = 'numpy' in sys.modules; "
-        "import pmsg_nmpc.cli; print(before, os.environ.get('OPENBLAS_NUM_THREADS'))"
+def _fresh_process(code: str, **env: str) -> str:
+    environ = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"} | env
+    run = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=environ
     )
-    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
-    if asked is not None:
-        env["OPENBLAS_NUM_THREADS"] = asked
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    return run.stdout.strip()
+
+
+def test_cli_gives_numpy_one_blas_thread_and_leaves_scipy_alone():
+    # numpy is imported (by the CLI, with the variable set) before anything else can,
+    # and the variable is gone again for scipy's BLAS; a user's setting is left as it is.
+    check = "import os, sys, pmsg_nmpc.cli; print('numpy' in sys.modules, {})"
+    env = "os.environ.get('OPENBLAS_NUM_THREADS')"
+    assert _fresh_process(check.format(env)).split() == ["True", "None"]
+    assert _fresh_process(check.format(env), OPENBLAS_NUM_THREADS="2").split() == ["True", "2"]
+    # ... so that importing the CLI changes no result computed with scipy's BLAS (SLSQP's
+    # last digits depend on its thread count): the largest power at a point of the envelope
+    power = (
+        "from pmsg_nmpc.control.optimal import max_deliverable_power; "
+        "from pmsg_nmpc.params import bmw_i3; "
+        "print(repr(max_deliverable_power(bmw_i3(), 7607.6019537163975, 564.3556151783326, True)))"
     )
-    assert out.stdout.split() == ["False", used]
+    assert _fresh_process("import pmsg_nmpc.cli; " + power) == _fresh_process(power)
 
 
 def test_result_to_dataframe_has_every_signal():

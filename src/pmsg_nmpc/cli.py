@@ -13,10 +13,26 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, NoReturn
 
-# One BLAS thread unless the user asks for more, set before numpy is imported: the
-# commands' matrices are a few dozen rows, too small for BLAS to share out, and starting
-# and spinning the worker threads cost ≈ 0.1 s of CPU per command (two cores).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+def _import_numpy_with_one_blas_thread() -> None:
+    """Import numpy with one BLAS thread, unless the user sets OPENBLAS_NUM_THREADS.
+
+    BLAS reads the variable once, when loaded. The commands' numpy matrices are a few
+    dozen rows, too small for BLAS to share out, and starting its worker threads costs
+    ≈ 0.06 s of CPU per command. Only numpy's BLAS: scipy loads its own later, where it
+    is needed, with the user's setting, since SLSQP's last digits (the largest
+    deliverable power) depend on that one's thread count.
+    """
+    if "OPENBLAS_NUM_THREADS" in os.environ or "numpy" in sys.modules:
+        return
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    try:
+        import numpy  # noqa: F401
+    finally:
+        del os.environ["OPENBLAS_NUM_THREADS"]
+
+
+_import_numpy_with_one_blas_thread()
 
 import typer  # noqa: E402
 

@@ -15,14 +15,16 @@ started at one point can land on the wrong branch. We solve it globally as a
 one-dimensional problem: for each i_d the power balance gives i_q in closed form (one root,
 or the two roots of a quadratic with r_s); a dense grid over i_d ∈ [-I_peak, I_peak] on
 every branch brackets every local minimum of |i|² and every point where a constraint
-starts to bind, and each bracket is refined to machine precision (bounded scalar
-minimisation, Brent root finding). The best candidate is the global optimum, up to
-features narrower than the grid step (I_peak / 2000), which this smooth problem has not.
+starts to bind, and each bracket is refined by bisection to machine precision: a
+minimum as the zero of d|i|²/di_d (closed form along the branch), a constraint's edge as
+the zero of its slack. The best candidate is the global optimum, up to features narrower
+than the grid step (I_peak / 2000), which this smooth problem has not.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,6 +94,16 @@ class _Problem:
     def i_q_on(self, branch: int, i_d: float) -> float:
         return float(self.i_q_branches(np.array([i_d]))[branch][0])
 
+    def objective_slope(self, branch: int, i_d: float) -> float:
+        """d(i_d² + i_q²)/di_d / 2 along the branch: i_d + i_q di_q/di_d, with di_q/di_d
+        from differentiating the power balance, -(b' i_q + c') / (2 a i_q + b)."""
+        i_q = self.i_q_on(branch, i_d)
+        a = 1.5 * self.r
+        b = 1.5 * self.omega_r * (self.m.lambda_m + (self.m.L_d - self.m.L_q) * i_d)
+        db = 1.5 * self.omega_r * (self.m.L_d - self.m.L_q)
+        dc = 3.0 * self.r * i_d
+        return i_d - i_q * (db * i_q + dc) / (2.0 * a * i_q + b)
+
     def current_slack(self, i_d, i_q):
         """I_peak² - |i|² (A²); ≥ 0 inside the circle."""
         return self.m.i_peak**2 - (i_d**2 + i_q**2)
@@ -104,10 +116,21 @@ class _Problem:
         )
 
 
+def _bisect(below: Callable[[float], bool], lo: float, hi: float) -> float:
+    """The end ``lo`` of a bracket [lo, hi] (either order) on which ``below`` turns from
+    True to False, halved down to adjacent floats."""
+    while True:
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            return lo
+        if below(mid):
+            lo = mid
+        else:
+            hi = mid
+
+
 def _candidates(problem: _Problem, grid: np.ndarray) -> list[tuple[float, float]]:
     """All local minima of |i|² on the feasible part of every branch over an i_d grid."""
-    from scipy.optimize import brentq, minimize_scalar  # ≈ 0.4 s to import: only when used
-
     found: list[tuple[float, float]] = []
     for branch, i_q in enumerate(problem.i_q_branches(grid)):
         obj = grid**2 + i_q**2
@@ -122,13 +145,13 @@ def _candidates(problem: _Problem, grid: np.ndarray) -> list[tuple[float, float]
             right_ok = j < len(grid) - 1 and feasible[j + 1]
             # Interior local minimum of |i|² along the branch.
             if left_ok and right_ok and obj[j] <= obj[j - 1] and obj[j] <= obj[j + 1]:
-                res = minimize_scalar(
-                    lambda x: x * x + iq(x) ** 2,
-                    bounds=(grid[j - 1], grid[j + 1]),
-                    method="bounded",
-                    options={"xatol": 1e-10},
+                # |i|² falls, then rises: the zero of its slope, from below
+                x = _bisect(
+                    lambda s, branch=branch: problem.objective_slope(branch, s) < 0,
+                    float(grid[j - 1]),
+                    float(grid[j + 1]),
                 )
-                found.append((float(res.x), iq(float(res.x))))
+                found.append((x, iq(x)))
             # Edges of the feasible set: a constraint starts to bind between j and j±1.
             for k, ok in ((j - 1, left_ok), (j + 1, right_ok)):
                 if ok or not 0 <= k < len(grid) or not np.isfinite(i_q[k]):
@@ -136,11 +159,11 @@ def _candidates(problem: _Problem, grid: np.ndarray) -> list[tuple[float, float]
                     continue
                 for slack in (problem.current_slack, problem.voltage_slack):
                     if slack(grid[k], i_q[k]) < 0:
-                        x = brentq(
-                            lambda s, slack=slack: slack(s, iq(s)),
-                            grid[j],
-                            grid[k],
-                            xtol=1e-12,
+                        # the last feasible point towards k (a NaN slack counts as not)
+                        x = _bisect(
+                            lambda s, slack=slack: slack(s, iq(s)) >= 0,
+                            float(grid[j]),
+                            float(grid[k]),
                         )
                         y = iq(x)
                         # Keep only if the other constraint holds there too.
