@@ -35,6 +35,13 @@ def _figure(width: float, height: float, *, titles: int = 1, right: float = 0.25
     return fig
 
 
+def _save(fig: Figure, path: Path) -> None:
+    """The figure as a PNG at 120 dpi. zlib level 1 rather than PIL's default 6: the
+    same pixels (PNG is lossless) in ≈ 25 % more bytes, and the densest figure (the
+    phase currents) encodes in 0.11 s instead of 0.17 s."""
+    fig.savefig(path, dpi=120, pil_kwargs={"compress_level": 1})
+
+
 def plot_operating_map(
     points: list[MapPoint], limit_speeds: np.ndarray, limit_kw: np.ndarray, path: Path, title: str
 ) -> None:
@@ -69,7 +76,7 @@ def plot_operating_map(
     ax.set_ylabel("power delivered to the bus (kW)")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def plot_dq_and_bus(result, bus, path: Path, title: str) -> None:
@@ -97,7 +104,7 @@ def plot_dq_and_bus(result, bus, path: Path, title: str) -> None:
     bottom.legend(ncol=4, fontsize=8, loc="best")
     bottom.grid(alpha=0.3)
     fig.suptitle(title)
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def plot_phase(t, i_abc, d_abc, path: Path, title: str) -> None:
@@ -117,7 +124,7 @@ def plot_phase(t, i_abc, d_abc, path: Path, title: str) -> None:
         ax.legend(ncol=3, fontsize=8, loc="upper right")
         ax.grid(alpha=0.3)
     fig.suptitle(title)
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def plot_pwm_phase_currents(result, waveform: dict, path: Path, title: str) -> None:
@@ -141,7 +148,7 @@ def plot_pwm_phase_currents(result, waveform: dict, path: Path, title: str) -> N
     ax.legend(ncol=4, fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     ax.set_title(title)
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def _compared_runs(comparison: Comparison) -> dict[str, SimResult]:
@@ -170,7 +177,7 @@ def plot_comparison_v_dc(comparison: Comparison, path: Path) -> None:
         "regulation lost)"
     )
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def plot_comparison_currents(comparison: Comparison, path: Path) -> None:
@@ -188,7 +195,7 @@ def plot_comparison_currents(comparison: Comparison, path: Path) -> None:
     ax_q.set_xlabel("t (ms)")
     ax_d.set_title(f"{_comparison_title(comparison)}: dq currents (solid) and references (dashed)")
     ax_d.legend(fontsize=8)
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def plot_comparison_limits(comparison: Comparison, machine, bus, path: Path) -> None:
@@ -247,7 +254,7 @@ def plot_comparison_limits(comparison: Comparison, machine, bus, path: Path) -> 
     for ax in (plane, circle_ax, ellipse_ax, bus_ax):
         ax.grid(alpha=0.3)
     fig.suptitle(f"{_comparison_title(comparison)}: current circle, voltage ellipse, bus bounds")
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
 
 
 def _mark_trips(ax, result: SimResult) -> None:
@@ -288,4 +295,4 @@ def plot_power_torque_speed(result: SimResult, machine, path: Path, title: str) 
     current_ax.legend(fontsize=8, loc="best")
     axes[-1].set_xlabel("time (ms)")
     fig.suptitle(title)
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
