@@ -140,17 +140,16 @@ def _candidates(problem: _Problem, grid: np.ndarray) -> list[tuple[float, float]
         def iq(x: float, branch: int = branch) -> float:
             return problem.i_q_on(branch, x)
 
+        def falling(x: float, branch: int = branch) -> bool:
+            return problem.objective_slope(branch, x) < 0
+
         for j in np.flatnonzero(feasible):
             left_ok = j > 0 and feasible[j - 1]
             right_ok = j < len(grid) - 1 and feasible[j + 1]
             # Interior local minimum of |i|² along the branch.
             if left_ok and right_ok and obj[j] <= obj[j - 1] and obj[j] <= obj[j + 1]:
                 # |i|² falls, then rises: the zero of its slope, from below
-                x = _bisect(
-                    lambda s, branch=branch: problem.objective_slope(branch, s) < 0,
-                    float(grid[j - 1]),
-                    float(grid[j + 1]),
-                )
+                x = _bisect(falling, float(grid[j - 1]), float(grid[j + 1]))
                 found.append((x, iq(x)))
             # Edges of the feasible set: a constraint starts to bind between j and j±1.
             for k, ok in ((j - 1, left_ok), (j + 1, right_ok)):
@@ -160,11 +159,10 @@ def _candidates(problem: _Problem, grid: np.ndarray) -> list[tuple[float, float]
                 for slack in (problem.current_slack, problem.voltage_slack):
                     if slack(grid[k], i_q[k]) < 0:
                         # the last feasible point towards k (a NaN slack counts as not)
-                        x = _bisect(
-                            lambda s, slack=slack: slack(s, iq(s)) >= 0,
-                            float(grid[j]),
-                            float(grid[k]),
-                        )
+                        def inside(x: float, slack: Callable[..., float] = slack) -> bool:
+                            return bool(slack(x, iq(x)) >= 0)
+
+                        x = _bisect(inside, float(grid[j]), float(grid[k]))
                         y = iq(x)
                         # Keep only if the other constraint holds there too.
                         if (
