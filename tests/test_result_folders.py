@@ -419,14 +419,15 @@ def test_kills_leave_the_previous_or_the_new_result_whole(tmp_path, short_scenar
     parent = tmp_path / "results"
     parent.mkdir()
     argv = {
-        "simulate": [*cli, "simulate", "case1", "--duration", "0.02", "--no-plots"],
+        # with its figures: the data files of 20 ms are written in ≈ 5 ms, too short a
+        # moment to aim a signal at
+        "simulate": [*cli, "simulate", "case1", "--duration", "0.02"],
         "compare": [*cli, "compare", str(short_scenario), "--controllers", "pi-mtpa"],
         "map": [*cli, "map", "--points", "3"],
     }
-    # how long after the temporary appears the writing may still go on (s): simulate's
-    # few files take tens of ms, compare's two figures about a second, and map's figure
-    # first computes the power-limit curve (several seconds)
-    writing = {"simulate": 0.06, "compare": 1.0, "map": 2.0}
+    # how long after the temporary appears the writing goes on at least (s): simulate's
+    # three figures, compare's and map's take ≈ 0.35–0.4 s each (measured alone)
+    writing = {"simulate": 0.3, "compare": 0.3, "map": 0.3}
     # every signal while writing in two commands or more; map's writing is the cheapest to
     # reach, simulate's and compare's runs cost seconds each (the test's time budget)
     signals = {
