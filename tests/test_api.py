@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import os
 import runpy
 import subprocess
 import sys
@@ -30,6 +31,31 @@ def test_importing_the_package_loads_no_solver():
     code = "import sys, pmsg_nmpc; print('casadi' in sys.modules, 'cvxpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+def _fresh_process(code: str, **env: str) -> str:
+    environ = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"} | env
+    run = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=environ
+    )
+    return run.stdout.strip()
+
+
+def test_cli_gives_numpy_one_blas_thread_and_leaves_scipy_alone():
+    # numpy is imported (by the CLI, with the variable set) before anything else can,
+    # and the variable is gone again for scipy's BLAS; a user's setting is left as it is.
+    check = "import os, sys, pmsg_nmpc.cli; print('numpy' in sys.modules, {})"
+    env = "os.environ.get('OPENBLAS_NUM_THREADS')"
+    assert _fresh_process(check.format(env)).split() == ["True", "None"]
+    assert _fresh_process(check.format(env), OPENBLAS_NUM_THREADS="2").split() == ["True", "2"]
+    # ... so that importing the CLI changes no result computed with scipy's BLAS (SLSQP's
+    # last digits depend on its thread count): the largest power at a point of the envelope
+    power = (
+        "from pmsg_nmpc.control.optimal import max_deliverable_power; "
+        "from pmsg_nmpc.params import bmw_i3; "
+        "print(repr(max_deliverable_power(bmw_i3(), 7607.6019537163975, 564.3556151783326, True)))"
+    )
+    assert _fresh_process("import pmsg_nmpc.cli; " + power) == _fresh_process(power)
 
 
 def test_result_to_dataframe_has_every_signal():

@@ -8,14 +8,42 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, NoReturn
 
-import typer
 
-from pmsg_nmpc.errors import PmsgNmpcError
-from pmsg_nmpc.params import MachineParams, ParameterError, bmw_i3, is_number, load_machine
+def _import_numpy_with_one_blas_thread() -> None:
+    """Import numpy with one BLAS thread, unless the user sets OPENBLAS_NUM_THREADS.
+
+    BLAS reads the variable once, when loaded. The commands' numpy matrices are a few
+    dozen rows, too small for BLAS to share out, and starting its worker threads costs
+    ≈ 0.06 s of CPU per command. Only numpy's BLAS: scipy loads its own later, where it
+    is needed, with the user's setting, since SLSQP's last digits (the largest
+    deliverable power) depend on that one's thread count.
+    """
+    if "OPENBLAS_NUM_THREADS" in os.environ or "numpy" in sys.modules:
+        return
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    try:
+        import numpy  # noqa: F401
+    finally:
+        del os.environ["OPENBLAS_NUM_THREADS"]
+
+
+_import_numpy_with_one_blas_thread()
+
+import typer  # noqa: E402
+
+from pmsg_nmpc.errors import PmsgNmpcError  # noqa: E402
+from pmsg_nmpc.params import (  # noqa: E402
+    MachineParams,
+    ParameterError,
+    bmw_i3,
+    is_number,
+    load_machine,
+)
 
 if TYPE_CHECKING:
     from rich.table import Table
