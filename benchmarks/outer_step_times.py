@@ -10,9 +10,9 @@ step's computation time (``OuterStats.solve_time_us``: the NMPC's solver call, a
 baseline's whole step), the steps past the NMPC's deadline (0.5 T_s, 250 µs) and past
 the period (500 µs), the NMPC's early returns and fallbacks.
 
-Then the Python around the NMPC's solver: the wall time of ``Nmpc.step`` minus its
-solver call, on case 1's measurements replayed (median over the steps of each repeat,
-then the median of the repeats).
+Then the Python around the NMPC's solver (of each NMPC among the controllers): the wall
+time of ``Nmpc.step`` minus its solver call, on case 1's measurements replayed (median
+over the steps of each repeat, then the median of the repeats).
 
 A shared machine preempts processes for milliseconds: record the load beside the
 figures (the report prints the 1-minute load average before and after).
@@ -36,14 +36,15 @@ import numpy as np  # noqa: E402
 from pmsg_nmpc.control.nmpc import Nmpc  # noqa: E402
 from pmsg_nmpc.control.nmpc.formulation import REAL_TIME_DEADLINE_SHARE  # noqa: E402
 from pmsg_nmpc.scenario import load_scenario  # noqa: E402
-from pmsg_nmpc.system import run_scenario  # noqa: E402
+from pmsg_nmpc.system import make_outer_loop, run_scenario  # noqa: E402
 
 SCENARIOS = ("case1", "case2")
 
 
-def step_overhead_us(repeats: int) -> float:
+def step_overhead_us(repeats: int, controller: str = "nmpc") -> float:
     """Median over repeats of the median (wall time of Nmpc.step - its solver call), µs,
-    on case 1's recorded measurements (averaged model)."""
+    on case 1's recorded measurements (averaged model), for ``controller`` ("nmpc" or
+    "nmpc-tuned", whose step also computes the static optimum u°)."""
     sc = load_scenario("case1")
     recorded = run_scenario(sc, controller="nmpc")
     # the measurements the controller saw, from the recorded run: v_dc, i_L, ω_r per step
@@ -58,7 +59,8 @@ def step_overhead_us(repeats: int) -> float:
             strict=True,
         )
     )
-    ctrl = Nmpc(sc.machine, sc.bus, sc.nmpc)
+    ctrl = make_outer_loop(sc, controller)
+    assert isinstance(ctrl, Nmpc)
     medians = []
     for _ in range(repeats):
         ctrl.reset()
@@ -120,7 +122,8 @@ def main() -> None:
     rows = run(
         args.scenarios.split(","), args.models.split(","), args.controllers.split(","), args.repeats
     )
-    overhead = step_overhead_us(args.repeats) if "nmpc" in args.controllers else None
+    nmpcs = [c for c in args.controllers.split(",") if c in ("nmpc", "nmpc-tuned")]
+    overhead = {c: step_overhead_us(args.repeats, c) for c in nmpcs}
     load_after = os.getloadavg()[0]
     report = {
         "rows": rows,
@@ -135,8 +138,8 @@ def main() -> None:
     print(" | ".join(cols))
     for r in rows:
         print(" | ".join(f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c]) for c in cols))
-    if overhead is not None:
-        print(f"NMPC step, Python around the solver (median): {overhead:.2f} µs")
+    for name, us in overhead.items():
+        print(f"{name} step, Python around the solver (median): {us:.2f} µs")
     print(f"load average (1 min) before / after: {load_before:.2f} / {load_after:.2f}")
 
 

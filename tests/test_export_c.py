@@ -101,6 +101,29 @@ def test_sil_duties_match_python(built, case, model) -> None:
     )
 
 
+def test_sil_with_the_currents_transient(tmp_path) -> None:
+    """The prediction of the currents' transient (``current_lag``, with the tuned
+    weights) in C: the NLP takes last period's references, which the C keeps as the
+    Python does; duties to 1e-9 as in the SIL test, equal iterations."""
+    from dataclasses import replace
+
+    from pmsg_nmpc.control.nmpc.formulation import TUNED
+    from pmsg_nmpc.system import current_loop_lag
+
+    sc = load_scenario("case2")
+    weights = {k: v for k, v in TUNED.items() if k != "input_reference"}  # not in C
+    sc = replace(sc, nmpc=replace(sc.nmpc, current_lag=current_loop_lag(sc), **weights))
+    d = tmp_path / "lib"
+    export_c(sc, d, example=False)
+    c = simulate_c(sc, compile_shared(d, d / "libctrl.so"))
+    py = python_reference(sc)
+    assert sum(s.fallback for s in py.outer_stats) == 0
+    assert sum(s.fallback for s in c.outer_stats) == 0
+    for col in ("d_d", "d_q"):
+        assert np.max(np.abs(py[col] - c[col])) <= 1e-9, col
+    assert [s.iterations for s in py.outer_stats] == [s.iterations for s in c.outer_stats]
+
+
 @pytest.mark.parametrize(
     "name",
     [
@@ -349,6 +372,11 @@ def test_unwritable_out(tmp_path, capsys, monkeypatch) -> None:
     [
         (('controller = "nmpc"', 'controller = "pi-id0"'), ("pi-id0", "only the NMPC")),
         (("[[load]]", "[protection]\nrestart_after_s = 0.01\n\n[[load]]"), ("restart",)),
+        (('controller = "nmpc"', 'controller = "nmpc-tuned"'), ("nmpc-tuned", "current_lag")),
+        (
+            ("[[load]]", '[nmpc]\ninput_reference = "static_optimum"\n\n[[load]]'),
+            ("input_reference", "not implemented"),
+        ),
     ],
 )
 def test_configuration_that_cannot_be_exported(tmp_path, capsys, monkeypatch, change, words):
