@@ -61,6 +61,12 @@ from pmsg_nmpc.params import BusParams, MachineParams
 NlpParams = tuple[float, ...]  # the NLP's p (formulation.py)
 
 _CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
+# An event, for the warm start with u° (input_reference = "static_optimum"): u° moved by
+# more than this share of I_peak in one period (20 A for the BMW i3; a speed ramp into
+# flux weakening moves it by < 3 A a period).
+_EVENT_STEP = 0.05
+# Multiplier (scaled rows) that marks a row active in the start of the QP's active set.
+_ACTIVE_GUESS = 1e-2
 
 
 class NmpcBackendWarning(RuntimeWarning):
@@ -173,6 +179,7 @@ class Nmpc:
         self._plan_x0 = (0.0, 0.0)  # the state x_0 the plan in self._start starts from
         self._plan_age = 0  # steps since the plan in self._start was computed
         self._last_u: tuple[float, float] = (0.0, 0.0)
+        self._rest: tuple[float, float] | None = None  # the last u° (input_reference)
         self.fallback_count = 0
 
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
@@ -181,16 +188,17 @@ class Nmpc:
         e_int = self.e_int
         kappa = self.voltage_scale.value if self.voltage_scale is not None else 1.0
         p = (v_dc, e_int, i_L, omega_r, kappa, *self._last_u, 0.0, 0.0)  # the NLP's parameters
-        if self._rest_at_optimum:
-            optimum = self._static_optimum(p)
-            if optimum is not None:
-                p = (*p[:7], *optimum)
+        point = self._static_point(p) if self._rest_at_optimum else None
+        if point is not None:
+            p = (*p[:7], point[0], point[1])
         outcome: SolveOutcome | None = None
         try:
             if not math.isfinite(v_dc + i_L + omega_r):  # inf - inf is NaN too
                 raise ValueError(f"measurement not finite: {[v_dc, i_L, omega_r]}")
-            # After a solution, "previous" starts from it where the backend keeps it.
-            start = None if self._fresh else self._warm_start(p)
+            if point is not None and self._moved(point):
+                start = self._event_start(p, point)
+            else:  # after a solution, "previous" starts from it where the backend keeps it
+                start = None if self._fresh else self._warm_start(p)
             outcome = self.backend.solve(start, p)
             failure = self._failure(outcome)
         except (ArithmeticError, ValueError, RuntimeError) as exc:
@@ -337,16 +345,47 @@ class Nmpc:
         return *self._last_u, failure, "hold"
 
     def _static_optimum(self, p: NlpParams) -> tuple[float, float] | None:
+        point = self._static_point(p)
+        return None if point is None else (point[0], point[1])
+
+    def _static_point(self, p: NlpParams) -> tuple[float, float, bool] | None:
+        """The static optimum of the measured load (i_d, i_q) and whether the voltage
+        ellipse binds there; None where there is none."""
         v_dc, _, i_load, omega_r = (float(x) for x in p[:4])
         if not (math.isfinite(v_dc + i_load + omega_r) and omega_r > 0 and v_dc > 0):
             return None
         power = v_dc * i_load + v_dc**2 / self.bus.R
         if not power > 0.0:
-            return 0.0, 0.0
+            return 0.0, 0.0, False
         found = self._optimum.solve(power, v_dc, omega_r, self.machine.r_s)
         if found is None:
             return None
-        return found.i_d, found.i_q
+        return found.i_d, found.i_q, found.voltage_bound
+
+    def _moved(self, point: tuple[float, float, bool]) -> bool:
+        """Whether u° moved by more than ``_EVENT_STEP`` of I_peak since the last step (a
+        load or speed event); remembers it."""
+        last, self._rest = self._rest, (point[0], point[1])
+        if last is None or self._start is None:
+            return False
+        step = math.hypot(point[0] - last[0], point[1] - last[1])
+        return step > _EVENT_STEP * self.machine.i_peak
+
+    def _event_start(self, p: NlpParams, point: tuple[float, float, bool]) -> WarmStart:
+        """The start of the first solve after an event (with ``input_reference`` at the
+        static optimum): u° at every stage, the measured state, the last solve's
+        multipliers with the ellipse rows marked active where u° is on the ellipse.
+        From the last plan instead, the step to 81 kW of case 2 takes 5 SQP iterations
+        and 230–415 µs (its QPs add the ellipse rows one at a time); from this start
+        3 iterations and 70–80 µs (measured, docs/nmpc.md)."""
+        pb = self.problem
+        assert self._start is not None
+        w = pb.initial_guess(p[0], p[1], (point[0], point[1]))
+        lam_g = np.array(self._start.lam_g, dtype=float)
+        if point[2]:
+            rows = pb.idx_ellipse
+            lam_g[rows] = np.maximum(lam_g[rows], _ACTIVE_GUESS)
+        return WarmStart(w, np.array(self._start.lam_w, dtype=float), lam_g)
 
 
 @functools.lru_cache(maxsize=32)

@@ -229,6 +229,8 @@ class NmpcProblem:
         (N, 2) indices of u_k = (i_d, i_q).
     idx_s : numpy.ndarray
         (N,) indices of the slacks s_1..s_N.
+    idx_ellipse : numpy.ndarray
+        (N,) indices of the voltage-ellipse rows in the constraint vector.
     shift_w, shift_g : numpy.ndarray
         Permutations that shift a solution (or its multipliers) by one stage, the last
         stage repeated: ``w_next_guess = w[shift_w]``.
@@ -245,6 +247,7 @@ class NmpcProblem:
     idx_x: np.ndarray
     idx_u: np.ndarray
     idx_s: np.ndarray
+    idx_ellipse: np.ndarray
     shift_w: np.ndarray
     shift_g: np.ndarray
     data: dict
@@ -363,6 +366,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         idx_x=np.array(idx_x, dtype=np.intp),
         idx_u=np.array(idx_u, dtype=np.intp),
         idx_s=np.array(idx_s, dtype=np.intp),
+        idx_ellipse=np.array(g_kinds["ellipse"], dtype=np.intp).ravel(),
         shift_w=_shift_permutation(len(lbw), [idx_x, idx_u, [[i] for i in idx_s]]),
         shift_g=_shift_permutation(len(lbg), list(g_kinds.values())),
         data=data,
