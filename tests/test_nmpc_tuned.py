@@ -115,3 +115,16 @@ def test_input_reference_and_the_steady_state(reference):
         assert gap < 1e-3
     else:
         assert gap > 1.0
+
+
+def test_first_solve_after_an_event_starts_from_the_static_optimum():
+    # Case 2's step to 81 kW onto the ellipse: from the last plan the paper's preset
+    # needs 5 SQP iterations (its QPs add the ellipse rows one at a time); the tuned
+    # preset starts from u° with the ellipse rows marked active and needs at most 3. The
+    # iteration counts are deterministic (no deadline), unlike the times they stand for.
+    scenario = load_scenario("case2")
+    step = int(round(0.040 / scenario.nmpc.T_s))
+    paper = run_scenario(scenario, "nmpc").outer_stats[step]
+    tuned = run_scenario(scenario, "nmpc-tuned").outer_stats[step]
+    assert paper.iterations == 5
+    assert tuned.iterations <= 3 and tuned.applied == "solution"
