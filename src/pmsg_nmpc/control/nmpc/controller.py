@@ -57,8 +57,9 @@ from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.control.voltage_scale import VoltageScale
 from pmsg_nmpc.params import BusParams, MachineParams
 
-# The NLP's parameter vector p = (v_dc, e_int, i_L, ω_r, κ).
-NlpParams = tuple[float, ...]  # the NLP's p (formulation.py)
+# The NLP's parameter vector p = (v_dc, e_int, i_L, ω_r, κ, i_d*₋₁, i_q*₋₁, i_d°, i_q°)
+# (formulation.py).
+NlpParams = tuple[float, ...]
 
 _CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
 # An event, for the warm start with u° (input_reference = "static_optimum"): u° moved by
@@ -195,6 +196,7 @@ class Nmpc:
         try:
             if not math.isfinite(v_dc + i_L + omega_r):  # inf - inf is NaN too
                 raise ValueError(f"measurement not finite: {[v_dc, i_L, omega_r]}")
+            start: WarmStart | None
             if point is not None and self._moved(point):
                 start = self._event_start(p, point)
             else:  # after a solution, "previous" starts from it where the backend keeps it

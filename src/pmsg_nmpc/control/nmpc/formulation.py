@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -376,7 +377,11 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
 # The tuned preset (``tuned_params``; the search behind it: studies/nmpc_tuning.py,
 # docs/comparison.md): it predicts the currents' transient, with the lag of the current
 # loop it runs on, and weighs the inputs about the static optimum of the measured load.
-TUNED = {"Q_diag": (1.0, 9000.0), "R_diag": (3.0, 3.0), "input_reference": "static_optimum"}
+TUNED: dict[str, Any] = {
+    "Q_diag": (1.0, 9000.0),
+    "R_diag": (3.0, 3.0),
+    "input_reference": "static_optimum",
+}
 
 
 def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
