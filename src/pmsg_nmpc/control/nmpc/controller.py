@@ -376,7 +376,8 @@ class Nmpc:
     def _event_start(self, p: NlpParams, point: tuple[float, float, bool]) -> WarmStart:
         """The start of the first solve after an event (with ``input_reference`` at the
         static optimum): u° at every stage, the measured state, the last solve's
-        multipliers with the ellipse rows marked active where u° is on the ellipse.
+        multipliers with the ellipse rows marked active where u° is on the ellipse and
+        inactive where it is not.
         From the last plan instead, the step to 81 kW of case 2 takes 5 SQP iterations
         and 230–415 µs (its QPs add the ellipse rows one at a time); from this start
         3 iterations and 70–80 µs (measured, docs/nmpc.md)."""
@@ -384,9 +385,8 @@ class Nmpc:
         assert self._start is not None
         w = pb.initial_guess(p[0], p[1], (point[0], point[1]))
         lam_g = np.array(self._start.lam_g, dtype=float)
-        if point[2]:
-            rows = pb.idx_ellipse
-            lam_g[rows] = np.maximum(lam_g[rows], _ACTIVE_GUESS)
+        rows = pb.idx_ellipse
+        lam_g[rows] = np.maximum(lam_g[rows], _ACTIVE_GUESS) if point[2] else 0.0
         return WarmStart(w, np.array(self._start.lam_w, dtype=float), lam_g)
 
 

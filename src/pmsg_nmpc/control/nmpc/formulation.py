@@ -378,7 +378,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
 # docs/comparison.md): it predicts the currents' transient, with the lag of the current
 # loop it runs on, and weighs the inputs about the static optimum of the measured load.
 TUNED: dict[str, Any] = {
-    "Q_diag": (1.0, 9000.0),
+    "Q_diag": (3.0, 9e4),
     "R_diag": (3.0, 3.0),
     "input_reference": "static_optimum",
 }
