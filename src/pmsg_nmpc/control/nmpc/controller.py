@@ -380,7 +380,7 @@ class Nmpc:
         inactive where it is not.
         From the last plan instead, the step to 81 kW of case 2 takes 5 SQP iterations
         and 230–415 µs (its QPs add the ellipse rows one at a time); from this start
-        3 iterations and 70–80 µs (measured, docs/nmpc.md)."""
+        3 iterations and 60–90 µs (measured, docs/nmpc.md)."""
         pb = self.problem
         assert self._start is not None
         w = pb.initial_guess(p[0], p[1], (point[0], point[1]))
