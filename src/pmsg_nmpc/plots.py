@@ -36,10 +36,13 @@ def _figure(width: float, height: float, *, titles: int = 1, right: float = 0.25
 
 
 def _save(fig: Figure, path: Path) -> None:
-    """The figure as a PNG at 120 dpi. zlib level 1 rather than PIL's default 6: the
-    same pixels (PNG is lossless) in ≈ 25 % more bytes, and the densest figure (the
-    phase currents) encodes in 0.11 s instead of 0.17 s."""
-    fig.savefig(path, dpi=120, pil_kwargs={"compress_level": 1})
+    """The figure as a PNG at 100 dpi (an 8 × 6 in figure is 800 × 600 pixels, the text
+    at 8–12 pt still 11–17 pixels high): 120 dpi has 44 % more pixels to rasterise and
+    encode, ≈ 0.015 s of CPU per figure (measured), and `simulate` draws three. zlib
+    level 1 rather than PIL's default 6: the same pixels (PNG is lossless) in ≈ 25 %
+    more bytes, and the densest figure (the phase currents) encodes in 0.11 s instead of
+    0.17 s."""
+    fig.savefig(path, dpi=100, pil_kwargs={"compress_level": 1})
 
 
 def plot_operating_map(
