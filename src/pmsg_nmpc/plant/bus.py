@@ -44,5 +44,11 @@ def reduced_bus_derivative(v_dc, i_d, i_q, omega_r, i_load, machine: MachinePara
     It is the NMPC's prediction model and the plant of the outer-loop closed loop
     (``pmsg_nmpc.sim.run_reduced_loop``).
     """
-    p_to_bus = -electrical_power(i_d, i_q, omega_r, machine) - copper_loss(i_d, i_q, machine)
+    p_to_bus = steady_power_to_bus(i_d, i_q, omega_r, machine)
     return (p_to_bus / v_dc - v_dc / bus.R - i_load) / bus.C
+
+
+def steady_power_to_bus(i_d, i_q, omega_r, machine: MachineParams):
+    """Power (W) the bridge delivers to the DC node with the currents held at (i_d, i_q):
+    -P_e - copper loss (positive when generating)."""
+    return -electrical_power(i_d, i_q, omega_r, machine) - copper_loss(i_d, i_q, machine)

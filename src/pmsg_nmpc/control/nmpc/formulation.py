@@ -54,8 +54,7 @@ import casadi as ca
 import numpy as np
 
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
-from pmsg_nmpc.plant.bus import reduced_bus_derivative
-from pmsg_nmpc.plant.machine import copper_loss, electrical_power
+from pmsg_nmpc.plant.bus import reduced_bus_derivative, steady_power_to_bus
 
 BACKENDS = ("codegen", "sqp", "ipopt")
 # The tuning fields that shape the NLP (the others choose how and how long it is solved).
@@ -397,13 +396,13 @@ def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):
     to the bus and ``lag`` (s) the area between a unit reference step and its response.
     Negative when the currents fall (the inductances give their energy back)."""
 
-    def to_bus(i):
-        return -electrical_power(i[0], i[1], omega_r, m) - copper_loss(i[0], i[1], m)
-
     stored = 0.75 * (
         m.L_d * (u[0] ** 2 - u_before[0] ** 2) + m.L_q * (u[1] ** 2 - u_before[1] ** 2)
     )
-    return stored + lag * (to_bus(u) - to_bus(u_before))
+    return stored + lag * (
+        steady_power_to_bus(u[0], u[1], omega_r, m)
+        - steady_power_to_bus(u_before[0], u_before[1], omega_r, m)
+    )
 
 
 def _shift_permutation(n: int, kinds: list[list[list[int]]]) -> np.ndarray:
