@@ -40,6 +40,7 @@ from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.plant.machine import steady_state_duty
 
 if TYPE_CHECKING:
+    from pmsg_nmpc.control.flux_estimator import Adaptation
     from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
     from pmsg_nmpc.control.protection import Protection, Trip
     from pmsg_nmpc.control.voltage_scale import VoltageScale
@@ -158,7 +159,8 @@ class DriveController:
     its restarts and the observer's start; ``load_observer`` replaces a load-current
     sensor, and ``load_feedforward`` (which needs it) feeds the change of its estimate
     into the current reference between outer steps; ``voltage_scale`` is the κ the NMPC
-    reads.
+    reads; ``adaptation`` (with ``[nmpc] adapt``) is the flux estimator the NMPC
+    predicts with, fed here every sample while the gates are on.
     """
 
     # Slots: the board's state is read and written every 25 µs; a slot is a little faster
@@ -167,7 +169,7 @@ class DriveController:
         "machine", "bus", "current_loop", "outer", "protection", "load_observer",
         "load_feedforward", "voltage_scale", "T_s", "T_s_outer", "ratio", "delay", "_k",
         "_protect", "_current_step", "_gates", "_i_ref", "_e_int", "_d_pending",
-        "_d_before", "_omega",
+        "_d_before", "_omega", "_adaptation",
     )  # fmt: skip
 
     def __init__(
@@ -181,6 +183,7 @@ class DriveController:
         load_observer: LoadObserver | None = None,
         load_feedforward: LoadFeedforward | None = None,
         voltage_scale: VoltageScale | None = None,
+        adaptation: Adaptation | None = None,
     ) -> None:
         if load_feedforward is not None and load_observer is None:
             raise ParameterError("the load feed-forward needs the load observer's estimate")
@@ -192,6 +195,7 @@ class DriveController:
         self.ratio = outer_ratio(self.T_s_outer, self.T_s)
         self.delay = current_loop.delay
         self._k = 0
+        self._adaptation = adaptation  # [nmpc] adapt: the flux estimator the NMPC reads
         # The per-sample calls, bound once (an attribute lookup less each, every 25 µs).
         self._protect, self._current_step = protection.update, current_loop.step
 
@@ -221,6 +225,8 @@ class DriveController:
         self._d_pending = state.d_dq  # the duty the PWM applies from the next sample on
         self._d_before = state.d_dq  # the duty applied over the interval that ends now
         self._omega = math.nan
+        if self._adaptation is not None:
+            self._adaptation.reset()
 
     def _steady_load(self, state: StartState) -> float:
         """The load current (A) that holds the bus still in the board's model: the
@@ -248,10 +254,14 @@ class DriveController:
                     block.reset()
             self._d_pending = steady_state_duty(i_dq[0], i_dq[1], omega, v_dc, self.machine)
             self.current_loop.reset(i_dq=i_dq, d_dq=self._d_pending)
+            if self._adaptation is not None:
+                self._adaptation.restart()
         observer = self.load_observer
         i_load = m.i_load if observer is None else observer.i_L
         if self.voltage_scale is not None and gates:
             self.voltage_scale.update(i_dq, v_dc, self._d_before, omega)
+        if self._adaptation is not None and gates:  # [nmpc] adapt: the flux estimator
+            self._adaptation.update(i_dq, v_dc, self._d_before, omega)
         stats = None
         if outer_sample and gates:
             i_d_ref, i_q_ref, stats = self.outer.step(v_dc, i_load, omega)

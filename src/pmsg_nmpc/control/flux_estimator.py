@@ -22,9 +22,12 @@ it holds them (frozen). From the flux:
   i_d would separate them, which the estimator does not attempt;
 - L_q = ψ_q / i_q, observable only where |i_q| ≥ ``i_q_min`` (otherwise held).
 
-Estimates are bounded to ``bound`` (a share) around the model's values. The estimator
-is not wired into the NMPC (``[nmpc] adapt`` is not built): it runs beside a simulation
-(``estimate_run``) or in a caller's loop (``update``).
+Estimates are bounded to ``bound`` (a share) around the model's values. It runs beside
+a simulation (``estimate_run``), in a caller's loop (``update``), or on the board
+(``Adaptation``, with ``[nmpc] adapt``): the board feeds it every inner sample with
+what it has (the measured currents and v_dc, the duty applied over the interval that
+ended at the sample, the held speed) and the NMPC reads ``Adaptation.estimate`` at every
+outer step.
 """
 
 from __future__ import annotations
@@ -137,3 +140,42 @@ def estimate_run(
         half = 0.5 * float(v_dc)
         est.update((i_d, i_q), (d_d * half, d_q * half), machine.omega_r(float(rpm)), T_s)
     return est
+
+
+class Adaptation:
+    """The estimator as the board runs it (``[nmpc] adapt``): ``update(i_dq, v_dc, d_dq,
+    omega_r)`` every inner sample ``T_s`` (s) with the measured currents (A) and v_dc
+    (V), the duty applied over the interval that ended at this sample (sine PWM: the
+    voltage is d v_dc/2) and the electrical speed (rad/s); ``estimate`` is the learnt
+    (λ_m in V·s, L_q in H) the NMPC predicts with. The board calls it only while the
+    gates are on."""
+
+    def __init__(
+        self, machine: MachineParams, T_s: float, params: FluxEstimatorParams | None = None
+    ) -> None:
+        self.estimator = FluxEstimator(machine, params)
+        self.T_s = float(T_s)
+
+    @property
+    def estimate(self) -> tuple[float, float]:
+        return self.estimator.lambda_m, self.estimator.L_q
+
+    def reset(self) -> None:
+        """Back to the model's values (a board's start)."""
+        self.estimator.reset()
+
+    def restart(self) -> None:
+        """After a trip: the machine is the one learnt, the filters start again (what
+        they held is from before the gates went off)."""
+        est = self.estimator
+        learnt = (est.lambda_m, est.L_q, est.psi)
+        est.reset()
+        est.lambda_m, est.L_q, est.psi = learnt
+
+    def update(
+        self, i_dq: tuple[float, float], v_dc: float, d_dq: tuple[float, float], omega_r: float
+    ) -> None:
+        half = 0.5 * v_dc
+        if not math.isfinite(half * omega_r + i_dq[0] + i_dq[1] + d_dq[0] + d_dq[1]):
+            return  # a non-finite sample would poison the filters: nothing learnt
+        self.estimator.update(i_dq, (d_dq[0] * half, d_dq[1] * half), omega_r, self.T_s)

@@ -12,6 +12,7 @@ import numpy as np
 from pmsg_nmpc.control.board import Board, DriveController, StartState
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
 from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
+from pmsg_nmpc.control.flux_estimator import Adaptation
 from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
 from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_power
 from pmsg_nmpc.control.outer import REGISTRY, OuterController, make_outer_controller
@@ -160,20 +161,26 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     if not scenario.load_measured:
         observer = LoadObserver(bus, replace(scenario.load_observer, T_s=T_s))
         feedforward = LoadFeedforward(machine)
-    voltage_scale = None
+    voltage_scale = adaptation = None
     name = controller or scenario.controller
-    if name in REGISTRY and REGISTRY[name].nlp and scenario.nmpc.learn_voltage:
+    nlp = name in REGISTRY and REGISTRY[name].nlp
+    if nlp and scenario.nmpc.learn_voltage:
         voltage_scale = VoltageScale(machine, T_s)
+    outer = make_outer_loop(scenario, controller, voltage_scale)
+    if nlp and scenario.nmpc.adapt:  # the baselines do not adapt: they keep their tables
+        adaptation = Adaptation(machine, T_s)
+        outer.use_estimates(adaptation)  # type: ignore[attr-defined]  (an Nmpc)
     return DriveController(
         machine,
         bus,
         make_current_loop(scenario),
-        make_outer_loop(scenario, controller, voltage_scale),
+        outer,
         Protection(scenario.protection, machine, bus, T_s),
         T_s,
         observer,
         feedforward,
         voltage_scale,
+        adaptation,
     )
 
 

@@ -10,7 +10,8 @@
 controller's every-step path: the codegen backend then copies nothing but the nine
 parameters. ``p`` is the NLP's parameter vector (v_dc, e_int, i_L, ω_r, κ, i_d*₋₁,
 i_q*₋₁, i_d°, i_q°): the state x_0, the load current, the speed, the voltage scale, the
-last period's references and the input reference u° (formulation.py).
+last period's references and the input reference u° (formulation.py); with ``adapt``
+the learnt λ_m and L_q follow.
 
 Solve time is the wall time around the solver call only (for the CasADi-called backends
 it includes CasADi's argument conversion, which is part of calling them from Python).
@@ -231,6 +232,7 @@ class CodegenBackend:
         self._x0, self._lam_x0, self._lam_g0 = inp[0], inp[6], inp[7]
         # memoryviews of the buffers: item reads and writes as Python floats, no arrays
         self._p: Any = inp[1].data
+        self._n_p = int(problem.nlp["p"].numel())
         out = self._c.outputs
         self._sets = [(o[0], o[3], o[4]) for o in out]  # (x, lam_x, lam_g) of each set
         self._x_views: list[Any] = [o[0].data for o in out]
@@ -253,7 +255,11 @@ class CodegenBackend:
         into, warm_from = two_sets(self._kept, start, (self._x0, self._lam_x0, self._lam_g0))
         self._last = into
         pv = self._p
-        pv[0], pv[1], pv[2], pv[3], pv[4], pv[5], pv[6], pv[7], pv[8] = p
+        if self._n_p == 9:  # the paper's NLP: one unpacking, the fastest copy
+            pv[0], pv[1], pv[2], pv[3], pv[4], pv[5], pv[6], pv[7], pv[8] = p
+        else:  # with ``adapt``: the learnt λ_m and L_q follow
+            for i, value in enumerate(p):
+                pv[i] = value
         rc, elapsed_us = self._c(into, warm_from)
         st = self._stats
         iterations, early, pr_inf, du_inf = st.iterations, st.early, st.pr_inf, st.du_inf

@@ -33,6 +33,13 @@ Then the controller applies, in this order (and counts a fallback):
    currents before any were applied.
 
 No exception escapes ``step`` for a numerical failure.
+
+Adaptation (``NmpcParams.adapt``, with an estimator given by ``use_estimates``: the
+board's ``control.flux_estimator.Adaptation``): every step reads the learnt λ_m and L_q
+and puts them into the NLP's parameters; the static optimum u°, the fallbacks and the
+limits an early iterate is checked against are those of the learnt machine (the model's
+data with the learnt λ_m and L_q; its optimum table rebuilt when they have moved by
+more than ``_RELEARN`` since the last build).
 """
 
 from __future__ import annotations
@@ -40,7 +47,8 @@ from __future__ import annotations
 import functools
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -55,7 +63,10 @@ from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem, build_pr
 from pmsg_nmpc.control.optimum_table import optimum_table
 from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.control.voltage_scale import VoltageScale
-from pmsg_nmpc.params import BusParams, MachineParams
+from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.control.flux_estimator import Adaptation
 
 # The NLP's parameter vector p = (v_dc, e_int, i_L, ω_r, κ, i_d*₋₁, i_q*₋₁, i_d°, i_q°)
 # (formulation.py).
@@ -68,6 +79,10 @@ _CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
 _EVENT_STEP = 0.05
 # Multiplier (scaled rows) that marks a row active in the start of the QP's active set.
 _ACTIVE_GUESS = 1e-2
+# With ``adapt``: the learnt machine (its optimum table, ≈ 10 ms to build) is renewed when
+# the estimate of λ_m or L_q has moved by more than this share since the last renewal;
+# 0.1 % of λ_m moves u° by ≈ 0.1 A.
+_RELEARN = 1e-3
 
 
 class NmpcBackendWarning(RuntimeWarning):
@@ -144,6 +159,11 @@ class Nmpc:
         self._rest_at_optimum = self.params.input_reference == "static_optimum"
         self._v_ref = bus.v_ref
         self._optimum = optimum_table(machine)
+        # The machine the static optimum and the limits use: the model's, or with
+        # ``adapt`` the learnt one (``_learnt``), from the estimator ``use_estimates`` gives.
+        self._model = machine
+        self._adapt = self.params.adapt
+        self.adaptation: Adaptation | None = None
         self.reset()
         self._first_solves()
         self.reset()
@@ -170,6 +190,36 @@ class Nmpc:
             deadline = self.params.deadline_share * self.T_s
             set_deadline(max(deadline - _CALL_MARGIN_S, 0.0) if deadline > 0 else 0.0, estimate)
 
+    def use_estimates(self, adaptation: Adaptation) -> None:
+        """Predict with the λ_m and L_q of ``adaptation`` (its ``estimate``), read at
+        every step; needs ``NmpcParams.adapt`` (the NLP that takes them)."""
+        if not self._adapt:
+            raise ParameterError("use_estimates needs NmpcParams.adapt = True")
+        self.adaptation = adaptation
+
+    def _learnt(self) -> tuple[float, float]:
+        """The learnt (λ_m, L_q) the NLP gets; renews the learnt machine and its optimum
+        table when the estimate has moved by more than ``_RELEARN``.
+
+        With u° at the static optimum, a renewal also restarts the integral state from 0:
+        on an exact model the steady state needs none (u° delivers the load at v*), so
+        the e_int built up to make up for the old model's error is the old model's bias,
+        and kept it would take the bus tens of milliseconds to unwind (measured: a 4 V
+        tail over 20 ms in case 2 with λ_m −15 %). The currents it was correcting to are
+        what the new u° gives, so the restart is nearly bumpless."""
+        model = self._model
+        if self.adaptation is None:
+            return model.lambda_m, model.L_q
+        lam, L_q = self.adaptation.estimate
+        if abs(lam - model.lambda_m) > _RELEARN * model.lambda_m or (
+            abs(L_q - model.L_q) > _RELEARN * model.L_q
+        ):
+            model = self._model = replace(self.machine, lambda_m=lam, L_q=L_q)
+            self._optimum = optimum_table(model)
+            if self._rest_at_optimum:
+                self.e_int = 0.0
+        return model.lambda_m, model.L_q
+
     def reset(self, e_int: float = 0.0) -> None:
         """Start again from the integral state ``e_int`` (V·s): forget the warm start, the
         plan, the last references and the fallback count."""
@@ -186,12 +236,13 @@ class Nmpc:
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
         """Current references (A) for the measured bus voltage v_dc (V), load current
         i_L (A) and electrical speed omega_r (rad/s); then e_int is integrated."""
+        learnt = self._learnt() if self._adapt else ()  # (λ_m, L_q) with adapt; may reset e_int
         e_int = self.e_int
         kappa = self.voltage_scale.value if self.voltage_scale is not None else 1.0
-        p = (v_dc, e_int, i_L, omega_r, kappa, *self._last_u, 0.0, 0.0)  # the NLP's parameters
+        p = (v_dc, e_int, i_L, omega_r, kappa, *self._last_u, 0.0, 0.0, *learnt)  # NLP parameters
         point = self._static_point(p) if self._rest_at_optimum else None
         if point is not None:
-            p = (*p[:7], point[0], point[1])
+            p = (*p[:7], point[0], point[1], *p[9:])
         outcome: SolveOutcome | None = None
         try:
             if not math.isfinite(v_dc + i_L + omega_r):  # inf - inf is NaN too
@@ -304,7 +355,7 @@ class Nmpc:
         voltage ellipse at the measured v_dc (the constraints of the applied input; the
         plan's later stages may still be inconsistent). Tolerance 1e-6 relative, the
         solver's."""
-        m, (i_d, i_q), v_dc, omega_r, kappa = self.machine, u, p[0], p[3], p[4]
+        m, (i_d, i_q), v_dc, omega_r, kappa = self._model, u, p[0], p[3], p[4]
         if i_d * i_d + i_q * i_q > m.i_peak**2 * (1.0 + 1e-6):
             return False
         flux = (m.L_q * i_q) ** 2 + (m.L_d * i_d + m.lambda_m) ** 2

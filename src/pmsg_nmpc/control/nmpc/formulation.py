@@ -42,13 +42,19 @@ stage is a fixed permutation. x_0 is not a variable: the measured state enters t
 the parameter vector p = (v_dc, e_int, i_L, ω_r, κ, i_d*_{-1}, i_q*_{-1}, i_d°, i_q°), the
 only thing that changes from call to call. The circle and the ellipse are scaled to be
 O(1) (divided by I_peak² and (v*/2)²).
+
+With ``adapt`` the machine's magnet flux and q inductance are parameters too,
+p = (..., i_q°, λ_m, L_q) (eleven): the prediction (the power to the bus, the currents'
+transient) and the voltage ellipse use the values the flux estimator has learnt
+(``control/flux_estimator.py``), L_d and r_s stay the model's. Without it the NLP is
+the paper's, the nine parameters above, the machine's data as constants.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -57,6 +63,9 @@ from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 from pmsg_nmpc.plant.bus import reduced_bus_derivative, steady_power_to_bus
 
 BACKENDS = ("codegen", "sqp", "ipopt", "embedded")
+# Length of the NLP's parameter vector: the paper's, and with ``adapt`` (λ_m, L_q added).
+N_PARAMS = 9
+N_PARAMS_ADAPT = 11
 # The tuning fields that shape the NLP (the others choose how and how long it is solved).
 _NLP_FIELDS = (
     "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "voltage_margin",
@@ -150,6 +159,11 @@ class NmpcParams:
         inductances' energy and the lag, module docstring); 0, the paper's model: the
         currents are at their references at once. ``system.current_loop_lag`` measures
         it for a design; the ``nmpc-tuned`` controller sets it so.
+    adapt : bool
+        Predict with the machine as learnt online: the flux estimator's λ_m and L_q
+        (``control/flux_estimator.py``, fed by the board every inner sample) become
+        parameters of the NLP, and the static optimum u° and the fallbacks are those of
+        the learnt machine. False (the paper's): the model's constants.
     """
 
     T_s: float = 0.5e-3
@@ -170,6 +184,7 @@ class NmpcParams:
     learn_voltage: bool = False
     current_lag: float = 0.0
     input_reference: str = "zero"
+    adapt: bool = False
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ParameterError:
@@ -206,6 +221,13 @@ class NmpcParams:
             raise bad("input_reference", f"one of {', '.join(INPUT_REFERENCES)}")
         if not isinstance(self.learn_voltage, bool):
             raise bad("learn_voltage", "true or false")
+        if not isinstance(self.adapt, bool):
+            raise bad("adapt", "true or false")
+        if self.adapt and self.backend == "embedded":
+            raise ParameterError(
+                "adapt = true: the embedded backend solves the paper's NLP (nine "
+                "parameters, the machine's data as constants); use codegen, sqp or ipopt"
+            )
         if not (is_number(self.deadline_share) and 0.0 <= self.deadline_share <= 1.0):
             raise bad("deadline_share", "in [0, 1] (0: no deadline)")
         if self.time_budget is not None and not positive(self.time_budget):
@@ -220,7 +242,8 @@ class NmpcProblem:
     ----------
     nlp : dict
         CasADi NLP {"x", "p", "f", "g"} (SX); p = (v_dc, e_int, i_L, ω_r, κ, i_d*_{-1},
-        i_q*_{-1}, i_d°, i_q°): the nine parameters of the module docstring.
+        i_q*_{-1}, i_d°, i_q°): the nine parameters of the module docstring (with
+        ``adapt``, eleven: λ_m and L_q follow).
     lbw, ubw, lbg, ubg : numpy.ndarray
         Variable and constraint bounds (constant: only p changes between calls).
     idx_x : numpy.ndarray
@@ -273,10 +296,15 @@ class NmpcProblem:
 
 def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) -> NmpcProblem:
     """Build the NLP of eq. (NMPCprob) for a machine, a bus and a tuning."""
-    m, N, T_s = machine, params.N, params.T_s
+    N, T_s = params.N, params.T_s
     q_v, q_e = params.Q_diag
     r_d, r_q = params.R_diag
-    p = ca.SX.sym("p", 9)
+    p = ca.SX.sym("p", N_PARAMS_ADAPT if params.adapt else N_PARAMS)
+    # The machine the prediction uses: its data, or with ``adapt`` the learnt λ_m and L_q
+    # (the symbols p[9], p[10]); the model functions read only these attributes.
+    m: Any = machine
+    if params.adapt:
+        m = LearntMachine(machine.L_d, p[10], p[9], machine.r_s, machine.i_peak)
     v_meas, e_meas, i_load, omega_r, kappa = p[0], p[1], p[2], p[3], p[4]
     u_before = ca.vertcat(p[5], p[6])
     u_rest = ca.vertcat(p[7], p[8])  # R weighs u - u_rest
@@ -358,6 +386,8 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         "bus": asdict(bus),
         "nmpc": {name: getattr(params, name) for name in _NLP_FIELDS},
     }
+    if params.adapt:  # named only when on: the paper's NLP keeps its cache key
+        data["nmpc"]["adapt"] = True
     return NmpcProblem(
         nlp=nlp,
         lbw=np.array(lbw, dtype=float),
@@ -372,6 +402,17 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         shift_g=_shift_permutation(len(lbg), list(g_kinds.values())),
         data=data,
     )
+
+
+class LearntMachine(NamedTuple):
+    """The machine data the prediction model reads (H, V·s, Ω, A), any of them a CasADi
+    symbol: with ``adapt``, L_q and λ_m are the NLP's parameters."""
+
+    L_d: Any
+    L_q: Any
+    lambda_m: Any
+    r_s: Any
+    i_peak: float
 
 
 # The tuned preset (``tuned_params``; the search behind it: studies/nmpc_tuning.py,
