@@ -1,0 +1,200 @@
+"""``[nmpc] adapt``: the NMPC predicting with the machine the board's flux estimator learns.
+
+The board feeds the estimator (control/flux_estimator.py, ``Adaptation``) every sample
+with what it measures and applies; the NMPC reads the estimate every outer step. Checked
+here: the estimates against the plant's true local values in closed loop (2 %, the
+target; where λ_m and L_d are not separable, the flux ψ_d they sum to), a run whose
+excitation is too poor (below the estimator's speed) where the estimates stay frozen
+at the model's, that adaptation helps on a mismatched plant, that the NLP with the
+model's own values is the paper's, and the refusals (export, embedded backend, dead time).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import sys
+from importlib.resources import files
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from pmsg_nmpc import compute_metrics, load_scenario
+from pmsg_nmpc.cli import main
+from pmsg_nmpc.control.flux_estimator import FluxEstimatorParams
+from pmsg_nmpc.control.nmpc.formulation import NmpcParams, build_problem
+from pmsg_nmpc.errors import ParameterError
+from pmsg_nmpc.export import ExportError, check_exportable
+from pmsg_nmpc.params import bmw_i3
+from pmsg_nmpc.plant.saturation import SaturationParams, fluxes
+from pmsg_nmpc.sim.build import make_board, run_with
+from pmsg_nmpc.sim.scenario import Scenario
+
+
+def _adaptive(sc: Scenario, changes=(), adapt: bool = True, integral: bool = True) -> Scenario:
+    """The scenario on a plant with ``changes``, the NMPC adapting (and the current loop
+    with integral action: without it the currents settle off their references on a
+    mismatched machine, whatever the outer controller plans)."""
+    return dataclasses.replace(
+        sc,
+        plant_machine_changes=tuple(changes),
+        nmpc=dataclasses.replace(sc.nmpc, adapt=adapt),
+        current_loop=dataclasses.replace(sc.current_loop, integral_action=integral),
+    )
+
+
+def _run(sc: Scenario, controller: str = "nmpc-tuned"):
+    board = make_board(sc, controller)
+    return run_with(sc, board), board.outer
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        (("L_q", "+15%"), ("lambda_m", "-15%")),
+        (("L_q", "-15%"), ("lambda_m", "+15%")),
+        (("lambda_m", "-12%"), ("r_s", "+47%")),  # the hot machine: magnets 120 °C, winding 140 °C
+    ],
+)
+def test_the_learnt_machine_is_the_plant(changes):
+    # Closed loop, case 1, the tuned NMPC adapting: at the run's end (the last level's
+    # steady state) the estimates are the plant's λ_m and L_q to 2 % (the target;
+    # the model's r_s is used, so a hotter winding costs r_s·i/ω of the flux).
+    sc = _adaptive(load_scenario("case1"), changes)
+    result, outer = _run(sc)
+    lam, L_q = outer.adaptation.estimate
+    plant = sc.plant_machine
+    assert lam == pytest.approx(plant.lambda_m, rel=0.02)
+    assert L_q == pytest.approx(plant.L_q, rel=0.02)
+    assert abs(lam / sc.machine.lambda_m - 1.0) > 0.05  # it did learn
+
+
+def test_with_a_wrong_L_d_the_learnt_flux_is_the_plant_s():
+    # L_d −15 % and λ_m +15 %: λ_m and L_d are not separable at one operating point, the
+    # flux linkage ψ_d = L_d i_d + λ_m they sum to is; it is the plant's to 2 %, and the
+    # learnt λ_m is the model's L_d reading of it (ψ_d − L_d,model i_d).
+    sc = _adaptive(load_scenario("case1"), (("L_d", "-15%"), ("lambda_m", "+15%")))
+    result, outer = _run(sc)
+    est = outer.adaptation.estimator
+    plant = sc.plant_machine
+    i_d = float(result["i_d"][-1])
+    assert est.psi is not None
+    assert est.psi[0] == pytest.approx(plant.L_d * i_d + plant.lambda_m, rel=0.02)
+    assert est.lambda_m == pytest.approx(est.psi[0] - sc.machine.L_d * i_d, rel=1e-3)
+
+
+def test_on_the_saturated_plant_the_learnt_fluxes_are_the_local_ones():
+    # The saturated BMW i3 (20 °C): the estimator's flux at the operating point is the
+    # plant's ψ(i) there to 2 %; its λ_m and L_q are the linear model's (secant) reading.
+    sc = dataclasses.replace(_adaptive(load_scenario("case1")), plant_saturation=SaturationParams())
+    result, outer = _run(sc)
+    est = outer.adaptation.estimator
+    psi_true = fluxes(float(result["i_d"][-1]), float(result["i_q"][-1]), SaturationParams())
+    assert est.psi is not None
+    assert est.psi[0] == pytest.approx(psi_true[0], rel=0.02)
+    assert est.psi[1] == pytest.approx(psi_true[1], rel=0.02)
+
+
+def test_below_the_estimator_s_speed_the_estimate_stays_frozen(tmp_path):
+    # 600 rpm, 1 → 1.5 kW: ω = 377 rad/s, below omega_min (500 rad/s): the excitation is
+    # too poor (the flux is v/ω from a back-EMF of 15 V), nothing is learnt although the
+    # plant's magnets have 15 % less flux; the NMPC predicts with the model's values all
+    # along and the bus is held.
+    m = bmw_i3()
+    assert m.omega_r(600.0) < FluxEstimatorParams().omega_min
+    sc = load_scenario("case1")
+    head = (files("pmsg_nmpc.sim") / "scenarios" / "case1.toml").read_text().split("[speed]")[0]
+    f = tmp_path / "slow.toml"
+    f.write_text(
+        re.sub(r"duration_s = .*", "duration_s = 0.04", head)
+        + "[speed]\nspeed_rpm = 600.0\n"
+        + '[[load]]\nt_s = 0.0\ntype = "constant_power"\nbus_power_kw = 1.0\n'
+        + '[[load]]\nt_s = 0.02\ntype = "constant_power"\nbus_power_kw = 1.5\n'
+    )
+    slow = _adaptive(load_scenario(f), (("lambda_m", "-15%"),))
+    result, outer = _run(slow)
+    assert outer.adaptation.estimate == (sc.machine.lambda_m, sc.machine.L_q)
+    assert outer.adaptation.estimator.psi is None  # not one sample updated it
+    metrics = compute_metrics(result, slow.plant_machine, slow.plant_bus)
+    assert metrics["regulation"]["held"]
+    # Frozen at the model's values, the adaptive NLP is the fixed one: the same run to
+    # the solver's rounding (1e-6 V; measured 1e-12 V).
+    fixed, _ = _run(dataclasses.replace(slow, nmpc=dataclasses.replace(slow.nmpc, adapt=False)))
+    np.testing.assert_allclose(result["v_dc"], fixed["v_dc"], rtol=0, atol=1e-6)
+
+
+def test_adaptation_helps_on_a_mismatched_plant():
+    # Case 2 on a plant with L_q +15 % and λ_m −15 % (a hot, differently built machine):
+    # without adaptation the tuned preset settles each event in 15–19 ms (its static
+    # optimum is the wrong model's); adapting, each within 5 ms, faster than pi-mtpa
+    # (9.5, 11.2 ms), and every level ends within 0.1 V of v_ref (the 0.05 V target
+    # is measured in docs/robustness.md).
+    sc = load_scenario("case2")
+    changes = (("L_q", "+15%"), ("lambda_m", "-15%"))
+    fixed = _adaptive(sc, changes, adapt=False, integral=False)
+    learnt = _adaptive(sc, changes)
+    settle = {}
+    for name, scenario, controller in (
+        ("fixed", fixed, "nmpc-tuned"),
+        ("learnt", learnt, "nmpc-tuned"),
+        ("pi", fixed, "pi-mtpa"),
+    ):
+        result, _ = _run(scenario, controller)
+        metrics = compute_metrics(result, scenario.plant_machine, scenario.plant_bus)
+        settle[name] = [e["settling_time_ms"] for e in metrics["events"]]
+        if name == "learnt":
+            assert metrics["i_abs_max_A"] <= 1.05 * sc.machine.i_peak
+            assert all(abs(lv["v_dc_end_V"] - sc.bus.v_ref) < 0.1 for lv in metrics["levels"])
+    assert all(s is not None and s < 5.0 for s in settle["learnt"]), settle
+    for k in range(2):
+        assert settle["learnt"][k] < settle["fixed"][k]
+        assert settle["learnt"][k] < settle["pi"][k]
+
+
+def test_the_adaptive_nlp_with_the_model_s_values_is_the_paper_s():
+    # The NLP with λ_m and L_q as parameters, given the model's values, is the NLP with
+    # them as constants: cost and constraints agree at random points (to rounding).
+    m, bus = bmw_i3(), load_scenario("case1").bus
+    params = NmpcParams(current_lag=6.66e-5, input_reference="static_optimum")
+    plain = build_problem(m, bus, params)
+    adapt = build_problem(m, bus, dataclasses.replace(params, adapt=True))
+    assert adapt.nlp["p"].numel() == 11 and plain.nlp["p"].numel() == 9
+    f_plain = ca.Function("f", [plain.nlp["x"], plain.nlp["p"]], [plain.nlp["f"], plain.nlp["g"]])
+    f_adapt = ca.Function("f", [adapt.nlp["x"], adapt.nlp["p"]], [adapt.nlp["f"], adapt.nlp["g"]])
+    rng = np.random.default_rng(1)
+    omega = m.omega_r(7000.0)
+    for _ in range(5):
+        w = rng.uniform(-200.0, 200.0, plain.n_w) + 540.0 * (rng.random(plain.n_w) > 0.5)
+        p = [540.0, 0.01, 80.0, omega, 1.0, -60.0, -130.0, -62.0, -135.0]
+        a, b = f_plain(w, p), f_adapt(w, [*p, m.lambda_m, m.L_q])
+        assert float(a[0]) == pytest.approx(float(b[0]), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), rtol=1e-12, atol=1e-12)
+    assert "adapt" not in plain.data["nmpc"]  # the paper's NLP keeps its solver cache key
+
+
+def test_export_refuses_adaptation(tmp_path, capsys, monkeypatch):
+    sc = load_scenario("case1")
+    adaptive = dataclasses.replace(sc, nmpc=dataclasses.replace(sc.nmpc, adapt=True))
+    with pytest.raises(ExportError, match="adapt"):
+        check_exportable(adaptive)
+    f = tmp_path / "adaptive.toml"
+    text = (files("pmsg_nmpc.sim") / "scenarios" / "case1.toml").read_text()
+    f.write_text(text + "\n[nmpc]\nadapt = true\n")
+    for command, out in (("export-c", tmp_path / "c"), ("export-fmu", tmp_path / "a.fmu")):
+        monkeypatch.setattr(sys, "argv", ["pmsg-nmpc", command, str(f), "--out", str(out)])
+        with pytest.raises(SystemExit) as end:
+            main()
+        err = capsys.readouterr().err
+        assert end.value.code == 2 and "adapt" in err and "C controller" in err, err
+        assert not out.exists()
+
+
+def test_what_adaptation_does_not_take_is_refused():
+    with pytest.raises(ParameterError, match="embedded"):
+        NmpcParams(adapt=True, backend="embedded")
+    with pytest.raises(ParameterError, match="adapt"):
+        NmpcParams(adapt=1)  # type: ignore[arg-type]
+    sc = load_scenario("case1").with_options(model="switching")
+    with pytest.raises(ParameterError, match="dead time"):
+        dataclasses.replace(sc, dead_time=2e-6, nmpc=dataclasses.replace(sc.nmpc, adapt=True))
