@@ -38,12 +38,21 @@ try:
 except ImportError:  # a tree from before the package's folders (sim.py, system.py)
     from pmsg_nmpc import sim, system
     from pmsg_nmpc.scenario import load_scenario
-spent = {"reduced": 0.0, "outer": 0.0}
+spent = {"loop": 0.0, "reduced": 0.0, "outer": 0.0}
+clock = time.process_time  # CPU time: the machine may be busy with other work
+simulate = sim.simulate
+def timed_simulate(*a, **k):
+    t0 = clock()
+    out = simulate(*a, **k)
+    spent["loop"] += clock() - t0
+    return out
+sim.simulate = timed_simulate
+system.simulate = timed_simulate
 reduced = sim.run_reduced_loop
 def timed_reduced(*a, **k):
-    t0 = time.perf_counter()
+    t0 = clock()
     out = reduced(*a, **k)
-    spent["reduced"] += time.perf_counter() - t0
+    spent["reduced"] += clock() - t0
     spent["outer"] = 0.0  # the reduced loop's outer steps are counted in it
     return out
 sim.run_reduced_loop = timed_reduced
@@ -52,22 +61,22 @@ def timed_outer(*a, **k):
     outer = make_outer(*a, **k)
     step = outer.step
     def timed_step(*s):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = step(*s)
-        spent["outer"] += time.perf_counter() - t0
+        spent["outer"] += clock() - t0
         return out
     outer.step = timed_step
     return outer
 system.make_outer_loop = timed_outer
 sc = load_scenario("case1").with_options(model=sys.argv[1], duration=float(sys.argv[2]))
 system.run_scenario(sc.with_options(duration=0.005))
-spent.update(reduced=0.0, outer=0.0)
+spent.update(loop=0.0, reduced=0.0, outer=0.0)
 c0 = time.process_time()
 r = system.run_scenario(sc)
 cpu = time.process_time() - c0
 samples = len(r.data) + round(sim.PREROLL_FULL_S / r.T_s_inner)
-inner = r.wall_time_s - spent["reduced"] - spent["outer"]
-print(json.dumps({"cpu": cpu, "loop_us": 1e6 * r.wall_time_s / len(r.data),
+inner = spent["loop"] - spent["reduced"] - spent["outer"]
+print(json.dumps({"cpu": cpu, "loop_us": 1e6 * spent["loop"] / len(r.data),
                   "inner_us": 1e6 * inner / samples}))
 """
 
@@ -114,7 +123,7 @@ def main() -> None:
             for key in ("loop_us", "inner_us"):
                 b = statistics.median(r[key] for r in runs["before"])
                 a = statistics.median(r[key] for r in runs["after"])
-                print(f"{model:10} {key} before/after: {b / a:.1f}×", flush=True)
+                print(f"{model:10} {key} before/after: {b / a:.2f}×", flush=True)
 
 
 if __name__ == "__main__":

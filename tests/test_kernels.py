@@ -3,8 +3,6 @@ controller steps."""
 
 from __future__ import annotations
 
-import ctypes
-
 import numpy as np
 import pytest
 
@@ -111,7 +109,7 @@ def test_controller_step_matches_the_python_reference(monkeypatch, params):
 def test_the_law_structs_are_laid_out_as_in_c():
     """The ctypes structs CurrentController fills are current_law.h's (the library's load
     checks it too); the model is one block of doubles, Φ first."""
-    layout = (ctypes.c_long * 4)()
+    layout = kernels.ffi().new("long[4]")
     kernels.library().pmsg_current_law_layout(layout)
     assert tuple(layout) == kernels._LAYOUT
     params = kernels.CurrentLawParams()

@@ -106,14 +106,16 @@ def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
     arrays = [a if a.strides[0] % a.itemsize == 0 else np.ascontiguousarray(a) for a in arrays]
     # The columns in place (views into the run's data included): their addresses and
     # strides in doubles.
-    pointers = (ctypes.c_void_p * cols)(*[a.ctypes.data for a in arrays])
-    strides = (ctypes.c_long * cols)(*[a.strides[0] // a.itemsize for a in arrays])
+    ffi = kernels.ffi()
+    pointers = ffi.new("double *[]", [kernels.double_pointer(a.ctypes.data) for a in arrays])
+    strides = ffi.new("long[]", [a.strides[0] // a.itemsize for a in arrays])
     buffer = np.empty(min(rows, _CSV_CHUNK) * cols * 24 + 1, dtype=np.uint8)
+    out = ffi.cast("char *", buffer.ctypes.data)
     with open(path, "wb") as f:
         f.write((header + "\n").encode())
         for start in range(0, rows, _CSV_CHUNK):
             count = min(_CSV_CHUNK, rows - start)
-            n = lib.pmsg_format_columns(pointers, strides, cols, start, count, buffer.ctypes.data)
+            n = lib.pmsg_format_columns(pointers, strides, cols, start, count, out)
             f.write(buffer.data[:n])
 
 

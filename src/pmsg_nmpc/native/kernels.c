@@ -1,5 +1,5 @@
 /* Per-sample kernels of the closed loop, compiled once into the package's cache and
- * called through ctypes (pmsg_nmpc/kernels.py).
+ * called through cffi (pmsg_nmpc/native/kernels.py).
  *
  * Each function does the floating-point operations of its Python reference in the same
  * order (compiled without contraction into fused multiply-adds, -ffp-contract=off), so

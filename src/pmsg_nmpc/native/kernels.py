@@ -16,8 +16,9 @@ The objects call them when ``library()`` has them; tests/test_kernels.py runs cl
 loops and single steps both ways and compares. The source is compiled on first use with
 the system C compiler (``native.build``: ``$CC``, else ``cc``, else ``gcc``) into the
 cache folder of the NMPC's solvers, under a hash of the sources (with ``current_law.h``),
-the compiler's path and its flags, and loaded with ctypes; a build takes ≈ 0.6 s once per
-machine, a later process loads the library in ≈ 1 ms and imports nothing. Without a
+the compiler's path and its flags, and loaded with cffi (its calls cost less than half
+of ctypes', and these run every 25 µs); a build takes ≈ 0.6 s once per machine, a later
+process loads the library in ≈ 1 ms. Without a
 compiler, with a failing build or with ``PMSG_NMPC_COMPILED=0`` in the environment, the
 Python implementations run (a failed build logs one warning). The ctypes mirror of the
 law's structs below is checked against the C layout when the library loads.
@@ -35,6 +36,7 @@ import subprocess
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from pmsg_nmpc.native.build import build_lock, cache_dir, find_compiler
 
@@ -111,17 +113,31 @@ _LAYOUT = (
     CurrentLawState.saturated.offset,
 )
 
-_SIGNATURES = {
-    "pmsg_averaged_advance": (None, [_ptr, _ptr, *[_double] * 3, _int, _double, _double,
-                                     _double, _int]),
-    "pmsg_switching_advance": (_int, [_ptr, _ptr, *[_double] * 4, _int, _double, _double,
-                                      _ptr]),
-    "pmsg_current_step": (None, [_ptr, _ptr, *[_double] * 5, _ptr]),
-    "pmsg_current_law_layout": (None, [_ptr]),
-    "pmsg_format_columns": (
-        ctypes.c_long, [_ptr, _ptr, _int, ctypes.c_long, ctypes.c_long, _ptr]
-    ),
-}  # fmt: skip
+# The functions of kernels.c as cffi declares them (the structs by address: their layout
+# is the ctypes mirror's above, checked at load).
+_DECLARATIONS = """
+void pmsg_averaged_advance(const double *plant, double *x, double d_d, double d_q,
+    double omega, int load_kind, double load_value, double v_knee, double dt, int substeps);
+int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
+    double theta, double omega, int kind, double value, double knee, double *events);
+void pmsg_current_step(void *p, void *s, double y0, double y1, double v_dc, double ref0,
+    double ref1, double *out);
+void pmsg_current_law_layout(long *out);
+long pmsg_format_columns(const double *const *cols, const long *strides, int ncols,
+    long start, long rows, char *out);
+"""
+
+
+@functools.cache
+def ffi() -> Any:
+    """The cffi interface of kernels.c. cffi, not ctypes: its calls cost ≈ 0.3 µs against
+    ctypes' ≈ 0.7–1.1 µs (measured with eight and ten arguments), and these are called
+    every 25 µs. Imported on first use (declaring the functions parses C: a few ms)."""
+    import cffi
+
+    interface = cffi.FFI()
+    interface.cdef(_DECLARATIONS)
+    return interface
 
 
 def kernel_load(load_current: Callable[[float], float]) -> tuple[int, float, float] | None:
@@ -170,13 +186,24 @@ def enabled() -> bool:
     return os.environ.get("PMSG_NMPC_COMPILED", "1") != "0"
 
 
-def library() -> ctypes.CDLL | None:
+def library() -> Any:
     """The compiled kernels, or None (then the Python implementations run)."""
     return _load() if enabled() else None
 
 
+def double_pointer(address: int) -> Any:
+    """A cffi ``double *`` to ``address`` (a float64 array's ``ctypes.data``; the array
+    must outlive the pointer)."""
+    return ffi().cast("double *", address)
+
+
+def void_pointer(address: int) -> Any:
+    """A cffi ``void *`` to ``address`` (a ctypes struct's ``ctypes.addressof``)."""
+    return ffi().cast("void *", address)
+
+
 @functools.cache
-def _load() -> ctypes.CDLL | None:
+def _load() -> Any:
     compiler = find_compiler()
     if compiler is None:
         logger.warning("no C compiler: the plant and current-loop steps run in Python")
@@ -188,15 +215,12 @@ def _load() -> ctypes.CDLL | None:
     try:
         if not target.exists():
             _build(compiler, directory, target)
-        lib = ctypes.CDLL(str(target))
+        lib = ffi().dlopen(str(target))
     except (OSError, subprocess.CalledProcessError) as exc:
         detail = getattr(exc, "stderr", None) or exc
         logger.warning("the kernels did not build (%s): steps run in Python", str(detail)[:500])
         return None
-    for name, (restype, argtypes) in _SIGNATURES.items():
-        fn = getattr(lib, name)
-        fn.restype, fn.argtypes = restype, argtypes
-    layout = (ctypes.c_long * 4)()
+    layout = ffi().new("long[4]")
     lib.pmsg_current_law_layout(layout)
     if tuple(layout) != _LAYOUT:  # an edit of one side only: not a machine's problem
         raise RuntimeError(

@@ -49,7 +49,9 @@ class AveragedPlant:
         m = machine
         self._constants = np.array([m.r_s, m.L_d, m.L_q, m.lambda_m, bus.R, bus.C])
         self._x = np.zeros(3)
-        self._addresses = (self._constants.ctypes.data, self._x.ctypes.data)
+        self._addresses = tuple(
+            kernels.double_pointer(a.ctypes.data) for a in (self._constants, self._x)
+        )
 
     def advance(
         self,

@@ -197,8 +197,10 @@ class SwitchingPlant:
         )  # fmt: skip
         self._x = np.zeros(3)
         self._events = np.zeros((kernels.MAX_EVENTS, 8))
-        self._addresses = (self._constants.ctypes.data, self._x.ctypes.data)
-        self._events_address = self._events.ctypes.data
+        self._addresses = tuple(
+            kernels.double_pointer(a.ctypes.data) for a in (self._constants, self._x)
+        )
+        self._events_address = kernels.double_pointer(self._events.ctypes.data)
 
     # ----------------------------------------------------------------- recording
     @property

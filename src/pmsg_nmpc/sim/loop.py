@@ -235,7 +235,7 @@ def simulate(
             scheduled = load.segments[j][1]
             next_start = starts[j + 1] if j + 1 < len(starts) else math.inf
         seg = scheduled
-        v_dc, i_d, i_q = float(x[0]), float(x[1]), float(x[2])
+        v_dc, i_d, i_q = x.tolist()
         if k < 0:
             v_pre[k + n_pre] = v_dc
         inside = v_min <= v_dc <= v_max

@@ -105,9 +105,10 @@ class CurrentController:
         gains.dt_comp, gains.dt_band = self._dt_comp, self._dt_band
         self._law_model = np.ctypeslib.as_array(kernels.model_array(self._law))
         self._state = kernels.CurrentLawState()
-        self._out = (ctypes.c_double * 3)()
-        self._addresses = (ctypes.addressof(self._law), ctypes.addressof(self._state))
-        self._out_address = ctypes.addressof(self._out)
+        self._addresses = tuple(
+            kernels.void_pointer(ctypes.addressof(x)) for x in (self._law, self._state)
+        )
+        self._out = kernels.ffi().new("double[3]")  # d_d, d_q, saturated
         self.reset()
 
     def reset(self, i_dq=(0.0, 0.0), d_dq=(0.0, 0.0)) -> None:
@@ -151,8 +152,8 @@ class CurrentController:
         if self._dt_comp != 0.0:
             self._state.theta = theta
         y, ref = i_dq_measured, i_dq_ref
-        self._step_c(g, st, y[0], y[1], v_dc, ref[0], ref[1], self._out_address)
         out = self._out
+        self._step_c(g, st, y[0], y[1], v_dc, ref[0], ref[1], out)
         self.saturated = out[2] != 0.0
         return out[0], out[1]
 
