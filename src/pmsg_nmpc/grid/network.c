@@ -122,3 +122,304 @@ void grid_advance(const int *lay, const int *idx, const double *par, const int *
             x[j] = x[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
     }
 }
+
+/* ------------------------------------------------------------------ the coupler's samples
+ *
+ * grid_chunk runs the inner samples between two outer samples of grid/simulate.py's
+ * loop in C: every generator's sensors (ideal currents and angle, no noise: gain, offset,
+ * filter, clip and quantisation of the DC-link voltage, the delivered current and the
+ * speed), the droop's offsets, the board's inner sample (protection, the current law of
+ * native/current_law.h, the PWM's shadow register; no load observer, feed-forward or
+ * voltage scale), the batteries' law, the restoration, the records and the network's
+ * step. The operations are simulate.py's, in its order. It stops at the first sample
+ * that needs the Python loop (a load change, an event, a protection that would act, a
+ * node leaving its band, the run's end check, a sample that is not finite) without
+ * changing anything of that sample, and returns its index. */
+#include <stddef.h>
+
+#include "current_law.h"
+
+typedef struct { /* kernels.c's current_law_params_t */
+    current_law_gains_t gains;
+    current_law_model_t model;
+} law_params_t;
+
+typedef struct { /* one channel of plant/sensors.py _Channel, without noise */
+    int on, filtered, clip, quantised;
+    double gain, offset, a, b_prev, b_now, lo, hi, lsb, code_max;
+} chan_t;
+
+typedef struct { /* one generator: parameters, then state */
+    chan_t ch[3]; /* v_dc, delivered current, speed */
+    int prot_enabled, delay;
+    double prot_alpha, i_max, v_high, v_low, v_arm;
+    double T_s, droop, rating, omega_cached, dt_comp, rpm;
+    law_params_t *law;
+    current_law_state_t *law_state;
+    double *rows;  /* its record, 17 columns per recorded sample */
+    double *v_pre; /* its DC link over the pre-roll */
+    /* state */
+    int uv_armed, in_band, lost, n_rows;
+    double theta, omega, i_ref[2], d_pending[2], d_before[2], e_int, i_filt;
+    double ch_y[3], ch_u[3];
+} gen_t;
+
+typedef struct {
+    int G, N, Cc, B, Lj, n_pre, record_every, use_offset, coordinated, restoration;
+    int left_any, pilot, substeps, size;
+    double T_s, v_ref, v_min, v_max, v_low, v_high, a_droop, rate, limit, delta, departed;
+    double next_change, next_event, sqrt3_2, tau;
+    const int *lay, *idx;
+    const double *par;
+    int *flags;
+    double *in, *x, *work;
+    gen_t *gen;
+    double *z, *a_hb, *bp; /* bp: k_fast, k_support, band, soc_min, soc_max, i_dis, i_chg */
+    double *p_f, *bleed_R; /* bleed_R: a node's bleeder in the coordinated demand, 0: none */
+    double *t_rec, *rec_x, *rec_cmd, *rec_p, *rec_delta, *rec_dep;
+    unsigned char *rec_on;
+} coupler_t;
+
+static double py_max(double a, double b) { return b > a ? b : a; } /* Python's max(a, b) */
+static double py_min(double a, double b) { return b < a ? b : a; }
+
+static double py_mod(double a, double b) { /* Python's float a % b */
+    double r = fmod(a, b);
+    if (r != 0.0) {
+        if ((b < 0.0) != (r < 0.0)) r += b;
+    } else {
+        r = copysign(0.0, b);
+    }
+    return r;
+}
+
+static double load_i(int kind, double value, double knee, double v) { /* plant/loads.py */
+    if (kind == 2) return v >= knee ? value / v : value * v / pow(knee, 2.0);
+    if (kind == 0) return v / value;
+    return value;
+}
+
+/* _Channel.__call__ without noise; the filter's new state into *y, *u. */
+static double channel(const chan_t *c, double x, double y0, double u0, double *y, double *u) {
+    double v = c->gain * x + c->offset;
+    *y = y0;
+    *u = u0;
+    if (c->filtered) {
+        double yn = y0 != y0 ? v : c->a * y0 + c->b_prev * u0 + c->b_now * v;
+        *y = yn;
+        *u = v;
+        v = yn;
+    }
+    if (c->clip) {
+        if (v > c->hi) v = c->hi;
+        else if (v < c->lo) v = c->lo;
+    }
+    if (c->quantised && v == v) {
+        double code = nearbyint(v / c->lsb); /* round half to even, as Python's round */
+        v = (code <= c->code_max ? code : c->code_max) * c->lsb;
+    }
+    return v;
+}
+
+long grid_chunk(coupler_t *c, long k0, long k1) {
+    const int G = c->G, N = c->N, Cc = c->Cc, B = c->B, Lj = c->Lj;
+    const int *lay = c->lay, *flags = c->flags;
+    const int *cab_from = c->idx, *cab_to = c->idx + Cc, *load_node = c->idx + 2 * Cc;
+    const int *bat_node = load_node + Lj;
+    const int *gen_on = flags, *node_on = flags + G, *load_kind = flags + G + N + Cc;
+    double *d_d = c->in, *d_q = c->in + G, *omega_in = c->in + 2 * G;
+    const double *load_value = c->in + 3 * G, *load_knee = load_value + Lj;
+    double *i_cmd = c->in + 3 * G + 2 * Lj;
+    double *x = c->x;
+    double m_v[64], m_i[64], y_new[64][3], u_new[64][3], i_out_g[64], i_filt_new[64];
+    double v_seen_g[64], i_seen_g[64];
+    int uv_new[64], ib_new[64];
+    if (G > 64) return k0;
+    for (long k = k0; k < k1; k++) {
+        double t = (double)k * c->T_s;
+        if (k >= 0 && t + 0.5 * c->T_s >= c->next_change) return k;
+        if (k >= 0 && c->next_event <= t + 1e-12) return k;
+        const double *v = x + lay[O_V];
+        const double *i_d = x + lay[O_ID], *i_q = x + lay[O_IQ];
+        const double *i_c = x + lay[O_IC], *i_o = x + lay[O_IO], *soc = x + lay[O_SOC];
+        int rec = k >= 0 && k % c->record_every == 0;
+        /* the run's end check (simulate.py makes it after the boards: they do not move x) */
+        int n_on = 0, ok = 1;
+        for (int n = 0; n < N; n++) {
+            if (c->left_any && !node_on[n]) continue;
+            n_on++;
+            if (!(c->v_low <= v[n] && v[n] <= c->v_high)) ok = 0;
+        }
+        if (!(n_on > 0 && ok)) return k;
+        double p_share = 0.0;
+        if (c->coordinated) {
+            double rating_on = 0.0, p = 0.0;
+            for (int g = 0; g < G; g++)
+                if (gen_on[g]) rating_on = rating_on + c->gen[g].rating;
+            for (int j = 0; j < Lj; j++) {
+                int n = load_node[j];
+                if (node_on[n]) p += v[n] * load_i(load_kind[j], load_value[j], load_knee[j], v[n]);
+            }
+            for (int n = G; n < N; n++)
+                if (c->bleed_R[n] != 0.0 && node_on[n]) p += pow(v[n], 2.0) / c->bleed_R[n];
+            p_share = rating_on != 0.0 ? p / rating_on : 0.0;
+        }
+        /* every generator's measurement and protection, nothing written yet */
+        for (int g = 0; g < G; g++) {
+            if (!gen_on[g]) continue;
+            gen_t *u = &c->gen[g];
+            double v_dc = v[g];
+            int inside = c->v_min <= v_dc && v_dc <= c->v_max;
+            ib_new[g] = u->in_band || inside;
+            if (k >= 0 && !u->lost && ib_new[g] && !inside) return k;
+            double io = 0.0;
+            for (int j = 0; j < Lj; j++)
+                if (load_node[j] == g)
+                    io = io + load_i(load_kind[j], load_value[j], load_knee[j], v_dc);
+            for (int q = 0; q < Cc; q++)
+                if (cab_from[q] == g) io = io + i_c[q];
+            for (int q = 0; q < Cc; q++)
+                if (cab_to[q] == g) io = io - i_c[q];
+            for (int b = 0; b < B; b++)
+                if (bat_node[b] == g) io = io - i_o[b];
+            i_out_g[g] = io;
+            double th = u->theta, co = cos(th), si = sin(th);
+            double ia = co * i_d[g] - si * i_q[g];
+            double hc = -0.5 * co, ks = c->sqrt3_2 * si, hs = 0.5 * si, kc = c->sqrt3_2 * co;
+            double ib = (hc + ks) * i_d[g] + (hs + kc) * i_q[g];
+            double ic = (hc - ks) * i_d[g] + (hs - kc) * i_q[g];
+            double sig[3] = {v_dc, io, omega_in[g]};
+            for (int s = 0; s < 3; s++) {
+                y_new[g][s] = u->ch_y[s];
+                u_new[g][s] = u->ch_u[s];
+                if (u->ch[s].on)
+                    sig[s] = channel(&u->ch[s], sig[s], u->ch_y[s], u->ch_u[s], &y_new[g][s],
+                                     &u_new[g][s]);
+            }
+            m_v[g] = sig[0];
+            m_i[g] = sig[1];
+            double v_s = sig[0], i_s = sig[1];
+            if (c->use_offset || c->coordinated) {
+                v_s = c->use_offset ? sig[0] + u->droop * c->p_f[g] - c->delta : sig[0];
+                double p_load = c->coordinated ? u->rating * p_share : sig[0] * sig[1];
+                i_s = p_load / v_s;
+            }
+            v_seen_g[g] = v_s;
+            i_seen_g[g] = i_s;
+            /* Protection.update on (i_abc, v_seen) */
+            double total = ia + ib + ic + v_s;
+            if (!(total - total == 0.0)) return k;
+            double i_peak = fabs(ia);
+            if (fabs(ib) > i_peak) i_peak = fabs(ib);
+            if (fabs(ic) > i_peak) i_peak = fabs(ic);
+            i_filt_new[g] = u->i_filt + u->prot_alpha * (i_peak - u->i_filt);
+            uv_new[g] = u->uv_armed || v_s >= u->v_arm;
+            if (u->prot_enabled &&
+                !(i_filt_new[g] <= u->i_max && v_s <= u->v_high && (v_s >= u->v_low || !uv_new[g])))
+                return k;
+            double om = u->omega;
+            if ((om + th) - (om + th) != 0.0) return k;
+            if (om != u->omega_cached) return k;
+        }
+        /* commit: the boards' inner samples */
+        for (int g = 0; g < G; g++) {
+            if (!gen_on[g]) continue;
+            gen_t *u = &c->gen[g];
+            double v_dc = v[g];
+            for (int s = 0; s < 3; s++) {
+                u->ch_y[s] = y_new[g][s];
+                u->ch_u[s] = u_new[g][s];
+            }
+            u->i_filt = i_filt_new[g];
+            u->uv_armed = uv_new[g];
+            u->in_band = ib_new[g];
+            if (k < 0) u->v_pre[k + c->n_pre] = v_dc;
+            double om = u->omega;
+            double theta_mod = u->theta + ((u->delay + 0.5) * u->T_s) * om;
+            if (u->dt_comp != 0.0) u->law_state->theta = theta_mod;
+            double d[2];
+            current_law_step(&u->law->gains, &u->law->model, u->law_state, i_d[g], i_q[g],
+                             v_seen_g[g], u->i_ref[0], u->i_ref[1], d);
+            double a0 = d[0], a1 = d[1];
+            if (u->delay) {
+                a0 = u->d_pending[0];
+                a1 = u->d_pending[1];
+                u->d_pending[0] = d[0];
+                u->d_pending[1] = d[1];
+            }
+            u->d_before[0] = a0;
+            u->d_before[1] = a1;
+            if (rec) {
+                double *r = u->rows + 17 * (long)u->n_rows;
+                double row[17] = {t, v_dc, u->e_int, i_d[g], i_q[g], u->i_ref[0], u->i_ref[1],
+                                  a0, a1, u->theta, i_out_g[g], u->rpm, m_v[g], i_d[g], i_q[g],
+                                  i_seen_g[g], 1.0};
+                for (int s = 0; s < 17; s++) r[s] = row[s];
+                u->n_rows++;
+            }
+            d_d[g] = a0;
+            d_q[g] = a1;
+            c->p_f[g] += (m_v[g] * m_i[g] - c->p_f[g]) * c->a_droop;
+        }
+        for (int b = 0; b < B; b++) { /* the batteries' converters */
+            const double *p = c->bp + 7 * b;
+            double e = c->v_ref - v[bat_node[b]];
+            c->z[b] += (e - c->z[b]) * c->a_hb[b];
+            double excess = py_max(fabs(e) - p[2], 0.0);
+            double cmd = p[0] * (e - c->z[b]) + p[1] * copysign(excess, e);
+            double high = soc[b] > p[3] ? p[5] : 0.0;
+            double low = soc[b] < p[4] ? -p[6] : 0.0;
+            i_cmd[b] = py_min(py_max(cmd, low), high);
+        }
+        if (c->restoration) {
+            c->delta += c->rate * (c->v_ref - v[c->pilot]) * c->T_s;
+            c->delta = py_min(py_max(c->delta, -c->limit), c->limit);
+        }
+        if (rec) {
+            long r = k / c->record_every;
+            c->t_rec[r] = t;
+            for (int j = 0; j < c->size; j++) c->rec_x[r * c->size + j] = x[j];
+            for (int b = 0; b < B; b++) c->rec_cmd[r * B + b] = i_cmd[b];
+            for (int g = 0; g < G; g++) c->rec_p[r * G + g] = c->p_f[g];
+            c->rec_delta[r] = c->delta;
+            c->rec_dep[r] = c->departed;
+            for (int g = 0; g < G; g++) c->rec_on[r * (G + N) + g] = gen_on[g] != 0;
+            for (int n = 0; n < N; n++) c->rec_on[r * (G + N) + G + n] = node_on[n] != 0;
+        }
+        grid_advance(lay, c->idx, c->par, flags, c->in, x, c->T_s, c->substeps, c->work);
+        for (int g = 0; g < G; g++)
+            c->gen[g].theta = py_mod(c->gen[g].theta + omega_in[g] * c->T_s, c->tau);
+    }
+    return k1;
+}
+
+/* ------------------------------------------------------------ the reduced pre-roll's step
+ *
+ * One outer period of sim/loop.py run_reduced_loop: plant/rk4.py's RK4 of
+ * plant/bus.py reduced_bus_derivative with the references held, operation for operation.
+ * p = (r_s, L_d, L_q, lambda_m, R, C); v is replaced by the bus voltage after dt.
+ * Returns 1 without a result where a stage would divide by a zero bus (the Python step
+ * then runs, as it handles that), else 0. */
+int grid_reduced_step(const double *p, double *v, double i_d, double i_q, double omega,
+                      int kind, double value, double knee, double dt, int substeps) {
+    double pe = 1.5 * omega * (p[3] * i_q + (p[1] - p[2]) * i_d * i_q);
+    double cu = 1.5 * p[0] * (pow(i_d, 2.0) + pow(i_q, 2.0));
+    double to_bus = -pe - cu, h = dt / substeps, x = *v;
+#define F(s) ((to_bus / (s) - (s) / p[4] - load_i(kind, value, knee, (s))) / p[5])
+    for (int n = 0; n < substeps; n++) {
+        if (x == 0.0) return 1;
+        double k1 = F(x), y = x + 0.5 * h * k1;
+        if (y == 0.0) return 1;
+        double k2 = F(y);
+        y = x + 0.5 * h * k2;
+        if (y == 0.0) return 1;
+        double k3 = F(y);
+        y = x + h * k3;
+        if (y == 0.0) return 1;
+        double k4 = F(y);
+        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
+    }
+#undef F
+    *v = x;
+    return 0;
+}

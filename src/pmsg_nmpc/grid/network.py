@@ -53,6 +53,8 @@ logger = logging.getLogger("pmsg_nmpc")
 
 SUBSTEPS = 2  # RK4 steps per 25 µs, as the averaged plant (plant/averaged.py)
 SOURCE = Path(__file__).with_name("network.c")
+# network.c's coupler includes the current law the boards' compiled step runs
+LAW = Path(kernels.__file__).with_name("current_law.h")
 _INT = ctypes.POINTER(ctypes.c_int)
 _DBL = ctypes.POINTER(ctypes.c_double)
 KIND_RESISTIVE, KIND_CURRENT, KIND_POWER = 0, 1, 2
@@ -297,7 +299,7 @@ def _library() -> ctypes.CDLL | None:
     if compiler is None:
         logger.warning("no C compiler: the grid's network steps run in Python")
         return None
-    source = SOURCE.read_bytes()
+    source = SOURCE.read_bytes() + LAW.read_bytes()
     key = hashlib.sha256(source + repr((compiler, kernels.CFLAGS)).encode()).hexdigest()[:32]
     directory = cache_dir()
     target = directory / f"grid_network_{key}.so"
@@ -310,7 +312,8 @@ def _library() -> ctypes.CDLL | None:
                     try:
                         so = tmp / "grid_network.so"
                         subprocess.run(
-                            [compiler, *kernels.CFLAGS, str(SOURCE), "-o", str(so), "-lm"],
+                            [compiler, *kernels.CFLAGS, "-I", str(LAW.parent), str(SOURCE), "-o",
+                             str(so), "-lm"],
                             check=True, capture_output=True, text=True,
                         )  # fmt: skip
                         os.replace(so, target)
@@ -324,4 +327,9 @@ def _library() -> ctypes.CDLL | None:
     lib.grid_advance.restype = None
     lib.grid_advance.argtypes = [_INT, _INT, _DBL, _INT, _DBL, _DBL, ctypes.c_double,
                                  ctypes.c_int, _DBL]  # fmt: skip
+    lib.grid_reduced_step.restype = ctypes.c_int
+    lib.grid_reduced_step.argtypes = [_DBL, _DBL, *3 * [ctypes.c_double], ctypes.c_int,
+                                      *3 * [ctypes.c_double], ctypes.c_int]  # fmt: skip
+    lib.grid_chunk.restype = ctypes.c_long
+    lib.grid_chunk.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
     return lib

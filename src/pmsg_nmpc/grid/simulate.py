@@ -47,12 +47,15 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from pmsg_nmpc.control.board import DriveController, StartState, outer_ratio
+from pmsg_nmpc.grid.coupler import CompiledSamples, eligible
 from pmsg_nmpc.grid.model import Grid
-from pmsg_nmpc.grid.network import Network, load_args
+from pmsg_nmpc.grid.network import SUBSTEPS, Network, load_args
+from pmsg_nmpc.grid.preroll import reduced_preroll
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, Load, LoadProfile
 from pmsg_nmpc.plant.machine import steady_state_duty
 from pmsg_nmpc.plant.sensors import Measurement, Sensors
@@ -83,7 +86,8 @@ class GridResult:
     ``left_at``: per generator the time it left the grid (s) or None, and why.
     ``departed`` (J): the energy that left the grid with units and open cables, up to
     each recorded sample; ``stored0`` and ``flows0``: stored energy and energy
-    integrals at t = 0.
+    integrals at t = 0. ``compiled_samples``: how many of the run's samples (pre-roll
+    included) ``grid.coupler`` ran in C.
     """
 
     grid: Grid
@@ -99,6 +103,7 @@ class GridResult:
     ended_early: bool
     wall_time_s: float
     network: Network
+    compiled_samples: int = 0
 
 
 def share_load(alpha: float, loads: list[Load], bleed_w: float, v_ref: float) -> Load:
@@ -138,8 +143,12 @@ def simulate_grid(
     record_every: int = 1,
     progress: Callable[[float], None] | None = None,
     boards: list[DriveController] | None = None,
+    compiled: bool = True,
 ) -> GridResult:
-    """Run ``grid`` (``controller`` overrides every generator's outer controller)."""
+    """Run ``grid`` (``controller`` overrides every generator's outer controller).
+
+    With ``compiled`` the inner samples between the boards' outer samples run in C
+    (``grid.coupler``) when the grid qualifies: the same numbers, faster."""
     wall0 = time.perf_counter()
     net = Network(grid)
     gens, P = grid.generators, grid.params
@@ -174,7 +183,8 @@ def simulate_grid(
     for k, (unit, board) in enumerate(zip(gens, boards, strict=True)):
         omega[k] = machines[k].omega_r(speeds[k](0.0))
         share = share_load(unit.rating / total_rating, first, bleed_w, P.v_ref)
-        pre = run_reduced_loop(
+        preroll = reduced_preroll if compiled else run_reduced_loop
+        pre = preroll(
             board.preroll_outer(), machines[k], pre_buses[k], speeds[k](0.0),
             LoadProfile.constant(share), PREROLL_REDUCED_S,
         )  # fmt: skip
@@ -236,13 +246,14 @@ def simulate_grid(
     a_hb = np.array([1.0 - math.exp(-T_s / p.handback_s) for p in bp])
     theta = [0.0] * G
     events = list(grid.events)
-    rows: list[list[tuple]] = [[] for _ in range(G)]
+    n_rec = -(-n_run // record_every)
+    rows = [np.full((n_rec, len(COLUMNS)), np.nan) for _ in range(G)]
+    n_rows = [0] * G  # recorded samples of each generator
     stats: list[list] = [[] for _ in range(G)]
     lost_at: list[float | None] = [None] * G
     left_at: list[tuple[float, str] | None] = [None] * G
     in_band = [True] * G
     v_pre = np.full((G, n_pre), np.nan)
-    n_rec = -(-n_run // record_every)
     grid_x = np.full((n_rec, net.size), np.nan)
     grid_cmd = np.full((n_rec, B), np.nan)
     grid_p = np.full((n_rec, G), np.nan)
@@ -298,7 +309,51 @@ def simulate_grid(
     gen_names = [g.name for g in gens]
     cable_names = [c.name for c in grid.cables]
     bat_names = [b.name for b in grid.batteries]
-    for k in range(-n_pre, n_run):
+    fast = None
+    if compiled and eligible(boards, sensors, net._lib):
+        arrays: dict[str, Any] = {
+            "z": z, "a_hb": a_hb, "bp": np.zeros(7 * B), "p_f": p_f, "t_rec": t_rec,
+            "rec_x": grid_x, "rec_cmd": grid_cmd, "rec_p": grid_p, "rec_delta": grid_delta,
+            "rec_dep": grid_dep, "rec_on": grid_on, "rows": rows, "v_pre": v_pre,
+            "bleed_R": np.array([float(net.R[n]) if n in plain else 0.0 for n in range(N)]),
+        }  # fmt: skip
+        settings = {
+            "n_pre": n_pre, "record_every": record_every, "use_offset": use_offset,
+            "coordinated": coordinated, "restoration": P.restoration, "pilot": pilot,
+            "substeps": SUBSTEPS, "T_s": T_s, "v_ref": P.v_ref, "v_min": P.v_min,
+            "v_max": P.v_max, "v_low": v_low, "v_high": v_high, "a_droop": a_droop,
+            "rate": P.restoration_rate_per_s, "limit": RESTORATION_LIMIT * P.v_ref,
+        }  # fmt: skip
+        fast = CompiledSamples(net, boards, sensors, arrays, settings)
+        shared: dict[str, Any] = {
+            "theta": theta, "rpm": rpm, "in_band": in_band, "lost_at": lost_at,
+            "n_rows": n_rows, "droop": [float(m) for m in droop],
+            "rating": [g.rating for g in gens],
+        }  # fmt: skip
+    n_compiled = 0
+    k = -n_pre - 1
+    while k + 1 < n_run:
+        k += 1
+        # the samples up to the next outer sample in C (its first sample is Python's)
+        if fast is not None and k > -n_pre and all(k % r for r in ratios):
+            k_end = min(min((k // r + 1) * r for r in ratios), n_run)
+            fast.set_batteries(bp)  # an event may have stopped one
+            shared.update(
+                delta=delta, departed=departed, next_change=next_change, left_any=left_any,
+                next_event=events[0].t_s if events else math.inf,
+            )  # fmt: skip
+            fast.push(x, shared)
+            k_stop = fast.run(k, k_end)  # where it stopped: that sample is Python's
+            n_compiled += k_stop - k
+            fast.pull(k_stop - k, shared)
+            delta = float(shared["delta"])
+            if progress is not None:
+                for j in range(max(k, 0), k_stop):
+                    if j % report_every == 0:
+                        progress(j / n_run)
+            if k_stop > k:
+                k = k_stop - 1
+                continue
         t = k * T_s
         for g in range(G):
             if k % ratios[g] == 0:
@@ -359,7 +414,8 @@ def simulate_grid(
                 stats[g].append(out.outer)
             if rec:
                 i_ref_now, i_dq_m = out.i_ref, m.i_dq
-                rows[g].append((
+                n_rows[g] += 1
+                rows[g][n_rows[g] - 1] = ((
                     t, v_dc, out.e_int, i_d, i_q, i_ref_now[0], i_ref_now[1], d_apply[0],
                     d_apply[1], theta[g], i_out, rpm[g], m.v_dc, i_dq_m[0], i_dq_m[1],
                     out.i_load, float(gates),
@@ -379,8 +435,8 @@ def simulate_grid(
                     lost_at[g] = max(t, 0.0)
             if rec:
                 for g in range(G):
-                    if rows[g] and rows[g][-1][0] == t:
-                        rows[g].pop()
+                    if n_rows[g] and rows[g][n_rows[g] - 1, 0] == t:
+                        n_rows[g] -= 1
             break
         for g in trip_now:
             cause = boards[g].trips[-1].cause if boards[g].trips else "gates off"
@@ -423,7 +479,7 @@ def simulate_grid(
     event_times = grid.event_times
     n_last = round(STEADY_CHECK_S / T_s)
     for g in range(G):
-        data = np.array(rows[g], dtype=float).reshape(-1, len(COLUMNS))
+        data = rows[g][: n_rows[g]].copy()
         steady = _settled(v_pre[g], buses[g], n_last) if n_pre >= n_last else None
         units.append(
             SimResult(
@@ -439,7 +495,7 @@ def simulate_grid(
         p_meas=grid_p[:kept], delta=grid_delta[:kept], departed=grid_dep[:kept],
         stored=net.stored_energy(grid_x[:kept], grid_on[:kept, G:], grid_on[:kept, :G]),
         left_at=tuple(left_at), ended_early=ended_early,
-        wall_time_s=time.perf_counter() - wall0, network=net,
+        wall_time_s=time.perf_counter() - wall0, network=net, compiled_samples=n_compiled,
     )  # fmt: skip
 
 

@@ -1,0 +1,180 @@
+"""The grid's compiled samples (grid/coupler.py, network.c's grid_chunk) and compiled
+reduced pre-roll (grid/preroll.py) against the Python loop they replace.
+
+The C does the Python's operations in the same order (compiled with -ffp-contract=off),
+so the runs are the same numbers: measured bit for bit. The tests allow 1e-9 of each
+column's scale, the bound a faster path may move a result by.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pmsg_nmpc.grid.model import Grid, grid_from_scenario, load_grid
+from pmsg_nmpc.grid.network import _library
+from pmsg_nmpc.grid.preroll import reduced_preroll
+from pmsg_nmpc.grid.simulate import simulate_grid
+from pmsg_nmpc.plant.loads import (
+    ConstantCurrentLoad,
+    ConstantPowerLoad,
+    LoadProfile,
+    ResistiveLoad,
+)
+from pmsg_nmpc.plant.sensors import ChannelParams
+from pmsg_nmpc.sim.build import make_board
+from pmsg_nmpc.sim.loop import run_reduced_loop
+from pmsg_nmpc.sim.scenario import load_scenario
+
+REL = 1e-9
+
+
+@pytest.fixture(autouse=True)
+def _compiler():
+    if _library() is None:
+        if os.environ.get("CI"):
+            pytest.fail("the grid's compiled step did not build in CI")
+        pytest.skip("no C compiler")
+
+
+def _same(a: np.ndarray, b: np.ndarray, what: str) -> None:
+    assert a.shape == b.shape, what
+    assert np.array_equal(np.isnan(a), np.isnan(b)), what
+    if a.size == 0:
+        return
+    scale = np.maximum(np.nanmax(np.abs(a), axis=0, initial=0.0), 1.0)
+    diff = np.nanmax(np.abs(a - b), axis=0, initial=0.0) / scale
+    assert np.all(diff <= REL), (what, diff)
+
+
+def _compare(grid: Grid, **kw) -> tuple:
+    python = simulate_grid(grid, compiled=False, **kw)
+    fast = simulate_grid(grid, **kw)
+    assert python.compiled_samples == 0
+    for k, (a, b) in enumerate(zip(python.units, fast.units, strict=True)):
+        _same(a.data, b.data, f"unit {k}")
+        assert a.trips == b.trips and len(a.outer_stats) == len(b.outer_stats)
+        assert a.regulation_lost_at == b.regulation_lost_at
+    for name in ("t", "x", "i_cmd", "p_meas", "delta", "departed", "stored"):
+        _same(getattr(python, name), getattr(fast, name), name)
+    assert python.left_at == fast.left_at and python.ended_early == fast.ended_early
+    return python, fast
+
+
+def _samples(result) -> int:
+    return round((result.grid.duration + result.grid.params.preroll_s) / result.grid.T_s)
+
+
+def _short(grid: Grid, duration: float) -> Grid:
+    return replace(grid, duration=duration, params=replace(grid.params, preroll_s=0.02))
+
+
+def test_aircraft_its_load_step_and_its_loss_of_g2():
+    python, fast = _compare(load_grid("microgrid/aircraft"))
+    assert python.left_at[1] is not None  # the trip event ran
+    # every sample but the outer samples and the event's in C
+    assert fast.compiled_samples > 0.9 * _samples(fast)
+
+
+def test_ship_loss_and_bus_split():
+    _compare(load_grid("microgrid/ship"))
+
+
+def test_coordinated_nmpc_with_records_every_third_sample():
+    grid = _short(load_grid("microgrid/aircraft"), 0.07)
+    grid = replace(grid, params=replace(grid.params, sharing="coordinated"))
+    _, fast = _compare(grid, controller="nmpc", record_every=3)
+    assert fast.compiled_samples > 0.9 * _samples(fast)
+
+
+def test_a_protection_trip_and_the_end_of_a_collapsing_bus():
+    """Without the battery the bus collapses after the loss of g2: g1's undervoltage
+    protection trips in a sample the C hands back to Python."""
+    python, _ = _compare(replace(load_grid("microgrid/aircraft"), batteries=(), duration=0.2))
+    assert python.units[0].trips
+
+
+def test_underspeed_and_a_battery_at_soc_min():
+    grid = _short(load_grid("microgrid/aircraft"), 0.17)
+    g2 = grid.generators[1]
+    speed = replace(g2.scenario.speed, points=((0.0, 3000.0), (0.15, 3000.0), (0.17, 300.0)))
+    g2 = replace(g2, scenario=replace(g2.scenario, speed=speed), trip_below_rpm=2000.0)
+    bat = grid.batteries[0]
+    small = replace(bat.params, capacity_Ah=0.02, soc0=0.25, soc_min=0.2)
+    grid = replace(
+        grid, events=(), generators=(grid.generators[0], g2),
+        batteries=(replace(bat, params=small),),
+    )  # fmt: skip
+    python, _ = _compare(grid)
+    assert "underspeed" in python.left_at[1][1]
+
+
+def test_non_ideal_channels():
+    """g1's DC-link voltage with gain error, offset, filter, full scale and ADC; its
+    speed filtered; its delivered current clipped."""
+    grid = _short(load_grid("microgrid/aircraft"), 0.06)
+    g1 = grid.generators[0]
+    sensors = replace(
+        g1.scenario.sensors,
+        v_dc=ChannelParams(gain_error=0.01, offset=-0.5, filter_cutoff_hz=5e3,
+                           full_scale=800.0, adc_bits=12),
+        speed=ChannelParams(filter_cutoff_hz=200.0),
+        load_current=ChannelParams(filter_cutoff_hz=300.0, full_scale=150.0),
+    )  # fmt: skip
+    g1 = replace(g1, scenario=replace(g1.scenario, sensors=sensors))
+    _, fast = _compare(replace(grid, generators=(g1, grid.generators[1])))
+    assert fast.compiled_samples > 0.9 * _samples(fast)
+
+
+def test_a_board_it_cannot_step_runs_in_python():
+    """A load observer (load_measured = false) is not in the C: the whole run is the
+    Python loop, unchanged."""
+    grid = _short(load_grid("microgrid/aircraft"), 0.03)
+    gens = tuple(
+        replace(g, scenario=replace(g.scenario, load_measured=False)) for g in grid.generators
+    )
+    _, fast = _compare(replace(grid, generators=gens))
+    assert fast.compiled_samples == 0
+
+
+def test_one_generator_grid_takes_the_compiled_path():
+    """case 1 as a grid: the compiled samples are today's run too (test_grid.py holds
+    it to sim.loop's run)."""
+    _, fast = _compare(grid_from_scenario(load_scenario("case1")))
+    assert fast.compiled_samples > 0.9 * _samples(fast)
+
+
+@pytest.mark.parametrize("controller", ["pi-mtpa", "nmpc"])
+@pytest.mark.parametrize(
+    "load",
+    [ConstantPowerLoad(60e3), ConstantPowerLoad(30e3, v_knee=600.0), ResistiveLoad(6.0)],
+    ids=["power", "below-knee", "resistive"],
+)
+def test_reduced_preroll_is_run_reduced_loop(controller, load):
+    sc = load_scenario("case1")
+    runs = []
+    for fn in (run_reduced_loop, reduced_preroll):
+        board = make_board(sc, controller)
+        runs.append(fn(board.preroll_outer(), sc.machine, sc.bus, 7000.0,
+                       LoadProfile.constant(load), 0.05))  # fmt: skip
+    a, b = runs
+    for name in ("t", "v_dc", "i_d_ref", "i_q_ref", "i_load"):
+        _same(getattr(a, name), getattr(b, name), name)
+    assert a.v_dc_end == pytest.approx(b.v_dc_end, rel=REL, nan_ok=True)
+
+
+def test_reduced_preroll_of_a_collapsing_bus():
+    """A constant current beyond the machine's reach at 1000 rpm: the bus collapses
+    in both, at the same sample, v_dc_end NaN."""
+    sc = load_scenario("case1")
+    runs = []
+    for fn in (run_reduced_loop, reduced_preroll):
+        board = make_board(sc, "pi-mtpa")
+        load = LoadProfile.constant(ConstantCurrentLoad(400.0))
+        runs.append(fn(board.preroll_outer(), sc.machine, sc.bus, 1000.0, load, 0.2))
+    a, b = runs
+    assert np.isnan(a.v_dc_end) and np.isnan(b.v_dc_end)
+    _same(a.v_dc, b.v_dc, "v_dc")
