@@ -88,6 +88,7 @@ def run(sc: Scenario, controller: str) -> dict:
         "settle_ms": [e["settling_time_ms"] for e in m["events"]],
         "i_max_pu": m["i_abs_max_A"] / sc.machine.i_peak,
         "end_error_V": max(abs(lv["v_dc_end_V"] - bus.v_ref) for lv in m["levels"]),
+        "v_range_V": (m["v_dc_min_V"], m["v_dc_max_V"]),
         "inside": bus.v_min <= m["v_dc_min_V"] and m["v_dc_max_V"] <= bus.v_max,
         "held": bool(m["regulation"]["held"]) and not m["trips"],
     }
