@@ -14,20 +14,38 @@ generator's and battery's power over the last level. An axis names a parameter:
   designed from and the plant, alike);
 - ``<battery>.<field>``: a ``BatteryParams`` field;
 - ``<cable>.R_ohm``, ``<cable>.L_H``; ``<node>.C``, ``.R``, ``.damper_R_ohm``,
-  ``.damper_C``.
+  ``.damper_C``;
+- ``duration_s``: the run's duration (s).
+
+``pmsg-nmpc sweep`` takes a sweep file whose ``base`` is a grid scenario: its ``[set]``,
+``[grid]`` and ``[random]`` keys are these axis names (``expand_grid``), each point one
+task of ``sweep.run`` and one row of the results folder (``grid_row``).
 """
 
 from __future__ import annotations
 
 import itertools
+import time
 from dataclasses import fields, replace
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.grid.metrics import grid_checks, grid_metrics
-from pmsg_nmpc.grid.model import BatteryParams, Grid, GridParams
+from pmsg_nmpc.grid.model import (
+    BatteryParams,
+    Grid,
+    GridParams,
+    is_grid_source,
+    load_grid,
+    shipped_grids,
+)
 from pmsg_nmpc.grid.simulate import simulate_grid
+from pmsg_nmpc.params import is_number
 from pmsg_nmpc.sim.scenario import SpeedProfile
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.sweep.spec import Point, SweepSpec
 
 _NODE_KEYS = {"C": "C", "R": "R", "damper_R_ohm": "damper_R", "damper_C": "damper_C"}
 _CABLE_KEYS = {"R_ohm": "R", "L_H": "L"}
@@ -35,6 +53,10 @@ _CABLE_KEYS = {"R_ohm": "R", "L_H": "L"}
 
 def with_parameter(grid: Grid, name: str, value: Any) -> Grid:
     """``grid`` with the parameter ``name`` (an axis name, see the module) set to ``value``."""
+    if name == "duration_s":
+        if not (is_number(value) and value > 0):
+            raise ParameterError(f"duration_s = {value!r}: must be a positive number (s)")
+        return replace(grid, duration=float(value))
     head, _, key = name.partition(".")
     if not key:
         raise ParameterError(f"axis {name!r}: must be <unit, cable, node or grid>.<parameter>")
@@ -141,3 +163,165 @@ def sweep_grid(
     with dask_client(scheduler, workers) as client:
         futures = [client.submit(run_grid_point, p, g, pure=False) for p, g in todo]
         return list(client.gather(futures))
+
+
+def parameter_value(grid: Grid, name: str) -> Any:
+    """The value of the parameter ``name`` (an axis name) in ``grid``, in the axis's
+    units (a relative draw's base)."""
+    head, _, key = name.partition(".")
+    if name == "duration_s":
+        return grid.duration
+    if head == "grid":
+        return getattr(grid.params, key, None)
+    for g in grid.generators:
+        if g.name == head:
+            sc = g.scenario
+            if key.startswith("machine."):
+                return getattr(sc.machine, key.split(".", 1)[1], None)
+            simple = {
+                "droop_V_per_kW": g.droop * 1e3, "rating_kw": g.rating / 1e3,
+                "trip_below_rpm": g.trip_below_rpm, "speed_rpm": sc.speed.rpm(0.0),
+                "controller": sc.controller,
+            }  # fmt: skip
+            return simple.get(key)
+    for b in grid.batteries:
+        if b.name == head:
+            return getattr(b.params, key, None)
+    for c in grid.cables:
+        if c.name == head and key in _CABLE_KEYS:
+            return getattr(c, _CABLE_KEYS[key])
+    for n in grid.nodes:
+        if n.name == head and key in _NODE_KEYS:
+            return getattr(n, _NODE_KEYS[key])
+    return None
+
+
+def _grid_source(base: str, spec_path: Path) -> str:
+    """A sweep file's base as ``load_grid`` takes it: a shipped name, or a path relative
+    to the sweep file."""
+    if base in shipped_grids():
+        return base
+    path = Path(base)
+    return str(path if path.is_absolute() else spec_path.parent / path)
+
+
+def is_grid_base(base: str, spec_path: Path) -> bool:
+    """Whether a sweep file's base is a grid scenario (docs/microgrid.md)."""
+    return is_grid_source(_grid_source(base, spec_path))
+
+
+def expand_grid(spec: SweepSpec, model: str | None = None) -> list[Point]:
+    """Every point of a sweep file on grid bases (grid × draws, as ``sweep.spec.expand``):
+    ``[set]``, then the grid values, then the draws applied with ``with_parameter``;
+    ParameterError naming the point before any run."""
+    from pmsg_nmpc.sweep.spec import Point, _draws, point_label, run_key
+
+    where = spec.where
+    if model not in (None, "averaged"):
+        raise ParameterError(f"--model {model}: a grid integrates the averaged bridge")
+    if spec.keep_timeseries or spec.keep_worst:
+        raise ParameterError(
+            f"{where}: keep_timeseries and keep_worst are not available on a grid sweep"
+        )
+    draws = _draws(spec)
+    out: list[Point] = []
+    for base in spec.bases:
+        if not is_grid_base(base, spec.path):
+            raise ParameterError(f"{where}: base {base!r}: every base of a grid sweep is a grid")
+        grid = load_grid(_grid_source(base, spec.path))
+        for name, value in spec.fixed.items():
+            grid = with_parameter(grid, name, value)
+        for combo in itertools.product(*(a.values for a in spec.grid)):
+            params: dict[str, Any] = {"base": base} if len(spec.bases) > 1 else {}
+            params |= {a.path: v for a, v in zip(spec.grid, combo, strict=True)}
+            for k in range(spec.samples):
+                point = dict(params) | ({"sample": k} if spec.random else {})
+                g = grid
+                label = f"{where} point #{len(out)}"
+                try:
+                    for a, v in zip(spec.grid, combo, strict=True):
+                        g = with_parameter(g, a.path, v)
+                    for j, axis in enumerate(spec.random):
+                        u = float(draws[k, j])
+                        if axis.kind == "relative":
+                            base_value = parameter_value(grid, axis.path)
+                            if not is_number(base_value):
+                                raise ParameterError(
+                                    f"[random] {axis.path}: a relative draw needs a number "
+                                    f"in the base, found {base_value!r}"
+                                )
+                            value = base_value * (1.0 + axis.a * (2.0 * u - 1.0))
+                        elif axis.kind == "uniform":
+                            value = axis.a + (axis.b - axis.a) * u
+                        else:
+                            value = axis.a + axis.b * u
+                        point[axis.path] = value
+                        g = with_parameter(g, axis.path, value)
+                except ParameterError as exc:
+                    raise ParameterError(f"{label} ({point_label(point)}): {exc}") from None
+                out.append(Point(len(out), point, g, run_key(g)))
+    return out
+
+
+def grid_row(grid: Grid, key: str) -> dict[str, Any]:
+    """One grid run's row of a sweep's results folder (in a worker): the columns of a
+    one-generator run that a grid has (the verdict; the lowest and highest node voltage
+    as ``v_dc_min_V``, ``v_dc_max_V``, ``dip_V``, ``overshoot_V``; the trips) and
+    ``grid.energy_balance`` and ``grid.metrics_json`` (the run's metrics.json)."""
+    import json
+
+    from pmsg_nmpc import __version__
+    from pmsg_nmpc.io.result_files import json_safe, plain_json
+    from pmsg_nmpc.sim.requirements import verdict
+    from pmsg_nmpc.sweep.run import _captured_warnings, _worker_address
+
+    start = time.perf_counter()
+    row: dict[str, Any] = {
+        "key": key, "status": "ok", "message": "", "worker": _worker_address(),
+        "version": __version__, "scenario_json": json.dumps(plain_json(grid), sort_keys=True),
+    }  # fmt: skip
+    with _captured_warnings() as warnings:
+        try:
+            result = simulate_grid(grid)
+            metrics = grid_metrics(result)
+            judged = verdict(grid_checks(result, metrics))
+        except Exception as exc:  # a run that fails is a row that says why
+            row |= {"status": "error", "message": f"{type(exc).__name__}: {exc}"}
+        else:
+            v_ref = grid.params.v_ref
+            lows = [n["v_min_V"] for n in metrics["nodes"].values() if n["v_min_V"] is not None]
+            highs = [n["v_max_V"] for n in metrics["nodes"].values() if n["v_max_V"] is not None]
+            trips = [
+                {"unit": name, **trip}
+                for name, unit in metrics["units"].items()
+                for trip in unit.get("trips", [])
+            ]
+            v_min, v_max = (min(lows), max(highs)) if lows else (None, None)
+            # settling: every node at every level after the first (an event starts each)
+            settling = [
+                lv["settling_ms"] for n in metrics["nodes"].values() for lv in n["levels"][1:]
+            ]
+            settled = bool(settling) and all(x is not None for x in settling)
+            i_max = [u["i_abs_max_A"] for u in metrics["units"].values() if u.get("i_abs_max_A")]
+            row |= {
+                "status": "tripped" if trips else "regulation lost" if result.ended_early
+                else "ok",
+                "sim_wall_time_s": result.wall_time_s,
+                "verdict.passed": judged["passed"],
+                "verdict.failed": [c["name"] for c in judged["checks"] if not c["passed"]],
+                "verdict_json": json.dumps(json_safe(judged["checks"])),
+                "v_dc_min_V": v_min, "v_dc_max_V": v_max, "v_ref_V": v_ref,
+                "dip_V": None if v_min is None else v_ref - v_min,
+                "overshoot_V": None if v_max is None else v_max - v_ref,
+                "settled": settled, "settling_ms": max(settling) if settled else None,
+                "i_abs_max_A": max(i_max) if i_max else None,
+                "ended_early": result.ended_early,
+                "simulated_s": float(result.t[-1]) + grid.T_s if len(result.t) else 0.0,
+                "trips_json": json.dumps(json_safe(trips)), "n_trips": len(trips),
+                "grid.energy_balance": metrics["energy_balance"]["relative"],
+                "grid.metrics_json": json.dumps(json_safe(metrics), sort_keys=True),
+            }  # fmt: skip
+    row["warnings"] = warnings
+    row["holds_bus"] = row["status"] == "ok"
+    row["wall_time_s"] = time.perf_counter() - start
+    return row

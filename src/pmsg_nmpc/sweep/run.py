@@ -32,6 +32,7 @@ from typing import Any
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
+from pmsg_nmpc.grid.model import Grid
 from pmsg_nmpc.params import ParameterError
 from pmsg_nmpc.sim.scenario import Scenario
 from pmsg_nmpc.sweep.spec import Point, SweepSpec, describe, distinct, expand
@@ -102,7 +103,7 @@ def _captured_warnings() -> Iterator[list[str]]:
             other.removeFilter(handler.others_filter)
 
 
-def run_point(scenario: Scenario, key: str, keep_timeseries: bool = False) -> dict[str, Any]:
+def run_point(scenario: Scenario | Grid, key: str, keep_timeseries: bool = False) -> dict[str, Any]:
     """One run (in a worker): its row (:data:`~pmsg_nmpc.sweep.store.RUN_SCHEMA`).
 
     With ``keep_timeseries`` the row carries ``_timeseries`` (the ``timeseries.csv``
@@ -116,6 +117,10 @@ def run_point(scenario: Scenario, key: str, keep_timeseries: bool = False) -> di
     from pmsg_nmpc.sim.metrics import compute_metrics
     from pmsg_nmpc.sim.requirements import evaluate, verdict
 
+    if isinstance(scenario, Grid):  # a point of a grid sweep (docs/microgrid.md)
+        from pmsg_nmpc.grid.sweep import grid_row
+
+        return grid_row(scenario, key)
     start = time.perf_counter()
     row: dict[str, Any] = {
         "key": key,

@@ -52,7 +52,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -65,6 +65,9 @@ from pmsg_nmpc.sim.scenario import (
     scenario_keys,
     shipped_faults,
 )
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.grid.model import Grid
 
 _TOP_KEYS = {
     "name", "description", "base", "seed", "samples", "keep_timeseries", "keep_worst",
@@ -105,7 +108,7 @@ class Point:
 
     index: int
     params: dict[str, Any]
-    scenario: Scenario
+    scenario: Scenario | Grid  # a grid on a grid sweep
     key: str
     extra: dict[str, Any] = field(default_factory=dict)  # e.g. capability_kw.1
 
@@ -134,7 +137,7 @@ class SweepSpec:
         return str(self.path)
 
 
-def run_key(scenario: Scenario) -> str:
+def run_key(scenario: Scenario | Grid) -> str:
     """SHA-256 of the fully resolved scenario (sorted-key JSON) and the package version."""
     from pmsg_nmpc import __version__
     from pmsg_nmpc.io.result_files import plain_json
@@ -321,8 +324,9 @@ def parse_sweep(data: dict, path: Path) -> SweepSpec:
     twice = sorted({p for p in paths if paths.count(p) > 1} | (set(paths) & set(fixed)))
     if twice:
         raise ParameterError(f"{where}: {', '.join(twice)}: set by more than one axis or [set]")
+    grid_base = _grid_bases(bases, path)
     for p in [*paths, *fixed]:
-        if p == "base":
+        if p == "base" or grid_base:  # a grid's axes are checked as it expands
             continue
         if p.startswith("base.") or any(not part for part in p.split(".")):
             raise ParameterError(f"{where}: key {p!r}: not a dotted path into the scenario")
@@ -364,6 +368,17 @@ def parse_sweep(data: dict, path: Path) -> SweepSpec:
         report=report,
         raw=data,
     )
+
+
+def _grid_bases(bases: tuple[str, ...], path: Path) -> bool:
+    """Whether the bases are grid scenarios (``grid.sweep``: docs/microgrid.md); a mix
+    of grid and one-generator bases is refused."""
+    from pmsg_nmpc.grid.sweep import is_grid_base
+
+    kinds = {is_grid_base(b, path) for b in bases if isinstance(b, str)}
+    if len(kinds) > 1:
+        raise ParameterError(f"{path}: base: grid and one-generator scenarios in one sweep")
+    return kinds == {True}
 
 
 def _base_data(base: str, spec: SweepSpec) -> tuple[dict, str]:
@@ -540,6 +555,10 @@ def _load(data: dict, where: str, model: str | None) -> Scenario:
 def expand(spec: SweepSpec, model: str | None = None) -> list[Point]:
     """Every point of the sweep (grid × draws, grid in file order, draws innermost),
     each loaded and validated; ParameterError naming the first point that fails."""
+    if _grid_bases(spec.bases, spec.path):
+        from pmsg_nmpc.grid.sweep import expand_grid
+
+        return expand_grid(spec, model)
     draws = _draws(spec)
     points: list[Point] = []
     multi_base = len(spec.bases) > 1

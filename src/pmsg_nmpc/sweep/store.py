@@ -33,7 +33,10 @@ Columns of a row (``docs/envelope.md``):
   run reached); the trips as JSON text ``trips_json`` with ``n_trips``;
 - derived: ``v_ref_V``, ``dip_V`` (v_ref − min v_dc), ``overshoot_V`` (max v_dc − v_ref),
   ``settling_ms`` (the slowest event's ±1 % settling; null if any event did not settle),
-  ``settled``, ``holds_bus`` (status ok).
+  ``settled``, ``holds_bus`` (status ok);
+- a grid sweep's (``grid.sweep.grid_row``): ``grid.energy_balance`` (relative) and
+  ``grid.metrics_json`` (the run's metrics.json); ``v_dc_min_V``, ``v_dc_max_V`` are the
+  lowest and highest node voltage.
 
 :func:`read_rows` gives the rows as dicts with the point's number and parameters
 (``point``, ``param.<path>``: the first point of the current sweep file with that key)
@@ -179,6 +182,8 @@ RUN_SCHEMA = pa.schema(
         ("settling_ms", _F),
         ("settled", _B),
         ("holds_bus", _B),
+        ("grid.energy_balance", _F),  # a grid sweep's (docs/microgrid.md)
+        ("grid.metrics_json", _S),
     ]
 )
 _LISTS = ("events", "levels")  # the list columns read_rows gives as indexed keys
