@@ -6,6 +6,7 @@ import functools
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -27,6 +28,9 @@ from pmsg_nmpc.sim.loop import Plant, Profile, Recording, simulate
 from pmsg_nmpc.sim.metrics import switching_windows
 from pmsg_nmpc.sim.result import SimResult
 from pmsg_nmpc.sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.control.nmpc.controller import Nmpc
 
 # Per-process memos of the per-problem work that does not depend on the run: the inputs
 # are frozen (hashable) dataclasses and the results are only read. A sweep's worker runs
@@ -169,7 +173,7 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     outer = make_outer_loop(scenario, controller, voltage_scale)
     if nlp and scenario.nmpc.adapt:  # the baselines do not adapt: they keep their tables
         adaptation = Adaptation(machine, T_s)
-        outer.use_estimates(adaptation)  # type: ignore[attr-defined]  (an Nmpc)
+        cast("Nmpc", outer).use_estimates(adaptation)  # an NLP controller is an Nmpc
     return DriveController(
         machine,
         bus,
