@@ -1,5 +1,7 @@
 """The embedded NMPC solver (native/embedded_nmpc.c, backend "embedded") against the
-codegen backend and against its own derivatives."""
+codegen backend and against its own derivatives: its SQP converges to the codegen
+solutions, and its real-time iteration (the board's scheme, one QP per call) keeps the
+closed loop close to the converged one, every applied input within the limits."""
 
 from __future__ import annotations
 
@@ -67,9 +69,12 @@ def test_exact_hessian_is_the_derivative_of_the_gradient(lag, with_multipliers, 
 
 
 def _replay_pair(params: NmpcParams, case: tuple[float, tuple[float, float]], steps: int = 40):
-    """The closed loop driven by codegen; embedded replays its measurements."""
+    """The closed loop driven by codegen; the embedded solver's SQP (iterations to tol,
+    not the real-time iteration) replays its measurements."""
     reference = Nmpc(MACHINE, BUS, replace(params, backend="codegen"))
     other = Nmpc(MACHINE, BUS, replace(params, backend="embedded"))
+    other.backend = embedded.EmbeddedBackend(other.problem, other.params, rti=False)
+    other.reset()
     speed, powers = case
     before, after = (ConstantPowerLoad.from_bus_power(power, BUS) for power in powers)
     load = LoadProfile.step(before, after, (steps // 2) * params.T_s)
@@ -96,6 +101,74 @@ def test_embedded_gives_the_codegen_solutions(case, tuned):
         assert st.status == "Solve_Succeeded", st
         assert ref_ok and not ref_early
         assert abs(i_d - ref_d) < 1e-4 and abs(i_q - ref_q) < 1e-4
+
+
+def _applicable(u, p) -> bool:
+    """u within the current circle and the voltage ellipse at the measured v_dc (the
+    solver's relative tolerance, 1e-6)."""
+    m = MACHINE
+    flux = (m.L_q * u[1]) ** 2 + (m.L_d * u[0] + m.lambda_m) ** 2
+    reach = 0.5 * p[0]
+    in_circle = u[0] ** 2 + u[1] ** 2 <= m.i_peak**2 * (1 + 1e-6)
+    return in_circle and (p[4] * p[3]) ** 2 * flux <= reach**2 * (1 + 1e-6)
+
+
+@pytest.mark.parametrize("tuned", [False, True], ids=["paper", "tuned"])
+@pytest.mark.parametrize("case", CASES, ids=["case1", "case2"])
+def test_real_time_iteration_stays_close_to_the_converged_loop(case, tuned):
+    # Each backend drives its own closed loop (reduced model, the load step at 10 ms).
+    # Measured: the dips 0.1-0.8 V apart, the references at most 7 A apart (the first
+    # steps after the load step, while the iteration catches up) and 0.06 A apart over
+    # the last 10 ms. The bounds are those with a margin: 1 V, 10 A, 0.1 A.
+    params = NmpcParams()
+    if tuned:
+        params = replace(params, current_lag=66.6e-6, **TUNED)
+    speed, powers = case
+    before, after = (ConstantPowerLoad.from_bus_power(power, BUS) for power in powers)
+    load = LoadProfile.step(before, after, 20 * params.T_s)
+    runs = {}
+    for backend in ("codegen", "embedded"):
+        nmpc = Nmpc(MACHINE, BUS, replace(params, backend=backend))
+        runs[backend] = run_reduced_loop(nmpc, MACHINE, BUS, speed, load, 80 * params.T_s)
+    ref, rti = runs["codegen"], runs["embedded"]
+    assert all(s.applied == "solution" and s.iterations == 1 for s in rti.stats)
+    assert abs(ref.v_dc.min() - rti.v_dc.min()) < 1.0
+    du = np.maximum(np.abs(ref.i_d_ref - rti.i_d_ref), np.abs(ref.i_q_ref - rti.i_q_ref))
+    assert du.max() < 10.0 and du[-20:].max() < 0.1
+    omega = MACHINE.omega_r(speed)
+    for k in range(len(rti.t)):
+        p = (rti.v_dc[k], 0.0, 0.0, omega, 1.0)
+        assert _applicable((rti.i_d_ref[k], rti.i_q_ref[k]), p)
+
+
+def test_a_qp_cut_by_its_bound_applies_a_feasible_input_and_continues_its_working_set():
+    # Case 2's step to 81 kW from the 34 kW plan: the QP needs several active-set changes
+    # (the ellipse rows). Allowed one change per call, each call that is cut returns its
+    # start with u_0 in the limits and hands its working set to the next call, which
+    # continues it: within a few calls a QP completes.
+    params = NmpcParams()
+    problem = build_problem(MACHINE, BUS, params)
+    solver = embedded.EmbeddedSolver(problem, params)
+    solver.params.max_qp_iter = 2  # one change, then the check
+    omega = MACHINE.omega_r(8000)
+    i_before = ConstantPowerLoad.from_bus_power(34e3, BUS).current(540.0)
+    i_after = ConstantPowerLoad.from_bus_power(81e3, BUS).current(540.0)
+    solver.p[:] = (540.0, 0.0, i_before, omega, 1.0, 0.0, 0.0, 0.0, 0.0)
+    solver.inputs[0][:] = problem.initial_guess(540.0, 0.0, (0.0, -80.0))
+    into, warm = 0, None
+    for _ in range(40):  # settle on the 34 kW plan
+        solver(into, warm)
+        into, warm = 1 - into, into
+    solver.p[2] = i_after
+    cut = []
+    for _ in range(12):
+        status, _ = solver(into, warm)
+        u = solver.outputs[into][0][:2]
+        assert status in (embedded.CONVERGED, embedded.MAX_ITER)
+        assert _applicable(u, solver.p)
+        cut.append(solver.stats.qp_cut)
+        into, warm = 1 - into, into
+    assert cut[0] == 1 and 0 in cut
 
 
 def test_non_finite_parameters_are_a_failed_solve_not_an_exception():

@@ -90,12 +90,15 @@ def test_pil_command_writes_the_simulate_files_and_the_counts(tmp_path, monkeypa
     assert summary["target"] == "cortex-m7"
     assert summary["sample_nmpc"]["calls"] == 220  # 0.11 s of 0.5 ms steps
     assert 0 < summary["sample"]["median"] < summary["sample_nmpc"]["median"]
-    # every NMPC step converged on the target, and to the host's converged solution of
-    # the same NLP: the solver's tolerance (1e-6 on the KKT residuals) is ~1e-5 A
+    # every NMPC step either met the tolerance on the target, and then it is the host's
+    # converged solution of the same NLP (the tolerance, 1e-6 on the KKT residuals, is
+    # ~1e-5 A), or it is a real-time iteration (one QP) whose applied input lies in the
+    # current circle and the voltage ellipse
     host = summary["against_host"]
-    assert host["steps_cut"] == 0 and host["host_not_converged"] == 0
-    assert host["steps_converged"] == 620  # the 400 pre-roll and 220 closed-loop steps
-    assert host["max_du_converged_A"] < 1e-4
+    assert host["host_not_converged"] == 0
+    assert host["steps_converged"] + host["steps_cut"] == 620  # 400 pre-roll, 220 closed loop
+    assert host["steps_converged"] > 0 and host["max_du_converged_A"] < 1e-4
+    assert host["steps_cut"] > 0 and host["cut_outside_limits"] == 0
 
 
 def test_without_the_tools_the_command_says_what_to_install(monkeypatch) -> None:

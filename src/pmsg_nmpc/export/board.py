@@ -108,6 +108,7 @@ def _stats(iterations: int, status: int, applied: int, e_int: float, us: float) 
         fallback=applied != 0,
         applied=APPLIED[applied],
         e_int=float(e_int),
+        early_return=status == 1,  # cut by the iteration bound (a real-time iteration)
     )
 
 

@@ -197,6 +197,7 @@ def _stats(reply: tuple[float, ...], us: float) -> OuterStats:
         fallback=int(reply[13]) != 0,
         applied=APPLIED[int(reply[13])],
         e_int=float(reply[10]),
+        early_return=int(reply[12]) == 1,  # cut by the iteration bound
     )
 
 
@@ -299,9 +300,11 @@ class PilBoard:
 
 def host_comparison(board: PilBoard, scenario: Scenario) -> dict[str, Any]:
     """Each NMPC step of the target against the converged solution of the same NLP on the
-    host (the embedded solver in double, up to 100 iterations, started from the target's
-    answer): the largest |Δu| over the steps the target converged and over the steps its
-    iteration bound cut (its answer then pulled into the limits), and how many of each."""
+    host (the embedded solver's SQP in double, up to 100 iterations, started from the
+    target's answer): the largest |Δu| over the steps the target converged and over the
+    steps its bound cut (a real-time iteration's answer: one QP), their median, how many
+    of each, and how many cut answers lie outside the current circle or the voltage
+    ellipse at the measured v_dc (relative 1e-6, the solver's check)."""
     from dataclasses import replace
 
     from pmsg_nmpc.control.nmpc.embedded import CONVERGED, EmbeddedSolver
@@ -311,10 +314,11 @@ def host_comparison(board: PilBoard, scenario: Scenario) -> dict[str, Any]:
         return {"skipped": "learn_voltage: the target's kappa is not reported"}
     params = replace(scenario.nmpc, max_iter=100)
     problem = build_problem(scenario.machine, scenario.bus, params)
-    host = EmbeddedSolver(problem, params)
+    host = EmbeddedSolver(problem, params, rti=False)
+    m, margin = scenario.machine, params.voltage_margin
     converged: list[float] = []
     cut: list[float] = []
-    not_converged = 0
+    outside = not_converged = 0
     for p, u, status, _ in board.nmpc_steps:
         if not all(map(math.isfinite, p)):
             continue
@@ -323,16 +327,23 @@ def host_comparison(board: PilBoard, scenario: Scenario) -> dict[str, Any]:
         host.inputs[2][:] = 0.0
         host.p[:] = p
         rc, _ = host(0, None)
+        if status == 1:  # CTRL_STATUS_MAX_ITER: the answer is applied, it must be feasible
+            flux = (m.L_q * u[1]) ** 2 + (m.L_d * u[0] + m.lambda_m) ** 2
+            reach = (1.0 - margin) * 0.5 * p[0]
+            circle = u[0] ** 2 + u[1] ** 2 <= m.i_peak**2 * (1.0 + 1e-6)
+            outside += not (circle and (p[4] * p[3]) ** 2 * flux <= reach**2 * (1.0 + 1e-6))
         if rc != CONVERGED:
             not_converged += 1
             continue
         du = float(np.max(np.abs(host.outputs[0][0][:2] - np.array(u))))
-        (cut if status == 1 else converged).append(du)  # 1: CTRL_STATUS_MAX_ITER
+        (cut if status == 1 else converged).append(du)
     return {
         "steps_converged": len(converged),
         "max_du_converged_A": max(converged, default=math.nan),
         "steps_cut": len(cut),
         "max_du_cut_A": max(cut, default=math.nan),
+        "median_du_cut_A": float(np.median(cut)) if cut else math.nan,
+        "cut_outside_limits": outside,
         "host_not_converged": not_converged,
     }
 
@@ -504,7 +515,8 @@ def pil_command(
         console.print(
             f"against the host's converged solutions: {host['steps_converged']} steps "
             f"converged on the target, |Δu| ≤ {host['max_du_converged_A']:.2e} A; "
-            f"{host['steps_cut']} cut by max_iter = {scenario.nmpc.max_iter}, |Δu| ≤ "
-            f"{host['max_du_cut_A']:.2e} A (applied within the limits)"
+            f"{host['steps_cut']} real-time iterations (one QP each), |Δu| median "
+            f"{host['median_du_cut_A']:.2e} A, ≤ {host['max_du_cut_A']:.2e} A; "
+            f"{host['cut_outside_limits']} outside the current circle or the voltage ellipse"
         )
     console.print(f"wrote {out_dir}")

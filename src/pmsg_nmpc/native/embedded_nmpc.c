@@ -16,6 +16,9 @@
 #include <math.h>
 
 #define ER(x) ((enmpc_real)(x))
+/* A real-time iteration whose step moves an input by more than this share of I_peak
+ * (an event: a load or speed step) makes the next call refresh the Hessian. */
+#define ENMPC_EVENT_STEP 0.05
 #define N_ ENMPC_N
 #define NU_ (2 * ENMPC_N)
 #define NZ_ ENMPC_NZ
@@ -97,6 +100,43 @@ static enmpc_real power(const enmpc_params_t* q, enmpc_real omega, enmpc_real i_
   *d_q = ER(-1.5) * omega * (q->lambda_m + dl * i_d) - ER(3.0) * q->r_s * i_q;
   return ER(-1.5) * omega * (q->lambda_m * i_q + dl * i_d * i_q) -
          ER(1.5) * q->r_s * (i_d * i_d + i_q * i_q);
+}
+
+/* Whether u = (i_d, i_q) lies in the current circle and the voltage ellipse at the bus
+ * voltage v, to the relative tolerance tol. */
+static int inside(const enmpc_params_t* q, const enmpc_real* p, enmpc_real v,
+                  const enmpc_real u[2], enmpc_real tol) {
+  const enmpc_real kw = p[4] * p[3], flux_d = q->L_d * u[0] + q->lambda_m;
+  const enmpc_real reach = (ER(1.0) - q->margin) * ER(0.5) * v;
+  const enmpc_real need = kw * kw * (q->L_q * q->L_q * u[1] * u[1] + flux_d * flux_d);
+  if (!(u[0] * u[0] + u[1] * u[1] <= q->i_peak * q->i_peak * (ER(1.0) + tol))) return 0;
+  return need <= reach * reach * (ER(1.0) + tol);
+}
+
+/* enmpc_limit at the bus voltage v. */
+static int pull(const enmpc_params_t* q, const enmpc_real* p, enmpc_real v, enmpc_real u[2]) {
+  enmpc_real anchor[2], point[2], lo = ER(0.0), hi = ER(1.0), cancel = q->lambda_m / q->L_d;
+  int n;
+  anchor[0] = -(cancel < q->i_peak ? cancel : q->i_peak);
+  anchor[1] = ER(0.0);
+  if (inside(q, p, v, u, ER(0.0)) && finite(u[0] + u[1])) return 1;
+  if (!inside(q, p, v, anchor, ER(0.0)) || !finite(u[0] + u[1])) {
+    u[0] = anchor[0];
+    u[1] = anchor[1];
+    return inside(q, p, v, anchor, ER(0.0));
+  }
+  for (n = 0; n < 40; ++n) {
+    enmpc_real mid = ER(0.5) * (lo + hi);
+    point[0] = anchor[0] + mid * (u[0] - anchor[0]);
+    point[1] = anchor[1] + mid * (u[1] - anchor[1]);
+    if (inside(q, p, v, point, ER(0.0)))
+      lo = mid;
+    else
+      hi = mid;
+  }
+  u[0] = anchor[0] + lo * (u[0] - anchor[0]);
+  u[1] = anchor[1] + lo * (u[1] - anchor[1]);
+  return 1;
 }
 
 /* A squared cost term weight * r^2 with the gradient row of r (its first n entries). */
@@ -340,6 +380,69 @@ static enmpc_real linearize(const enmpc_params_t* q, const enmpc_real* p, enmpc_
   return f;
 }
 
+/* The states, the cost and the largest row violation (into *pr) at w->z, without
+ * derivatives: the real-time iteration's answer (the next call linearises there). The
+ * same terms as linearize. */
+static enmpc_real evaluate(const enmpc_params_t* q, const enmpc_real* p, enmpc_work_t* w,
+                           enmpc_real* pr, int* limited) {
+  const enmpc_real omega = p[3], kappa = p[4], i_load = p[2], v_ref = q->v_ref;
+  const enmpc_real cs = ER(1.0) / (q->i_peak * q->i_peak);
+  const enmpc_real es = ER(1.0) / (ER(0.25) * v_ref * v_ref);
+  const enmpc_real kw2 = kappa * kappa * omega * omega;
+  const enmpc_real mg = ER(0.25) * (ER(1.0) - q->margin) * (ER(1.0) - q->margin);
+  enmpc_real f, unused_d, unused_q;
+  int i, k;
+  w->v[0] = p[0];
+  w->e[0] = p[1];
+  f = q->q_v * (p[0] - v_ref) * (p[0] - v_ref) + q->q_e * p[1] * p[1];
+  *limited = 0;
+  for (k = 0; k < N_; ++k) {
+    const enmpc_real ub_d = k ? w->z[2 * k - 2] : p[5], ub_q = k ? w->z[2 * k - 1] : p[6];
+    const enmpc_real v = w->v[k], cv = q->C * v;
+    enmpc_real i_d, i_q, pw, di_d, di_q, flux_d, energy = ER(0.0), drop;
+    /* each stage's input pulled into the circle and the ellipse at its predicted bus
+     * voltage where the step left it outside (the step meets the linearised rows, the
+     * rows themselves only to second order): every input of the plan is within them */
+    if (!inside(q, p, v, w->z + 2 * k, ER(1e-9))) {
+      (void)pull(q, p, v, w->z + 2 * k);
+      if (k == 0) *limited = 1;
+    }
+    i_d = w->z[2 * k];
+    i_q = w->z[2 * k + 1];
+    pw = power(q, omega, i_d, i_q, &unused_d, &unused_q);
+    di_d = i_d - p[7];
+    di_q = i_q - p[8];
+    flux_d = q->L_d * i_d + q->lambda_m;
+    if (q->lag > ER(0.0))
+      energy = ER(0.75) * (q->L_d * (i_d * i_d - ub_d * ub_d) + q->L_q * (i_q * i_q - ub_q * ub_q)) +
+               q->lag * (pw - power(q, omega, ub_d, ub_q, &unused_d, &unused_q));
+    drop = energy / cv;
+    w->v[k + 1] = v + q->T_s * (pw / v - v / q->R_bus - i_load) / q->C - drop;
+    w->e[k + 1] = w->e[k] + q->T_s * (v_ref - v);
+    f += q->r_d * di_d * di_d + q->r_q * di_q * di_q;
+    if (q->lag > ER(0.0) && v - drop - v_ref < ER(0.0))
+      f += q->q_v * (v - drop - v_ref) * (v - drop - v_ref);
+    w->c[k] = (i_d * i_d + i_q * i_q) * cs - ER(1.0);
+    w->c[N_ + k] = es * (kw2 * (q->L_q * q->L_q * i_q * i_q + flux_d * flux_d) - mg * v * v);
+  }
+  for (k = 1; k <= N_; ++k) {
+    /* each slack raised to its bus row's violation where the step left it short: the
+     * soft bounds then hold (as at a solution, where s_k = max(0, violation_k)) */
+    const enmpc_real dv = w->v[k] - q->v_centre;
+    const enmpc_real bus = (dv * dv - q->v_half * q->v_half) / (ER(2.0) * q->v_half);
+    enmpc_real s = w->z[NU_ + k - 1];
+    if (bus > s) s = w->z[NU_ + k - 1] = bus;
+    f += q->q_v * (w->v[k] - v_ref) * (w->v[k] - v_ref) + q->q_e * w->e[k] * w->e[k];
+    f += q->rho1 * s + q->rho2 * s * s;
+    w->c[2 * N_ + k - 1] = bus - s;
+    w->c[3 * N_ + k - 1] = -s;
+  }
+  *pr = ER(0.0);
+  for (i = 0; i < NC_; ++i)
+    if (!(w->c[i] <= *pr)) *pr = w->c[i]; /* NaN propagates */
+  return f;
+}
+
 /* The Hessian of the Lagrangian at the last linearisation (lower triangle; exact or
  * Gauss-Newton, see curvature) and the rows' norms, for the QP. */
 static void hessian(const enmpc_params_t* q, const enmpc_real* p, enmpc_work_t* w, int exact) {
@@ -569,7 +672,10 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
   w->n_set = 0;
   for (i = 0; i < NC_; ++i) w->have_m[i] = w->in_set[i] = 0;
   for (i = 0; i < NC_; ++i)
-    if (w->mu[i] > ER(0.0) && w->norm[i] > ER(0.0)) (void)add_row(w, i);
+    /* and a slack at zero starts with its bound (the cold start's ten s >= 0 rows, which
+     * the QP would otherwise add one change at a time) */
+    if ((w->mu[i] > ER(0.0) || (i >= 3 * N_ && w->c[i] >= ER(0.0))) && w->norm[i] > ER(0.0))
+      (void)add_row(w, i);
   for (iter = 0; iter < q->max_qp_iter; ++iter) {
     int block = -1, worst = -1;
     enmpc_real step = ER(1.0), most = tol;
@@ -604,10 +710,28 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
       for (t = 0; t < w->n_set; ++t) w->mu_qp[w->set[t]] = w->lam[t];
       return 1;
     }
-    if (!add_row(w, worst) && !add_dependent(w, worst)) return 0;
+    if (!add_row(w, worst) && !add_dependent(w, worst)) break;
     ++*changes;
   }
+  /* cut by the bound (or a dependent set): the working set's multipliers, dual feasible,
+   * for the next QP to start from; a row just added (multiplier 0) marked by the
+   * smallest positive one, so that the next QP starts with it too */
+  for (i = 0; i < NC_; ++i) w->mu_qp[i] = ER(0.0);
+  for (t = 0; t < w->n_set; ++t)
+    w->mu_qp[w->set[t]] = w->lam[t] > ENMPC_EPS ? w->lam[t] : ENMPC_EPS;
   return 0;
+}
+
+/* Whether the load's power, the speed or the bus voltage moved by more than
+ * ENMPC_EVENT_STEP (of the machine's power at I_peak, of the speed, of the voltage) since
+ * the Hessian in the factor was computed: an event, whose first step needs a fresh one. */
+static int event(const enmpc_params_t* q, const enmpc_real* p, const enmpc_work_t* w) {
+  const enmpc_real scale = ER(1.5) * p[3] * q->lambda_m * q->i_peak;
+  const enmpc_real dp = p[0] * p[2] - w->p_factor[0] * w->p_factor[2];
+  const enmpc_real dw = p[3] - w->p_factor[3], dv = p[0] - w->p_factor[0];
+  const enmpc_real e = ER(ENMPC_EVENT_STEP);
+  return !(dp * dp <= e * e * scale * scale && dw * dw <= e * e * p[3] * p[3] &&
+           dv * dv <= e * e * p[0] * p[0]);
 }
 
 /* ---- the SQP ---- */
@@ -622,6 +746,8 @@ int enmpc_solve(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP], const enm
   st->iterations = 0;
   st->qp_iterations = 0;
   st->gauss_newton = 0;
+  st->qp_cut = 0;
+  st->limited = 0;
   if (!w->structured) { /* once per work memory (zeroed by its owner) */
     structure(w);
     w->structured = 1;
@@ -640,7 +766,51 @@ int enmpc_solve(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP], const enm
     if (!finite(p[i])) status = ENMPC_NOT_FINITE;
   for (i = 0; i < NZ_; ++i)
     if (!finite(w->z[i])) status = ENMPC_NOT_FINITE;
-  if (status != ENMPC_NOT_FINITE) {
+  if (status != ENMPC_NOT_FINITE && q->rti) {
+    /* the real-time iteration: one Gauss-Newton QP from the start (the last answer), its
+     * step taken whole; a start within the tolerances is returned as it is */
+    f = linearize(q, p, w);
+    kkt(w, &pr, &du);
+    if (!finite(f + pr + du)) {
+      status = ENMPC_NOT_FINITE;
+    } else {
+      /* the step is taken from a start within the tolerances too: every call contracts
+       * towards the solution, so two runs that started apart (the C's and Python's cold
+       * starts) become the same run instead of each resting where it met them */
+      const int met = pr <= tol_pr && du <= tol_du;
+      int qp;
+      if (w->factor_kept && w->h_age + 1 < q->hessian_every && !event(q, p, w)) {
+        qp = solve_qp(q, w, 1, &st->qp_iterations);
+        w->h_age++;
+      } else {
+        hessian(q, p, w, 0);
+        qp = solve_qp(q, w, 0, &st->qp_iterations);
+        w->h_age = 0;
+        for (i = 0; i < 4; ++i) w->p_factor[i] = p[i];
+      }
+      w->factor_kept = qp == 1;
+      if (qp == 1) {
+        enmpc_real moved = ER(0.0);
+        for (i = 0; i < NZ_; ++i) w->z[i] += w->dz[i];
+        for (i = 0; i < NC_; ++i) w->mu[i] = w->mu_qp[i];
+        for (i = 0; i < NU_; ++i)
+          if (!(w->dz[i] * w->dz[i] <= moved)) moved = w->dz[i] * w->dz[i];
+        /* a large step (an event): the next call refreshes the Hessian */
+        if (!(moved <= ER(ENMPC_EVENT_STEP * ENMPC_EVENT_STEP) * q->i_peak * q->i_peak))
+          w->h_age = q->hessian_every;
+        st->iterations = 1;
+        f = evaluate(q, p, w, &pr, &st->limited);
+        status = !finite(f + pr) ? ENMPC_NOT_FINITE : met ? ENMPC_CONVERGED : ENMPC_MAX_ITER;
+      } else { /* the QP's bound cut it: the start, its u_0 pulled into the limits below,
+                * and the QP's working set, which the next call's QP continues */
+        st->qp_cut = 1;
+        if (qp == 0)
+          for (i = 0; i < NC_; ++i) w->mu[i] = w->mu_qp[i];
+        f = evaluate(q, p, w, &pr, &st->limited);
+        status = !finite(f + pr) ? ENMPC_NOT_FINITE : met ? ENMPC_CONVERGED : ENMPC_MAX_ITER;
+      }
+    }
+  } else if (status != ENMPC_NOT_FINITE) {
     for (;;) {
       f = linearize(q, p, w);
       kkt(w, &pr, &du);
@@ -684,7 +854,7 @@ int enmpc_solve(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP], const enm
   /* cut by the iteration bound: the first input is applied, so it must lie within the
    * current circle and the voltage ellipse at the measured v_dc (the later stages are
    * the next solve's start) */
-  st->limited = 0;
+  if (!q->rti) st->limited = 0; /* a real-time iteration has set it (evaluate) */
   if (status == ENMPC_MAX_ITER && !enmpc_applicable(q, p, w->z, ER(1e-6))) {
     st->limited = 1;
     (void)enmpc_limit(q, p, w->z);
@@ -711,36 +881,11 @@ int enmpc_solve(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP], const enm
 
 int enmpc_applicable(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP],
                      const enmpc_real u[2], enmpc_real tol) {
-  const enmpc_real kw = p[4] * p[3], flux_d = q->L_d * u[0] + q->lambda_m;
-  const enmpc_real reach = (ER(1.0) - q->margin) * ER(0.5) * p[0];
-  const enmpc_real need = kw * kw * (q->L_q * q->L_q * u[1] * u[1] + flux_d * flux_d);
-  if (!(u[0] * u[0] + u[1] * u[1] <= q->i_peak * q->i_peak * (ER(1.0) + tol))) return 0;
-  return need <= reach * reach * (ER(1.0) + tol);
+  return inside(q, p, p[0], u, tol);
 }
 
 int enmpc_limit(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP], enmpc_real u[2]) {
-  enmpc_real anchor[2], point[2], lo = ER(0.0), hi = ER(1.0), cancel = q->lambda_m / q->L_d;
-  int n;
-  anchor[0] = -(cancel < q->i_peak ? cancel : q->i_peak);
-  anchor[1] = ER(0.0);
-  if (enmpc_applicable(q, p, u, ER(0.0)) && finite(u[0] + u[1])) return 1;
-  if (!enmpc_applicable(q, p, anchor, ER(0.0)) || !finite(u[0] + u[1])) {
-    u[0] = anchor[0];
-    u[1] = anchor[1];
-    return enmpc_applicable(q, p, anchor, ER(0.0));
-  }
-  for (n = 0; n < 40; ++n) {
-    enmpc_real mid = ER(0.5) * (lo + hi);
-    point[0] = anchor[0] + mid * (u[0] - anchor[0]);
-    point[1] = anchor[1] + mid * (u[1] - anchor[1]);
-    if (enmpc_applicable(q, p, point, ER(0.0)))
-      lo = mid;
-    else
-      hi = mid;
-  }
-  u[0] = anchor[0] + lo * (u[0] - anchor[0]);
-  u[1] = anchor[1] + lo * (u[1] - anchor[1]);
-  return 1;
+  return pull(q, p, p[0], u);
 }
 
 void enmpc_layout(long out[4]) {

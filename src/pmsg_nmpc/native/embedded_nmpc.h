@@ -4,6 +4,13 @@
  * and a dense dual active-set QP solver warm-started with the last active set. No heap,
  * no recursion, <math.h> (sqrt) only; every array has a size fixed at compile time.
  *
+ * Two schemes (enmpc_params_t.rti): the real-time iteration (1, the board's): every call
+ * linearises at its start (the last answer), solves one Gauss-Newton QP and returns the
+ * full step, its slacks raised to cover the bus rows and every input pulled into the
+ * circle and the ellipse at its predicted voltage; the Hessian's factor is kept for
+ * hessian_every calls unless the load, the speed or v_dc moves (an event). Or SQP
+ * iterations to the tolerances (0: the reference the host compares against).
+ *
  * Precision: ENMPC_REAL is double (default) or float. Horizon: ENMPC_N (default 10).
  *
  * The interface uses the NLP's multiple-shooting layout (variables u_0 | s_1 x_1 u_1 | ...
@@ -34,7 +41,9 @@ typedef ENMPC_REAL enmpc_real;
 
 /* Return codes (enmpc_stats_t.status). */
 #define ENMPC_CONVERGED 0
-#define ENMPC_MAX_ITER 1   /* the iteration bound cut the solve: the latest iterate */
+#define ENMPC_MAX_ITER 1   /* the iteration bound cut the solve: the latest iterate (every
+                            * real-time iteration whose start was not within the
+                            * tolerances) */
 #define ENMPC_QP_FAILED 2  /* a QP hit its bound or a dependent active set */
 #define ENMPC_NOT_FINITE 3 /* a parameter or an iterate not finite */
 
@@ -49,6 +58,8 @@ typedef struct {
   enmpc_real v_centre, v_half;          /* V: (v_min + v_max)/2, (v_max - v_min)/2 */
   enmpc_real tol_pr, tol_du;            /* scaled rows; stationarity of the cost */
   int max_iter, max_qp_iter;            /* SQP iterations (QPs), QP active-set changes */
+  int rti;                              /* 1: one QP per call (real-time iteration) */
+  int hessian_every;                    /* rti: calls a Gauss-Newton Hessian is kept */
 } enmpc_params_t;
 
 typedef struct {
@@ -61,6 +72,8 @@ typedef struct {
   int limited;        /* 1: cut by the iteration bound with u_0 outside the limits, which
                        * was pulled back into them (enmpc_limit) */
   int gauss_newton;   /* iterations whose exact Hessian was not convex (Gauss-Newton) */
+  int qp_cut;         /* 1: the QP's bound cut the real-time iteration (the start
+                       * returned, u_0 within the limits) */
 } enmpc_stats_t;
 
 /* Work memory of a solve (about 40 kB in double for N = 10; one per controller), zeroed
@@ -80,6 +93,8 @@ typedef struct {
   int have_m[ENMPC_NC], in_set[ENMPC_NC], set[ENMPC_NZ], n_set;
   int lo[ENMPC_NC], hi[ENMPC_NC], si[ENMPC_NC]; /* the rows' structure */
   int factor_kept;     /* h holds a Cholesky factor of the last QP's Hessian */
+  int h_age;           /* rti: calls since that factor was computed */
+  enmpc_real p_factor[4]; /* rti: v_dc, e_int, i_L, omega_r when it was computed */
   int structured;      /* lo, hi, si are set */
 } enmpc_work_t;
 

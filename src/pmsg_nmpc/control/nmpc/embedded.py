@@ -41,6 +41,9 @@ CFLAGS = ("-std=c99", "-O3", "-fPIC", "-shared")
 # Active-set changes one QP may make (a QP of 3N variables and 4N rows needs about as many
 # as rows become active; the bound only stops a cycling QP).
 MAX_QP_ITER_PER_STAGE = 8
+# Real-time iterations: the Gauss-Newton Hessian and its factor are computed every this
+# many calls (and after a large step), the QP's vectors and rows at every call.
+HESSIAN_EVERY = 4
 
 # enmpc_stats_t.status
 CONVERGED, MAX_ITER, QP_FAILED, NOT_FINITE = 0, 1, 2, 3
@@ -70,6 +73,8 @@ def _structs(precision: str) -> tuple[type[ctypes.Structure], type[ctypes.Struct
         _fields_ = [(name, real) for name in PARAM_FIELDS] + [
             ("max_iter", ctypes.c_int),
             ("max_qp_iter", ctypes.c_int),
+            ("rti", ctypes.c_int),
+            ("hessian_every", ctypes.c_int),
         ]
 
     class Stats(ctypes.Structure):
@@ -82,13 +87,15 @@ def _structs(precision: str) -> tuple[type[ctypes.Structure], type[ctypes.Struct
             ("objective", real),
             ("limited", ctypes.c_int),
             ("gauss_newton", ctypes.c_int),
+            ("qp_cut", ctypes.c_int),
         ]
 
     return Params, Stats
 
 
-def solver_params(problem_data: dict, params: NmpcParams) -> dict[str, float]:
-    """The values of ``enmpc_params_t`` for a problem (``NmpcProblem.data``) and a tuning."""
+def solver_params(problem_data: dict, params: NmpcParams, rti: bool = True) -> dict[str, float]:
+    """The values of ``enmpc_params_t`` for a problem (``NmpcProblem.data``) and a tuning;
+    ``rti``: one QP per call (the board's scheme), else SQP iterations to ``tol``."""
     m, bus = problem_data["machine"], problem_data["bus"]
     return {
         "T_s": params.T_s,
@@ -114,6 +121,8 @@ def solver_params(problem_data: dict, params: NmpcParams) -> dict[str, float]:
         "tol_du": params.tol,
         "max_iter": params.max_iter,
         "max_qp_iter": MAX_QP_ITER_PER_STAGE * params.N,
+        "rti": int(rti),
+        "hessian_every": HESSIAN_EVERY,
     }
 
 
@@ -189,7 +198,13 @@ class EmbeddedSolver:
     A call starts from ``inputs`` or from an output set (``warm_from``) and writes the
     other, so the kept solution survives a failed call."""
 
-    def __init__(self, problem: NmpcProblem, params: NmpcParams, precision: str = "double"):
+    def __init__(
+        self,
+        problem: NmpcProblem,
+        params: NmpcParams,
+        precision: str = "double",
+        rti: bool = True,
+    ):
         check_layout(problem)
         N = params.N
         lib = ctypes.CDLL(str(compiled_library(N, precision)))
@@ -200,7 +215,7 @@ class EmbeddedSolver:
             raise CodegenError(f"embedded solver layout {tuple(layout)} is not the binding's")
         dtype = np.float64 if precision == "double" else np.float32
         self.precision = precision
-        self.params = Params(**solver_params(problem.data, params))
+        self.params = Params(**solver_params(problem.data, params, rti))
         self.stats = Stats()
         self._work = (ctypes.c_char * layout[1])()
         n_w, n_g = problem.n_w, problem.n_g
@@ -244,8 +259,8 @@ class EmbeddedBackend:
 
     name = "embedded"
 
-    def __init__(self, problem: NmpcProblem, params: NmpcParams) -> None:
-        self._c = EmbeddedSolver(problem, params)
+    def __init__(self, problem: NmpcProblem, params: NmpcParams, rti: bool = True) -> None:
+        self._c = EmbeddedSolver(problem, params, rti=rti)
         self._in = self._c.inputs
         self._p: Any = self._c.p.data
         self._sets = [tuple(o) for o in self._c.outputs]
