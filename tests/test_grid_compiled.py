@@ -178,3 +178,28 @@ def test_reduced_preroll_of_a_collapsing_bus():
     a, b = runs
     assert np.isnan(a.v_dc_end) and np.isnan(b.v_dc_end)
     _same(a.v_dc, b.v_dc, "v_dc")
+
+
+def test_an_outer_controller_that_raises_stops_the_run_as_in_python():
+    """An exception in an outer step called back from the C reaches the caller, as it
+    does from the Python loop."""
+    from pmsg_nmpc.grid.simulate import _boards
+    from pmsg_nmpc.sim.loop import PREROLL_REDUCED_S
+
+    grid = _short(load_grid("microgrid/aircraft"), 0.02)
+    for compiled in (False, True):
+        boards = _boards(grid, None)
+        step, calls = boards[1].outer.step, []
+        # past the reduced pre-roll's steps: in the grid's samples
+        last = round(PREROLL_REDUCED_S / boards[1].T_s_outer) + 30
+
+        def failing(*args, step=step, calls=calls, last=last):
+            calls.append(args)
+            if len(calls) > last:
+                raise ArithmeticError("outer step failed")
+            return step(*args)
+
+        boards[1].outer.step = failing  # type: ignore[method-assign]
+        with pytest.raises(ArithmeticError, match="outer step failed"):
+            simulate_grid(grid, boards=boards, compiled=compiled)
+        assert len(calls) == last + 1

@@ -1,11 +1,12 @@
-"""The coupler's inner samples in C (``network.c``'s ``grid_chunk``).
+"""The coupler's samples in C (``network.c``'s ``grid_chunk``).
 
-``simulate_grid`` steps every generator's board in Python at its outer samples and at
-any sample where something happens (a load change, an event, a protection that acts,
-the run's end); the samples between, where every board only runs its current loop, are
-``grid_chunk``'s: the same operations in the same order (compiled with
+``simulate_grid`` runs its samples in C, with two Python callbacks at each outer sample:
+the speed profiles' samples and the outer controllers' steps (the NMPC or a baseline,
+unchanged). It takes a sample back into its Python loop where something happens there
+(a load change, an event, an underspeed or protection trip, a node leaving its band, the
+run's end). The C does the Python loop's operations in the same order (compiled with
 ``-ffp-contract=off``), so a run is the same numbers with or without it
-(``tests/test_grid_compiled.py``).
+(``tests/test_grid_compiled.py``: bit for bit on the shipped grids).
 
 ``CompiledSamples`` holds the C structs: ``push`` copies the Python objects' state in
 (the boards, their protections and sensor filters, the coupler's droop, restoration,
@@ -20,17 +21,20 @@ from __future__ import annotations
 
 import ctypes
 import math
+from collections.abc import Callable
 from typing import Any, cast
 
 import numpy as np
 
 from pmsg_nmpc.control.board import DriveController
 from pmsg_nmpc.control.current_loop.controller import CurrentController
+from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.frames import _SQRT3_2
 from pmsg_nmpc.grid.model import BatteryParams
 from pmsg_nmpc.plant.sensors import Sensors
 
 _d, _i, _p = ctypes.c_double, ctypes.c_int, ctypes.c_void_p
+_CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_long)
 
 
 class _Chan(ctypes.Structure):
@@ -58,13 +62,16 @@ class _Coupler(ctypes.Structure):
     _fields_ = [
         *((n, _i) for n in ("G", "N", "Cc", "B", "Lj", "n_pre", "record_every", "use_offset",
                             "coordinated", "restoration", "left_any", "pilot", "substeps",
-                            "size")),
+                            "size", "error")),
         *((n, _d) for n in ("T_s", "v_ref", "v_min", "v_max", "v_low", "v_high", "a_droop",
                             "rate", "limit", "delta", "departed", "next_change", "next_event",
                             "sqrt3_2", "tau")),
         *((n, _p) for n in ("lay", "idx", "par", "flags", "in_", "x", "work", "gen", "z",
                             "a_hb", "bp", "p_f", "bleed_R", "t_rec", "rec_x", "rec_cmd",
                             "rec_p", "rec_delta", "rec_dep", "rec_on")),
+        ("speed", _CALLBACK), ("outer", _CALLBACK),
+        *((n, _p) for n in ("ratio", "out_on", "out_v", "out_i", "out_om", "ret_iref",
+                            "ret_eint")),
     ]  # fmt: skip
 
 
@@ -103,10 +110,22 @@ class CompiledSamples:
     around each stretch of inner samples."""
 
     def __init__(self, net: Any, boards: list[DriveController], sensors: list[Sensors],
-                 arrays: dict[str, Any], settings: dict[str, Any]) -> None:  # fmt: skip
+                 arrays: dict[str, Any], settings: dict[str, Any],
+                 speed: Callable[[int], bool], stats: list[list[OuterStats]]) -> None:  # fmt: skip
+        """``speed(k)``: sample every generator's speed at sample ``k`` (an outer sample
+        of one at least) as the Python loop does; True where one trips on underspeed.
+        ``stats``: each generator's outer steps' stats, appended to."""
         self.lib, self.net = net._lib, net
         self.boards, self.sensors = boards, sensors
         G = net.G
+        self._speed, self._stats = speed, stats
+        self.failure: BaseException | None = None
+        n = max(G, 1)
+        arrays = arrays | {
+            "ratio": np.array([b.ratio for b in boards] or [1], dtype=np.int32),
+            "out_on": np.zeros(n, dtype=np.int32), "out_v": np.zeros(n), "out_i": np.zeros(n),
+            "out_om": np.zeros(n), "ret_iref": np.zeros(2 * n), "ret_eint": np.zeros(n),
+        }  # fmt: skip
         self.gens = (_Gen * max(G, 1))()
         c = self.c = _Coupler()
         for name in ("G", "N", "Cc", "B", "Lj", "size"):
@@ -116,8 +135,12 @@ class CompiledSamples:
         c.sqrt3_2, c.tau = _SQRT3_2, 2.0 * math.pi
         self._keep = arrays  # the arrays the C writes, kept alive with their addresses
         for name in ("z", "a_hb", "bp", "p_f", "bleed_R", "t_rec", "rec_x", "rec_cmd", "rec_p",
-                     "rec_delta", "rec_dep", "rec_on"):  # fmt: skip
+                     "rec_delta", "rec_dep", "rec_on", "ratio", "out_on", "out_v", "out_i",
+                     "out_om", "ret_iref", "ret_eint"):  # fmt: skip
             setattr(c, name, _address(arrays[name]))
+        # the callbacks, kept alive with the struct that points at them
+        self._callbacks = (_CALLBACK(self._speed_sample), _CALLBACK(self._outer_steps))
+        c.speed, c.outer = self._callbacks
         c.lay, c.idx, c.par = _address(net._lay), _address(net._idx), _address(net._par)
         c.flags, c.in_ = _address(net._flags), _address(net._in)
         c.work = _address(net._work)
@@ -159,6 +182,7 @@ class CompiledSamples:
         advanced in place)."""
         c = self.c
         c.x = _address(x)
+        self._rpm = state["rpm"]  # the speed callback's samples
         for name in ("delta", "departed", "next_change", "next_event", "left_any"):
             setattr(c, name, state[name])
         theta, rpm = state["theta"], state["rpm"]
@@ -180,9 +204,49 @@ class CompiledSamples:
                 if ch is not None:
                     u.ch_y[j], u.ch_u[j] = ch.y, ch.u_prev
 
+    def _speed_sample(self, k: int) -> int:
+        try:
+            tripped = self._speed(k)
+            for g, rpm in enumerate(self._rpm):
+                self.gens[g].rpm = rpm
+            return 1 if tripped else 0
+        except BaseException as exc:  # raised again by run, not lost in the C
+            self.failure = exc
+            return -1
+
+    def _outer_steps(self, k: int) -> int:
+        """Every board's outer step whose outer sample ``k`` is (``DriveController.step``:
+        the outer controller with the measured DC-link voltage, load and held speed,
+        then the current loop's model at that speed, as ``CurrentController.step``)."""
+        try:
+            keep = self._keep
+            on, v, i, om = keep["out_on"], keep["out_v"], keep["out_i"], keep["out_om"]
+            iref, eint = keep["ret_iref"], keep["ret_eint"]
+            for g, board in enumerate(self.boards):
+                if not on[g]:
+                    continue
+                omega = float(om[g])
+                i_d, i_q, stats = board.outer.step(float(v[g]), float(i[g]), omega)
+                iref[2 * g], iref[2 * g + 1], eint[g] = i_d, i_q, stats.e_int
+                if k >= 0:
+                    self._stats[g].append(stats)
+                loop = _loop(board)
+                if omega != loop._omega_cached:
+                    loop._model(omega)
+                self.gens[g].omega_cached = omega
+            return 0
+        except BaseException as exc:
+            self.failure = exc
+            return -1
+
     def run(self, k0: int, k1: int) -> int:
         """Samples ``k0`` up to ``k1`` (excluded); the sample it stopped at."""
-        return int(self.lib.grid_chunk(ctypes.addressof(self.c), k0, k1))
+        self.c.error = 0
+        k = int(self.lib.grid_chunk(ctypes.addressof(self.c), k0, k1))
+        if self.c.error:
+            failure, self.failure = self.failure, None
+            raise failure if failure is not None else RuntimeError("the grid's C step failed")
+        return k
 
     def pull(self, done: int, state: dict[str, Any]) -> None:
         """The C structs' state back into the Python objects after ``done`` samples."""
@@ -198,6 +262,8 @@ class CompiledSamples:
             in_band[g], n_rows[g] = bool(u.in_band), u.n_rows
             board._k += done
             board._d_pending = (u.d_pending[0], u.d_pending[1])
+            board._omega, board._e_int = u.omega, u.e_int
+            board._i_ref = (u.i_ref[0], u.i_ref[1])
             board._d_before = (u.d_before[0], u.d_before[1])
             prot = board.protection
             prot._i_filtered, prot._uv_armed = u.i_filt, bool(u.uv_armed)

@@ -125,16 +125,21 @@ void grid_advance(const int *lay, const int *idx, const double *par, const int *
 
 /* ------------------------------------------------------------------ the coupler's samples
  *
- * grid_chunk runs the inner samples between two outer samples of grid/simulate.py's
- * loop in C: every generator's sensors (ideal currents and angle, no noise: gain, offset,
- * filter, clip and quantisation of the DC-link voltage, the delivered current and the
- * speed), the droop's offsets, the board's inner sample (protection, the current law of
- * native/current_law.h, the PWM's shadow register; no load observer, feed-forward or
- * voltage scale), the batteries' law, the restoration, the records and the network's
- * step. The operations are simulate.py's, in its order. It stops at the first sample
- * that needs the Python loop (a load change, an event, a protection that would act, a
- * node leaving its band, the run's end check, a sample that is not finite) without
- * changing anything of that sample, and returns its index. */
+ * grid_chunk runs samples of grid/simulate.py's loop in C: every generator's sensors
+ * (ideal currents and angle, no noise: gain, offset, filter, clip and quantisation of the
+ * DC-link voltage, the delivered current and the speed), the droop's offsets, the
+ * board's sample (protection, the current law of native/current_law.h, the PWM's shadow
+ * register; no load observer, feed-forward or voltage scale), the batteries' law, the
+ * restoration, the records and the network's step. The operations are simulate.py's, in
+ * its order. At an outer sample two Python callbacks do the rest: `speed` samples every
+ * generator's speed profile (before anything else of the sample), `outer` steps the
+ * outer controllers of the boards whose outer sample it is, with the measurements in
+ * out_v, out_i, out_om (flags in out_on), their references and integral state back in
+ * ret_iref, ret_eint. It stops at the first sample that needs the Python loop (a load
+ * change, an event, an underspeed trip, a protection that would act, a node leaving its
+ * band, the run's end check, a sample that is not finite) without changing anything of
+ * that sample but the speeds `speed` set (the Python loop sets them again, the same),
+ * and returns its index; a callback that fails sets `error`. */
 #include <stddef.h>
 
 #include "current_law.h"
@@ -164,9 +169,11 @@ typedef struct { /* one generator: parameters, then state */
     double ch_y[3], ch_u[3];
 } gen_t;
 
+typedef int (*callback_t)(long k);
+
 typedef struct {
     int G, N, Cc, B, Lj, n_pre, record_every, use_offset, coordinated, restoration;
-    int left_any, pilot, substeps, size;
+    int left_any, pilot, substeps, size, error;
     double T_s, v_ref, v_min, v_max, v_low, v_high, a_droop, rate, limit, delta, departed;
     double next_change, next_event, sqrt3_2, tau;
     const int *lay, *idx;
@@ -178,6 +185,9 @@ typedef struct {
     double *p_f, *bleed_R; /* bleed_R: a node's bleeder in the coordinated demand, 0: none */
     double *t_rec, *rec_x, *rec_cmd, *rec_p, *rec_delta, *rec_dep;
     unsigned char *rec_on;
+    callback_t speed, outer;
+    int *ratio, *out_on;
+    double *out_v, *out_i, *out_om, *ret_iref, *ret_eint;
 } coupler_t;
 
 static double py_max(double a, double b) { return b > a ? b : a; } /* Python's max(a, b) */
@@ -239,6 +249,16 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
         double t = (double)k * c->T_s;
         if (k >= 0 && t + 0.5 * c->T_s >= c->next_change) return k;
         if (k >= 0 && c->next_event <= t + 1e-12) return k;
+        int any_outer = 0;
+        for (int g = 0; g < G; g++) {
+            c->out_on[g] = k % c->ratio[g] == 0;
+            any_outer = any_outer || c->out_on[g];
+        }
+        if (any_outer) {
+            int rc = c->speed(k); /* 1: an underspeed trip, -1: it failed */
+            if (rc < 0) c->error = 1;
+            if (rc != 0) return k;
+        }
         const double *v = x + lay[O_V];
         const double *i_d = x + lay[O_ID], *i_q = x + lay[O_IQ];
         const double *i_c = x + lay[O_IC], *i_o = x + lay[O_IO], *soc = x + lay[O_SOC];
@@ -317,9 +337,20 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
             if (u->prot_enabled &&
                 !(i_filt_new[g] <= u->i_max && v_s <= u->v_high && (v_s >= u->v_low || !uv_new[g])))
                 return k;
-            double om = u->omega;
+            /* the board holds the measured speed over its outer period */
+            double om = c->out_on[g] ? sig[2] : u->omega;
             if ((om + th) - (om + th) != 0.0) return k;
-            if (om != u->omega_cached) return k;
+            if (!c->out_on[g] && om != u->omega_cached) return k;
+            c->out_v[g] = v_s;
+            c->out_i[g] = i_s;
+            c->out_om[g] = om;
+        }
+        if (any_outer) {
+            for (int g = 0; g < G; g++) c->out_on[g] = c->out_on[g] && gen_on[g];
+            if (c->outer(k) != 0) {
+                c->error = 1;
+                return k;
+            }
         }
         /* commit: the boards' inner samples */
         for (int g = 0; g < G; g++) {
@@ -334,6 +365,12 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
             u->uv_armed = uv_new[g];
             u->in_band = ib_new[g];
             if (k < 0) u->v_pre[k + c->n_pre] = v_dc;
+            if (c->out_on[g]) {
+                u->omega = c->out_om[g];
+                u->i_ref[0] = c->ret_iref[2 * g];
+                u->i_ref[1] = c->ret_iref[2 * g + 1];
+                u->e_int = c->ret_eint[g];
+            }
             double om = u->omega;
             double theta_mod = u->theta + ((u->delay + 0.5) * u->T_s) * om;
             if (u->dt_comp != 0.0) u->law_state->theta = theta_mod;

@@ -147,8 +147,9 @@ def simulate_grid(
 ) -> GridResult:
     """Run ``grid`` (``controller`` overrides every generator's outer controller).
 
-    With ``compiled`` the inner samples between the boards' outer samples run in C
-    (``grid.coupler``) when the grid qualifies: the same numbers, faster."""
+    With ``compiled`` the samples run in C (``grid.coupler``: the outer controllers
+    called back, each generator's reduced pre-roll integrated in C, ``grid.preroll``) when
+    the grid qualifies: the same numbers, faster; without, the Python loop below."""
     wall0 = time.perf_counter()
     net = Network(grid)
     gens, P = grid.generators, grid.params
@@ -309,8 +310,21 @@ def simulate_grid(
     gen_names = [g.name for g in gens]
     cable_names = [c.name for c in grid.cables]
     bat_names = [b.name for b in grid.batteries]
+
+    def speed_sample(k: int) -> bool:
+        """Every generator's speed at sample ``k`` (as the loop below samples it); whether
+        one in service is below its underspeed trip."""
+        t, tripped = k * T_s, False
+        for g in range(G):
+            if k % ratios[g] == 0:
+                rpm[g] = speeds[g](max(t, 0.0))
+                u.omega[g] = machines[g].omega_r(rpm[g])
+                tripped = tripped or bool(rpm[g] < gens[g].trip_below_rpm and u.gen_on[g])
+        return tripped
+
     fast = None
-    if compiled and eligible(boards, sensors, net._lib):
+    same_period = all(b.T_s == T_s for b in boards)
+    if compiled and same_period and eligible(boards, sensors, net._lib):
         arrays: dict[str, Any] = {
             "z": z, "a_hb": a_hb, "bp": np.zeros(7 * B), "p_f": p_f, "t_rec": t_rec,
             "rec_x": grid_x, "rec_cmd": grid_cmd, "rec_p": grid_p, "rec_delta": grid_delta,
@@ -324,7 +338,7 @@ def simulate_grid(
             "v_max": P.v_max, "v_low": v_low, "v_high": v_high, "a_droop": a_droop,
             "rate": P.restoration_rate_per_s, "limit": RESTORATION_LIMIT * P.v_ref,
         }  # fmt: skip
-        fast = CompiledSamples(net, boards, sensors, arrays, settings)
+        fast = CompiledSamples(net, boards, sensors, arrays, settings, speed_sample, stats)
         shared: dict[str, Any] = {
             "theta": theta, "rpm": rpm, "in_band": in_band, "lost_at": lost_at,
             "n_rows": n_rows, "droop": [float(m) for m in droop],
@@ -334,9 +348,9 @@ def simulate_grid(
     k = -n_pre - 1
     while k + 1 < n_run:
         k += 1
-        # the samples up to the next outer sample in C (its first sample is Python's)
-        if fast is not None and k > -n_pre and all(k % r for r in ratios):
-            k_end = min(min((k // r + 1) * r for r in ratios), n_run)
+        # the samples in C, up to the first that needs this loop (the first is its)
+        if fast is not None and k > -n_pre:
+            k_end = n_run
             fast.set_batteries(bp)  # an event may have stopped one
             shared.update(
                 delta=delta, departed=departed, next_change=next_change, left_any=left_any,
