@@ -73,14 +73,18 @@ def _short(grid: Grid, duration: float) -> Grid:
 
 
 def test_aircraft_its_load_step_and_its_loss_of_g2():
-    python, fast = _compare(load_grid("microgrid/aircraft"))
+    python, fast = _compare(_short(load_grid("microgrid/aircraft"), 0.16))
     assert python.left_at[1] is not None  # the trip event ran
     # every sample but the outer samples and the event's in C
     assert fast.compiled_samples > 0.9 * _samples(fast)
 
 
 def test_ship_loss_and_bus_split():
-    _compare(load_grid("microgrid/ship"))
+    python, _ = _compare(_short(load_grid("microgrid/ship"), 0.26))
+    net = python.network
+    tie = [c.name for c in python.grid.cables].index("tie")
+    assert python.left_at[3] is not None  # g4's trip
+    assert python.x[-1, net.sl["i_c"]][tie] == 0.0  # the bus tie open
 
 
 def test_coordinated_nmpc_with_records_every_third_sample():
@@ -93,7 +97,7 @@ def test_coordinated_nmpc_with_records_every_third_sample():
 def test_a_protection_trip_and_the_end_of_a_collapsing_bus():
     """Without the battery the bus collapses after the loss of g2: g1's undervoltage
     protection trips in a sample the C hands back to Python."""
-    python, _ = _compare(replace(load_grid("microgrid/aircraft"), batteries=(), duration=0.2))
+    python, _ = _compare(_short(replace(load_grid("microgrid/aircraft"), batteries=()), 0.2))
     assert python.units[0].trips
 
 
