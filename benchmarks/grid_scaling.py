@@ -5,10 +5,12 @@ batteries and L constant-power loads on two bus sections joined by a tie, the av
 model, droop sharing; G = 1, 2, 4, 8 (with B = 0, 1, 1, 2 and L = 2, 4, 8, 16), each
 run ``--duration`` s after a ``--preroll`` s grid pre-roll, ``--repeats`` times, the
 median CPU time (``time.process_time``, everything included: building the boards, the
-pre-rolls, the run). Beside it, in the same process, today's one-generator run of case 1
+pre-rolls, the run). Each grid runs twice, interleaved: with its samples in C (the
+default of ``simulate_grid``) and in the Python loop (``compiled=False``, the same
+numbers). Beside them, in the same process, the one-generator run of case 1
 (``run_scenario``) over the same duration: the peer.
 
-    python benchmarks/grid_scaling.py [--controller pi-mtpa] [--duration 0.2]
+    python benchmarks/grid_scaling.py [--controller pi-mtpa] [--duration 0.2] [--no-python]
 
 Real-time factor: simulated seconds (the duration) per CPU second.
 """
@@ -84,28 +86,34 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=0.2)
     ap.add_argument("--preroll", type=float, default=0.05)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-python", action="store_true", help="skip the Python loop's runs")
     args = ap.parse_args()
     case1 = load_scenario("case1").with_options(duration=args.duration, controller=args.controller)
     grids = {sizes: bus(*sizes, args.controller, args.duration, args.preroll) for sizes in SIZES}
     simulate_grid(grids[SIZES[0]])  # warm: compiled steps, designs on disk
-    times: dict = {sizes: [] for sizes in SIZES}
+    loops = (True,) if args.no_python else (True, False)
+    times: dict = {(sizes, c): [] for sizes in SIZES for c in loops}
     times["case1"] = []
     for _ in range(args.repeats):  # interleaved: the machine's phases hit every size
         times["case1"].append(cpu(lambda: run_scenario(case1)))
         for sizes, grid in grids.items():
-            times[sizes].append(cpu(lambda grid=grid: simulate_grid(grid)))
+            for c in loops:
+                times[sizes, c].append(cpu(lambda g=grid, c=c: simulate_grid(g, compiled=c)))
     print(f"controller {args.controller}, {args.duration:g} s runs, grid pre-roll "
           f"{args.preroll:g} s, medians of {args.repeats} (CPU s)")  # fmt: skip
-    rows = [("case 1 (today's simulate, 1 generator)", statistics.median(times["case1"]), 1)]
+    med = {k: statistics.median(v) for k, v in times.items()}
+    c1 = med["case1"]
+    print("| generators + batteries + loads | CPU (s) | real-time factor | CPU per unit "
+          "(s per simulated s) | Python loop: CPU (s) | real-time factor |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    print(f"| case 1 (simulate, 1 generator) | {c1:.2f} | {args.duration / c1:.2f} | "
+          f"{c1 / args.duration:.2f} | | |")  # fmt: skip
     for sizes in SIZES:
-        rows.append(
-            (" + ".join(map(str, sizes)), statistics.median(times[sizes]), sizes[0] + sizes[1])
-        )
-    print("| generators + batteries + loads | CPU (s) | real-time factor | CPU per unit |")
-    print("|---|---|---|---|")
-    for label, m, units in rows:
-        rtf, per_unit = args.duration / m, m / args.duration / units
-        print(f"| {label} | {m:.2f} | {rtf:.2f} | {per_unit:.2f} s per simulated s |")
+        m, units = med[sizes, True], sizes[0] + sizes[1]
+        py = med.get((sizes, False))
+        tail = "| |" if py is None else f"| {py:.2f} | {args.duration / py:.2f} |"
+        print(f"| {' + '.join(map(str, sizes))} | {m:.2f} | {args.duration / m:.2f} | "
+              f"{m / args.duration / units:.2f} {tail}")  # fmt: skip
 
 
 if __name__ == "__main__":

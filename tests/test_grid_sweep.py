@@ -10,6 +10,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+import pmsg_nmpc.grid.sweep  # noqa: F401  (registers the grid bases)
 from pmsg_nmpc.grid.simulate import simulate_grid
 from pmsg_nmpc.sweep.run import plan
 from pmsg_nmpc.sweep.spec import load_sweep

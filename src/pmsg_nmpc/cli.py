@@ -562,7 +562,9 @@ def sweep(
 ) -> None:
     """Run a sweep or Monte Carlo on Dask: one Parquet row per run under OUT/runs/, resumable.
 
-    Exit status 1 when any run fails its requirements (unless --report-only) or was lost."""
+    Exit status 1 when any run fails its requirements (unless --report-only) or was lost.
+    A base with [[unit]] tables sweeps a grid (docs/microgrid.md)."""
+    import pmsg_nmpc.grid.sweep  # noqa: F401  (registers the grid bases)
     from pmsg_nmpc.sweep.command import sweep_main
 
     try:

@@ -28,7 +28,7 @@ import itertools
 import time
 from dataclasses import fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.grid.metrics import grid_checks, grid_metrics
@@ -43,9 +43,15 @@ from pmsg_nmpc.grid.model import (
 from pmsg_nmpc.grid.simulate import simulate_grid
 from pmsg_nmpc.params import is_number
 from pmsg_nmpc.sim.scenario import SpeedProfile
-
-if TYPE_CHECKING:
-    from pmsg_nmpc.sweep.spec import Point, SweepSpec
+from pmsg_nmpc.sweep.spec import (
+    BaseKind,
+    Point,
+    SweepSpec,
+    _draws,
+    point_label,
+    register_base_kind,
+    run_key,
+)
 
 _NODE_KEYS = {"C": "C", "R": "R", "damper_R_ohm": "damper_R", "damper_C": "damper_C"}
 _CABLE_KEYS = {"R_ohm": "R", "L_H": "L"}
@@ -214,8 +220,6 @@ def expand_grid(spec: SweepSpec, model: str | None = None) -> list[Point]:
     """Every point of a sweep file on grid bases (grid × draws, as ``sweep.spec.expand``):
     ``[set]``, then the grid values, then the draws applied with ``with_parameter``;
     ParameterError naming the point before any run."""
-    from pmsg_nmpc.sweep.spec import Point, _draws, point_label, run_key
-
     where = spec.where
     if model not in (None, "averaged"):
         raise ParameterError(f"--model {model}: a grid integrates the averaged bridge")
@@ -259,15 +263,16 @@ def expand_grid(spec: SweepSpec, model: str | None = None) -> list[Point]:
                         g = with_parameter(g, axis.path, value)
                 except ParameterError as exc:
                     raise ParameterError(f"{label} ({point_label(point)}): {exc}") from None
-                out.append(Point(len(out), point, g, run_key(g)))
+                out.append(Point(len(out), point, g, run_key(g), runner=grid_row))
     return out
 
 
-def grid_row(grid: Grid, key: str) -> dict[str, Any]:
+def grid_row(grid: Grid, key: str, keep_timeseries: bool = False) -> dict[str, Any]:
     """One grid run's row of a sweep's results folder (in a worker): the columns of a
     one-generator run that a grid has (the verdict; the lowest and highest node voltage
     as ``v_dc_min_V``, ``v_dc_max_V``, ``dip_V``, ``overshoot_V``; the trips) and
-    ``grid.energy_balance`` and ``grid.metrics_json`` (the run's metrics.json)."""
+    ``grid.energy_balance`` and ``grid.metrics_json`` (the run's metrics.json).
+    ``keep_timeseries`` is refused as the sweep expands."""
     import json
 
     from pmsg_nmpc import __version__
@@ -325,3 +330,6 @@ def grid_row(grid: Grid, key: str) -> dict[str, Any]:
     row["holds_bus"] = row["status"] == "ok"
     row["wall_time_s"] = time.perf_counter() - start
     return row
+
+
+register_base_kind(BaseKind("grid", is_grid_base, expand_grid))

@@ -32,7 +32,6 @@ from typing import Any
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from pmsg_nmpc.errors import InfeasibleOperatingPoint
-from pmsg_nmpc.grid.model import Grid
 from pmsg_nmpc.params import ParameterError
 from pmsg_nmpc.sim.scenario import Scenario
 from pmsg_nmpc.sweep.spec import Point, SweepSpec, describe, distinct, expand
@@ -103,7 +102,7 @@ def _captured_warnings() -> Iterator[list[str]]:
             other.removeFilter(handler.others_filter)
 
 
-def run_point(scenario: Scenario | Grid, key: str, keep_timeseries: bool = False) -> dict[str, Any]:
+def run_point(scenario: Scenario, key: str, keep_timeseries: bool = False) -> dict[str, Any]:
     """One run (in a worker): its row (:data:`~pmsg_nmpc.sweep.store.RUN_SCHEMA`).
 
     With ``keep_timeseries`` the row carries ``_timeseries`` (the ``timeseries.csv``
@@ -117,10 +116,6 @@ def run_point(scenario: Scenario | Grid, key: str, keep_timeseries: bool = False
     from pmsg_nmpc.sim.metrics import compute_metrics
     from pmsg_nmpc.sim.requirements import evaluate, verdict
 
-    if isinstance(scenario, Grid):  # a point of a grid sweep (docs/microgrid.md)
-        from pmsg_nmpc.grid.sweep import grid_row
-
-        return grid_row(scenario, key)
     start = time.perf_counter()
     row: dict[str, Any] = {
         "key": key,
@@ -336,8 +331,8 @@ def run_sweep(
     def submit(batch: list[Point], want_ts: bool) -> list[Any]:
         return [
             client.submit(
-                run_point, p.scenario, p.key, want_ts, key=f"pmsg-nmpc-run-{p.key}",
-                retries=RETRIES, pure=False,
+                p.runner or run_point, p.scenario, p.key, want_ts,
+                key=f"pmsg-nmpc-run-{p.key}", retries=RETRIES, pure=False,
             )
             for p in batch
         ]  # fmt: skip
@@ -402,4 +397,4 @@ def worst_keys(rows: list[dict], metric: str, n: int, keys: set[str]) -> list[st
 
 def run_serial(runs: list[Point], keep_timeseries: bool = False) -> list[dict[str, Any]]:
     """The same rows computed one after another in this process (no cluster)."""
-    return [point_row(p, run_point(p.scenario, p.key, keep_timeseries)) for p in runs]
+    return [point_row(p, (p.runner or run_point)(p.scenario, p.key, keep_timeseries)) for p in runs]

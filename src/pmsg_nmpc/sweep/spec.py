@@ -50,9 +50,10 @@ import itertools
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -65,9 +66,6 @@ from pmsg_nmpc.sim.scenario import (
     scenario_keys,
     shipped_faults,
 )
-
-if TYPE_CHECKING:
-    from pmsg_nmpc.grid.model import Grid
 
 _TOP_KEYS = {
     "name", "description", "base", "seed", "samples", "keep_timeseries", "keep_worst",
@@ -108,9 +106,11 @@ class Point:
 
     index: int
     params: dict[str, Any]
-    scenario: Scenario | Grid  # a grid on a grid sweep
+    scenario: Any  # a Scenario, or what the point's runner takes (a base kind's)
     key: str
     extra: dict[str, Any] = field(default_factory=dict)  # e.g. capability_kw.1
+    # the task that runs it in a worker, run_point's arguments (None: sweep.run.run_point)
+    runner: Callable[..., dict[str, Any]] | None = None
 
 
 @dataclass
@@ -137,7 +137,7 @@ class SweepSpec:
         return str(self.path)
 
 
-def run_key(scenario: Scenario | Grid) -> str:
+def run_key(scenario: Any) -> str:
     """SHA-256 of the fully resolved scenario (sorted-key JSON) and the package version."""
     from pmsg_nmpc import __version__
     from pmsg_nmpc.io.result_files import plain_json
@@ -324,9 +324,9 @@ def parse_sweep(data: dict, path: Path) -> SweepSpec:
     twice = sorted({p for p in paths if paths.count(p) > 1} | (set(paths) & set(fixed)))
     if twice:
         raise ParameterError(f"{where}: {', '.join(twice)}: set by more than one axis or [set]")
-    grid_base = _grid_bases(bases, path)
+    other_kind = base_kind(bases, path)
     for p in [*paths, *fixed]:
-        if p == "base" or grid_base:  # a grid's axes are checked as it expands
+        if p == "base" or other_kind:  # another kind's keys are checked as it expands
             continue
         if p.startswith("base.") or any(not part for part in p.split(".")):
             raise ParameterError(f"{where}: key {p!r}: not a dotted path into the scenario")
@@ -370,15 +370,35 @@ def parse_sweep(data: dict, path: Path) -> SweepSpec:
     )
 
 
-def _grid_bases(bases: tuple[str, ...], path: Path) -> bool:
-    """Whether the bases are grid scenarios (``grid.sweep``: docs/microgrid.md); a mix
-    of grid and one-generator bases is refused."""
-    from pmsg_nmpc.grid.sweep import is_grid_base
+@dataclass(frozen=True)
+class BaseKind:
+    """Another kind of base than a one-generator scenario (a grid: ``grid.sweep``
+    registers it): ``takes(base, sweep file)`` says whether a base is of the kind,
+    ``expand(spec, model)`` makes the sweep's points, each with its ``runner``. Its
+    [set], [grid] and [random] keys are the kind's, checked as it expands."""
 
-    kinds = {is_grid_base(b, path) for b in bases if isinstance(b, str)}
-    if len(kinds) > 1:
-        raise ParameterError(f"{path}: base: grid and one-generator scenarios in one sweep")
-    return kinds == {True}
+    name: str
+    takes: Callable[[str, Path], bool]
+    expand: Callable[[SweepSpec, str | None], list[Point]]
+
+
+BASE_KINDS: list[BaseKind] = []
+
+
+def register_base_kind(kind: BaseKind) -> None:
+    if kind.name not in {k.name for k in BASE_KINDS}:
+        BASE_KINDS.append(kind)
+
+
+def base_kind(bases: tuple[str, ...], path: Path) -> BaseKind | None:
+    """The registered kind of the bases, None for scenarios; a mix is refused."""
+    for kind in BASE_KINDS:
+        taken = {kind.takes(b, path) for b in bases if isinstance(b, str)}
+        if len(taken) > 1:
+            raise ParameterError(f"{path}: base: {kind.name} and other scenarios in one sweep")
+        if taken == {True}:
+            return kind
+    return None
 
 
 def _base_data(base: str, spec: SweepSpec) -> tuple[dict, str]:
@@ -555,10 +575,9 @@ def _load(data: dict, where: str, model: str | None) -> Scenario:
 def expand(spec: SweepSpec, model: str | None = None) -> list[Point]:
     """Every point of the sweep (grid × draws, grid in file order, draws innermost),
     each loaded and validated; ParameterError naming the first point that fails."""
-    if _grid_bases(spec.bases, spec.path):
-        from pmsg_nmpc.grid.sweep import expand_grid
-
-        return expand_grid(spec, model)
+    other_kind = base_kind(spec.bases, spec.path)
+    if other_kind is not None:
+        return other_kind.expand(spec, model)
     draws = _draws(spec)
     points: list[Point] = []
     multi_base = len(spec.bases) > 1
