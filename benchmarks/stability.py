@@ -8,6 +8,10 @@
         paper's four load levels for nmpc, nmpc-tuned and pi-mtpa; the loop gain likewise.
     python benchmarks/stability.py modes
         The slowest eigenvalues against the poles a matrix pencil fits to a small step.
+    python benchmarks/stability.py gain
+        The NMPCs' KKT gain against finite differences of the controller's own step at
+        the paper's four load levels: central differences with steps h and 2h, and the
+        two combined, 2 D(2h) - D(h), which cancels the error of a kink beside the point.
     python benchmarks/stability.py boundary
         The stability boundary with two filters and two capacitors per controller, each
         checked by simulation at 95 % and 105 % of it.
@@ -30,7 +34,15 @@ from dataclasses import replace
 import numpy as np
 
 from pmsg_nmpc.analysis import ac_sweep
-from pmsg_nmpc.analysis.linearise import BusLoad, linearise, loop_gain, modes, output_impedance
+from pmsg_nmpc.analysis.linearise import (
+    BusLoad,
+    linearise,
+    loop_gain,
+    modes,
+    nmpc_step_jacobian,
+    outer_step_fd,
+    output_impedance,
+)
 from pmsg_nmpc.analysis.stability import LoadLevel, agreement, stability_boundary
 from pmsg_nmpc.plant.loads import LcInputFilter
 from pmsg_nmpc.sim.scenario import load_scenario
@@ -77,10 +89,10 @@ def agreement_table(model: str) -> None:
     base = load_scenario("case1").with_options(model=model)
     settings = ac_sweep.SweepSettings()
     print(
-        "| controller | load (kW) | rpm | Z_out 1–500 Hz: dB, ° | Z_out 1 Hz–2 kHz: dB, ° "
-        "| loop gain 1 Hz–1 kHz: dB, ° | CPU of the two sweeps (s) |"
+        "| controller | load (kW) | rpm | Z_out 1–300 Hz: dB, ° | Z_out 1–500 Hz: dB, ° "
+        "| Z_out 1 Hz–2 kHz: dB, ° | loop gain 1 Hz–1 kHz: dB, ° | CPU of the sweeps (s) |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for controller in CONTROLLERS:
         for kw, rpm in LEVELS:
             source = _load(kw, base)
@@ -89,20 +101,15 @@ def agreement_table(model: str) -> None:
             model_cpl = linearise(ac_sweep.steady_state(base, controller, cpl, rpm))
             t0 = time.process_time()
             tones, z = ac_sweep.impedance_sweep(base, controller, source, rpm, settings)
-            lg_tones, lg = ac_sweep.loop_gain_sweep(
-                base, controller, cpl, rpm, replace(settings, amplitude=0.01)
-            )
+            lg_settings = replace(settings, amplitude=ac_sweep.LOOP_GAIN_AMPLITUDE_V)
+            lg_tones, lg = ac_sweep.loop_gain_sweep(base, controller, cpl, rpm, lg_settings)
             spent = time.process_time() - t0
             zp = output_impedance(model_source, tones)
-            band = tones <= 500.0
-            a = agreement(z[band], zp[band])
-            b = agreement(z, zp)
-            c = agreement(lg, loop_gain(model_cpl, lg_tones))
-            print(
-                f"| {controller} | {kw:g} | {rpm:.0f} | {a[0]:.2f}, {a[1]:.1f} | "
-                f"{b[0]:.2f}, {b[1]:.1f} | {c[0]:.2f}, {c[1]:.1f} | {spent:.1f} |",
-                flush=True,
-            )
+            cells = [agreement(z[tones <= top], zp[tones <= top]) for top in (300.0, 500.0)]
+            cells.append(agreement(z, zp))
+            cells.append(agreement(lg, loop_gain(model_cpl, lg_tones)))
+            text = " | ".join(f"{dB:.2f}, {deg:.1f}" for dB, deg in cells)
+            print(f"| {controller} | {kw:g} | {rpm:.0f} | {text} | {spent:.1f} |", flush=True)
 
 
 def modes_table() -> None:
@@ -159,14 +166,42 @@ def fit_step(
     return ac_sweep.fit_modes(ts[1:101], y[:100], order), tail
 
 
+# Steps of the finite differences (v_dc V, i_L A, e_int V·s, i_d*_-1 A, i_q*_-1 A): far
+# above the solver's tolerance over the step, far below the signals.
+FD_STEPS = np.array([0.05, 0.05, 1e-4, 0.1, 0.1])
+
+
+def gain_table() -> None:
+    sc = load_scenario("case1")
+    print("| controller | load (kW) | rpm | D(h) | D(2h) | 2 D(2h) - D(h) | largest entry |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for controller in ("nmpc", "nmpc-tuned"):
+        for kw, rpm in LEVELS:
+            load = _load(kw, sc)
+            op = ac_sweep.steady_state(sc, controller, load, rpm)
+            outer, omega = op.board.outer, op.omega_r
+            kkt = nmpc_step_jacobian(outer, op.v_dc, load.current_A, omega)[:2]
+            d1, d2 = (
+                outer_step_fd(outer, op.v_dc, load.current_A, omega, k * FD_STEPS)[:2]
+                for k in (1.0, 2.0)
+            )
+            scale = float(np.max(np.abs(kkt)))
+            cells = [float(np.max(np.abs(kkt - d))) / scale for d in (d1, d2, 2 * d2 - d1)]
+            print(
+                f"| {controller} | {kw:g} | {rpm:.0f} | {cells[0]:.1e} | {cells[1]:.1e} | "
+                f"**{cells[2]:.1e}** | {scale:.3g} |",
+                flush=True,
+            )
+
+
 def boundary_table() -> None:
     base = load_scenario("case1")
     print(
         "| controller | C (mF) | filter | boundary (kW) | at 95 %: model σ (1/s), hold (s), "
         "v_dc swing first → last 25 ms (V) | at 105 % | the scan's first unstable point "
-        "above a stable one past 105 % | verdict (95 % settles, 105 % grows) |"
+        "above a stable one past 105 % | 95 % settles, 105 % grows | every run as its σ says |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for controller in ("nmpc", "pi-mtpa"):
         for C in CAPACITORS:
             sc = base if C == base.bus.C else replace(base, bus=replace(base.bus, C=C))
@@ -176,12 +211,12 @@ def boundary_table() -> None:
                 cells = []
                 sigmas = []
                 ok = b.limited_by == "stability"
+                as_model = True
                 for frac, should_grow in ((0.95, False), (1.05, True)):
-                    sigma, duration, first, last, lost = verify(
-                        sc, controller, f, frac * b.power_W, b.power_W
-                    )
+                    sigma, duration, first, last, lost = verify(sc, controller, f, frac * b.power_W)
                     grows = lost or last > first
                     ok = ok and grows == should_grow
+                    as_model = as_model and grows == (sigma > 0)
                     tail = "bus lost" if lost else f"{last:.3g}"
                     cells.append(f"{sigma:+.1f}, {duration:.2f}, {first:.3g} → {tail}")
                     sigmas.append(sigma)
@@ -189,53 +224,60 @@ def boundary_table() -> None:
                 if b.unstable and sigmas[1] < 0:
                     # a window: 105 % is past it; the first unstable point of the scan
                     p_in = b.unstable[0][0]
-                    sigma, duration, first, last, lost = verify(sc, controller, f, p_in, b.power_W)
+                    sigma, duration, first, last, lost = verify(sc, controller, f, p_in)
+                    as_model = as_model and (lost or last > first) == (sigma > 0)
                     tail = "bus lost" if lost else f"{last:.3g}"
                     inside = f"{p_in / 1e3:.1f} kW: {sigma:+.1f}, {first:.3g} → {tail}"
                 print(
                     f"| {controller} | {1e3 * C:g} | {name} | {b.power_W / 1e3:.1f} "
                     f"({b.limited_by}) | {cells[0]} | {cells[1]} | {inside} | "
-                    f"{'as predicted' if ok else 'NOT as predicted'} |",
+                    f"{'yes' if ok else 'no'} | {'yes' if as_model else 'no'} |",
                     flush=True,
                 )
 
 
-def verify(
-    sc, controller, f, power: float, boundary: float
-) -> tuple[float, float, float, float, bool]:
+# The kick that tests the boundary: the load's power up by this share for one outer
+# period (0.5 ms), from the steady state at the power tested. Near the boundary the
+# filter's resonance rings: 0.1 % gives a swing of about 75 mV (1 % gave ten times it).
+KICK = 0.001
+
+
+def verify(sc, controller, f, power: float) -> tuple[float, float, float, float, bool]:
     """The model's growth rate σ = ln|z|max / T_s,o (1/s) with the filtered load at
-    ``power``, and a run that climbs to it from 85 % of the ``boundary`` in steps of 1 %
-    of it every 10 ms (a large step, or steps faster than the lightly damped modes near
-    the boundary decay, would leave the region where the small-signal answer holds),
-    then holds it long enough for σ to act (3/|σ|, 0.1–1 s): the v_dc swing
-    (half of max - min) over the first and the last 25 ms at ``power``, and whether the
-    bus was lost (outside [v_min, v_max], or the run ended)."""
+    ``power``, and a run from the steady state at that power (where the linearisation
+    was taken) kicked at 5 ms by ``KICK`` of the power for one outer period, then held
+    long enough for σ to act (3/|σ|, 0.1–1 s): the v_dc swing (half of max - min) over
+    the 25 ms after the kick and the last 25 ms, and whether the bus was lost (outside
+    [v_min, v_max], or the run ended)."""
     load = BusLoad(power_W=power, input_filter=f)
-    model = linearise(ac_sweep.steady_state(sc, controller, load, 7000.0))
+    op = ac_sweep.steady_state(sc, controller, load, 7000.0)
+    model = linearise(op)
     Phi, _ = model.lifted()
     sigma = math.log(float(np.max(np.abs(np.linalg.eigvals(Phi))))) / model.T_s_outer
     hold = min(max(3.0 / max(abs(sigma), 1e-9), 0.1), 1.0)
-    levels = np.arange(0.85 * boundary, power, 0.01 * boundary)
-    schedule = [(0.01 * k, BusLoad(power_W=p, input_filter=f)) for k, p in enumerate(levels)]
-    t_final = 0.01 * len(schedule)
-    schedule.append((t_final, load))
-    r = ac_sweep.run_with_schedule(sc, controller, schedule, 7000.0, t_final + hold)
+    t_kick, t_back = 0.005, 0.005 + model.T_s_outer
+    schedule = [
+        (0.0, load),
+        (t_kick, BusLoad(power_W=(1.0 + KICK) * power, input_filter=f)),
+        (t_back, load),
+    ]
+    r = ac_sweep.run_from(op, sc, schedule, t_back + hold)
     t, v = r[:, 0], r[:, 1]
 
     def swing(mask: np.ndarray) -> float:
         return 0.5 * float(v[mask].max() - v[mask].min()) if mask.any() else math.nan
 
-    first = swing((t >= t_final) & (t < t_final + 0.025))
+    first = swing((t >= t_back) & (t < t_back + 0.025))
     last = swing(t >= t[-1] - 0.025)
     lost = bool(
-        np.any(v < sc.bus.v_min) or np.any(v > sc.bus.v_max) or t[-1] < t_final + hold - 1e-3
+        np.any(v < sc.bus.v_min) or np.any(v > sc.bus.v_max) or t[-1] < t_back + hold - 1e-3
     )
     return sigma, hold, first, last, lost
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("what", choices=("cpu", "agreement", "modes", "boundary"))
+    parser.add_argument("what", choices=("cpu", "agreement", "modes", "gain", "boundary"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--model", default="averaged", choices=("averaged", "switching"))
     args = parser.parse_args()
@@ -245,6 +287,8 @@ def main() -> None:
         agreement_table(args.model)
     elif args.what == "modes":
         modes_table()
+    elif args.what == "gain":
+        gain_table()
     else:
         boundary_table()
     sys.stdout.flush()

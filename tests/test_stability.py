@@ -66,10 +66,49 @@ def test_output_impedance_prediction_matches_the_ac_sweep(case1, controller, kw,
     assert dB <= 1.0 and deg <= 5.0, (dB, deg)
 
 
+def test_the_lowest_tones_are_swept_apart_from_the_intermodulation_of_the_others(case1):
+    """The tuned NMPC at 81 kW: its gain has kinks at the point (the low-point penalty,
+    the voltage ellipse's rows), so the odd-order intermodulation of the higher tones
+    lands on the lowest tones' bins, where Z_out is smallest. The default sweep (33
+    tones to 2 kHz) in one run misses the model by more than the issue's 1 dB below
+    500 Hz; with the tones below 20 Hz in a run of their own it meets it."""
+    load = source(81.0)
+    model = linearise(ac_sweep.steady_state(case1, "nmpc-tuned", load, 8000.0))
+    worst = {}
+    for split in (0.0, 20.0):
+        settings = ac_sweep.SweepSettings(split_Hz=split)
+        tones, measured = ac_sweep.impedance_sweep(case1, "nmpc-tuned", load, 8000.0, settings)
+        band = tones <= 500.0
+        worst[split] = agreement(measured[band], output_impedance(model, tones[band]))
+    assert worst[0.0][0] > 1.0
+    assert worst[20.0][0] <= 1.0 and worst[20.0][1] <= 5.0, worst
+
+
+# The switching model below 300 Hz, the issue's 1 dB and 5° (the default sweep, 33 tones
+# to 2 kHz, as docs/stability.md measures it): linearised at the switching loop's own
+# steady state (mV and tens of mA from the averaged one, which is most of what a sweep
+# measures where Z_out is a fraction of a mΩ), the plant's one-period map averaged over
+# the rotor angle, and the tuned NMPC's gain averaged over the inputs the ripple makes it
+# visit.
+@pytest.mark.parametrize("controller", ["pi-mtpa", "nmpc-tuned"])
+def test_switching_model_sweep_matches_the_linearisation_of_the_switching_loop(case1, controller):
+    switching = case1.with_options(model="switching")
+    load = source(43.5)
+    model = linearise(ac_sweep.steady_state(switching, controller, load, 7000.0))
+    tones, measured = ac_sweep.impedance_sweep(
+        switching, controller, load, 7000.0, ac_sweep.SweepSettings()
+    )
+    band = tones <= 300.0
+    dB, deg = agreement(measured[band], output_impedance(model, tones[band]))
+    assert dB <= 1.0 and deg <= 5.0, (dB, deg)
+
+
 def test_loop_gain_prediction_matches_the_ac_sweep_with_the_load_on_the_bus(case1):
     load = BusLoad(power_W=62.25e3 - BLEEDER)
     model = linearise(ac_sweep.steady_state(case1, "nmpc", load, 7000.0))
-    settings = ac_sweep.SweepSettings(f_lo=1.0, f_hi=900.0, n=20, amplitude=0.01)
+    settings = ac_sweep.SweepSettings(
+        f_lo=1.0, f_hi=900.0, n=20, amplitude=ac_sweep.LOOP_GAIN_AMPLITUDE_V
+    )
     tones, measured = ac_sweep.loop_gain_sweep(case1, "nmpc", load, 7000.0, settings)
     assert tones[-1] < 1000.0  # the loop gain at the outer sampler: up to its Nyquist
     dB, deg = agreement(measured, loop_gain(model, tones))
@@ -79,18 +118,26 @@ def test_loop_gain_prediction_matches_the_ac_sweep_with_the_load_on_the_bus(case
     assert 50.0 < m.crossover_Hz < 500.0 and m.phase_margin_deg > 30.0
 
 
-def test_nmpc_gain_from_the_kkt_system_matches_finite_differences_of_its_step(case1):
-    """The issue's 1e-4 (relative to the largest entry). Central differences of the
-    controller's own step (its solver, tolerance 1e-6, warm-started) with steps of
-    0.05 V, 0.05 A, 1e-4 V·s, 0.1 A: their truncation error (the NLP's curvature) and
-    the solver's residual over the step are both below 1e-6 of the gains here."""
+# Steps of the finite differences (v_dc V, i_L A, e_int V·s, i_d*_-1 A, i_q*_-1 A).
+FD_STEPS = np.array([0.05, 0.05, 1e-4, 0.1, 0.1])
+
+
+@pytest.mark.parametrize("controller", ["nmpc", "nmpc-tuned"])
+def test_nmpc_gain_from_the_kkt_system_matches_finite_differences_of_its_step(case1, controller):
+    """The issue's 1e-4 (relative to the largest entry), at 43.5 kW. Differences of the
+    controller's own step (its solver, tolerance 1e-6, warm-started) with steps h of
+    0.05 V, 0.05 A, 1e-4 V·s, 0.1 A and 2h, combined as 2 D(2h) - D(h): the tuned NMPC's
+    kink lies a few µV beside the steady state the loop reaches (the solver's tolerance
+    leaves it there), which puts an error (K₋ - K₊) d / 2h into a central difference
+    (measured: 2.4e-4 at h, 1.2e-4 at 2h); the combination cancels it, and the NLP's
+    curvature and the solver's residual over the step are below 1e-5 of the gains."""
     load = source(43.5)
-    op = ac_sweep.steady_state(case1, "nmpc", load, 7000.0)
+    op = ac_sweep.steady_state(case1, controller, load, 7000.0)
     outer, v, i_L = op.board.outer, op.v_dc, load.current_A
-    kkt = nmpc_step_jacobian(outer, v, i_L, op.omega_r)
-    fd = outer_step_fd(outer, v, i_L, op.omega_r, np.array([0.05, 0.05, 1e-4, 0.1, 0.1]))
-    scale = np.max(np.abs(kkt[:2]))
-    assert np.max(np.abs(kkt[:2] - fd[:2])) <= 1e-4 * scale
+    kkt = nmpc_step_jacobian(outer, v, i_L, op.omega_r)[:2]
+    d1, d2 = (outer_step_fd(outer, v, i_L, op.omega_r, k * FD_STEPS)[:2] for k in (1.0, 2.0))
+    scale = np.max(np.abs(kkt))
+    assert np.max(np.abs(kkt - (2.0 * d2 - d1))) <= 1e-4 * scale
     assert kkt[0, 0] != 0.0 and kkt[1, 2] != 0.0  # v_dc and e_int do move the first input
 
 

@@ -34,6 +34,7 @@ from pmsg_nmpc.analysis.linearise import (
     OperatingPoint,
     current_loop_state,
     filter_derivative,
+    outer_state,
 )
 from pmsg_nmpc.control.board import StartState
 from pmsg_nmpc.errors import ParameterError
@@ -42,6 +43,7 @@ from pmsg_nmpc.plant.averaged import AveragedPlant, averaged_derivative
 from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, Load, LoadProfile
 from pmsg_nmpc.plant.rk4 import rk4
 from pmsg_nmpc.plant.sensors import Sensors
+from pmsg_nmpc.plant.switching import SwitchingPlant
 from pmsg_nmpc.sim.build import make_board, make_plant
 from pmsg_nmpc.sim.loop import Profile, simulate
 from pmsg_nmpc.sim.result import COLUMNS
@@ -107,6 +109,33 @@ class OuterProbe:
         self.seen.append(v)
         self.true.append(v_dc)
         return self.outer.step(v, i_L, omega_r)
+
+
+# Outer samples over which the tuned NMPC's gain on the switching plant is averaged
+# (``linearise.outer_linear``): 50 ms, many periods of the ripple's pattern at the outer
+# samples (its beat of the sixth harmonic of the electrical frequency against 2 kHz).
+RIPPLE_SAMPLES = 100
+# The switching loop starts from the averaged steady state and settles at its own
+# (mV and tens of mA away) within this time (s): five of the tuned NMPC's slowest
+# time constants; the visits are its last RIPPLE_SAMPLES outer samples.
+SWITCHING_SETTLE_S = 0.1
+
+
+class OuterRecorder:
+    """The board's outer controller, recording the inputs of each call: (v_dc, i_L, its
+    state before the step) in ``inputs``."""
+
+    def __init__(self, outer) -> None:
+        self.outer = outer
+        self.T_s = outer.T_s
+        self.inputs: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.outer.reset()
+
+    def step(self, v_dc: float, i_L: float, omega_r: float):
+        self.inputs.append(np.array([v_dc, i_L, *outer_state(self.outer)]))
+        return self.outer.step(v_dc, i_L, omega_r)
 
 
 class FilteredLoadPlant:
@@ -188,9 +217,11 @@ def steady_state(
     previous: OperatingPoint | None = None,
 ) -> OperatingPoint:
     """The closed loop's steady state with ``load``: the scenario's board run on the
-    averaged plant with the load's steady terminal current drawn as a constant current
-    (the same steady state, with or without a filter, and one that exists even where the
-    loop with the load would be unstable) for the simulator's pre-rolls and ``settle_s``;
+    averaged plant (the switching plant on the switching model, for at least
+    ``SWITCHING_SETTLE_S``, recording the outer controller's inputs) with the load's
+    steady terminal current drawn as a constant current (the same steady state, with or
+    without a filter, and one that exists even where the loop with the load would be
+    unstable) for the simulator's pre-rolls and ``settle_s``;
     the board as it ends, at the start of an outer sample, with the filter's steady state
     appended to the plant's.
 
@@ -198,7 +229,8 @@ def steady_state(
     point of a scan) the run continues from its state instead, its outer controller
     warm, for ``settle_s`` (no pre-roll)."""
     i0 = load.dc_current(scenario.plant_bus.v_ref)
-    plant = InjectingPlant(AveragedPlant(scenario.plant_machine, scenario.plant_bus))
+    model = settling_plant(scenario)
+    plant = InjectingPlant(model)
     start = None
     if previous is None:
         board = make_board(scenario, controller)
@@ -210,19 +242,39 @@ def steady_state(
         start = StartState(
             0.0, float(x0[0]), (float(x0[1]), float(x0[2])), d, board._i_ref, True, True
         )
-    simulate(
-        plant,
-        ideal_sensors(scenario),
-        board,
-        Profile(lambda t: speed_rpm, LoadProfile.constant(ConstantCurrentLoad(i0))),
-        _whole_periods(settle_s, board.T_s_outer),
-        start=start,
-    )
+    recorder = None
+    if isinstance(model, SwitchingPlant):  # the inputs the ripple makes it visit
+        settle_s = max(settle_s, SWITCHING_SETTLE_S)
+        recorder = OuterRecorder(board.outer)
+        board.outer = recorder  # type: ignore[assignment]
+    try:
+        simulate(
+            plant,
+            ideal_sensors(scenario),
+            board,
+            Profile(lambda t: speed_rpm, LoadProfile.constant(ConstantCurrentLoad(i0))),
+            _whole_periods(settle_s, board.T_s_outer),
+            start=start,
+        )
+    finally:
+        if recorder is not None:
+            board.outer = recorder.outer
+    visits = None if recorder is None else np.array(recorder.inputs[-RIPPLE_SAMPLES:])
     assert plant.x_last is not None
     x = plant.x_last
     x = np.concatenate([x, load.equilibrium(float(x[0]))])
     omega = scenario.plant_machine.omega_r(speed_rpm)
-    return OperatingPoint(x, board, omega, load, scenario.plant_machine, scenario.plant_bus)
+    m, bus = scenario.plant_machine, scenario.plant_bus
+    return OperatingPoint(x, board, omega, load, m, bus, model, visits)
+
+
+def settling_plant(scenario: Scenario) -> AveragedPlant | SwitchingPlant:
+    """The plant a steady state is found on: the switching plant on the switching model
+    (its loop settles at its own point), else the averaged plant."""
+    plant = make_plant(scenario)
+    if type(plant) is SwitchingPlant:  # not a saturated one: linearise does not know it
+        return plant
+    return AveragedPlant(scenario.plant_machine, scenario.plant_bus)
 
 
 # --- multisine sweeps ---
@@ -279,20 +331,46 @@ def fourier(signal: np.ndarray, tones: np.ndarray, T: float) -> np.ndarray:
     return basis @ (signal - signal.mean()) * (2.0 / signal.size)
 
 
+# Amplitudes per tone (raised below ``boost_below_Hz``). Small: on the switching model
+# the ripple at the outer samples (±2 mV at 43.5 kW) dithers the tuned NMPC across its
+# kink, and a sweep whose own signal there is larger meets another gain (measured at
+# 43.5 kW below 300 Hz: 1.37 dB off at 0.02 A a tone, 0.64 at 0.005, 0.14 at 0.002; the
+# loop gain 1.63 dB at 0.01 V, 0.12 at 0.001). On the averaged model the answer does not
+# change with them (its kinks sit at the point: the error is homogeneous in the signal).
+CURRENT_AMPLITUDE_A = 0.002
+LOOP_GAIN_AMPLITUDE_V = 0.001
+
+
 @dataclass(frozen=True)
 class SweepSettings:
     """A multisine sweep: tones from ``f_lo`` to ``f_hi`` (Hz), about ``n`` of them on the
     grid 1/``window_s``; ``amplitude`` per tone (A for a current injection, V for one at
-    the outer controller's input; raised below ``boost_below_Hz``, ``tone_amplitudes``),
-    ``settle_s`` (s) before the window."""
+    the outer controller's input, ``LOOP_GAIN_AMPLITUDE_V``; raised below
+    ``boost_below_Hz``, ``tone_amplitudes``), ``settle_s`` (s) before the window; the
+    tones below ``split_Hz`` are swept in a run of their own (``tone_groups``; 0: all in
+    one)."""
 
     f_lo: float = 1.0
     f_hi: float = 2000.0
     n: int = 40
     window_s: float = 1.0
     settle_s: float = 0.25
-    amplitude: float = 0.02
+    amplitude: float = CURRENT_AMPLITUDE_A
     boost_below_Hz: float = 20.0
+    split_Hz: float = 20.0
+
+
+def tone_groups(tones: np.ndarray, split_Hz: float) -> list[np.ndarray]:
+    """The tones swept together: those below ``split_Hz`` in one run, the rest in another
+    (one run if either is empty).
+
+    Apart because the outer controllers are not smooth at every steady state (the tuned
+    NMPC's kinks, the voltage limit): odd-order intermodulation of odd tones lands on odd
+    bins, and below a few Hz, where the integrators make the response smallest, the
+    products of the higher tones are a tenth of the tone's own response (measured: 7 µV
+    at 1 Hz against 71 µV, the tuned NMPC at 81 kW; docs/stability.md)."""
+    low = tones < split_Hz
+    return [g for g in (tones[low], tones[~low]) if g.size]
 
 
 def impedance_sweep(
@@ -301,12 +379,27 @@ def impedance_sweep(
     """Z_out (Ω) at the tones (Hz) measured on the simulation of the scenario's plant
     model (averaged or switching): a multisine current drawn at
     the bus terminals on top of the load's steady current (a constant current: the source
-    alone), Z_out = -V̂_dc / Î_terminal from the recorded v_dc and load current."""
+    alone), Z_out = -V̂_dc / Î_terminal from the recorded v_dc and load current; one run
+    per group of tones (``tone_groups``)."""
+    f_outer = 1.0 / scenario.nmpc.T_s
+    tones = sweep_tones(settings.f_lo, settings.f_hi, settings.n, 1 / settings.window_s, f_outer)
+    z = [
+        _impedance_run(scenario, controller, load, speed_rpm, settings, group)
+        for group in tone_groups(tones, settings.split_Hz)
+    ]
+    return tones, np.concatenate(z)
+
+
+def _impedance_run(
+    scenario: Scenario,
+    controller: str,
+    load: BusLoad,
+    speed_rpm: float,
+    settings: SweepSettings,
+    tones: np.ndarray,
+) -> np.ndarray:
     board = make_board(scenario, controller)
     T_s = board.T_s
-    tones = sweep_tones(
-        settings.f_lo, settings.f_hi, settings.n, 1 / settings.window_s, 1 / board.T_s_outer
-    )
     duration = _whole_periods(settings.settle_s + settings.window_s, board.T_s_outer)
     plant = InjectingPlant(make_plant(scenario))
     n_total = round(duration / T_s) + 10 * board.ratio + round(0.02 / T_s)
@@ -324,7 +417,7 @@ def impedance_sweep(
     data = result.data[-n_win:]
     V = fourier(data[:, _V], tones, T_s)
     current = fourier(data[:, _IL], tones, T_s)
-    return tones, -V / current
+    return -V / current
 
 
 def loop_gain_sweep(
@@ -332,11 +425,27 @@ def loop_gain_sweep(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The v_dc loop's gain at the tones (Hz, below the outer Nyquist frequency) measured
     on the simulation with the load on the bus: a multisine e added to the v_dc the outer
-    controller reads, T = -Ŷ/X̂ with y the true v_dc and x = y + e at the outer samples."""
-    board = make_board(scenario, controller)
-    f_outer = 1 / board.T_s_outer
+    controller reads, T = -Ŷ/X̂ with y the true v_dc and x = y + e at the outer samples;
+    one run per group of tones (``tone_groups``)."""
+    f_outer = 1.0 / scenario.nmpc.T_s
     f_hi = min(settings.f_hi, 0.5 * f_outer * 0.98)
     tones = sweep_tones(settings.f_lo, f_hi, settings.n, 1 / settings.window_s, f_outer)
+    gains = [
+        _loop_gain_run(scenario, controller, load, speed_rpm, settings, group)
+        for group in tone_groups(tones, settings.split_Hz)
+    ]
+    return tones, np.concatenate(gains)
+
+
+def _loop_gain_run(
+    scenario: Scenario,
+    controller: str,
+    load: BusLoad,
+    speed_rpm: float,
+    settings: SweepSettings,
+    tones: np.ndarray,
+) -> np.ndarray:
+    board = make_board(scenario, controller)
     duration = _whole_periods(settings.settle_s + settings.window_s, board.T_s_outer)
     n_calls = round((duration + 0.25) / board.T_s_outer) + 1000
     amplitudes = tone_amplitudes(tones, settings.amplitude, settings.boost_below_Hz)
@@ -355,7 +464,7 @@ def loop_gain_sweep(
     n_win = round(settings.window_s / board.T_s_outer)
     seen, true = np.array(probe.seen[-n_win:]), np.array(probe.true[-n_win:])
     Y, X = fourier(true, tones, board.T_s_outer), fourier(seen, tones, board.T_s_outer)
-    return tones, -Y / X
+    return -Y / X
 
 
 def _simulated_load(scenario: Scenario, load: BusLoad, plant=None):
@@ -406,6 +515,45 @@ def run_with_schedule(
     profile = LoadProfile(tuple((t, cast(Load, seg)) for t, seg in segments))
     result = simulate(
         plant, ideal_sensors(scenario), board, Profile(lambda t: speed_rpm, profile), duration
+    )
+    return result.data[:, [0, _V]]
+
+
+def run_from(
+    op: OperatingPoint,
+    scenario: Scenario,
+    schedule: list[tuple[float, BusLoad]],
+    duration: float,
+) -> np.ndarray:
+    """A time-domain run on the averaged plant from the steady state ``op`` (its board,
+    which carries on warm, and its plant state; the filter, if any, at its steady state)
+    with the loads of ``schedule`` (as ``run_with_schedule``), at the point's speed: the
+    recorded (t, v_dc) (s, V). It starts where the linearisation was taken, so a small
+    kick tests the small-signal answer itself (no climb from another load)."""
+    board, x0 = op.board, op.x
+    c = current_loop_state(board.current_loop)  # type: ignore[arg-type]
+    start = StartState(
+        0.0,
+        float(x0[0]),
+        (float(x0[1]), float(x0[2])),
+        (float(c[4]), float(c[5])),
+        board._i_ref,
+        True,
+        True,
+    )
+    first, plant = _simulated_load(scenario, schedule[0][1])
+    segments = [(0.0, first)]
+    for t, load in schedule[1:]:
+        segments.append((t, _simulated_load(scenario, load, plant)[0]))
+    profile = LoadProfile(tuple((t, cast(Load, seg)) for t, seg in segments))
+    speed = op.machine.speed_rpm(op.omega_r)
+    result = simulate(
+        plant,
+        ideal_sensors(scenario),
+        board,
+        Profile(lambda t: speed, profile),
+        duration,
+        start=start,
     )
     return result.data[:, [0, _V]]
 

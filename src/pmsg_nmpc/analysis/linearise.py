@@ -39,9 +39,10 @@ from pmsg_nmpc.control.current_loop import CurrentController
 from pmsg_nmpc.control.nmpc.controller import Nmpc
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.params import BusParams, MachineParams
-from pmsg_nmpc.plant.averaged import averaged_derivative
+from pmsg_nmpc.plant.averaged import AveragedPlant, averaged_derivative
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, LcInputFilter
 from pmsg_nmpc.plant.rk4 import rk4
+from pmsg_nmpc.plant.switching import SwitchingPlant
 
 # Relative step of the central differences (of max(|value|, 1)): the blocks are smooth
 # at an operating point inside the limits, their values O(1)–O(10³); the truncation
@@ -49,6 +50,12 @@ from pmsg_nmpc.plant.rk4 import rk4
 FD_STEP = 1e-5
 
 STATE_GROUPS = ("bus", "current loop", "integrator")
+
+# The switching plant's one-period map depends on the rotor angle (where the bridge's
+# pulses fall against the phase currents); the outer loop sees it over many periods, so
+# its Jacobian is the mean over this many angles of one electrical period (24 against
+# 48: Z_out the same to 0.002 dB and 0.01° from 1 Hz to 2 kHz, the PI at 43.5 and 81 kW).
+SWITCHING_ANGLES = 24
 
 
 # --- the load the bus carries, as the linearisation and the time-domain runs see it ---
@@ -148,7 +155,10 @@ def advance_with_load(
 class OperatingPoint:
     """A closed-loop steady state: the plant's state ``x`` at the start of an outer
     sample, the board there (its current loop and outer controller in the state they
-    reached), the electrical speed (rad/s) and the load."""
+    reached), the electrical speed (rad/s) and the load; ``plant`` the plant model the
+    loop settled on (None: the averaged plant of ``machine`` and ``bus``); ``visits`` the
+    outer controller's inputs over the last outer samples of a run on the switching plant
+    (rows v_dc, i_L, its state; ``outer_linear``)."""
 
     x: np.ndarray
     board: DriveController
@@ -156,6 +166,8 @@ class OperatingPoint:
     load: BusLoad
     machine: MachineParams
     bus: BusParams
+    plant: AveragedPlant | SwitchingPlant | None = None
+    visits: np.ndarray | None = None
 
     @property
     def v_dc(self) -> float:
@@ -250,12 +262,27 @@ def outer_step_fd(
 
 
 def outer_linear(
-    outer: object, v_dc: float, i_L: float, omega_r: float, nmpc_side: str = "mean"
+    outer: object,
+    v_dc: float,
+    i_L: float,
+    omega_r: float,
+    nmpc_side: str = "mean",
+    visits: np.ndarray | None = None,
 ) -> OuterLinear:
     """The outer controller's local feedback at (v_dc, i_L, its state): the NMPC's from
-    the KKT sensitivity of its first move (``nmpc_sensitivity``), a PI's from its step."""
+    the KKT sensitivity of its first move (``nmpc_sensitivity``), a PI's from its step.
+
+    ``visits`` (rows v_dc, i_L, outer state: the inputs the controller read in a settled
+    run on the switching plant) gives, for an NMPC with a kink at its steady state (the
+    tuned one's low-point penalty), the mean of its local gains at those inputs: the
+    switching ripple at the outer samples (±2 mV at 43.5 kW, ±5 mV at 81 kW) moves it
+    across the kink every few samples, a dither far larger than a sweep's tones, so the
+    gain a small signal meets is the average of the branches it visits (docs/stability.md)."""
     if isinstance(outer, Nmpc):
-        J = nmpc_step_jacobian(outer, v_dc, i_L, omega_r, side=nmpc_side)
+        if visits is not None and outer.params.current_lag > 0:
+            J = _visited_nmpc_gain(outer, visits, omega_r)
+        else:
+            J = nmpc_step_jacobian(outer, v_dc, i_L, omega_r, side=nmpc_side)
         names: tuple[str, ...] = ("e_int", "i_d_ref_prev", "i_q_ref_prev")
     elif isinstance(outer, PiBaseline):
         J = outer_step_fd(outer, v_dc, i_L, omega_r)
@@ -265,7 +292,26 @@ def outer_linear(
     return OuterLinear(J[:, 0], J[:, 1], J[:, 2:], names)
 
 
+def _visited_nmpc_gain(controller: Nmpc, visits: np.ndarray, omega_r: float) -> np.ndarray:
+    """The mean of the NMPC's step Jacobian (its KKT sensitivity at each point) over the
+    visited inputs (rows v_dc, i_L, e_int, i_d*_-1, i_q*_-1); the state restored."""
+    saved = outer_state(controller)
+    try:
+        gains = []
+        for row in np.asarray(visits, dtype=float):
+            set_outer_state(controller, row[2:])
+            gains.append(
+                nmpc_step_jacobian(controller, float(row[0]), float(row[1]), omega_r, side="point")
+            )
+        return np.mean(gains, axis=0)
+    finally:
+        set_outer_state(controller, saved)
+
+
 # --- the NMPC's sensitivity from its KKT system ---
+
+# A row or bound is active where its multiplier exceeds this share of the largest.
+ACTIVE_SHARE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -306,8 +352,8 @@ def nmpc_sensitivity(controller: Nmpc, p: tuple[float, ...]) -> NmpcSensitivity:
     H, Hp, G, Gp = (np.asarray(m) for m in kkt(w, list(p), lam_g))
     scale = max(float(np.max(np.abs(lam_g), initial=0.0)), float(np.max(np.abs(lam_w))), 1.0)
     equality = pb.lbg == pb.ubg
-    active_g = equality | (np.abs(lam_g) > 1e-6 * scale)
-    active_w = np.abs(lam_w) > 1e-6 * scale
+    active_g = equality | (np.abs(lam_g) > ACTIVE_SHARE * scale)
+    active_w = np.abs(lam_w) > ACTIVE_SHARE * scale
     E = np.eye(pb.n_w)[active_w]
     A = np.vstack([G[active_g], E])
     Ap = np.vstack([Gp[active_g], np.zeros((E.shape[0], len(p)))])
@@ -479,7 +525,7 @@ class ClosedLoopModel:
 def linearise(op: OperatingPoint, nmpc_side: str = "mean") -> ClosedLoopModel:
     """The closed loop linearised at ``op`` (module docstring); ``nmpc_side`` chooses the
     NMPC's gain where its NLP has a kink (``nmpc_step_jacobian``)."""
-    board, load, m, bus, omega = op.board, op.load, op.machine, op.bus, op.omega_r
+    board, load, m, omega = op.board, op.load, op.machine, op.omega_r
     if board.load_observer is not None or board.load_feedforward is not None:
         raise ParameterError(
             "the stability analysis linearises a board with a measured load current "
@@ -501,14 +547,11 @@ def linearise(op: OperatingPoint, nmpc_side: str = "mean") -> ClosedLoopModel:
     v0 = float(x0[0])
     i_L0 = load.terminal_current(x0)
     # Blocks
-    outer = outer_linear(board.outer, v0, i_L0, omega, nmpc_side)
+    outer = outer_linear(board.outer, v0, i_L0, omega, nmpc_side, op.visits)
     set_outer_state(board.outer, o0)
     Jc = current_loop_jacobian(cl, omega, c0, x0, r0)
 
-    def plant(u: np.ndarray) -> np.ndarray:
-        return advance_with_load(
-            u[:n_x], (u[n_x], u[n_x + 1]), omega, load, u[n_x + 2], T_s, m, bus
-        )
+    plant = _plant_map(op, T_s)
 
     Jp = _central(plant, np.concatenate([x0, c0[4:6], [0.0]]))  # n_x × (n_x + 3)
 
@@ -594,6 +637,44 @@ def linearise(op: OperatingPoint, nmpc_side: str = "mean") -> ClosedLoopModel:
     names = tuple(nm for nm, k in zip(names, keep, strict=True) if k)
     groups = tuple(g for g, k in zip(groups, keep, strict=True) if k)
     return ClosedLoopModel(A, B, names, groups, T_s, board.T_s_outer, point)
+
+
+def _plant_map(op: OperatingPoint, T_s: float) -> Callable[[np.ndarray], np.ndarray]:
+    """The plant over one inner interval as a function of u = (x, held duty, i_inj): the
+    averaged plant's RK4 (``advance_with_load``), or the switching plant's one carrier
+    period averaged over ``SWITCHING_ANGLES`` rotor angles (its own steady state differs
+    from the averaged one, and where the integrators make Z_out a fraction of a mΩ that
+    difference is most of what a sweep on it measures: docs/stability.md)."""
+    load, n_x = op.load, op.x.size
+    if op.plant is None or isinstance(op.plant, AveragedPlant):
+
+        def averaged(u: np.ndarray) -> np.ndarray:
+            d = (float(u[n_x]), float(u[n_x + 1]))
+            return advance_with_load(
+                u[:n_x], d, op.omega_r, load, u[n_x + 2], T_s, op.machine, op.bus
+            )
+
+        return averaged
+    if type(op.plant) is not SwitchingPlant or load.input_filter is not None:
+        raise ParameterError(
+            "the stability analysis linearises the averaged plant, or the switching plant "
+            "(without saturation) with the load at the bus terminals"
+        )
+    sw = op.plant
+    angles = 2.0 * math.pi * np.arange(SWITCHING_ANGLES) / SWITCHING_ANGLES
+
+    def switching(u: np.ndarray) -> np.ndarray:
+        d = (float(u[n_x]), float(u[n_x + 1]))
+        i_inj = float(u[n_x + 2])
+
+        def current(v: float) -> float:
+            return load.terminal_current(np.array([v]), i_inj)
+
+        x = np.asarray(u[:n_x], dtype=float)
+        ends = [sw.advance(x, d, th, op.omega_r, current, T_s) for th in angles]
+        return np.mean(np.asarray(ends, dtype=float), axis=0)
+
+    return switching
 
 
 def _moving_states(A: np.ndarray, B: np.ndarray) -> np.ndarray:

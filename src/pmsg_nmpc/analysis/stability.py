@@ -320,7 +320,7 @@ def analyse_level(
         tones, z_meas = ac_sweep.impedance_sweep(
             scenario, controller, source_load, level.speed_rpm, settings
         )
-        lg_settings = replace(settings, amplitude=0.01)
+        lg_settings = replace(settings, amplitude=ac_sweep.LOOP_GAIN_AMPLITUDE_V)
         lg_tones, t_meas = ac_sweep.loop_gain_sweep(
             scenario, controller, level.load, level.speed_rpm, lg_settings
         )
