@@ -35,6 +35,7 @@ from pmsg_nmpc.plant.sensors import Sensors
 
 _d, _i, _p = ctypes.c_double, ctypes.c_int, ctypes.c_void_p
 _CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_long)
+MAX_GENERATORS = 64  # grid_chunk's scratch arrays
 
 
 class _Chan(ctypes.Structure):
@@ -87,7 +88,7 @@ def _loop(board: DriveController) -> CurrentController:
 
 def eligible(boards: list[Any], sensors: list[Sensors], lib: Any) -> bool:
     """Whether ``grid_chunk`` can step these boards and sensors (see the module)."""
-    if lib is None:
+    if lib is None or len(boards) > MAX_GENERATORS:
         return False
     for board, s in zip(boards, sensors, strict=True):
         if type(board) is not DriveController:

@@ -244,7 +244,7 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
     double m_v[64], m_i[64], y_new[64][3], u_new[64][3], i_out_g[64], i_filt_new[64];
     double v_seen_g[64], i_seen_g[64];
     int uv_new[64], ib_new[64];
-    if (G > 64) return k0;
+    if (G > 64) return k0; /* coupler.py MAX_GENERATORS: a larger grid runs in Python */
     for (long k = k0; k < k1; k++) {
         double t = (double)k * c->T_s;
         if (k >= 0 && t + 0.5 * c->T_s >= c->next_change) return k;
