@@ -345,11 +345,12 @@ def simulate_grid(
             "rating": [g.rating for g in gens],
         }  # fmt: skip
     n_compiled = 0
+    k_python = -n_pre  # a sample the C handed back (the first is this loop's)
     k = -n_pre - 1
     while k + 1 < n_run:
         k += 1
         # the samples in C, up to the first that needs this loop (the first is its)
-        if fast is not None and k > -n_pre:
+        if fast is not None and k != k_python:
             k_end = n_run
             fast.set_batteries(bp)  # an event may have stopped one
             shared.update(
@@ -365,9 +366,9 @@ def simulate_grid(
                 for j in range(max(k, 0), k_stop):
                     if j % report_every == 0:
                         progress(j / n_run)
-            if k_stop > k:
-                k = k_stop - 1
-                continue
+            if k_stop == n_run:
+                break
+            k = k_python = k_stop  # this sample in the loop below
         t = k * T_s
         for g in range(G):
             if k % ratios[g] == 0:
