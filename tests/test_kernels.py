@@ -3,6 +3,10 @@ controller steps."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -194,3 +198,21 @@ def test_csv_writer_refuses_ragged_columns(tmp_path):
 
     with pytest.raises(ValueError, match="equal length"):
         write_csv(tmp_path / "x.csv", {"a": np.zeros(3), "b": np.zeros(2)})
+
+
+def test_the_c_declarations_are_parsed_once_per_machine(tmp_path):
+    """The first process with an empty cache writes the parsed declarations as a module;
+    a later one loads the kernels without cffi's C parser (≈ 25 ms of CPU a process)."""
+    probe = (
+        "import sys; import pmsg_nmpc.native.kernels as k; lib = k.library(); "
+        "out = k.ffi().new('long[4]'); lib.pmsg_current_law_layout(out); "
+        "print(tuple(out) == k._LAYOUT, 'pycparser' in sys.modules)"
+    )
+    env = {**os.environ, "PMSG_NMPC_CACHE": str(tmp_path)}
+    runs = [
+        subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True)
+        for _ in range(2)
+    ]
+    assert [r.stdout.split() for r in runs] == [["True", "True"], ["True", "False"]], runs
+    assert all(r.stderr == "" for r in runs), [r.stderr for r in runs]
+    assert len(list(tmp_path.glob("pmsg_nmpc_kernels_ffi_*.py"))) == 1

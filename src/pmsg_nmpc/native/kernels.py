@@ -29,6 +29,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import importlib.util
 import logging
 import os
 import shutil
@@ -132,12 +133,42 @@ long pmsg_format_columns(const double *const *cols, const long *strides, int nco
 def ffi() -> Any:
     """The cffi interface of kernels.c. cffi, not ctypes: its calls cost ≈ 0.3 µs against
     ctypes' ≈ 0.7–1.1 µs (measured with eight and ten arguments), and these are called
-    every 25 µs. Imported on first use (declaring the functions parses C: a few ms)."""
+    every 25 µs. The declarations are parsed once per machine (cffi's out-of-line ABI
+    mode: the parser costs ≈ 25 ms of CPU, a process would pay it on every run) into a
+    small Python module in the cache folder, keyed on them and on cffi's version; a
+    process imports that module (≈ 1 ms)."""
+    import _cffi_backend
+
+    text = _DECLARATIONS + _cffi_backend.__version__
+    name = "pmsg_nmpc_kernels_ffi_" + hashlib.sha256(text.encode()).hexdigest()[:16]
+    directory = cache_dir()
+    target = directory / f"{name}.py"
+    if not target.exists():
+        directory.mkdir(parents=True, exist_ok=True)
+        with build_lock(directory):
+            if not target.exists():
+                _emit_ffi_module(name, target)
+    spec = importlib.util.spec_from_file_location(name, target)
+    assert spec is not None and spec.loader is not None  # a .py file always has both
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.ffi
+
+
+def _emit_ffi_module(name: str, target: Path) -> None:
     import cffi
 
-    interface = cffi.FFI()
-    interface.cdef(_DECLARATIONS)
-    return interface
+    builder = cffi.FFI()
+    builder.set_source(name, None, compiler_verbose=0)  # no "generating ..." on stdout
+    builder.cdef(_DECLARATIONS)
+    fd, tmp = tempfile.mkstemp(prefix=".ffi-", suffix=".py", dir=target.parent)
+    os.close(fd)
+    try:
+        builder.emit_python_code(tmp)
+        os.replace(tmp, target)  # atomic: readers see no module or a whole one
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def kernel_load(load_current: Callable[[float], float]) -> tuple[int, float, float] | None:
