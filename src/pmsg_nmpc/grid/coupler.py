@@ -76,6 +76,16 @@ class _Coupler(ctypes.Structure):
     ]  # fmt: skip
 
 
+def _check_layout(lib: Any) -> None:
+    """RuntimeError unless the ctypes mirror is the C's layout (``grid_coupler_layout``)."""
+    out = (ctypes.c_long * 4)()
+    lib.grid_coupler_layout(out)
+    mirror = (ctypes.sizeof(_Coupler), _Coupler.ret_eint.offset, ctypes.sizeof(_Gen),
+              _Gen.ch_u.offset)  # fmt: skip
+    if tuple(out) != mirror:
+        raise RuntimeError(f"grid/coupler.py's structs {mirror} are not network.c's {tuple(out)}")
+
+
 def _address(a: np.ndarray) -> int:
     assert a.flags.c_contiguous
     return a.ctypes.data
@@ -117,6 +127,7 @@ class CompiledSamples:
         of one at least) as the Python loop does; True where one trips on underspeed.
         ``stats``: each generator's outer steps' stats, appended to."""
         self.lib, self.net = net._lib, net
+        _check_layout(self.lib)
         self.boards, self.sensors = boards, sensors
         G = net.G
         self._speed, self._stats = speed, stats

@@ -460,3 +460,12 @@ int grid_reduced_step(const double *p, double *v, double i_d, double i_q, double
     *v = x;
     return 0;
 }
+
+/* The C layout of the coupler's structs, for grid/coupler.py to check its ctypes mirror
+ * against: sizeof coupler_t, offsetof its ret_eint, sizeof gen_t, offsetof its ch_u. */
+void grid_coupler_layout(long *out) {
+    out[0] = (long)sizeof(coupler_t);
+    out[1] = (long)offsetof(coupler_t, ret_eint);
+    out[2] = (long)sizeof(gen_t);
+    out[3] = (long)offsetof(gen_t, ch_u);
+}
