@@ -116,10 +116,12 @@ def _applicable(u, p) -> bool:
 @pytest.mark.parametrize("tuned", [False, True], ids=["paper", "tuned"])
 @pytest.mark.parametrize("case", CASES, ids=["case1", "case2"])
 def test_real_time_iteration_stays_close_to_the_converged_loop(case, tuned):
-    # Each backend drives its own closed loop (reduced model, the load step at 10 ms).
-    # Measured: the dips 0.1-0.8 V apart, the references at most 7 A apart (the first
-    # steps after the load step, while the iteration catches up) and 0.06 A apart over
-    # the last 10 ms. The bounds are those with a margin: 1 V, 10 A, 0.1 A.
+    # Each backend drives its own closed loop (reduced model, both cold at t = 0, the
+    # load step at 10 ms). From the load step on, measured: the dips 0.1-0.4 V apart, the
+    # references at most 6.8 A apart (the first steps after the step, while the
+    # iteration catches up) and 0.04 A apart over the last 10 ms. The bounds are those
+    # with a margin: 1 V, 10 A, 0.1 A. (The cold start itself differs more: the real-time
+    # iteration starts from its own guess, codegen from the static optimum.)
     params = NmpcParams()
     if tuned:
         params = replace(params, current_lag=66.6e-6, **TUNED)
@@ -132,9 +134,10 @@ def test_real_time_iteration_stays_close_to_the_converged_loop(case, tuned):
         runs[backend] = run_reduced_loop(nmpc, MACHINE, BUS, speed, load, 80 * params.T_s)
     ref, rti = runs["codegen"], runs["embedded"]
     assert all(s.applied == "solution" and s.iterations == 1 for s in rti.stats)
-    assert abs(ref.v_dc.min() - rti.v_dc.min()) < 1.0
+    step = 20
+    assert abs(ref.v_dc[step:].min() - rti.v_dc[step:].min()) < 1.0
     du = np.maximum(np.abs(ref.i_d_ref - rti.i_d_ref), np.abs(ref.i_q_ref - rti.i_q_ref))
-    assert du.max() < 10.0 and du[-20:].max() < 0.1
+    assert du[step:].max() < 10.0 and du[-20:].max() < 0.1
     omega = MACHINE.omega_r(speed)
     for k in range(len(rti.t)):
         p = (rti.v_dc[k], 0.0, 0.0, omega, 1.0)

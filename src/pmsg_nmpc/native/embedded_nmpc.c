@@ -113,10 +113,23 @@ static int inside(const enmpc_params_t* q, const enmpc_real* p, enmpc_real v,
   return need <= reach * reach * (ER(1.0) + tol);
 }
 
-/* enmpc_limit at the bus voltage v. */
+/* The largest t in [0, 1] with a t^2 + b t + c <= 0 on [0, t], for a >= 0 and c <= 0
+ * (t = 0 inside, or on the boundary): 1, or the larger root (in the form without
+ * cancellation). */
+static enmpc_real reach_of(enmpc_real a, enmpc_real b, enmpc_real c) {
+  const enmpc_real root = ENMPC_SQRT(b * b - ER(4.0) * a * c);
+  if (a + b + c <= ER(0.0)) return ER(1.0);
+  if (b >= ER(0.0)) return b + root > ER(0.0) ? ER(-2.0) * c / (b + root) : ER(0.0);
+  return (root - b) / (ER(2.0) * a); /* a > 0 here: a + b + c > 0 with b < 0, c <= 0 */
+}
+
+/* enmpc_limit at the bus voltage v: the segment's point on the nearer boundary, from the
+ * two quadratics in the segment's parameter (a smooth function of u and the parameters,
+ * unlike a bisection, whose last halving a rounding-level change of them can flip). */
 static int pull(const enmpc_params_t* q, const enmpc_real* p, enmpc_real v, enmpc_real u[2]) {
-  enmpc_real anchor[2], point[2], lo = ER(0.0), hi = ER(1.0), cancel = q->lambda_m / q->L_d;
-  int n;
+  const enmpc_real cancel = q->lambda_m / q->L_d, kw = p[4] * p[3];
+  const enmpc_real reach = (ER(1.0) - q->margin) * ER(0.5) * v;
+  enmpc_real anchor[2], d[2], f0, t, te;
   anchor[0] = -(cancel < q->i_peak ? cancel : q->i_peak);
   anchor[1] = ER(0.0);
   if (inside(q, p, v, u, ER(0.0)) && finite(u[0] + u[1])) return 1;
@@ -125,17 +138,20 @@ static int pull(const enmpc_params_t* q, const enmpc_real* p, enmpc_real v, enmp
     u[1] = anchor[1];
     return inside(q, p, v, anchor, ER(0.0));
   }
-  for (n = 0; n < 40; ++n) {
-    enmpc_real mid = ER(0.5) * (lo + hi);
-    point[0] = anchor[0] + mid * (u[0] - anchor[0]);
-    point[1] = anchor[1] + mid * (u[1] - anchor[1]);
-    if (inside(q, p, v, point, ER(0.0)))
-      lo = mid;
-    else
-      hi = mid;
-  }
-  u[0] = anchor[0] + lo * (u[0] - anchor[0]);
-  u[1] = anchor[1] + lo * (u[1] - anchor[1]);
+  d[0] = u[0] - anchor[0];
+  d[1] = u[1] - anchor[1];
+  /* circle: |anchor + t d|^2 = I_peak^2 */
+  t = reach_of(d[0] * d[0] + d[1] * d[1], ER(2.0) * anchor[0] * d[0],
+               anchor[0] * anchor[0] - q->i_peak * q->i_peak);
+  /* ellipse: (kappa omega)^2 (L_q^2 (t d_q)^2 + (f0 + L_d t d_d)^2) = reach^2 */
+  f0 = q->L_d * anchor[0] + q->lambda_m;
+  te = reach_of(kw * kw * (q->L_q * q->L_q * d[1] * d[1] + q->L_d * q->L_d * d[0] * d[0]),
+                ER(2.0) * kw * kw * q->L_d * d[0] * f0, kw * kw * f0 * f0 - reach * reach);
+  if (te < t) t = te;
+  /* a hair inside, so that the rounding of the point stays within the limits */
+  t *= ER(1.0) - ER(16.0) * ENMPC_EPS;
+  u[0] = anchor[0] + t * d[0];
+  u[1] = anchor[1] + t * d[1];
   return 1;
 }
 
@@ -403,7 +419,7 @@ static enmpc_real evaluate(const enmpc_params_t* q, const enmpc_real* p, enmpc_w
     /* each stage's input pulled into the circle and the ellipse at its predicted bus
      * voltage where the step left it outside (the step meets the linearised rows, the
      * rows themselves only to second order): every input of the plan is within them */
-    if (!inside(q, p, v, w->z + 2 * k, ER(1e-9))) {
+    if (!inside(q, p, v, w->z + 2 * k, ER(0.0))) {
       (void)pull(q, p, v, w->z + 2 * k);
       if (k == 0) *limited = 1;
     }
@@ -734,6 +750,30 @@ static int event(const enmpc_params_t* q, const enmpc_real* p, const enmpc_work_
            dv * dv <= e * e * p[0] * p[0]);
 }
 
+/* A start without multipliers is a cold start. The real-time iteration carries its
+ * start's error into the next calls, so it starts every cold start from one guess of
+ * its own, whatever the caller's: at every stage the currents of the demanded power on
+ * the i_d = 0 axis, i_q = -(v_dc i_L + v_dc^2/R) / (1.5 omega lambda_m) clipped to I_peak,
+ * slacks 0 (the exported controller's guess; the Python controller's static optimum
+ * would otherwise leave the two runs apart after every restart). Without a usable
+ * measurement the caller's guess stays. */
+static void cold_start(const enmpc_params_t* q, const enmpc_real* p, const enmpc_real* lam_w0,
+                       const enmpc_real* lam_g0, enmpc_work_t* w) {
+  enmpc_real i_q;
+  int i, k;
+  for (i = 0; i < ENMPC_NW; ++i)
+    if (lam_w0[i] != ER(0.0) || lam_g0[i] != ER(0.0)) return;
+  if (!(p[3] > ER(0.0) && p[0] > ER(0.0) && finite(p[2]))) return;
+  i_q = -(p[0] * p[2] + p[0] * p[0] / q->R_bus) / (ER(1.5) * p[3] * q->lambda_m);
+  if (i_q > q->i_peak) i_q = q->i_peak;
+  if (i_q < -q->i_peak) i_q = -q->i_peak;
+  for (k = 0; k < N_; ++k) {
+    w->z[2 * k] = ER(0.0);
+    w->z[2 * k + 1] = i_q;
+    w->z[NU_ + k] = ER(0.0);
+  }
+}
+
 /* ---- the SQP ---- */
 
 int enmpc_solve(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP], const enmpc_real* w0,
@@ -762,6 +802,7 @@ int enmpc_solve(const enmpc_params_t* q, const enmpc_real p[ENMPC_NP], const enm
     w->mu[2 * N_ + k] = lam_g0[5 * k + 4] > ER(0.0) ? lam_g0[5 * k + 4] : ER(0.0);
     w->mu[3 * N_ + k] = mu_s > ER(0.0) ? mu_s : ER(0.0);
   }
+  if (q->rti) cold_start(q, p, lam_w0, lam_g0, w);
   for (i = 0; i < ENMPC_NP; ++i)
     if (!finite(p[i])) status = ENMPC_NOT_FINITE;
   for (i = 0; i < NZ_; ++i)

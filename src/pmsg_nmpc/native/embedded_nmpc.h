@@ -114,8 +114,9 @@ int enmpc_applicable(const enmpc_params_t* prm, const enmpc_real p[ENMPC_NP],
 
 /* u pulled back, along the segment to a point inside both limits (on the d axis: the
  * current that cancels the magnet's flux, within the circle), to the last point within
- * them (bisection, 40 halvings); returns 0 if no point of the d axis is inside (then u
- * is the d-axis point), 1 otherwise. */
+ * them (the nearer root of the circle's and the ellipse's quadratic along the segment);
+ * returns 0 if no point of the d axis is inside (then u is the d-axis point), 1
+ * otherwise. */
 int enmpc_limit(const enmpc_params_t* prm, const enmpc_real p[ENMPC_NP], enmpc_real u[2]);
 
 /* sizeof(enmpc_params_t), sizeof(enmpc_work_t), sizeof(enmpc_real), ENMPC_N: for a binding
