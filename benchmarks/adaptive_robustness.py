@@ -1,7 +1,7 @@
 """The adaptive tuned NMPC against the best real-time PI on plants that are not the model.
 
     python benchmarks/adaptive_robustness.py [--cases case1,case2] [--model averaged]
-        [--json FILE]
+        [--load-unmeasured] [--sensors-from SCENARIO] [--json FILE]
 
 Both paper cases (averaged model by default), every controller designed from Table I, on
 each plant:
@@ -20,13 +20,17 @@ with and without the current loop's integral action (the one that holds the bus 
 settles its events sooner in total: the PI has no adaptation of its own, so "with or
 without adaptation" is these two); ``tuned`` is the fixed ``nmpc-tuned`` as shipped, for
 reference. Per event: the largest deviation from v_ref (the dip, or the overshoot of a
-load decrease) and the ±1 % settling time; per run: max |i|/I_peak, the largest |v_dc -
-v_ref| at the end of a level, and for the adaptive run the largest error of its learnt
-flux (ψ_d, ψ_q at the last operating point) against the plant's.
+load decrease) and the ±1 % settling time; per run: max |i|/I_peak, the largest
+|mean v_dc - v_ref| over the last 1 ms of a level, and for the adaptive run the largest
+error of its learnt flux (ψ_d, ψ_q at the last operating point) against the plant's.
 
 "wins" means: on every event a smaller dip and a faster settling than the PI, |i| ≤ 1.05
 I_peak, the bus inside [v_min, v_max] and every level ending within 0.05 V of v_ref.
-Runs are sequential (one process); the wall time is printed, not the point.
+With ``--load-unmeasured`` every controller runs without a load-current sensor (the load
+observer and its feed-forward, docs/load_observer.md); ``--sensors-from`` takes the
+``[sensors]`` of a shipped scenario (``faults/sensor_noise_12bit``: 12-bit ADCs, 0.5 A /
+0.5 V of noise). Runs are sequential (one process); the wall time is printed, not the
+point.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ import json
 import math
 import time
 
+import numpy as np
+
 from pmsg_nmpc.plant.saturation import SaturationParams, fluxes
 from pmsg_nmpc.plant.temperature import magnet_flux
 from pmsg_nmpc.sim.build import make_board, run_with
@@ -45,6 +51,7 @@ from pmsg_nmpc.sim.scenario import Scenario, load_scenario
 
 SINGLE = ("L_d", "L_q", "lambda_m", "r_s", "C")
 PAIRS = (("L_q", "lambda_m"), ("L_d", "lambda_m"))
+END_WINDOW_S = 1e-3  # a level's end: its last two outer periods
 
 
 def plants() -> list[tuple[str, tuple, tuple, SaturationParams | None]]:
@@ -87,7 +94,7 @@ def run(sc: Scenario, controller: str) -> dict:
         "dip_V": [e["v_dc_dev_max_V"] for e in m["events"]],
         "settle_ms": [e["settling_time_ms"] for e in m["events"]],
         "i_max_pu": m["i_abs_max_A"] / sc.machine.i_peak,
-        "end_error_V": max(abs(lv["v_dc_end_V"] - bus.v_ref) for lv in m["levels"]),
+        "end_error_V": end_error(result, m["levels"], bus.v_ref),
         "v_range_V": (m["v_dc_min_V"], m["v_dc_max_V"]),
         "inside": bus.v_min <= m["v_dc_min_V"] and m["v_dc_max_V"] <= bus.v_max,
         "held": bool(m["regulation"]["held"]) and not m["trips"],
@@ -103,6 +110,18 @@ def run(sc: Scenario, controller: str) -> dict:
         est = adaptation.estimator.psi
         row["flux_error_pct"] = 100 * max(abs(est[k] / psi[k] - 1.0) for k in range(2))
     return row
+
+
+def end_error(result, levels: list[dict], v_ref: float) -> float:
+    """The largest |mean v_dc - v_ref| (V) over the last ``END_WINDOW_S`` of a level:
+    the true bus voltage, averaged so that sensor noise (which moves the bus by ≈ 0.4 V
+    rms with 12-bit sensors) does not decide it, a sample does not either."""
+    t, v = np.asarray(result["t"]), np.asarray(result["v_dc"])
+    worst = 0.0
+    for lv in levels:
+        window = (t > lv["t_end_s"] - END_WINDOW_S) & (t <= lv["t_end_s"])
+        worst = max(worst, abs(float(np.mean(v[window])) - v_ref))
+    return worst
 
 
 def _total_settle(row: dict) -> float:
@@ -129,8 +148,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="case1,case2")
     ap.add_argument("--model", default="averaged")
+    ap.add_argument("--load-unmeasured", action="store_true", help="the load observer")
+    ap.add_argument("--sensors-from", default=None, help="a scenario whose [sensors] to use")
     ap.add_argument("--json", default=None, help="write every row to this file")
     args = ap.parse_args()
+    sensors = load_scenario(args.sensors_from).sensors if args.sensors_from else None
     t0 = time.perf_counter()
     rows = []
     print(
@@ -141,6 +163,10 @@ def main() -> None:
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for case in args.cases.split(","):
         base = load_scenario(case).with_options(model=args.model)
+        if args.load_unmeasured:
+            base = dataclasses.replace(base, load_measured=False)
+        if sensors is not None:
+            base = dataclasses.replace(base, sensors=sensors)
         for label, machine, bus, saturation in plants():
             adaptive = run(variant(base, machine, bus, saturation, True, True), "nmpc-tuned")
             tuned = run(variant(base, machine, bus, saturation, False, False), "nmpc-tuned")
