@@ -63,7 +63,7 @@ class _Coupler(ctypes.Structure):
     _fields_ = [
         *((n, _i) for n in ("G", "N", "Cc", "B", "Lj", "n_pre", "record_every", "use_offset",
                             "coordinated", "restoration", "left_any", "pilot", "substeps",
-                            "size", "error")),
+                            "size", "error", "speed_varying")),
         *((n, _d) for n in ("T_s", "v_ref", "v_min", "v_max", "v_low", "v_high", "a_droop",
                             "rate", "limit", "delta", "departed", "next_change", "next_event",
                             "sqrt3_2", "tau")),

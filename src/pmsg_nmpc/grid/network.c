@@ -131,8 +131,8 @@ void grid_advance(const int *lay, const int *idx, const double *par, const int *
  * board's sample (protection, the current law of native/current_law.h, the PWM's shadow
  * register; no load observer, feed-forward or voltage scale), the batteries' law, the
  * restoration, the records and the network's step. The operations are simulate.py's, in
- * its order. At an outer sample two Python callbacks do the rest: `speed` samples every
- * generator's speed profile (before anything else of the sample), `outer` steps the
+ * its order. At an outer sample two Python callbacks do the rest: `speed` samples the
+ * varying speed profiles (before anything else of the sample), `outer` steps the
  * outer controllers of the boards whose outer sample it is, with the measurements in
  * out_v, out_i, out_om (flags in out_on), their references and integral state back in
  * ret_iref, ret_eint. It stops at the first sample that needs the Python loop (a load
@@ -173,7 +173,7 @@ typedef int (*callback_t)(long k);
 
 typedef struct {
     int G, N, Cc, B, Lj, n_pre, record_every, use_offset, coordinated, restoration;
-    int left_any, pilot, substeps, size, error;
+    int left_any, pilot, substeps, size, error, speed_varying;
     double T_s, v_ref, v_min, v_max, v_low, v_high, a_droop, rate, limit, delta, departed;
     double next_change, next_event, sqrt3_2, tau;
     const int *lay, *idx;
@@ -254,7 +254,7 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
             c->out_on[g] = k % c->ratio[g] == 0;
             any_outer = any_outer || c->out_on[g];
         }
-        if (any_outer) {
+        if (any_outer && c->speed_varying) {
             int rc = c->speed(k); /* 1: an underspeed trip, -1: it failed */
             if (rc < 0) c->error = 1;
             if (rc != 0) return k;

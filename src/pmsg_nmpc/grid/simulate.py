@@ -311,11 +311,14 @@ def simulate_grid(
     cable_names = [c.name for c in grid.cables]
     bat_names = [b.name for b in grid.batteries]
 
+    # a constant speed is the same number at every sample (its first is this loop's)
+    varying = [g for g in range(G) if not gens[g].scenario.speed.is_constant]
+
     def speed_sample(k: int) -> bool:
-        """Every generator's speed at sample ``k`` (as the loop below samples it); whether
-        one in service is below its underspeed trip."""
+        """Every varying generator's speed at sample ``k`` (as the loop below samples
+        it); whether one in service is below its underspeed trip."""
         t, tripped = k * T_s, False
-        for g in range(G):
+        for g in varying:
             if k % ratios[g] == 0:
                 rpm[g] = speeds[g](max(t, 0.0))
                 u.omega[g] = machines[g].omega_r(rpm[g])
@@ -337,6 +340,7 @@ def simulate_grid(
             "substeps": SUBSTEPS, "T_s": T_s, "v_ref": P.v_ref, "v_min": P.v_min,
             "v_max": P.v_max, "v_low": v_low, "v_high": v_high, "a_droop": a_droop,
             "rate": P.restoration_rate_per_s, "limit": RESTORATION_LIMIT * P.v_ref,
+            "speed_varying": bool(varying),
         }  # fmt: skip
         fast = CompiledSamples(net, boards, sensors, arrays, settings, speed_sample, stats)
         shared: dict[str, Any] = {
