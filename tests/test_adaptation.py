@@ -12,6 +12,7 @@ model's own values is the paper's, and the refusals (export, embedded backend, d
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import sys
 from importlib.resources import files
@@ -22,7 +23,7 @@ import pytest
 
 from pmsg_nmpc import compute_metrics, load_scenario
 from pmsg_nmpc.cli import main
-from pmsg_nmpc.control.flux_estimator import FluxEstimatorParams
+from pmsg_nmpc.control.flux_estimator import Adaptation, FluxEstimatorParams
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, build_problem
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.export import ExportError, check_exportable
@@ -198,3 +199,29 @@ def test_what_adaptation_does_not_take_is_refused():
     sc = load_scenario("case1").with_options(model="switching")
     with pytest.raises(ParameterError, match="dead time"):
         dataclasses.replace(sc, dead_time=2e-6, nmpc=dataclasses.replace(sc.nmpc, adapt=True))
+
+
+def test_a_restart_keeps_what_was_learnt_and_a_bad_sample_is_ignored():
+    # The board's face of the estimator: a plant with 10 % less magnet flux at 7000 rpm,
+    # steady currents; a non-finite sample changes nothing, a restart (after a trip)
+    # keeps the estimate and starts the filters again, a reset goes back to the model.
+    m = bmw_i3()
+    adaptation = Adaptation(m, 25e-6)
+    omega, i = m.omega_r(7000.0), (-30.0, -100.0)
+    psi = (m.L_d * i[0] + 0.9 * m.lambda_m, m.L_q * i[1])
+    v = (m.r_s * i[0] - omega * psi[1], m.r_s * i[1] + omega * psi[0])
+    v_dc = 540.0
+    d = (2.0 * v[0] / v_dc, 2.0 * v[1] / v_dc)
+    for _ in range(2000):
+        adaptation.update(i, v_dc, d, omega)
+    learnt = adaptation.estimate
+    assert learnt[0] == pytest.approx(0.9 * m.lambda_m, rel=1e-9)
+    adaptation.update((math.nan, i[1]), v_dc, d, omega)
+    adaptation.update(i, math.inf, d, omega)
+    assert adaptation.estimate == learnt and adaptation.estimator.excited
+    adaptation.restart()
+    assert adaptation.estimate == learnt
+    adaptation.update(i, v_dc, d, omega)  # the first sample after it fills the filters
+    assert adaptation.estimate == pytest.approx(learnt, rel=1e-9)
+    adaptation.reset()
+    assert adaptation.estimate == (m.lambda_m, m.L_q)
