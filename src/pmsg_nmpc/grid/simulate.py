@@ -248,16 +248,17 @@ def simulate_grid(
     theta = [0.0] * G
     events = list(grid.events)
     n_rec = -(-n_run // record_every)
-    rows = [np.full((n_rec, len(COLUMNS)), np.nan) for _ in range(G)]
+    # the records: rows written in order, those kept read (np.empty: no page touched twice)
+    rows = [np.empty((n_rec, len(COLUMNS))) for _ in range(G)]
     n_rows = [0] * G  # recorded samples of each generator
     stats: list[list] = [[] for _ in range(G)]
     lost_at: list[float | None] = [None] * G
     left_at: list[tuple[float, str] | None] = [None] * G
     in_band = [True] * G
     v_pre = np.full((G, n_pre), np.nan)
-    grid_x = np.full((n_rec, net.size), np.nan)
-    grid_cmd = np.full((n_rec, B), np.nan)
-    grid_p = np.full((n_rec, G), np.nan)
+    grid_x = np.empty((n_rec, net.size))
+    grid_cmd = np.empty((n_rec, B))
+    grid_p = np.empty((n_rec, G))
     grid_delta = np.full(n_rec, np.nan)
     grid_dep = np.full(n_rec, np.nan)
     grid_on = np.zeros((n_rec, G + N), dtype=bool)  # generators and nodes in service
@@ -498,7 +499,7 @@ def simulate_grid(
     event_times = grid.event_times
     n_last = round(STEADY_CHECK_S / T_s)
     for g in range(G):
-        data = rows[g][: n_rows[g]].copy()
+        data = rows[g][: n_rows[g]]
         steady = _settled(v_pre[g], buses[g], n_last) if n_pre >= n_last else None
         units.append(
             SimResult(
