@@ -204,9 +204,10 @@ class Nmpc:
         With u° at the static optimum, a renewal also restarts the integral state from 0:
         on an exact model the steady state needs none (u° delivers the load at v*), so
         the e_int built up to make up for the old model's error is the old model's bias,
-        and kept it would take the bus tens of milliseconds to unwind (measured: a 4 V
-        tail over 20 ms in case 2 with λ_m −15 %). The currents it was correcting to are
-        what the new u° gives, so the restart is nearly bumpless."""
+        and kept it would take the bus tens of milliseconds to unwind (measured, without
+        the restart: levels ending up to 1.6 V from v* in benchmarks/adaptive_robustness.py,
+        against 0.1 V with it). The currents it was correcting to are what the new u°
+        gives, so the restart is nearly bumpless."""
         model = self._model
         if self.adaptation is None:
             return model.lambda_m, model.L_q
