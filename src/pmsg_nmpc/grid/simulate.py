@@ -85,9 +85,10 @@ class GridResult:
     filtered measured power), ``delta`` (V, the restoration's shift).
     ``left_at``: per generator the time it left the grid (s) or None, and why.
     ``departed`` (J): the energy that left the grid with units and open cables, up to
-    each recorded sample; ``stored0`` and ``flows0``: stored energy and energy
-    integrals at t = 0. ``compiled_samples``: how many of the run's samples (pre-roll
-    included) ``grid.coupler`` ran in C.
+    each recorded sample; ``stored`` (J): the energy stored in the part of the grid in
+    service at each recorded sample (the energy integrals are states, in ``x``).
+    ``compiled_samples``: how many of the run's samples (pre-roll included)
+    ``grid.coupler`` ran in C.
     """
 
     grid: Grid
