@@ -4,6 +4,7 @@ the same results folder as a one-generator sweep."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -20,6 +21,8 @@ from pmsg_nmpc.sweep.store import read_keys, read_rows
 SPEC = """
 name = "droop"
 base = "microgrid/aircraft"
+keep_worst = 1
+worst_metric = "dip_V"
 [set]
 duration_s = 0.03
 "grid.preroll_s" = 0.02
@@ -56,8 +59,6 @@ def test_cli_sweep_of_a_grid_on_two_workers(tmp_path: Path, capsys, monkeypatch)
     assert all(r["verdict.passed"] and r["worker"].startswith("tcp://") for r in rows)
     assert all(abs(r["grid.energy_balance"]) < 1e-8 for r in rows)
     # the droop law: a steeper droop on g1 moves load from g1 to g2
-    import json
-
     power = [json.loads(r["grid.metrics_json"])["units"] for r in rows]
     g1 = [p["g1"]["levels"][-1]["power_kW"] for p in power]
     g2 = [p["g2"]["levels"][-1]["power_kW"] for p in power]
@@ -69,6 +70,14 @@ def test_cli_sweep_of_a_grid_on_two_workers(tmp_path: Path, capsys, monkeypatch)
     assert rows[1]["v_dc_min_V"] == pytest.approx(lowest, rel=1e-12)
     # resumable: every planned key is stored, a rerun has nothing to run
     assert set(read_keys(out)) == {p.key for p in runs}
+    # keep_worst: the run of the larger dip kept its time series, the grid's columns
+    worst = max(rows, key=lambda r: r["dip_V"])
+    series = pq.read_table(out / "timeseries" / f"{worst['key']}.parquet")
+    assert {"t_s", "v_main_V", "p_g1_W", "p_battery_W"} <= set(series.column_names)
+    assert len(list((out / "timeseries").iterdir())) == 1
+    v_main = series.column("v_main_V").to_numpy()
+    main = json.loads(worst["grid.metrics_json"])["nodes"]["main"]
+    assert v_main.min() == pytest.approx(main["v_min_V"], rel=1e-12)
 
 
 @pytest.mark.parametrize(

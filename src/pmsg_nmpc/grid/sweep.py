@@ -30,6 +30,8 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.grid.metrics import grid_checks, grid_metrics
 from pmsg_nmpc.grid.model import (
@@ -223,10 +225,6 @@ def expand_grid(spec: SweepSpec, model: str | None = None) -> list[Point]:
     where = spec.where
     if model not in (None, "averaged"):
         raise ParameterError(f"--model {model}: a grid integrates the averaged bridge")
-    if spec.keep_timeseries or spec.keep_worst:
-        raise ParameterError(
-            f"{where}: keep_timeseries and keep_worst are not available on a grid sweep"
-        )
     draws = _draws(spec)
     out: list[Point] = []
     for base in spec.bases:
@@ -271,8 +269,10 @@ def grid_row(grid: Grid, key: str, keep_timeseries: bool = False) -> dict[str, A
     """One grid run's row of a sweep's results folder (in a worker): the columns of a
     one-generator run that a grid has (the verdict; the lowest and highest node voltage
     as ``v_dc_min_V``, ``v_dc_max_V``, ``dip_V``, ``overshoot_V``; the trips) and
-    ``grid.energy_balance`` and ``grid.metrics_json`` (the run's metrics.json).
-    ``keep_timeseries`` is refused as the sweep expands."""
+    ``grid.energy_balance`` and ``grid.metrics_json`` (the run's metrics.json). With
+    ``keep_timeseries`` the row carries the columns of the grid's timeseries.csv
+    (``grid.run.timeseries``) as ``_timeseries`` and their names as
+    ``_timeseries_columns``; the driver writes them and drops them from the row."""
     import json
 
     from pmsg_nmpc import __version__
@@ -326,6 +326,12 @@ def grid_row(grid: Grid, key: str, keep_timeseries: bool = False) -> dict[str, A
                 "grid.energy_balance": metrics["energy_balance"]["relative"],
                 "grid.metrics_json": json.dumps(json_safe(metrics), sort_keys=True),
             }  # fmt: skip
+            if keep_timeseries:
+                from pmsg_nmpc.grid.run import timeseries
+
+                series = timeseries(result)
+                row["_timeseries"] = np.column_stack(list(series.values()))
+                row["_timeseries_columns"] = tuple(series)
     row["warnings"] = warnings
     row["holds_bus"] = row["status"] == "ok"
     row["wall_time_s"] = time.perf_counter() - start

@@ -169,7 +169,8 @@ def point_params(point: Point) -> dict[str, Any]:
 def point_row(point: Point, row: dict[str, Any]) -> dict[str, Any]:
     """The worker's row as :func:`~pmsg_nmpc.sweep.store.read_rows` gives it: stored
     through the runs schema, with the point's number and parameters."""
-    stored = runs_table([{k: v for k, v in row.items() if k != "_timeseries"}]).to_pylist()[0]
+    kept = {k: v for k, v in row.items() if k not in ("_timeseries", "_timeseries_columns")}
+    stored = runs_table([kept]).to_pylist()[0]
     return flat_row(stored, point_params(point))
 
 
@@ -347,8 +348,9 @@ def run_sweep(
             row = future.result()
             future.release()
             table = row.pop("_timeseries", None)
+            columns = row.pop("_timeseries_columns", TIMESERIES_COLUMNS)  # a grid's own
             if table is not None:
-                store.write_timeseries(key, TIMESERIES_COLUMNS, table)
+                store.write_timeseries(key, tuple(columns), table)
                 outcome.timeseries.append(key)
             if store.add(row):  # a new row (not the rerun of a worst run for its series)
                 outcome.computed.append(key)
