@@ -207,3 +207,26 @@ def test_an_outer_controller_that_raises_stops_the_run_as_in_python():
         with pytest.raises(ArithmeticError, match="outer step failed"):
             simulate_grid(grid, boards=boards, compiled=compiled)
         assert len(calls) == last + 1
+
+
+def test_board_and_load_variants():
+    """g1 without the computational delay, g2's protection off, resistive and
+    constant-current loads, no restoration."""
+    grid = _short(load_grid("microgrid/aircraft"), 0.07)
+    g1, g2 = grid.generators
+    loop = replace(g1.scenario.current_loop, delay=0)
+    g1 = replace(g1, scenario=replace(g1.scenario, current_loop=loop))
+    off = replace(g2.scenario.protection, enabled=False)
+    g2 = replace(g2, scenario=replace(g2.scenario, protection=off))
+    first, *others = grid.loads
+    loads = (
+        replace(first, profile=LoadProfile(((0.0, ResistiveLoad(30.0)),))),
+        replace(others[0], profile=LoadProfile(((0.0, ConstantCurrentLoad(20.0)),))),
+        *others[1:],
+    )
+    grid = replace(
+        grid, generators=(g1, g2), loads=loads,
+        params=replace(grid.params, restoration=False),
+    )  # fmt: skip
+    _, fast = _compare(grid, controller="nmpc")
+    assert fast.compiled_samples > 0.9 * _samples(fast)
