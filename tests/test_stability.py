@@ -202,6 +202,33 @@ def test_boundary_of_a_filtered_cpl_holds_in_simulation_at_95_and_105_percent(ca
     assert lost or last > 10.0 * first  # grows
 
 
+def test_a_kick_from_the_steady_state_grows_inside_the_window_and_settles_below_it(case1):
+    """The paper's NMPC with the F2 filter (100 µH, 330 µF, 0.05 Ω) on the 1 mF bus at
+    7000 rpm: its boundary (83.6 kW, the first crossing) opens a window where its plan
+    meets the voltage limit. From the steady state at each power, a 0.1 % step of the
+    power for one outer period: at 83.7 kW (model σ > 0) the swing grows over 0.1 s, at
+    79.4 kW (95 % of the boundary, σ < 0) it falls tenfold."""
+    f = LcInputFilter(100e-6, 330e-6, 0.05)
+
+    def kicked(power):
+        load = BusLoad(power_W=power, input_filter=f)
+        op = ac_sweep.steady_state(case1, "nmpc", load, 7000.0)
+        growing = modes(linearise(op))[0].magnitude > 1.0
+        kick = BusLoad(power_W=1.001 * power, input_filter=f)
+        r = ac_sweep.run_from(op, case1, [(0.0, load), (0.005, kick), (0.0055, load)], 0.1055)
+        t, v = r[:, 0], r[:, 1]
+
+        def swing(mask):
+            return 0.5 * (v[mask].max() - v[mask].min())
+
+        return growing, swing((t >= 0.0055) & (t < 0.0305)), swing(t >= t[-1] - 0.025)
+
+    growing, first, last = kicked(83.7e3)
+    assert growing and last > first
+    growing, first, last = kicked(79.4e3)
+    assert not growing and last < 0.1 * first
+
+
 def test_the_papers_nmpc_has_an_unstable_window_where_its_plan_meets_the_voltage_limit(case1):
     """A constant-power load directly on the bus at 7000 rpm: at 85 kW (where the
     voltage ellipse starts to bind within the NMPC's horizon) the linearised loop has an

@@ -140,11 +140,13 @@ class OuterRecorder:
 
 class FilteredLoadPlant:
     """The averaged plant with a constant-power load ``power`` (W) behind an LC input
-    filter: state (v_dc, i_d, i_q, i_f, v_f). A 3-state start gets the filter's steady
-    state. RK4 with ``substeps`` per interval on the five states (the averaged plant's
-    step); its ``terminal`` load reports the filter's current. With the gates off the
-    bridge is the averaged plant's diode rectifier over the interval with the filter's
-    current held, then the filter with v_dc held."""
+    filter. The simulator's state is the plant's (v_dc, i_d, i_q); this plant keeps the
+    filter's (i_f, v_f) between calls (``filter_state``), from the filter's steady state
+    at the first call's v_dc (a 5-state x sets it instead). RK4 with ``substeps`` per
+    interval on the five states (the averaged plant's step); its ``terminal`` load
+    reports the filter's current. With the gates off the bridge is the averaged plant's
+    diode rectifier over the interval with the filter's current held, then the filter
+    with v_dc held."""
 
     substeps = 2
 
@@ -154,11 +156,15 @@ class FilteredLoadPlant:
         self.machine, self.bus, self.load = machine, bus, load
         self._diodes = AveragedPlant(machine, bus)
         self.i_f = float(load.equilibrium(bus.v_ref)[0])
+        self.filter_state: np.ndarray | None = None
 
     def advance(self, x, d_dq, theta, omega_r, load_current, dt, gates_on=True):
         x = np.asarray(x, dtype=float)
-        if x.size == 3:
-            x = np.concatenate([x, self.load.equilibrium(float(x[0]))])
+        if x.size == 5:
+            self.filter_state = x[3:].copy()
+        elif self.filter_state is None:
+            self.filter_state = self.load.equilibrium(float(x[0]))
+        x = np.concatenate([x[:3], self.filter_state])
         f, power, m, bus = self.load.input_filter, self.load.power_W, self.machine, self.bus
         assert f is not None and power is not None
         if gates_on:
@@ -177,8 +183,9 @@ class FilteredLoadPlant:
                 return np.array(filter_derivative(s[0], s[1], float(head[0]), power, f))
 
             out = np.concatenate([head, rk4(g, x[3:], dt, self.substeps)])
+        self.filter_state = out[3:]
         self.i_f = float(out[3])
-        return out
+        return out[:3]
 
 
 @dataclass(frozen=True)
