@@ -156,10 +156,12 @@ def test_import_structure_runs_one_way():
         for module in _imports(path):
             if module.startswith("pmsg_nmpc.plant"):
                 assert module.split(".")[2] in allowed, (path, module)
-    # native/ needs only the standard library and cffi (the kernels' calls): a warm
-    # process loads compiled code without numpy or CasADi.
+    # native/ needs only the standard library and cffi (the kernels' calls; its backend
+    # module loads the parsed declarations): a warm process loads compiled code without
+    # numpy or CasADi.
+    CFFI = {"cffi", "_cffi_backend"}
     for path in (SRC / "native").rglob("*.py"):
         for module in _all_imports(path):
             if not module.startswith("pmsg_nmpc"):
                 name = module.split(".")[0]
-                assert name in sys.stdlib_module_names or name == "cffi", (path, module)
+                assert name in sys.stdlib_module_names or name in CFFI, (path, module)
