@@ -4,9 +4,11 @@ Runs ``pmsg-nmpc pil`` (export, cross-compile, QEMU -icount shift=0 in closed lo
 the plant) for case 1, case 2 and the three ``limits/`` scenarios on each target and
 prints the table of docs/deployment.md: per target and scenario, the current loop's
 sample (ctrl_step without the NMPC) and the NMPC's sample (ctrl_step with it): median and
-max, the largest SQP iteration count and the cold first NMPC step; against the
-host's SIL run of the same C (CBoard), the largest duty difference; and the largest
-|Δu| of the target's NMPC steps from the host's converged solution of the same NLP.
+max and the cold first NMPC step; against the host's SIL run of the same C (CBoard),
+the largest duty difference; and the target's NMPC answers against the host's converged
+solution of the same NLP: the largest |Δu| where the answer met the tolerances, the
+median and largest |Δu| of the real-time iterations in closed loop (after the
+pre-roll), and how many of those lie outside the current circle or the voltage ellipse.
 
     python benchmarks/pil_instructions.py [--targets cortex-m7 cortex-m4f] [--json]
 """
@@ -64,13 +66,17 @@ def main() -> None:
             s = measure(name, pil.TARGETS[tname])
             rows.append({"target": tname, "scenario": name, **s})
             if not args.json:
-                cl, nm = s["sample"], s["sample_nmpc"]
+                cl, nm, host = s["sample"], s["sample_nmpc"], s["against_host"]
+                nan = float("nan")
                 print(
                     f"| {tname} | {name} | {cl['median']:.0f} | {cl['max']:.0f} | "
-                    f"{nm['median']:.0f} | {nm['max']:.0f} | {nm['iterations_max']} | "
-                    f"{s.get('cold_first_nmpc_step', float('nan')):.0f} | "
+                    f"{nm['median']:.0f} | {nm['max']:.0f} | "
+                    f"{s.get('cold_first_nmpc_step', nan):.0f} | "
                     f"{s['max_duty_difference_vs_sil']:.1e} | "
-                    f"{s['against_host'].get('max_du_converged_A', float('nan')):.1e} |",
+                    f"{host.get('max_du_converged_A', nan):.1e} | "
+                    f"{host.get('median_du_cut_closed_loop_A', nan):.1e} | "
+                    f"{host.get('max_du_cut_closed_loop_A', nan):.2g} | "
+                    f"{host.get('cut_outside_limits', -1)} |",
                     flush=True,
                 )
     if args.json:

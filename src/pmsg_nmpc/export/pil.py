@@ -302,9 +302,10 @@ def host_comparison(board: PilBoard, scenario: Scenario) -> dict[str, Any]:
     """Each NMPC step of the target against the converged solution of the same NLP on the
     host (the embedded solver's SQP in double, up to 100 iterations, started from the
     target's answer): the largest |Δu| over the steps the target converged and over the
-    steps its bound cut (a real-time iteration's answer: one QP), their median, how many
-    of each, and how many cut answers lie outside the current circle or the voltage
-    ellipse at the measured v_dc (relative 1e-6, the solver's check)."""
+    steps its bound cut (a real-time iteration's answer: one QP), their median (also over
+    the closed loop alone, without the pre-roll, whose first steps are cold), how many of
+    each, and how many cut answers lie outside the current circle or the voltage ellipse
+    at the measured v_dc (relative 1e-6, the solver's check)."""
     from dataclasses import replace
 
     from pmsg_nmpc.control.nmpc.embedded import CONVERGED, EmbeddedSolver
@@ -318,8 +319,10 @@ def host_comparison(board: PilBoard, scenario: Scenario) -> dict[str, Any]:
     m, margin = scenario.machine, params.voltage_margin
     converged: list[float] = []
     cut: list[float] = []
+    cut_closed_loop: list[float] = []  # after the pre-roll (its first steps are cold)
+    preroll = sum(1 for kind, _, _ in board.calls if kind == "preroll_nmpc")
     outside = not_converged = 0
-    for p, u, status, _ in board.nmpc_steps:
+    for step, (p, u, status, _) in enumerate(board.nmpc_steps):
         if not all(map(math.isfinite, p)):
             continue
         host.inputs[0][:] = problem.initial_guess(p[0], p[1], u)
@@ -337,12 +340,18 @@ def host_comparison(board: PilBoard, scenario: Scenario) -> dict[str, Any]:
             continue
         du = float(np.max(np.abs(host.outputs[0][0][:2] - np.array(u))))
         (cut if status == 1 else converged).append(du)
+        if status == 1 and step >= preroll:
+            cut_closed_loop.append(du)
     return {
         "steps_converged": len(converged),
         "max_du_converged_A": max(converged, default=math.nan),
         "steps_cut": len(cut),
         "max_du_cut_A": max(cut, default=math.nan),
         "median_du_cut_A": float(np.median(cut)) if cut else math.nan,
+        "max_du_cut_closed_loop_A": max(cut_closed_loop, default=math.nan),
+        "median_du_cut_closed_loop_A": (
+            float(np.median(cut_closed_loop)) if cut_closed_loop else math.nan
+        ),
         "cut_outside_limits": outside,
         "host_not_converged": not_converged,
     }
@@ -516,7 +525,9 @@ def pil_command(
             f"against the host's converged solutions: {host['steps_converged']} steps "
             f"converged on the target, |Δu| ≤ {host['max_du_converged_A']:.2e} A; "
             f"{host['steps_cut']} real-time iterations (one QP each), |Δu| median "
-            f"{host['median_du_cut_A']:.2e} A, ≤ {host['max_du_cut_A']:.2e} A; "
+            f"{host['median_du_cut_A']:.2e} A, ≤ {host['max_du_cut_A']:.2e} A (closed "
+            f"loop: median {host['median_du_cut_closed_loop_A']:.2e} A, ≤ "
+            f"{host['max_du_cut_closed_loop_A']:.2e} A); "
             f"{host['cut_outside_limits']} outside the current circle or the voltage ellipse"
         )
     console.print(f"wrote {out_dir}")
