@@ -15,14 +15,15 @@ each plant:
 
 Controllers: ``adaptive`` is ``nmpc-tuned`` with ``[nmpc] adapt = true`` and the current
 loop's integral action (without it the currents settle off their references on a
-mismatched machine, whatever the outer loop plans); ``pi`` is the better of ``pi-mtpa``
-with and without the current loop's integral action (the one that holds the bus and
-settles its events sooner in total: the PI has no adaptation of its own, so "with or
-without adaptation" is these two); ``tuned`` is the fixed ``nmpc-tuned`` as shipped, for
-reference. Per event: the largest deviation from v_ref (the dip, or the overshoot of a
-load decrease) and the ±1 % settling time; per run: max |i|/I_peak, the largest
-|mean v_dc - v_ref| over the last 1 ms of a level, and for the adaptive run the largest
-error of its learnt flux (ψ_d, ψ_q at the last operating point) against the plant's.
+mismatched machine, whatever the outer loop plans); ``pi`` is the best of ``pi-mtpa``
+with and without adaptation (``[pi] adapt``: its optimum table from the same flux
+estimator) and with and without the current loop's integral action, four runs (the one
+that holds the bus and settles its events sooner in total); ``tuned`` is the fixed
+``nmpc-tuned`` as shipped, for reference. Per event: the largest deviation from v_ref
+(the dip, or the overshoot of a load decrease) and the ±1 % settling time; per run:
+max |i|/I_peak, the largest |mean v_dc - v_ref| over the last 1 ms of a level, and for
+the adaptive run the largest error of its learnt flux (ψ_d, ψ_q at the last operating
+point) against the plant's.
 
 "wins" means: on every event a smaller dip and a faster settling than the PI, |i| ≤ 1.05
 I_peak, the bus inside [v_min, v_max] and every level ending within 0.05 V of v_ref.
@@ -74,15 +75,24 @@ def plants() -> list[tuple[str, tuple, tuple, SaturationParams | None]]:
     return out
 
 
-def variant(sc: Scenario, machine, bus, saturation, adapt: bool, integral: bool) -> Scenario:
+def variant(
+    sc: Scenario, machine, bus, saturation, adapt: bool, integral: bool, pi_adapt: bool = False
+) -> Scenario:
     return dataclasses.replace(
         sc,
         plant_machine_changes=tuple(machine),
         plant_bus_changes=tuple(bus),
         plant_saturation=saturation,
         nmpc=dataclasses.replace(sc.nmpc, adapt=adapt),
+        pi=dataclasses.replace(sc.pi, adapt=pi_adapt),
         current_loop=dataclasses.replace(sc.current_loop, integral_action=integral),
     )
+
+
+def _pi_label(adapt: bool, integral: bool) -> str:
+    """The best PI's variant: "(adapt.)" with adaptation, "(int.)" with the integral."""
+    parts = [name for name, on in (("adapt.", adapt), ("int.", integral)) if on]
+    return f" ({', '.join(parts)})" if parts else ""
 
 
 def run(sc: Scenario, controller: str) -> dict:
@@ -171,7 +181,10 @@ def main() -> None:
             adaptive = run(variant(base, machine, bus, saturation, True, True), "nmpc-tuned")
             tuned = run(variant(base, machine, bus, saturation, False, False), "nmpc-tuned")
             pis = {
-                integral: run(variant(base, machine, bus, saturation, False, integral), "pi-mtpa")
+                (pa, integral): run(
+                    variant(base, machine, bus, saturation, False, integral, pa), "pi-mtpa"
+                )
+                for pa in (False, True)
                 for integral in (False, True)
             }
             best = min(pis, key=lambda k: (not pis[k]["held"], _total_settle(pis[k])))
@@ -179,19 +192,29 @@ def main() -> None:
             verdict = wins(adaptive, pi)
             rows.append(
                 {"case": case, "plant": label, "adaptive": adaptive, "pi": pi,
-                 "pi_integral_action": best, "tuned": tuned, "wins": verdict}
+                 "pi_adapt": best[0], "pi_integral_action": best[1], "tuned": tuned,
+                 "pi_fixed": min((pis[(False, i)] for i in (False, True)),
+                                 key=lambda r: (not r["held"], _total_settle(r))),
+                 "wins": verdict}
             )  # fmt: skip
+            rows[-1]["wins_fixed_pi"] = wins(adaptive, rows[-1]["pi_fixed"])
             flux = adaptive.get("flux_error_pct")
             print(
                 f"| {case} | {label} | {_events(adaptive)} | {_events(pi)}"
-                f"{' (int.)' if best else ''} | {_events(tuned)} "
+                f"{_pi_label(*best)} | {_events(tuned)} "
                 f"| {adaptive['i_max_pu']:.3f}, {pi['i_max_pu']:.3f} "
                 f"| {adaptive['end_error_V']:.3f}, {pi['end_error_V']:.3f} "
                 f"| {'—' if flux is None else f'{flux:.2f}'} | {'yes' if verdict else 'no'} |",
                 flush=True,
             )
     n_win = sum(r["wins"] for r in rows)
-    print(f"\nadaptive wins {n_win} of {len(rows)}; wall time {time.perf_counter() - t0:.0f} s")
+    n_fixed = sum(r["wins_fixed_pi"] for r in rows)
+    n_adapt = sum(r["pi_adapt"] for r in rows)
+    print(
+        f"\nadaptive wins {n_win} of {len(rows)} against the best PI ({n_fixed} against the "
+        f"best PI without adaptation; the best PI adapts on {n_adapt}); "
+        f"wall time {time.perf_counter() - t0:.0f} s"
+    )
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(rows, f, indent=1)

@@ -29,6 +29,12 @@ can deliver — the current circle for ``pi-id0``, the circle and the voltage el
 direction that leaves the limit (conditional integration), and its share of the output is
 clamped to the limit, so that no wound-up integral is left when the demand returns.
 
+Adaptation (``PiParams.adapt``, ``[pi] adapt``): the allocation is that of the machine as
+learnt online (the board's flux estimator, ``control.flux_estimator.Adaptation``, the one
+``[nmpc] adapt`` gives the NMPC): at every step the learnt λ_m and L_q are read, and the
+allocation is rebuilt for them (``pi-mtpa``: its optimum table) when either has moved by
+more than ``RELEARN`` since the last rebuild. The energy PI itself is unchanged.
+
 Motor sign convention: generating means i_q < 0; "power" is the positive power delivered
 to the DC node.
 """
@@ -37,15 +43,23 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from pmsg_nmpc.control.optimal import deliverable_optimum
 from pmsg_nmpc.control.optimum_table import optimum_table
 from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError, is_number
 from pmsg_nmpc.plant.machine import voltage_magnitude
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.control.flux_estimator import Adaptation
+
+# With ``adapt``: the allocation is rebuilt for the learnt machine when its λ_m or L_q has
+# moved by more than this share since the last rebuild (the NMPC's threshold: 0.1 % of
+# λ_m moves the optimum by ≈ 0.1 A; a rebuild of pi-mtpa's table costs ≈ 10 ms).
+RELEARN = 1e-3
 
 
 @dataclass(frozen=True)
@@ -62,18 +76,24 @@ class PiParams:
         Feed the measured load power v_dc i_L and the bleeder's v_dc²/R forward.
     anti_windup : bool
         Conditional integration and clamping while saturated. Off only to show windup.
+    adapt : bool
+        Allocate with the machine as learnt online (the board's flux estimator's λ_m and
+        L_q) instead of the model's; off by default.
     """
 
     bandwidth: float = 300.0
     damping: float = 1.0
     load_feedforward: bool = True
     anti_windup: bool = True
+    adapt: bool = False
 
     def __post_init__(self) -> None:
         for name in ("bandwidth", "damping"):
             value = getattr(self, name)
             if not (is_number(value) and value > 0):
                 raise ParameterError(f"{name} = {value!r}: must be a positive number")
+        if not isinstance(self.adapt, bool):
+            raise ParameterError(f"adapt = {self.adapt!r}: must be true or false")
 
     @property
     def k_p(self) -> float:
@@ -113,9 +133,15 @@ class CurrentAllocation:
 
 
 class PowerToCurrents(Protocol):
-    """Turns a power reference (W) into dq current references at v_dc (V) and ω_r (rad/s)."""
+    """Turns a power reference (W) into dq current references at v_dc (V) and ω_r (rad/s);
+    ``machine`` is the machine it allocates for, ``with_machine`` the same allocation for
+    another (the learnt one, with ``adapt``)."""
+
+    machine: MachineParams
 
     def currents(self, power: float, v_dc: float, omega_r: float) -> CurrentAllocation: ...
+
+    def with_machine(self, machine: MachineParams) -> PowerToCurrents: ...
 
 
 def id0_power(machine: MachineParams, omega_r: float, i_q: float) -> float:
@@ -174,6 +200,9 @@ class Id0Allocation:
         beyond = voltage_magnitude(0.0, i_q, omega_r, m) > 0.5 * v_dc
         return CurrentAllocation(0.0, i_q, power, limited, beyond)
 
+    def with_machine(self, machine: MachineParams) -> Id0Allocation:
+        return Id0Allocation(machine)
+
 
 @lru_cache(maxsize=4096)
 def _deliverable_optimum(
@@ -205,6 +234,9 @@ class MtpaAllocation:
             return CurrentAllocation(0.0, 0.0, 0.0, True)
         return CurrentAllocation(found.i_d, found.i_q, found.power, found.limited)
 
+    def with_machine(self, machine: MachineParams) -> MtpaAllocation:
+        return MtpaAllocation(machine, self.include_rs)
+
 
 @dataclass(frozen=True)
 class ExactMtpaAllocation:
@@ -225,6 +257,9 @@ class ExactMtpaAllocation:
             return CurrentAllocation(0.0, 0.0, 0.0, True, solves=1)
         point, delivered = found
         return CurrentAllocation(point.i_d, point.i_q, delivered, delivered != power, solves=1)
+
+    def with_machine(self, machine: MachineParams) -> ExactMtpaAllocation:
+        return ExactMtpaAllocation(machine, self.include_rs)
 
 
 class PiBaseline:
@@ -263,7 +298,25 @@ class PiBaseline:
         self.bus = bus
         self.params = PiParams() if params is None else params
         self.T_s = T_s
+        self.model = allocation.machine  # the designer's machine; the learnt one is relative to it
+        self.adaptation: Adaptation | None = None
         self.reset()
+
+    def use_estimates(self, adaptation: Adaptation) -> None:
+        """Allocate with the λ_m and L_q of ``adaptation`` (its ``estimate``), read at every
+        step; needs ``PiParams.adapt``."""
+        if not self.params.adapt:
+            raise ParameterError("use_estimates needs PiParams.adapt = True")
+        self.adaptation = adaptation
+
+    def _relearn(self, adaptation: Adaptation) -> None:
+        """Rebuild the allocation for the learnt machine when its λ_m or L_q has moved by
+        more than ``RELEARN`` from the one allocated for."""
+        lam, L_q = adaptation.estimate
+        m = self.allocation.machine
+        if abs(lam - m.lambda_m) > RELEARN * m.lambda_m or abs(L_q - m.L_q) > RELEARN * m.L_q:
+            learnt = replace(self.model, lambda_m=lam, L_q=L_q)
+            self.allocation = self.allocation.with_machine(learnt)
 
     def reset(self) -> None:
         """Zero the integral."""
@@ -272,6 +325,8 @@ class PiBaseline:
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
         """References (A) for the next sample from v_dc (V), i_L (A) and ω_r (rad/s)."""
         t0 = time.perf_counter()
+        if self.adaptation is not None:
+            self._relearn(self.adaptation)
         bus, pi = self.bus, self.params
         e_energy = 0.5 * bus.C * (bus.v_ref**2 - v_dc**2)  # J
         p_ff = v_dc * i_L + v_dc**2 / bus.R if pi.load_feedforward else 0.0

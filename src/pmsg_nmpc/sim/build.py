@@ -30,6 +30,7 @@ from pmsg_nmpc.sim.result import SimResult
 from pmsg_nmpc.sim.scenario import Scenario
 
 if TYPE_CHECKING:
+    from pmsg_nmpc.control.baselines import PiBaseline
     from pmsg_nmpc.control.nmpc.controller import Nmpc
 
 # Per-process memos of the per-problem work that does not depend on the run: the inputs
@@ -171,9 +172,12 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     if nlp and scenario.nmpc.learn_voltage:
         voltage_scale = VoltageScale(machine, T_s)
     outer = make_outer_loop(scenario, controller, voltage_scale)
-    if nlp and scenario.nmpc.adapt:  # the baselines do not adapt: they keep their tables
+    if nlp and scenario.nmpc.adapt:
         adaptation = Adaptation(machine, T_s)
         cast("Nmpc", outer).use_estimates(adaptation)  # an NLP controller is an Nmpc
+    elif not nlp and scenario.pi.adapt:  # [pi] adapt: the baselines allocate with it
+        adaptation = Adaptation(machine, T_s)
+        cast("PiBaseline", outer).use_estimates(adaptation)  # the others are PiBaselines
     return DriveController(
         machine,
         bus,

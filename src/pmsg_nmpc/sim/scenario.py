@@ -319,9 +319,10 @@ class Scenario:
                 f"the {self.model} model has no dead time to compensate (the compensation "
                 'would be an error of its own); remove it or use model = "switching"'
             )
-        if self.nmpc.adapt and (self.dead_time or self.current_loop.dead_time_comp_s):
+        adapt = "[nmpc] adapt" if self.nmpc.adapt else "[pi] adapt" if self.pi.adapt else ""
+        if adapt and (self.dead_time or self.current_loop.dead_time_comp_s):
             raise ParameterError(
-                "[nmpc] adapt = true: the flux estimator takes the applied duty as the "
+                f"{adapt} = true: the flux estimator takes the applied duty as the "
                 "machine's voltage, which a dead time (or its compensation) moves by up to "
                 "t_d/T_s of v_dc; adaptation with a dead time is not built (docs/saturation.md)"
             )
