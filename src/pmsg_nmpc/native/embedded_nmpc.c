@@ -68,7 +68,7 @@ static enmpc_real row_dot(const enmpc_work_t* w, int i, const enmpc_real* x) {
 /* m_i m_j (L^-1 a_i is zero before lo_i and has at most the slack entry of a_i). */
 static enmpc_real m_dot(const enmpc_work_t* w, int i, int j) {
   const int lo = w->lo[i] > w->lo[j] ? w->lo[i] : w->lo[j], s = w->si[i];
-  enmpc_real acc = dot(w->m[i] + lo, w->m[j] + lo, NU_ - lo);
+  enmpc_real acc = lo < NU_ ? dot(w->m[i] + lo, w->m[j] + lo, NU_ - lo) : ER(0.0);
   if (s >= 0 && s == w->si[j]) acc += w->m[i][s] * w->m[j][s];
   return acc;
 }
@@ -498,6 +498,12 @@ static void kkt(enmpc_work_t* w, enmpc_real* pr, enmpc_real* du) {
 
 /* ---- the QP: min 1/2 d' H d + g' d  s.t. a_i d <= -c_i ---- */
 
+/* |a_i|, computed once per QP where a row is violated or starts in the working set. */
+static enmpc_real row_norm(enmpc_work_t* w, int i) {
+  if (w->norm[i] < ER(0.0)) w->norm[i] = ENMPC_SQRT(row_dot(w, i, w->a[i]));
+  return w->norm[i];
+}
+
 /* Cholesky factor of w->h in place (lower); 0 if not positive definite. */
 static int cholesky(enmpc_work_t* w) {
   int i, j, l;
@@ -553,13 +559,20 @@ static void backward(const enmpc_work_t* w, enmpc_real* x) { /* L' x = x, in pla
 /* Row t of the working set's Cholesky factor from its Gram row; 0 if dependent. */
 static int factor_row(enmpc_work_t* w, int t) {
   enmpc_real piv = w->gram[t][t];
-  int u, v;
+  int u, v, first = t;
   for (u = 0; u < t; ++u) {
     enmpc_real x = w->gram[t][u];
-    for (v = 0; v < u; ++v) x -= w->chol[t][v] * w->chol[u][v];
+    if (first == t && x == ER(0.0)) { /* a leading zero of the row stays zero */
+      w->chol[t][u] = ER(0.0);
+      continue;
+    }
+    if (first == t) first = u;
+    for (v = first > w->first[u] ? first : w->first[u]; v < u; ++v)
+      x -= w->chol[t][v] * w->chol[u][v];
     w->chol[t][u] = x / w->chol[u][u];
     piv -= w->chol[t][u] * w->chol[t][u];
   }
+  w->first[t] = first;
   if (!(piv > ER(1e3) * ENMPC_EPS * w->gram[t][t])) return 0;
   w->chol[t][t] = ENMPC_SQRT(piv);
   return 1;
@@ -601,14 +614,15 @@ static void remove_row(enmpc_work_t* w, int t) {
 /* G x = b on the working set's Gram factor (b is overwritten). */
 static void gram_solve(const enmpc_work_t* w, enmpc_real* b, enmpc_real* x) {
   int t, u, n = w->n_set;
-  for (t = 0; t < n; ++t) {
+  for (t = 0; t < n; ++t) { /* row t of the factor is zero before first[t] */
     enmpc_real acc = b[t];
-    for (u = 0; u < t; ++u) acc -= w->chol[t][u] * b[u];
+    for (u = w->first[t]; u < t; ++u) acc -= w->chol[t][u] * b[u];
     b[t] = acc / w->chol[t][t];
   }
   for (t = n - 1; t >= 0; --t) {
     enmpc_real acc = b[t];
-    for (u = t + 1; u < n; ++u) acc -= w->chol[u][t] * x[u];
+    for (u = t + 1; u < n; ++u)
+      if (w->first[u] <= t) acc -= w->chol[u][t] * x[u];
     x[t] = acc / w->chol[t][t];
   }
 }
@@ -675,7 +689,7 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
   int i, t, iter;
   const enmpc_real tol = ER(1e4) * ENMPC_EPS;
   if (!factored && !cholesky(w)) return -1;
-  for (i = 0; i < NC_; ++i) w->norm[i] = ENMPC_SQRT(row_dot(w, i, w->a[i]));
+  for (i = 0; i < NC_; ++i) w->norm[i] = ER(-1.0); /* computed where needed (row_norm) */
   for (i = 0; i < NZ_; ++i) w->y[i] = -w->grad[i];
   for (i = 0; i < NZ_; ++i) w->d0[i] = w->y[i];
   for (i = 0; i < NU_; ++i) { /* L d0 = -g */
@@ -687,11 +701,14 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
   backward(w, w->d0);
   w->n_set = 0;
   for (i = 0; i < NC_; ++i) w->have_m[i] = w->in_set[i] = 0;
-  for (i = 0; i < NC_; ++i)
-    /* and a slack at zero starts with its bound (the cold start's ten s >= 0 rows, which
-     * the QP would otherwise add one change at a time) */
-    if ((w->mu[i] > ER(0.0) || (i >= 3 * N_ && w->c[i] >= ER(0.0))) && w->norm[i] > ER(0.0))
+  for (t = 0; t < NC_; ++t) {
+    /* the slack bounds first (their factor rows are then short, and the other rows'
+     * start past them, factor_row); and a slack at zero starts with its bound (the
+     * cold start's ten s >= 0 rows, which the QP would otherwise add one at a time) */
+    i = (t + 3 * N_) % NC_;
+    if ((w->mu[i] > ER(0.0) || (i >= 3 * N_ && w->c[i] >= ER(0.0))) && row_norm(w, i) > ER(0.0))
       (void)add_row(w, i);
+  }
   for (iter = 0; iter < q->max_qp_iter; ++iter) {
     int block = -1, worst = -1;
     enmpc_real step = ER(1.0), most = tol;
@@ -714,8 +731,10 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
     primal(w);
     for (i = 0; i < NC_; ++i) {
       enmpc_real viol;
-      if (w->in_set[i] || !(w->norm[i] > ER(0.0))) continue;
-      viol = (row_dot(w, i, w->dz) + w->c[i]) / w->norm[i];
+      if (w->in_set[i]) continue;
+      viol = row_dot(w, i, w->dz) + w->c[i];
+      if (!(viol > ER(0.0)) || !(row_norm(w, i) > ER(0.0))) continue; /* met, or no row */
+      viol /= w->norm[i];
       if (viol > most) {
         most = viol;
         worst = i;

@@ -91,6 +91,7 @@ typedef struct {
   enmpc_real gram[ENMPC_NZ][ENMPC_NZ], chol[ENMPC_NZ][ENMPC_NZ];
   enmpc_real lam[ENMPC_NZ], lam_new[ENMPC_NZ], rhs[ENMPC_NZ], d0[ENMPC_NZ], y[ENMPC_NZ];
   int have_m[ENMPC_NC], in_set[ENMPC_NC], set[ENMPC_NZ], n_set;
+  int first[ENMPC_NZ]; /* the first nonzero of each row of chol */
   int lo[ENMPC_NC], hi[ENMPC_NC], si[ENMPC_NC]; /* the rows' structure */
   int factor_kept;     /* h holds a Cholesky factor of the last QP's Hessian */
   int h_age;           /* rti: calls since that factor was computed */
