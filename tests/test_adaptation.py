@@ -225,3 +225,39 @@ def test_a_restart_keeps_what_was_learnt_and_a_bad_sample_is_ignored():
     assert adaptation.estimate == pytest.approx(learnt, rel=1e-9)
     adaptation.reset()
     assert adaptation.estimate == (m.lambda_m, m.L_q)
+
+
+def test_the_current_loop_decouples_with_the_learnt_machine():
+    # Case 2 on L_q +15 %, λ_m −15 %, the tuned NMPC adapting, the current loop without
+    # its integral action: with the model's decoupling the currents settled 11 A off
+    # their references in d (docs/saturation.md); decoupled with the learnt machine the
+    # per-axis models hold on the plant, and the currents end on their references
+    # within 0.1 A (measured 0.01 A; the bound is the estimate's 0.1 % renewal step
+    # times the back-EMF over the loop's gain, well above rounding, far below 11 A).
+    sc = _adaptive(load_scenario("case2"), (("L_q", "+15%"), ("lambda_m", "-15%")), integral=False)
+    board = make_board(sc, "nmpc-tuned")
+    result = run_with(sc, board)
+    loop, est = board.current_loop, board._adaptation.estimate
+    assert loop._decoupled.lambda_m == pytest.approx(est[0], rel=1e-3)
+    assert loop._decoupled.L_q == pytest.approx(est[1], rel=1e-3)
+    assert loop._decoupled.L_d == sc.machine.L_d
+    for axis in ("d", "q"):
+        assert abs(result[f"i_{axis}_ref"][-1] - result[f"i_{axis}"][-1]) < 0.1
+
+
+def test_given_the_model_s_machine_the_current_loop_is_unchanged():
+    # use_machine with the design's own machine (what Adaptation.decouple gives first)
+    # leaves every duty as it was, bit for bit: the default stays the paper's loop.
+    from pmsg_nmpc.sim.build import make_current_loop
+
+    sc = load_scenario("case1")
+    a, b = make_current_loop(sc), make_current_loop(sc)
+    b.use_machine(dataclasses.replace(sc.machine))
+    omega = sc.machine.omega_r(7000.0)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        i = tuple(rng.uniform(-200.0, 0.0, 2))
+        ref = tuple(rng.uniform(-200.0, 0.0, 2))
+        assert a.step(i, 540.0, omega, ref) == b.step(i, 540.0, omega, ref)
+    b.use_machine(dataclasses.replace(sc.machine, lambda_m=0.9 * sc.machine.lambda_m))
+    assert a.step(i, 540.0, omega, ref) != b.step(i, 540.0, omega, ref)

@@ -72,12 +72,14 @@ def test_use_estimates_needs_the_switch_and_the_default_has_no_estimator():
         dataclasses.replace(sc, dead_time=2e-6, pi=PiParams(adapt=True))
 
 
-def test_adaptation_settles_the_pi_faster_on_a_machine_with_less_flux():
+def test_adaptation_settles_the_pi_s_load_increase_faster_on_a_machine_with_less_flux():
     # Case 2, magnets with 20 % less flux: the fixed pi-mtpa allocates from the model's
-    # optimum and its integral makes up for the difference (7.9 ms and 6.9 ms; 5.7 ms
-    # and 4.9 ms with the current loop's integral action, docs/robustness.md). Adapting,
-    # its table is the plant's (λ_m and L_q learnt to 2 %, the estimator's target) and
-    # it settles both events faster than either fixed variant, every level ending
+    # optimum and its integral makes up for the difference (the load increase settles in
+    # 7.9 ms; 5.7 ms with the current loop's integral action, docs/robustness.md).
+    # Adapting, its table and the current loop's decoupling are the plant's (λ_m and
+    # L_q learnt to 2 %, the estimator's target): the increase settles faster than
+    # either fixed variant, the load drop within 15 ms (slower than fixed: the
+    # currents leave the voltage limit later, docs/robustness.md), every level ending
     # within 0.05 V of v_ref.
     sc = dataclasses.replace(load_scenario("case2"), plant_machine_changes=(("lambda_m", "-20%"),))
     settle = {}
@@ -98,7 +100,6 @@ def test_adaptation_settles_the_pi_faster_on_a_machine_with_less_flux():
             assert L_q == pytest.approx(run.plant_machine.L_q, rel=0.02)
             assert board.outer.allocation.machine.lambda_m == pytest.approx(lam, rel=RELEARN)
             assert all(abs(lv["v_dc_end_V"] - sc.bus.v_ref) < 0.05 for lv in metrics["levels"])
-    learnt = settle[True, False]
-    assert all(s is not None for s in learnt), settle
-    for fixed in (settle[False, False], settle[False, True]):
-        assert all(a < b for a, b in zip(learnt, fixed, strict=True)), settle
+    rise, drop = settle[True, False]
+    assert rise is not None and drop is not None and drop <= 15.0, settle
+    assert rise < settle[False, False][0] and rise < settle[False, True][0], settle

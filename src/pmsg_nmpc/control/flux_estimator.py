@@ -33,9 +33,21 @@ outer step.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Protocol
 
 from pmsg_nmpc.params import MachineParams, ParameterError
+
+# The current loop's decoupling (``Adaptation.decouple``) is rebuilt for the learnt machine
+# when its λ_m or L_q has moved by more than this share since the last rebuild: the
+# NMPC's threshold for its optimum table (0.1 % of λ_m is 0.3 V of back-EMF at 8000 rpm).
+RELEARN_LOOP = 1e-3
+
+
+class LearntMachineUser(Protocol):
+    """What takes the learnt machine: ``CurrentController.use_machine``."""
+
+    def use_machine(self, machine: MachineParams) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -155,6 +167,16 @@ class Adaptation:
     ) -> None:
         self.estimator = FluxEstimator(machine, params)
         self.T_s = float(T_s)
+        self._loop: LearntMachineUser | None = None
+        self._given = machine  # the machine last given to the current loop
+
+    def decouple(self, loop: LearntMachineUser) -> None:
+        """Give ``loop`` (the current controller) the learnt machine for its per-speed
+        model and decoupling: the model's λ_m and L_q replaced by the estimates whenever
+        either has moved by more than ``RELEARN_LOOP`` from what it was last given (the
+        first time at once: the model's values)."""
+        self._loop = loop
+        self._give(self.estimator.machine)
 
     @property
     def estimate(self) -> tuple[float, float]:
@@ -163,6 +185,20 @@ class Adaptation:
     def reset(self) -> None:
         """Back to the model's values (a board's start)."""
         self.estimator.reset()
+        if self._loop is not None:
+            self._give(self.estimator.machine)
+
+    def _give(self, machine: MachineParams) -> None:
+        self._given = machine
+        if self._loop is not None:
+            self._loop.use_machine(machine)
+
+    def _renew_loop(self) -> None:
+        est, given = self.estimator, self._given
+        if abs(est.lambda_m - given.lambda_m) > RELEARN_LOOP * given.lambda_m or (
+            abs(est.L_q - given.L_q) > RELEARN_LOOP * given.L_q
+        ):
+            self._give(replace(est.machine, lambda_m=est.lambda_m, L_q=est.L_q))
 
     def restart(self) -> None:
         """After a trip: the machine is the one learnt, the filters start again (what
@@ -178,4 +214,6 @@ class Adaptation:
         half = 0.5 * v_dc
         if not math.isfinite(half * omega_r + i_dq[0] + i_dq[1] + d_dq[0] + d_dq[1]):
             return  # a non-finite sample would poison the filters: nothing learnt
-        self.estimator.update(i_dq, (d_dq[0] * half, d_dq[1] * half), omega_r, self.T_s)
+        updated = self.estimator.update(i_dq, (d_dq[0] * half, d_dq[1] * half), omega_r, self.T_s)
+        if updated and self._loop is not None:
+            self._renew_loop()

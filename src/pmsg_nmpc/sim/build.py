@@ -178,10 +178,13 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     elif not nlp and scenario.pi.adapt:  # [pi] adapt: the baselines allocate with it
         adaptation = Adaptation(machine, T_s)
         cast("PiBaseline", outer).use_estimates(adaptation)  # the others are PiBaselines
+    current_loop = make_current_loop(scenario)
+    if adaptation is not None:  # the current loop decouples with the learnt machine too
+        adaptation.decouple(current_loop)
     return DriveController(
         machine,
         bus,
-        make_current_loop(scenario),
+        current_loop,
         outer,
         Protection(scenario.protection, machine, bus, T_s),
         T_s,

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -90,6 +91,9 @@ class CurrentController:
         self._k_i = (float(ax[0].K[0, 0]), float(ax[1].K[0, 0]))
         self._k_u = (float(ax[0].K[0, 1]), float(ax[1].K[0, 1])) if self.delay else (0.0, 0.0)
         self._omega_cached: float | None = None
+        # The machine of the per-speed model and the decoupling: the design's, or the one
+        # learnt online (``use_machine``, with adaptation); the per-axis laws stay designed.
+        self._decoupled: MachineParams = self.machine
         self._dt_comp, self._dt_band = dead_time_gains(design.params)
         # The compiled step (kernels.current_step: the law of native/current_law.h) reads
         # the gains and the per-speed model (filled by _model) from one struct and updates
@@ -124,11 +128,24 @@ class CurrentController:
         st.saturated = 0
         self.saturated = False
 
+    def use_machine(self, machine: MachineParams) -> None:
+        """Predict and decouple with ``machine`` from the next step on (the machine as
+        learnt online: the flux estimator's λ_m and L_q, ``Adaptation.decouple``): the
+        per-speed model Φ, Γ, e and the decoupling D_u, D_x, v_0 are rebuilt for it, so
+        that the per-axis laws see the dynamics they were designed for on that machine.
+        The gains, the observer's and the reference governor's share stay the design's."""
+        if machine != self._decoupled:
+            self._decoupled = machine
+            self._omega_cached = None  # the next step rebuilds the model (``_model``)
+
     def _model(self, omega_r: float):
         """Φ, Γ, e and the decoupling matrices at ω_r, as nested lists (cached per speed)."""
         if omega_r != self._omega_cached:
-            Phi, Gamma, e = coupled_zoh_model(self.machine, omega_r, self.design.params.T_s)
-            D_u, D_x, v_0 = decoupling_matrices(self.design, omega_r)
+            m, design = self._decoupled, self.design
+            if m is not design.machine:  # the learnt machine (use_machine)
+                design = replace(design, machine=m)
+            Phi, Gamma, e = coupled_zoh_model(m, omega_r, design.params.T_s)
+            D_u, D_x, v_0 = decoupling_matrices(design, omega_r)
             self._cache = tuple(x.tolist() for x in (Phi, Gamma, e, D_u, D_x, v_0))
             self._law_model[:] = np.concatenate(
                 [np.ravel(x) for x in (Phi, Gamma, e, D_u, D_x, v_0)]
