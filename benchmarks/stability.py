@@ -50,9 +50,14 @@ from pmsg_nmpc.sim.scenario import load_scenario
 CONTROLLERS = ("nmpc", "nmpc-tuned", "pi-mtpa")
 # The paper's four load levels (total DC power at v_ref, kW) and their speeds (rpm).
 LEVELS = ((34.0, 8000.0), (43.5, 7000.0), (62.25, 7000.0), (81.0, 8000.0))
+# Two filters resonating above the outer loop's Nyquist frequency (F1 2.25 kHz, F4
+# 1.59 kHz), where only the bus capacitor and the current loop answer them, and two below
+# it (F2 876 Hz, F3 356 Hz), where the outer loop holds their resonance.
 FILTERS = {
     "F1: 50 µH, 100 µF, 0.1 Ω": LcInputFilter(50e-6, 100e-6, 0.1),
     "F2: 100 µH, 330 µF, 0.05 Ω": LcInputFilter(100e-6, 330e-6, 0.05),
+    "F3: 200 µH, 1000 µF, 0.05 Ω": LcInputFilter(200e-6, 1000e-6, 0.05),
+    "F4: 100 µH, 100 µF, 0.1 Ω": LcInputFilter(100e-6, 100e-6, 0.1),
 }
 CAPACITORS = (1e-3, 0.5e-3)
 
