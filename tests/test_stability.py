@@ -48,7 +48,7 @@ def source(bus_power_kw: float) -> BusLoad:
     return BusLoad(current_A=(1e3 * bus_power_kw - BLEEDER) / V_REF)
 
 
-# 1 dB and 5° from 1 Hz to 500 Hz: the issue's agreement on the averaged model. The
+# 1 dB and 5° from 1 Hz to 500 Hz: the required agreement on the averaged model. The
 # prediction and the sweep define the same quantity (the harmonic transfer function's
 # fundamental at the inner samples), so what is left is the sweep's residual transient,
 # the solver's tolerance and the distortion of the injection's finite amplitude.
@@ -70,7 +70,7 @@ def test_the_lowest_tones_are_swept_apart_from_the_intermodulation_of_the_others
     """The tuned NMPC at 81 kW: its gain has kinks at the point (the low-point penalty,
     the voltage ellipse's rows), so the odd-order intermodulation of the higher tones
     lands on the lowest tones' bins, where Z_out is smallest. The default sweep (33
-    tones to 2 kHz) in one run misses the model by more than the issue's 1 dB below
+    tones to 2 kHz) in one run misses the model by more than the required 1 dB below
     500 Hz; with the tones below 20 Hz in a run of their own it meets it."""
     load = source(81.0)
     model = linearise(ac_sweep.steady_state(case1, "nmpc-tuned", load, 8000.0))
@@ -84,7 +84,7 @@ def test_the_lowest_tones_are_swept_apart_from_the_intermodulation_of_the_others
     assert worst[20.0][0] <= 1.0 and worst[20.0][1] <= 5.0, worst
 
 
-# The switching model below 300 Hz, the issue's 1 dB and 5° (the default sweep, 33 tones
+# The switching model below 300 Hz, the required 1 dB and 5° (the default sweep, 33 tones
 # to 2 kHz, as docs/stability.md measures it): linearised at the switching loop's own
 # steady state (mV and tens of mA from the averaged one, which is most of what a sweep
 # measures where Z_out is a fraction of a mΩ), the plant's one-period map averaged over
@@ -124,7 +124,7 @@ FD_STEPS = np.array([0.05, 0.05, 1e-4, 0.1, 0.1])
 
 @pytest.mark.parametrize("controller", ["nmpc", "nmpc-tuned"])
 def test_nmpc_gain_from_the_kkt_system_matches_finite_differences_of_its_step(case1, controller):
-    """The issue's 1e-4 (relative to the largest entry), at 43.5 kW. Differences of the
+    """The required 1e-4 (relative to the largest entry), at 43.5 kW. Differences of the
     controller's own step (its solver, tolerance 1e-6, warm-started) with steps h of
     0.05 V, 0.05 A, 1e-4 V·s, 0.1 A and 2h, combined as 2 D(2h) - D(h): the tuned NMPC's
     kink lies a few µV beside the steady state the loop reaches (the solver's tolerance
@@ -150,7 +150,7 @@ def _fitted_poles(case1, controller, load, rpm, step):
     return ac_sweep.fit_modes(ts[1:101], (vs[1:] - vs[-1])[:100], 3), tail
 
 
-# 10 %: the issue's. The fit sees only the simulated response (a matrix pencil of order
+# 10 %: the required bound. The fit sees only the simulated response (a matrix pencil of order
 # three on v_dc at the outer samples after a 1 A step). The tuned NMPC's gain has two
 # branches (the kink of its low-point penalty at the steady state): a step's slow tail
 # follows the branch of the side of v* it lies on (a step up overshoots: above).
