@@ -11,6 +11,10 @@ median and largest |Δu| of the real-time iterations in closed loop (after the
 pre-roll), and how many of those lie outside the current circle or the voltage ellipse.
 
     python benchmarks/pil_instructions.py [--targets cortex-m7 cortex-m4f] [--json]
+        [--opt "-O3 -funroll-loops"]
+
+``--opt`` replaces the optimisation flags of the firmware build (default ``-O2``, the
+export's).
 """
 
 from __future__ import annotations
@@ -59,7 +63,10 @@ def main() -> None:
     parser.add_argument("--targets", nargs="+", default=list(pil.TARGETS))
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--opt", help="optimisation flags of the firmware build (default -O2)")
     args = parser.parse_args()
+    if args.opt:
+        pil.OPT_FLAGS = tuple(args.opt.split())  # what build_firmware compiles with
     rows = []
     for tname in args.targets:
         for name in args.scenarios:
