@@ -131,9 +131,9 @@ def test_cli_writes_the_comparison_files(tmp_path):
     result = CliRunner().invoke(
         app, ["compare", "case1", "--out", str(tmp_path), "--controllers", "pi-mtpa,pi-id0"]
     )
-    # pi-id0 swings 490–669 V on case 1: inside the bounds, but not regulation
+    # pi-id0 swings 491–672 V on case 1, just past V_dc-max: regulation lost
     assert result.exit_code == 1, result.output
-    assert "requirement failed: pi-id0: regulation: lost: sustained oscillation" in result.output
+    assert "requirement failed: pi-id0: regulation: lost: v_dc left" in result.output
     assert "requirement failed: pi-mtpa" not in result.output
     report_only = CliRunner().invoke(
         app,

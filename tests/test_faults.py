@@ -100,7 +100,6 @@ TRIPPED = {
     "weak_bus_collapse": "undervoltage",  # a constant-power load on 100 µF
     "short_circuit_load": "undervoltage",
     "speed_falling_under_load": "undervoltage",  # 60 kW is beyond reach below ≈ 2500 rpm
-    "small_capacitor_50uF": "overvoltage",  # the 0.5 ms NMPC cannot hold a 50 µF bus
 }
 
 
@@ -144,6 +143,49 @@ def test_beyond_capability_the_current_stays_at_its_limit_and_the_verdict_says_w
     (line,) = beyond_capability(sc)
     assert line.startswith("load beyond capability") and f"at most {most / 1e3:.1f} kW" in line
     assert beyond_capability(load_scenario("case1")) == []
+
+
+def test_a_bus_too_small_for_the_nmpc_leaves_its_bounds_without_a_trip():
+    # 50 µF: the 0.5 ms NMPC lets the bus fall to ≈ 352 V at the 62.25 kW step (below
+    # V_dc-min: regulation lost, with the reason); the reference governor keeps the
+    # current loop out of deep saturation, so the bus comes back within 10 ms without a
+    # trip and the current stays far from I_peak (274.5 A measured).
+    m = outcome("small_capacitor_50uF")
+    assert not m["trips"] and not m["ended_early"]
+    assert 340.0 < m["v_dc_min_V"] < V_MIN and m["v_dc_max_V"] <= V_MAX
+    assert m["regulation_lost"] and "left [420, 670] V" in m["regulation"]["reason"]
+    assert m["events"][0]["settling_time_ms"] <= 10.0
+    assert m["i_abs_gates_on_max_A"] <= 0.75 * I_PEAK
+
+
+@pytest.mark.parametrize("controller", ["nmpc", "nmpc-tuned", "pi-mtpa", "pi-id0"])
+def test_a_cpl_past_its_knee_keeps_the_current_at_its_limit(controller):
+    # 160 kW (the machine gives at most 142.4 kW at 7000 rpm) from a constant-power load
+    # whose knee is at 500 V: with every controller the bus falls under the knee; the
+    # current stays within 1.05 I_peak while the gates are on, and the run either sits
+    # under the knee for the rest of the run (≥ 10 ms, no trip: measured 39.8 ms, bus
+    # 365 V at its lowest, 399.0 A, with the NMPC) or trips on undervoltage (pi-id0,
+    # whose i_d = 0 delivers far less); the verdict names the level beyond capability.
+    from pmsg_nmpc.sim.requirements import beyond_capability
+
+    sc = load_scenario("faults/cpl_past_the_knee")
+    r = run_scenario(sc, controller)
+    m = compute_metrics(r, sc.plant_machine, sc.plant_bus)
+    on = r["gates_on"] > 0.5
+    i_abs = np.hypot(r["i_d"], r["i_q"])
+    assert i_abs[on].max() <= 1.05 * I_PEAK
+    knee = sc.load.segments[-1][1].v_knee
+    below = on & (r["v_dc"] < knee)
+    if m["trips"]:
+        assert causes(m) == ["undervoltage"]
+    else:
+        assert below.sum() * sc.current_loop.T_s >= 0.010
+        assert r["v_dc"].min() > 0.7 * V_MIN  # above the undervoltage trip
+    (line,) = beyond_capability(sc)
+    assert line.startswith("load beyond capability: 160.0 kW")
+    checks = evaluate(r, m, sc.requirements, sc.plant_machine, sc.plant_bus)
+    failed = [c.name for c in checks if not c.passed]
+    assert failed == (["no trip"] if m["trips"] else [])
 
 
 @pytest.mark.parametrize("name", ["dead_time_3us", "short_circuit_load"])

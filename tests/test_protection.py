@@ -81,7 +81,8 @@ def test_a_tripped_drive_restarts_and_regulates_again():
     # from the wrong model: the currents run past 500 A and the drive trips on
     # overcurrent. The 81 kW pulse lasts
     # 1 ms; 2 ms after the trip, with every signal back inside its limits, the drive
-    # restarts (controllers reset) and brings the bus back to 540 V at 34 kW.
+    # restarts (controllers reset) and brings the bus back to 540 V at 34 kW (within
+    # 10 mV by the end, 47 ms after the restart: the energy PI's tail; 1.6 mV measured).
     from pmsg_nmpc.plant.loads import ConstantPowerLoad, LoadProfile
 
     base = load_scenario("case2")
@@ -89,7 +90,7 @@ def test_a_tripped_drive_restarts_and_regulates_again():
     sc = base.with_options(
         controller="pi-id0",
         load=LoadProfile(((0.0, low), (0.04, high), (0.041, low))),
-        duration=0.08,
+        duration=0.09,
         protection=ProtectionParams(restart_after_s=2e-3),
     )
     sc = replace(sc, plant_machine_changes=(("L_q", "+30%"),))

@@ -55,15 +55,34 @@ def test_settling_current_ripple_and_band(case1):
 
 
 def test_a_bus_swinging_inside_its_bounds_has_not_held_regulation():
-    # pi-id0 on case 1 swings 490–669 V after the step: inside [420, 670] V, but no
-    # regulation; the reason says so, and when.
-    sc = load_scenario("case1")
+    # pi-id0 on case 2 swings 488–661 V during the 81 kW pulse, beyond what i_d = 0 can
+    # deliver at 8000 rpm: inside [420, 670] V, but no regulation; the reason says so,
+    # and when.
+    sc = load_scenario("case2")
     r = run_scenario(sc, "pi-id0")
     m = compute_metrics(r, sc.plant_machine, sc.plant_bus)
     checks = {c.name: c for c in evaluate(r, m, sc.requirements, sc.machine, sc.bus)}
     assert checks["bus bounds"].passed and not checks["regulation"].passed
     assert "sustained oscillation" in checks["regulation"].detail
-    assert 0.095 <= checks["regulation"].at_s < 0.100  # the last 5 ms of the 100 ms run
+    assert 0.075 <= checks["regulation"].at_s < 0.080  # the last 5 ms of the pulse
+
+
+def test_pi_id0_beyond_its_voltage_limit_keeps_the_current_within_i_peak():
+    # The 81 kW pulse at 8000 rpm asks i_q* ≈ -281 A at i_d* = 0, 1.5 times the voltage
+    # the bus gives; the current loop's reference governor lowers i_q* to where its
+    # holding voltage is 1.2 of the circle, so the saturated loop no longer drives i_d
+    # past I_peak (522.8 A and an overcurrent trip without it). The verdict: the current
+    # held (397.3 A measured, ≤ 1.05 I_peak with the gates on), no trip, regulation lost.
+    import numpy as np
+
+    sc = load_scenario("case2")
+    r = run_scenario(sc, "pi-id0")
+    m = compute_metrics(r, sc.plant_machine, sc.plant_bus)
+    on = r["gates_on"] > 0.5
+    assert on.all() and not r.trips
+    assert np.hypot(r["i_d"], r["i_q"]).max() <= 1.05 * sc.machine.i_peak
+    checks = {c.name: c for c in evaluate(r, m, sc.requirements, sc.machine, sc.bus)}
+    assert [name for name, c in checks.items() if not c.passed] == ["regulation"]
 
 
 def test_bad_requirements_are_refused_in_one_line():

@@ -37,6 +37,11 @@
 #error "LAW_REAL must be float or double"
 #endif
 
+/* The reference governor's share of the circle at any current (GOVERN_BEYOND of
+ * controller.py, 1.2 as the same double there): a reference far beyond the voltage limit
+ * otherwise saturates the loop so deeply that i_d runs past I_peak within a few samples. */
+#define CURRENT_LAW_V_BEYOND ((LAW_REAL)6.0f / (LAW_REAL)5.0f)
+
 /* The designed gains, per axis j (0: d, 1: q). */
 typedef struct {
   LAW_REAL a[2];       /* -: per-axis model i(k+1) = a i(k) + b u(k) */
@@ -50,7 +55,8 @@ typedef struct {
   LAW_REAL d_max;      /* -: modulation circle |d| <= d_max */
   /* The reference governor (CurrentController._governed): from a reference or a
    * filtered current of i_govern on, a reference whose holding voltage exceeds v_govern
-   * of the modulator's circle has its q current reduced until it does not. */
+   * of the modulator's circle has its q current reduced until it does not; below
+   * i_govern the same with CURRENT_LAW_V_BEYOND in place of v_govern. */
   LAW_REAL i_govern; /* A */
   LAW_REAL v_govern; /* - */
   /* Dead-time compensation (CurrentController._dead_time_duty): each phase's duty gains
@@ -126,8 +132,11 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
     delta[j] = s->delta[j] + g->l_delta[j] * innovation;
   }
   /* reference governor: h(ref) = M ref + n, the voltage that holds ref */
-  if (LAW_HYPOT(x_f[0], x_f[1]) >= g->i_govern || LAW_HYPOT(ref[0], ref[1]) >= g->i_govern) {
-    LAW_REAL lim = g->v_govern * g->d_max * half_vdc;
+  {
+    int at_limit =
+        LAW_HYPOT(x_f[0], x_f[1]) >= g->i_govern || LAW_HYPOT(ref[0], ref[1]) >= g->i_govern;
+    LAW_REAL lim = at_limit ? g->v_govern * g->d_max * half_vdc
+                            : CURRENT_LAW_V_BEYOND * g->d_max * half_vdc;
     LAW_REAL n0 = -(m->d_u[0][0] * (delta[0] / g->b[0]) + m->d_u[0][1] * (delta[1] / g->b[1]));
     LAW_REAL n1 = -(m->d_u[1][0] * (delta[0] / g->b[0]) + m->d_u[1][1] * (delta[1] / g->b[1]));
     LAW_REAL p0, p1, q0, q1, pp, pq, qq;

@@ -53,6 +53,11 @@ from pmsg_nmpc.params import MachineParams, ParameterError
 GOVERN_CURRENT = 0.98  # acts at or above this share of I_peak (reference or current)
 GOVERN_VOLTAGE = 0.95  # keeps the reference's holding voltage within this share of the
 # modulator's circle: the rest is the loop's room to move the current
+GOVERN_BEYOND = 6.0 / 5.0  # at any current, keeps it within this share (1.2; the C law
+# computes it as (LAW_REAL)6 / 5, the same double): a reference far beyond the voltage
+# limit drives the saturated loop's currents past I_peak faster than the current limit
+# can catch (pi-id0 at 81 kW and 8000 rpm asks 1.5 of the circle); references the other
+# controllers give within their reach ask at most 1.18 of it, even in transients
 
 
 def dead_time_gains(params: CurrentLoopParams) -> tuple[float, float]:
@@ -182,12 +187,17 @@ class CurrentController:
         voltage no longer holds the reference; without this the current loop saturates
         and i_d runs past I_peak (the back-EMF drives it). With it the torque yields
         first: the machine gives its current limit, the bus falls, and the undervoltage
-        protection trips. Away from the current limit it never acts."""
+        protection trips. Away from the current limit it acts only on a reference whose
+        holding voltage exceeds ``GOVERN_BEYOND`` of the circle, and lowers its q current
+        to that share: such a reference (i_d* = 0 beyond its voltage limit) otherwise
+        saturates the loop so deeply that i_d runs past I_peak within a few samples."""
         i_govern = self._i_govern
-        if not (math.hypot(x_f[0], x_f[1]) >= i_govern or math.hypot(ref[0], ref[1]) >= i_govern):
-            return ref
+        at_limit = math.hypot(x_f[0], x_f[1]) >= i_govern or math.hypot(ref[0], ref[1]) >= i_govern
         b, hold = self._b, self._hold
-        lim = GOVERN_VOLTAGE * self._d_max * half_vdc
+        if at_limit:
+            lim = GOVERN_VOLTAGE * self._d_max * half_vdc
+        else:
+            lim = GOVERN_BEYOND * self._d_max * half_vdc
         # h(ref) = M ref + n, the voltage that holds ref: p its d part with n, q its q part
         n0 = -(D_u[0][0] * (delta[0] / b[0]) + D_u[0][1] * (delta[1] / b[1]))
         n1 = -(D_u[1][0] * (delta[0] / b[0]) + D_u[1][1] * (delta[1] / b[1]))
