@@ -53,6 +53,13 @@ class AveragedPlant:
             kernels.double_pointer(a.ctypes.data) for a in (self._constants, self._x)
         )
 
+    def set_machine(self, machine: MachineParams) -> None:
+        """The machine from the next ``advance`` on (a temperature profile moves its λ_m
+        and r_s over a run: ``plant.temperature.TemperatureProfilePlant``)."""
+        self.machine = machine
+        m = machine
+        self._constants[:4] = (m.r_s, m.L_d, m.L_q, m.lambda_m)
+
     def advance(
         self,
         x: np.ndarray,

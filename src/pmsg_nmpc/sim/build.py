@@ -27,7 +27,7 @@ from pmsg_nmpc.plant.sensors import Sensors
 from pmsg_nmpc.sim.loop import Plant, Profile, Recording, simulate
 from pmsg_nmpc.sim.metrics import switching_windows
 from pmsg_nmpc.sim.result import SimResult
-from pmsg_nmpc.sim.scenario import Scenario
+from pmsg_nmpc.sim.scenario import Scenario, apply_changes
 
 if TYPE_CHECKING:
     from pmsg_nmpc.control.baselines import PiBaseline
@@ -91,7 +91,23 @@ def make_plant(scenario: Scenario) -> Plant:
         return SaturatedAveragedPlant(
             scenario.plant_machine, scenario.plant_bus, scenario.plant_saturation
         )
-    return AveragedPlant(scenario.plant_machine, scenario.plant_bus)
+    plant = AveragedPlant(scenario.plant_machine, scenario.plant_bus)
+    temperature = scenario.plant_temperature
+    if temperature is not None and temperature.is_profile:  # a warm-up over the run
+        from pmsg_nmpc.control.board import outer_ratio
+        from pmsg_nmpc.plant.temperature import TemperatureProfilePlant
+        from pmsg_nmpc.sim.loop import PREROLL_FULL_S
+
+        T_s = scenario.current_loop.T_s
+        ratio = outer_ratio(scenario.nmpc.T_s, T_s)
+        # The plant's clock is the run's: from a steady start the simulator's full-loop
+        # pre-roll (n_pre samples, ``sim.loop.simulate``) runs before t = 0.
+        n_pre = round(PREROLL_FULL_S / T_s / ratio) * ratio if scenario.start_v_dc is None else 0
+        machine_20 = apply_changes(
+            scenario.machine, scenario.plant_machine_changes, "[plant.machine]"
+        )
+        return TemperatureProfilePlant(plant, machine_20, temperature, -n_pre * T_s)
+    return plant
 
 
 def make_current_loop(scenario: Scenario) -> CurrentController:
