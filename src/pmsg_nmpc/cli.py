@@ -646,16 +646,13 @@ def pil(
     target: Annotated[str, typer.Option("--target", help="cortex-m7 or cortex-m4f.")] = "cortex-m7",
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("results/pil"),
     no_plots: Annotated[bool, typer.Option("--no-plots", help="Skip the figures.")] = False,
-    max_iter: Annotated[
-        int | None, typer.Option("--max-iter", help="SQP iteration bound of the board.")
-    ] = None,
 ) -> None:
     """Processor-in-the-loop: the exported controller on an emulated Cortex-M (QEMU), in
     closed loop with the plant; the files of simulate plus the instruction counts."""
     from pmsg_nmpc.export.pil import pil_command
 
     try:
-        pil_command(scenario, target, out, plots=not no_plots, max_iter=max_iter)
+        pil_command(scenario, target, out, plots=not no_plots)
     except PmsgNmpcError as exc:
         fail(str(exc))
 

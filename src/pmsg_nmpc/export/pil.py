@@ -459,7 +459,6 @@ def run_pil(
     metrics["verdict"] = verdict(checks)
     summary = instruction_summary(board.calls, board.instructions_per_tick)
     summary["target"] = target.name
-    summary["max_iter"] = scenario.nmpc.max_iter
     summary["against_host"] = host_comparison(board, scenario)
     metrics["pil"] = {"target": target.name, "instructions": summary}
     run = {"scenario": scenario, "plots": plots, "pil_target": target.name}
@@ -478,12 +477,10 @@ def pil_command(
     target_name: str,
     out: Path,
     plots: bool = True,
-    max_iter: int | None = None,
 ) -> None:
     """The body of ``pmsg-nmpc pil``: run, write the folder, print the instruction table.
-    ``max_iter`` replaces the scenario's SQP iteration bound (``[nmpc] max_iter``)."""
-    from dataclasses import replace
-
+    (The board's solver is a real-time iteration, one QP per NMPC step: ``[nmpc]
+    max_iter`` does not bound it.)"""
     from rich.console import Console
     from rich.table import Table
 
@@ -493,10 +490,6 @@ def pil_command(
         raise PilError(f"--target {target_name}: one of {', '.join(TARGETS)}")
     target = TARGETS[target_name]
     scenario = load_scenario(scenario_name)
-    if max_iter is not None:
-        if max_iter < 1:
-            raise PilError(f"--max-iter {max_iter}: must be at least 1")
-        scenario = scenario.with_options(nmpc=replace(scenario.nmpc, max_iter=max_iter))
     default = Path(out).resolve() == Path("results/pil").resolve()
     out_dir = out / target.name / scenario.name if default else out
     metrics, summary = run_pil(scenario, target, out_dir, plots=plots)
