@@ -157,12 +157,21 @@ def overcurrent(sc: Scenario) -> Scenario:
     )
 
 
+def overvoltage(sc: Scenario) -> Scenario:
+    """The 62 kW load rejection at 11000 rpm on a 100 µF bus (a tenth of the shipped
+    one): the energy the machine and its inductances still deliver after the load is
+    gone lifts the bus past 1.15 V_dc-max. (The shipped ``faults/small_capacitor_50uF``
+    no longer trips: the current loop's reference governor keeps its loop out of deep
+    saturation.)"""
+    return replace(sc, bus=replace(sc.bus, C=100e-6))
+
+
 @pytest.mark.parametrize(
     ("make", "cause"),
     [
         (lambda: overcurrent(load_scenario("case1")), "overcurrent"),
         (lambda: load_scenario("faults/speed_falling_under_load"), "undervoltage"),
-        (lambda: load_scenario("faults/small_capacitor_50uF"), "overvoltage"),
+        (lambda: overvoltage(load_scenario("faults/load_rejection_62kw")), "overvoltage"),
     ],
     ids=["overcurrent", "undervoltage", "overvoltage"],
 )
