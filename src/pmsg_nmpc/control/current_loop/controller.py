@@ -56,8 +56,8 @@ GOVERN_VOLTAGE = 0.95  # keeps the reference's holding voltage within this share
 GOVERN_BEYOND = 6.0 / 5.0  # at any current, keeps it within this share (1.2; the C law
 # computes it as (LAW_REAL)6 / 5, the same double): a reference far beyond the voltage
 # limit drives the saturated loop's currents past I_peak faster than the current limit
-# can catch (pi-id0 at 81 kW and 8000 rpm asks 1.5 of the circle); references the other
-# controllers give within their reach ask at most 1.18 of it, even in transients
+# can catch (pi-id0 at 81 kW and 8000 rpm asks 1.5 of the circle); within their reach the
+# other controllers ask at most 1.18 of it in the shipped cases (the pulsed 330 µF bus)
 
 
 def dead_time_gains(params: CurrentLoopParams) -> tuple[float, float]:
