@@ -8,9 +8,18 @@ median CPU time (``time.process_time``, everything included: building the boards
 pre-rolls, the run). Each grid runs twice, interleaved: with its samples in C (the
 default of ``simulate_grid``) and in the Python loop (``compiled=False``, the same
 numbers). Beside them, in the same process, the one-generator run of case 1
-(``run_scenario``) over the same duration: the peer.
+(``run_scenario``) over the same duration: the peer. With ``--backend`` (one or more of
+the NMPC's backends, e.g. ``codegen embedded``) every generator's ``[nmpc] backend`` and
+case 1's are set to each in turn, the runs of every backend interleaved in one process.
 
     python benchmarks/grid_scaling.py [--controller pi-mtpa] [--duration 0.2] [--no-python]
+    python benchmarks/grid_scaling.py --controller nmpc --backend codegen embedded
+    python benchmarks/grid_scaling.py --controller nmpc --backend codegen embedded --shipped
+
+``--shipped``: instead, the shipped grids (``microgrid/*``) with ``--controller`` on every
+generator, droop and coordinated sharing, once per backend: per event the pilot node's
+dip, the lowest node, the settling time and the level it settles at (``pmsg-nmpc
+compare``'s table), and the CPU time of each run.
 
 Real-time factor: simulated seconds (the duration) per CPU second.
 """
@@ -20,6 +29,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import replace
 
 from pmsg_nmpc.grid.model import grid_from_table
 from pmsg_nmpc.grid.simulate import simulate_grid
@@ -33,8 +43,17 @@ MACHINE = {
 SIZES = ((1, 0, 2), (2, 1, 4), (4, 1, 8), (8, 2, 16))
 
 
-def bus(n_gen: int, n_bat: int, n_loads: int, controller: str, duration: float, preroll: float):
-    """The benchmark's grid: 40 kW of load per generator, spread over the loads."""
+def bus(
+    n_gen: int,
+    n_bat: int,
+    n_loads: int,
+    controller: str,
+    duration: float,
+    preroll: float,
+    backend: str | None = None,
+):
+    """The benchmark's grid: 40 kW of load per generator, spread over the loads; with
+    ``backend`` every generator's NMPC solves with it."""
     sections = ("a", "b")
     data: dict = {
         "name": f"bus_{n_gen}",
@@ -56,6 +75,8 @@ def bus(n_gen: int, n_bat: int, n_loads: int, controller: str, duration: float, 
             "speed": {"speed_rpm": 4000.0},
             "sensors": {"load_current": {"filter_cutoff_hz": 300.0}},
         })  # fmt: skip
+        if backend is not None:
+            data["unit"][-1]["nmpc"] = {"backend": backend}
         data["cable"].append({
             "name": f"feeder{k + 1}", "from": name, "to": sections[k % 2], "R_ohm": 10e-3,
             "L_H": 10e-6,
@@ -87,33 +108,93 @@ def main() -> None:
     ap.add_argument("--preroll", type=float, default=0.05)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-python", action="store_true", help="skip the Python loop's runs")
+    ap.add_argument(
+        "--backend", nargs="+", default=[None], help="the NMPC's backend(s), e.g. codegen embedded"
+    )
+    ap.add_argument("--shipped", action="store_true", help="the shipped grids' events instead")
     args = ap.parse_args()
-    case1 = load_scenario("case1").with_options(duration=args.duration, controller=args.controller)
-    grids = {sizes: bus(*sizes, args.controller, args.duration, args.preroll) for sizes in SIZES}
-    simulate_grid(grids[SIZES[0]])  # warm: compiled steps, designs on disk
+    backends = args.backend
+    if args.shipped:
+        return shipped(args.controller, backends)
+    cases, grids = {}, {}
+    for be in backends:
+        case1 = load_scenario("case1").with_options(
+            duration=args.duration, controller=args.controller
+        )
+        if be is not None:
+            case1 = replace(case1, nmpc=replace(case1.nmpc, backend=be))
+        cases[be] = case1
+        for sizes in SIZES:
+            grids[be, sizes] = bus(*sizes, args.controller, args.duration, args.preroll, backend=be)
+        simulate_grid(grids[be, SIZES[0]])  # warm: compiled steps, designs on disk
     loops = (True,) if args.no_python else (True, False)
-    times: dict = {(sizes, c): [] for sizes in SIZES for c in loops}
-    times["case1"] = []
+    times: dict = {(key, c): [] for key in grids for c in loops}
+    times |= {("case1", be): [] for be in backends}
     for _ in range(args.repeats):  # interleaved: the machine's phases hit every size
-        times["case1"].append(cpu(lambda: run_scenario(case1)))
-        for sizes, grid in grids.items():
-            for c in loops:
-                times[sizes, c].append(cpu(lambda g=grid, c=c: simulate_grid(g, compiled=c)))
-    print(f"controller {args.controller}, {args.duration:g} s runs, grid pre-roll "
-          f"{args.preroll:g} s, medians of {args.repeats} (CPU s)")  # fmt: skip
+        for be in backends:
+            times["case1", be].append(cpu(lambda c=cases[be]: run_scenario(c)))
+            for sizes in SIZES:
+                for c in loops:
+                    grid = grids[be, sizes]
+                    times[(be, sizes), c].append(
+                        cpu(lambda g=grid, c=c: simulate_grid(g, compiled=c))
+                    )
     med = {k: statistics.median(v) for k, v in times.items()}
-    c1 = med["case1"]
-    print("| generators + batteries + loads | CPU (s) | real-time factor | CPU per unit "
-          "(s per simulated s) | Python loop: CPU (s) | real-time factor |")  # fmt: skip
-    print("|---|---|---|---|---|---|")
-    print(f"| case 1 (simulate, 1 generator) | {c1:.2f} | {args.duration / c1:.2f} | "
-          f"{c1 / args.duration:.2f} | | |")  # fmt: skip
-    for sizes in SIZES:
-        m, units = med[sizes, True], sizes[0] + sizes[1]
-        py = med.get((sizes, False))
-        tail = "| |" if py is None else f"| {py:.2f} | {args.duration / py:.2f} |"
-        print(f"| {' + '.join(map(str, sizes))} | {m:.2f} | {args.duration / m:.2f} | "
-              f"{m / args.duration / units:.2f} {tail}")  # fmt: skip
+    for be in backends:
+        print(f"controller {args.controller}, backend {be or 'the default'}, "
+              f"{args.duration:g} s runs, grid pre-roll {args.preroll:g} s, medians of "
+              f"{args.repeats} (CPU s)")  # fmt: skip
+        c1 = med["case1", be]
+        print("| generators + batteries + loads | CPU (s) | real-time factor | CPU per unit "
+              "(s per simulated s) | Python loop: CPU (s) | real-time factor |")  # fmt: skip
+        print("|---|---|---|---|---|---|")
+        print(f"| case 1 (simulate, 1 generator) | {c1:.2f} | {args.duration / c1:.2f} | "
+              f"{c1 / args.duration:.2f} | | |")  # fmt: skip
+        for sizes in SIZES:
+            m, units = med[(be, sizes), True], sizes[0] + sizes[1]
+            py = med.get(((be, sizes), False))
+            tail = "| |" if py is None else f"| {py:.2f} | {args.duration / py:.2f} |"
+            print(f"| {' + '.join(map(str, sizes))} | {m:.2f} | {args.duration / m:.2f} | "
+                  f"{m / args.duration / units:.2f} {tail}")  # fmt: skip
+        print()
+
+
+def shipped(controller: str, backends: list[str | None]) -> None:
+    """The shipped grids' event table with each backend, side by side."""
+    from pmsg_nmpc.grid.metrics import energy_balance
+    from pmsg_nmpc.grid.model import load_grid, shipped_grids
+    from pmsg_nmpc.grid.run import event_table
+
+    print(f"controller {controller} on every generator; per event: pilot dip (V), lowest "
+          "node (V), settling ±1 % (ms), pilot settles at (V)")  # fmt: skip
+    print("| grid | sharing | backend | event (s) | pilot dip (V) | lowest node (V) | "
+          "settling (ms) | settles at (V) | CPU (s) | energy balance |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in shipped_grids():
+        for sharing in ("droop", "coordinated"):
+            for be in backends:
+                grid = load_grid(name)
+                grid = replace(grid, params=replace(grid.params, sharing=sharing))
+                units = []
+                for u in grid.generators:
+                    sc = replace(u.scenario, controller=controller)
+                    if be is not None:
+                        sc = replace(sc, nmpc=replace(sc.nmpc, backend=be))
+                    units.append(replace(u, scenario=sc))
+                grid = replace(grid, generators=tuple(units))
+                t0 = time.process_time()
+                result = simulate_grid(grid)
+                used = time.process_time() - t0
+                balance = energy_balance(result)["relative"]
+                for row in event_table(result):
+                    print(f"| {name} | {sharing} | {be or 'default'} | {row['t_s']:.3f} | "
+                          f"{_f(row['pilot_dip_V'])} | {_f(row['lowest_node_V'])} | "
+                          f"{_f(row['settling_ms'])} | {_f(row['pilot_steady_V'])} | "
+                          f"{used:.2f} | {balance:.1e} |")  # fmt: skip
+
+
+def _f(value: float | None) -> str:
+    return "—" if value is None else f"{value:.1f}"
 
 
 if __name__ == "__main__":

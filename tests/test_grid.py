@@ -167,7 +167,10 @@ def test_ship_bus_tie_fault_splits_the_bus():
         (lambda d: d["event"][0].update({"unit": "g9"}), "unknown trip target"),
         (lambda d: d["grid"].update({"sharing": "vote"}), "sharing"),
         (lambda d: d["unit"][0].update({"load": []}), "belongs to the grid"),
-        (lambda d: d["unit"][0].update({"model": "switching"}), "averaged bridge"),
+        (
+            lambda d: (d["unit"][0].update({"model": "switching"}), d["unit"][2].update(node="g1")),
+            "battery on the DC link of a switching generator",
+        ),
         (lambda d: d.update({"requirements": {"ripple_pp_V": 2.0}}), "not checked on a grid"),
     ],
 )

@@ -57,7 +57,16 @@ def test_compare_on_a_grid_runs_the_sharing_laws_side_by_side(tmp_path):
     assert "coordinated-NMPC" in result.output
 
 
-def test_the_switching_model_is_refused_on_a_grid(tmp_path):
-    args = ["simulate", "microgrid/aircraft", "--model", "switching", "--out", str(tmp_path)]
+def test_simulate_runs_a_grid_with_the_switching_model(tmp_path):
+    """--model switching: every generator its switching plant (the aircraft with a
+    20 ms pre-roll, over 20 ms)."""
+    path = tmp_path / "aircraft.toml"
+    path.write_text(_aircraft_text().replace("preroll_s = 0.2", "preroll_s = 0.02"))
+    out = tmp_path / "run"
+    args = ["simulate", str(path), "--model", "switching", "--duration", "0.02", "--out", str(out)]
     result = CliRunner().invoke(app, args)
-    assert result.exit_code == 2 and "averaged bridge" in result.output
+    assert result.exit_code == 0, result.output
+    assert "verdict: passed" in result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert abs(metrics["energy_balance"]["relative"]) < 3e-8  # test_grid_switching.py
+    assert "coupling_J" in metrics["energy_balance"]

@@ -18,8 +18,12 @@ def energy_balance(result: GridResult) -> dict:
     sources (the machines' mechanical input −∫P_e, the batteries' chemical energy
     ∫v_oc i_b) = losses (copper, bleeders, cables, battery resistance) + loads + change
     of stored energy (capacitors, inductances, cables) + energy that left with a unit or
-    an open cable. Every integral is a state of the network's RK4; ``relative`` is the
-    residual over the energy the sources exchanged, |mechanical| + |chemical|.
+    an open cable. Every integral is a state of the network's RK4 (a switching unit's:
+    ``grid.switching``'s quadrature of its switching intervals); ``relative`` is the
+    residual over the energy the sources exchanged, |mechanical| + |chemical|. With
+    switching units, ``coupling_J`` (what their plants delivered into their cables less
+    what the network received from them: the coupling's hold) is counted as a loss and
+    ``coupling_relative`` reports it over the same scale.
     """
     net, x = result.network, result.x
     if len(x) < 2:
@@ -29,8 +33,15 @@ def energy_balance(result: GridResult) -> dict:
     departed = float(result.departed[-1] - result.departed[0])
     sources = d["e_mech"] + d["e_chem"]
     sinks = d["e_cu"] + d["e_bleed"] + d["e_load"] + d["e_cable"] + d["e_bat"] + d["e_dmp"]
-    residual = sources - sinks - stored - departed
+    coupling = d.get("e_ext_out", 0.0) - d.get("e_ext_in", 0.0)
+    residual = sources - sinks - stored - departed - coupling
     scale = abs(d["e_mech"]) + abs(d["e_chem"])
+    extra = {}
+    if "e_ext_in" in d:
+        extra = {
+            "coupling_J": coupling,
+            "coupling_relative": coupling / scale if scale > 0 else math.nan,
+        }
     return {
         "mechanical_J": d["e_mech"],
         "battery_chemical_J": d["e_chem"],
@@ -44,6 +55,7 @@ def energy_balance(result: GridResult) -> dict:
         "departed_J": departed,
         "residual_J": residual,
         "relative": residual / scale if scale > 0 else math.nan,
+        **extra,
     }
 
 

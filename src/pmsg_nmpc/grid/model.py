@@ -290,6 +290,13 @@ class Grid:
         T_s = {g.scenario.current_loop.T_s for g in self.generators}
         if len(T_s) != 1:
             raise ParameterError("every generator's board must sample at the same T_s")
+        for g in self.generators:
+            _check_switching(g.scenario, f"unit {g.name}")
+            if g.scenario.model == "switching" and any(b.node == g.node for b in self.batteries):
+                raise ParameterError(
+                    f"unit {g.name}: a battery on the DC link of a switching generator is not "
+                    "coupled (put it on a node of the grid)"
+                )
 
     @property
     def node_names(self) -> tuple[str, ...]:
@@ -316,6 +323,18 @@ class Grid:
 
     def with_options(self, **changes: Any) -> Grid:
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def with_model(self, model: str | None) -> Grid:
+        """Every generator with the rectifier model ``model`` ("averaged" or
+        "switching"; None: as the file says)."""
+        if model is None:
+            return self
+        if model not in ("averaged", "switching"):
+            raise ParameterError(f"--model {model}: must be averaged or switching")
+        gens = tuple(
+            replace(g, scenario=g.scenario.with_options(model=model)) for g in self.generators
+        )
+        return replace(self, generators=gens)
 
 
 def grid_from_scenario(scenario: Scenario) -> Grid:
@@ -525,6 +544,19 @@ def _requirements(data: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
 
 
+def _check_switching(scenario: Scenario, where: str) -> None:
+    """A generator's rectifier model: averaged, or the switching plant without the
+    saturated machine (the grid's energy integrals of a switching unit are those of
+    constant inductances)."""
+    if scenario.model not in ("averaged", "switching"):
+        raise ParameterError(f'{where}: model = "{scenario.model}": averaged or switching')
+    if scenario.model == "switching" and scenario.plant_saturation is not None:
+        raise ParameterError(
+            f'{where}: model = "switching" with [plant.saturation]: not coupled to a grid '
+            "(its energy integrals take constant inductances)"
+        )
+
+
 def _generator(entry: dict, grid: GridParams, duration: float, where: str) -> Generator:
     """A generator unit: its own keys, the rest a one-generator scenario (its loads come
     from the grid: a placeholder load of zero current satisfies the scenario parser)."""
@@ -549,12 +581,7 @@ def _generator(entry: dict, grid: GridParams, duration: float, where: str) -> Ge
     entry["duration_s"] = duration
     entry["load"] = [{"t_s": 0.0, "type": "constant_current", "current_A": 0.0}]
     scenario = _scenario_from({"name": name, **entry}, where)
-    if scenario.model != "averaged":
-        raise ParameterError(
-            f'{where}: model = "{scenario.model}": a grid integrates every generator with '
-            'the averaged bridge (model = "averaged"); the switching model is not coupled '
-            "to a grid"
-        )
+    _check_switching(scenario, where)
     rating = 1e3 * _num({"r": rating_kw}, "r", where) if rating_kw is not None else None
     if rating is not None and rating <= 0:
         raise ParameterError(f"{where}: rating_kw must be positive")

@@ -26,6 +26,14 @@ Equations (the generator's those of ``plant.averaged``, term for term):
 with i_bridge = -(3/4)(d_d i_d + d_q i_q) (the lossless averaged bridge). A unit out of
 service (its breaker open) and an open cable are frozen at zero derivative; the
 coupler removes them from the energy it counts.
+
+A generator with the switching model (``external``) is integrated by its own plant
+(``plant.switching``), not here: its DC link's voltage and its currents are frozen at
+what the coupler writes (its plant's, at the end of the interval), its node's loads and
+bleeder are its plant's, and the energy the network receives at its node, ∫ v_k
+(Σ i_c,out - Σ i_c,in) dt, is the state ``e_ext_in`` (``e_ext_out``, what its plant
+delivered into the cables, is the coupler's: only these two slices exist when a
+generator is external, and the network then steps in Python).
 """
 
 from __future__ import annotations
@@ -126,6 +134,9 @@ class Network:
         self.dmp_node = np.array([k for k, _ in damped], dtype=int)
         self.dmp_R = np.array([n.damper_R for _, n in damped])
         self.dmp_C = np.array([n.damper_C for _, n in damped])
+        # generators integrated by their own (switching) plant
+        self.external = np.array([g.scenario.model == "switching" for g in gens], dtype=bool)
+        ext = bool(self.external.any())
         # slices of the state
         k = 0
         self.sl = {}
@@ -133,13 +144,16 @@ class Network:
             ("v", N), ("i_d", G), ("i_q", G), ("i_c", Cc), ("i_o", B), ("soc", B),
             ("v_dmp", D), ("e_mech", G), ("e_cu", G), ("e_bleed", N), ("e_load", Lj),
             ("e_cable", Cc), ("e_chem", B), ("e_bat", B), ("e_dmp", D),
+            *((("e_ext_in", G), ("e_ext_out", G)) if ext else ()),
         ):  # fmt: skip
             self.sl[name] = slice(k, k + n)
             k += n
         self.size = k
         self.n_physical = self.sl["e_mech"].start
 
-        self._lib = _library()
+        # the compiled step knows no external generator
+        self._lib = None if ext else _library()
+        self._idle = bool(self.external.all()) and N == G and not (Cc or B or D)
         ints = lambda a: np.ascontiguousarray(a, dtype=np.int32)  # noqa: E731
         sl = self.sl
         offsets = [sl[k].start for k in (
@@ -224,14 +238,27 @@ class Network:
             i_out = i_out + np.bincount(self.dmp_node, weights=i_dmp, minlength=N)
         dv = (i_src - v / self.R - i_out) / self.C
         dx = np.empty(self.size)
-        dx[sl["v"]] = np.where(u.node_on, dv, 0.0)
-        dx[sl["i_d"]] = np.where(u.gen_on, di_d, 0.0)
-        dx[sl["i_q"]] = np.where(u.gen_on, di_q, 0.0)
+        gen_on, node_on = u.gen_on, u.node_on
+        if "e_ext_in" in sl:  # an external generator's node and machine are its plant's
+            gen_on = np.where(self.external, 0, gen_on)
+            node_on = node_on.copy()
+            node_on[:G] = np.where(self.external, 0, node_on[:G])
+            flow: np.ndarray = np.zeros(N)  # what each node delivers into its cables
+            if self.Cc:  # (an open cable's current is 0)
+                flow = np.bincount(self.cab_from, weights=i_c, minlength=N) - np.bincount(
+                    self.cab_to, weights=i_c, minlength=N
+                )
+            ext_on = self.external & (u.gen_on != 0)
+            dx[sl["e_ext_in"]] = np.where(ext_on, vg * flow[:G], 0.0)
+            dx[sl["e_ext_out"]] = 0.0
+        dx[sl["v"]] = np.where(node_on, dv, 0.0)
+        dx[sl["i_d"]] = np.where(gen_on, di_d, 0.0)
+        dx[sl["i_q"]] = np.where(gen_on, di_q, 0.0)
         p_e = 1.5 * omega * (self.lam * i_q + (self.L_d - self.L_q) * i_d * i_q)
-        dx[sl["e_mech"]] = np.where(u.gen_on, -p_e, 0.0)
-        dx[sl["e_cu"]] = np.where(u.gen_on, 1.5 * self.r_s * (i_d * i_d + i_q * i_q), 0.0)
-        dx[sl["e_bleed"]] = np.where(u.node_on, v * v / self.R, 0.0)
-        dx[sl["e_load"]] = np.where(u.node_on[self.load_node], v_load * i_load, 0.0)
+        dx[sl["e_mech"]] = np.where(gen_on, -p_e, 0.0)
+        dx[sl["e_cu"]] = np.where(gen_on, 1.5 * self.r_s * (i_d * i_d + i_q * i_q), 0.0)
+        dx[sl["e_bleed"]] = np.where(node_on, v * v / self.R, 0.0)
+        dx[sl["e_load"]] = np.where(node_on[self.load_node], v_load * i_load, 0.0)
         if self.Cc:
             di_c = (v[self.cab_from] - v[self.cab_to] - self.cab_R * i_c) / self.cab_L
             dx[sl["i_c"]] = np.where(u.cable_on, di_c, 0.0)
@@ -253,6 +280,8 @@ class Network:
         """The state after ``dt`` (s) with ``u`` held: RK4 (``plant.rk4``), ``SUBSTEPS``
         steps, the averaged plant's. With the compiled step (and ``u`` from
         ``inputs``) ``network.c`` does the same operations; this is its reference."""
+        if self._idle:  # every state is a switching unit's: nothing moves here
+            return x.copy()
         if self._lib is not None and u.d_d.base is self._in:
             self._x[:] = x
             self._lib.grid_advance(*self._args, dt, SUBSTEPS, self._work_ptr)

@@ -139,8 +139,7 @@ def simulate_command(
 ) -> list[str]:
     """``pmsg-nmpc simulate`` on a grid scenario: the result folder (``out``, or
     ``out/<name>`` when ``default_out``) and a summary; the failed requirements."""
-    _check_model(model)
-    grid = load_grid(source).with_options(duration=duration)
+    grid = load_grid(source).with_options(duration=duration).with_model(model)
     if record_every < 1:
         raise ParameterError(f"--record-every {record_every}: must be a whole number ≥ 1")
     out_dir = out / grid.name if default_out else out
@@ -154,13 +153,6 @@ def simulate_command(
         echo(line)
     echo(f"wrote {out_dir}")
     return [f"{c['name']}: {c['detail']}" for c in metrics["verdict"]["checks"] if not c["passed"]]
-
-
-def _check_model(model: str | None) -> None:
-    if model not in (None, "averaged"):
-        raise ParameterError(
-            f"--model {model}: a grid integrates every generator with the averaged bridge"
-        )
 
 
 def summary(metrics: dict) -> list[str]:
@@ -220,8 +212,7 @@ def compare_command(
     """``pmsg-nmpc compare`` on a grid: the same grid with each sharing law and outer
     controller (``VARIANTS``, or with ``controllers`` each named controller with droop
     and, for an NMPC, coordinated), side by side: dip and settling at each event."""
-    _check_model(model)
-    grid = load_grid(source)
+    grid = load_grid(source).with_model(model)
     variants = list(VARIANTS)
     if controllers:
         variants = []

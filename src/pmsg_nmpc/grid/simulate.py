@@ -56,6 +56,7 @@ from pmsg_nmpc.grid.coupler import CompiledSamples, eligible
 from pmsg_nmpc.grid.model import Grid
 from pmsg_nmpc.grid.network import SUBSTEPS, Network, load_args
 from pmsg_nmpc.grid.preroll import reduced_preroll
+from pmsg_nmpc.grid.switching import SwitchingUnits
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, Load, LoadProfile
 from pmsg_nmpc.plant.machine import steady_state_duty
 from pmsg_nmpc.plant.sensors import Measurement, Sensors
@@ -180,6 +181,8 @@ def simulate_grid(
     ]
     x = net.initial_state()
     sl = net.sl
+    # generators with the switching model: their own plants (grid.switching)
+    ext = SwitchingUnits(net) if net.external.any() else None
     omega = np.zeros(G)
     rpm = [0.0] * G
     for k, (unit, board) in enumerate(zip(gens, boards, strict=True)):
@@ -490,12 +493,19 @@ def simulate_grid(
             grid_on[r, G:] = u.node_on
         if progress is not None and k >= 0 and k % report_every == 0:
             progress(k / n_run)
+        if ext is not None:  # the switching units first, then the network (staggered)
+            if k == 0:
+                ext.start()
+            x = ext.advance(x, u, seg_now, theta, T_s)
         x = net.advance(x, u, T_s)
         for g in range(G):
             theta[g] = (theta[g] + float(u.omega[g]) * T_s) % (2.0 * math.pi)
     if progress is not None:
         progress(1.0)
     kept = int(np.sum(np.isfinite(t_rec)))
+    records = {}
+    if ext is not None:  # the switching units' flows, from their switching intervals
+        records = ext.finish(grid_x[:kept], np.arange(kept) * record_every)
     units = []
     event_times = grid.event_times
     n_last = round(STEADY_CHECK_S / T_s)
@@ -509,6 +519,7 @@ def simulate_grid(
                 event_times=event_times, regulation_lost_at=lost_at[g],
                 ended_early=ended_early, wall_time_s=time.perf_counter() - wall0,
                 steady_start=steady, trips=boards[g].trips, record_every=record_every,
+                switching=records.get(g),
             )
         )  # fmt: skip
     return GridResult(

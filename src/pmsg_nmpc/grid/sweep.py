@@ -223,14 +223,12 @@ def expand_grid(spec: SweepSpec, model: str | None = None) -> list[Point]:
     ``[set]``, then the grid values, then the draws applied with ``with_parameter``;
     ParameterError naming the point before any run."""
     where = spec.where
-    if model not in (None, "averaged"):
-        raise ParameterError(f"--model {model}: a grid integrates the averaged bridge")
     draws = _draws(spec)
     out: list[Point] = []
     for base in spec.bases:
         if not is_grid_base(base, spec.path):
             raise ParameterError(f"{where}: base {base!r}: every base of a grid sweep is a grid")
-        grid = load_grid(_grid_source(base, spec.path))
+        grid = load_grid(_grid_source(base, spec.path)).with_model(model)
         for name, value in spec.fixed.items():
             grid = with_parameter(grid, name, value)
         for combo in itertools.product(*(a.values for a in spec.grid)):

@@ -1,0 +1,102 @@
+"""Generators with the switching model in a grid (grid/switching.py): a one-generator
+grid is today's switching run, the energy balance closes, the droop share is the
+averaged model's."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import pmsg_nmpc.grid.switching as grid_switching
+from pmsg_nmpc.errors import ParameterError
+from pmsg_nmpc.grid.metrics import energy_balance, node_voltages, output_power
+from pmsg_nmpc.grid.model import Grid, grid_from_scenario, load_grid
+from pmsg_nmpc.grid.simulate import simulate_grid
+from pmsg_nmpc.plant.switching import SwitchingPlant
+from pmsg_nmpc.sim.build import run_scenario
+from pmsg_nmpc.sim.scenario import load_scenario
+
+# A switching unit's flows are integrated with its plant's own RK4 steps (≤ T/4), so the
+# balance's residual is that integrator's error on the stored energy, larger than the
+# averaged plant's (its ripple's steep currents): 6e-9 and 9e-9 measured on case 1 and
+# case 2, falling as the plant's step is halved (test below). Hence 3e-8, not 1e-8.
+SWITCHING_ENERGY_REL = 3e-8
+
+
+@pytest.mark.parametrize("name", ["case1", "case2"])
+def test_one_generator_switching_grid_is_todays_switching_run(name):
+    """The coupler with a switching unit and no cable runs sim.loop's operations on
+    the same plant: every recorded column within 1e-12 of its scale (0 today)."""
+    sc = load_scenario(name).with_options(model="switching")
+    ref = run_scenario(sc)
+    res = simulate_grid(grid_from_scenario(sc))
+    unit = res.units[0]
+    assert unit.data.shape == ref.data.shape
+    scale = np.maximum(np.nanmax(np.abs(ref.data), axis=0), 1.0)
+    diff = np.nanmax(np.abs(unit.data - ref.data), axis=0) / scale
+    assert np.all(diff <= 1e-12), diff
+    assert len(unit.outer_stats) == len(ref.outer_stats)
+    assert unit.switching is not None  # the unit's record of every switching interval
+    balance = energy_balance(res)
+    assert abs(balance["relative"]) < SWITCHING_ENERGY_REL, balance
+    assert balance["loads_J"] > 0.9 * balance["mechanical_J"]
+
+
+def test_switching_residual_is_the_plants_integrator(monkeypatch):
+    """Halving the switching plant's largest RK4 step shrinks the residual by more than
+    4 (RK4: 2⁴ = 16 in the limit; measured 12): an integrator's error, not a missing
+    flow, which would not move with the step."""
+    sc = load_scenario("case1").with_options(model="switching", duration=0.03)
+    grid = grid_from_scenario(sc)
+    coarse = energy_balance(simulate_grid(grid))["relative"]
+    make = grid_switching.make_plant
+
+    def finer(scenario):
+        p = make(scenario)
+        return SwitchingPlant(p.machine, p.bus, p.f_sw, p.dead_time, max_step=p.period / 8)
+
+    monkeypatch.setattr(grid_switching, "make_plant", finer)
+    fine = energy_balance(simulate_grid(grid))["relative"]
+    assert abs(fine) * 4 < abs(coarse), (coarse, fine)
+
+
+def _aircraft(g1_model: str) -> Grid:
+    """The shipped aircraft bus over its load step (80 ms after a 20 ms pre-roll), g1
+    with ``g1_model``."""
+    grid = load_grid("microgrid/aircraft")
+    grid = replace(grid, duration=0.08, params=replace(grid.params, preroll_s=0.02))
+    g1 = grid.generators[0]
+    g1 = replace(g1, scenario=g1.scenario.with_options(model=g1_model))
+    return replace(grid, generators=(g1, *grid.generators[1:]))
+
+
+def test_aircraft_with_a_switching_generator():
+    """g1 switching on its feeder, g2 averaged: the energy balance closes (the coupling's
+    hold reported apart), the bus stays in its bounds and g1 delivers what the averaged
+    g1 delivers (the averaged bridge is the switching bridge's average over a period:
+    0.02 % apart measured; 0.5 % allowed for the ripple's second-order effects)."""
+    res = simulate_grid(_aircraft("switching"))
+    ref = simulate_grid(_aircraft("averaged"))
+    assert not res.ended_early and res.left_at == (None, None)
+    assert res.compiled_samples == 0  # a switching grid runs in the Python loop
+    balance = energy_balance(res)
+    # every flow integrated (network: its RK4; g1: its plant's steps): 2e-10 measured
+    assert abs(balance["relative"]) < 1e-8, balance
+    # the hold at g1's node (its cable current held for the plant, its voltage for the
+    # network) creates or loses ½T(I_h Δv - v Δi) per interval: 2.7e-5 measured
+    assert 0 < abs(balance["coupling_relative"]) < 1e-4, balance
+    v = node_voltages(res)
+    assert np.nanmin(v) > 420.0 and np.nanmax(v) < 670.0
+    for a, b in ((0.045, 0.05), (0.075, 0.08)):  # before and after the load step
+        w = (res.t >= a) & (res.t < b)
+        p, p_ref = np.mean(output_power(res)[w], axis=0), np.mean(output_power(ref)[w], axis=0)
+        assert np.all(np.abs(p - p_ref) < 5e-3 * p_ref), (p, p_ref)
+
+
+def test_a_battery_on_a_switching_dc_link_is_refused():
+    grid = load_grid("microgrid/aircraft").with_model("switching")
+    battery = replace(grid.batteries[0], node="g1")
+    with pytest.raises(ParameterError, match="switching generator"):
+        replace(grid, batteries=(battery,))
