@@ -44,10 +44,14 @@ margin -S_x i_x, the floating phase's distances to both rails, and with no curre
 margin v_dc - max line-to-line EMF, also evaluated at the envelope peaks θ = kπ/3 inside
 the step so a brief conduction near a peak is not missed). A sign change is located by
 regula falsi (Illinois) on the RK4 solution from the step start to a bracket of
-``EVENT_TIME_TOL`` (1 ps); the mode changes there and integration resumes to the next grid
-point. A current that reaches zero is set exactly to zero (error ≈ |di/dt| · 1 ps, a few
-µA). Not detected: a floating phase touching a rail and leaving it again within one step
-(a grazing contact; conduction of that length carries a negligible charge).
+``EVENT_TIME_TOL`` (10 fs); the mode changes there and integration resumes to the next
+grid point. A current that reaches zero is set exactly to zero (error ≈ |di/dt| · 10 fs, a
+few nA). The bracket is that narrow so that the result depends continuously on the start
+state: with 1 ps, two runs whose states differed by 1e-12 could part by a few µA at one
+event (the zeroing error moves with the bracket), which a comparison of two controllers
+on the same plant through a trip then sees. Not detected: a floating phase touching a rail
+and leaving it again within one step (a grazing contact; conduction of that length
+carries a negligible charge).
 
 Neglected: diode forward drop and on-resistance, reverse recovery, junction and stray
 capacitances (a blocked terminal follows the machine instantly), and a negative bus
@@ -70,8 +74,9 @@ Observer = Callable[[float, Mode, float, float, float], None]
 DEFAULT_MAX_STEP = 6.25e-6
 """Largest RK4 step (s) of the gates-off integration (a quarter of 25 µs)."""
 
-EVENT_TIME_TOL = 1e-12
-"""Width (s) of the bracket to which a conduction event is located."""
+EVENT_TIME_TOL = 1e-14
+"""Width (s) of the bracket to which a conduction event is located (it costs a few more
+Illinois iterations per event than 1e-12 did)."""
 
 _CURRENT_ZERO_REL = 1e-9  # |i_x| ≤ this × max|i| counts as zero when a call starts
 _MAX_EVENTS = 200  # per call; far above the physical count (≈ 1 per 25 µs)
