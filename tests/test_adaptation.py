@@ -261,3 +261,28 @@ def test_given_the_model_s_machine_the_current_loop_is_unchanged():
         assert a.step(i, 540.0, omega, ref) == b.step(i, 540.0, omega, ref)
     b.use_machine(dataclasses.replace(sc.machine, lambda_m=0.9 * sc.machine.lambda_m))
     assert a.step(i, 540.0, omega, ref) != b.step(i, 540.0, omega, ref)
+
+
+def test_the_monte_carlo_draws_the_same_plants_with_and_without_adaptation():
+    # sweeps/adaptive_robustness.toml (docs/robustness.md): 50 draws per case, each
+    # plant the same in the four runs of its draw (adapt, integral action off/on), the
+    # magnets within 20–120 °C and each parameter within ±20 %.
+    from pathlib import Path
+
+    from pmsg_nmpc.sweep.run import plan
+    from pmsg_nmpc.sweep.spec import load_sweep
+
+    spec = Path(__file__).parents[1] / "sweeps" / "adaptive_robustness.toml"
+    points, runs = plan(load_sweep(spec))
+    assert len(points) == len(runs) == 400
+    plants: dict[tuple, set] = {}
+    for p in points:
+        sc = p.scenario
+        assert 20.0 <= sc.plant_temperature.magnet_C <= 120.0
+        for name in ("L_d", "L_q", "r_s"):
+            ratio = getattr(sc.plant_machine, name) / getattr(sc.machine, name)
+            assert 0.8 <= ratio <= 1.2
+        key = (p.params["base"], p.params["sample"] if "sample" in p.params else p.index % 50)
+        plants.setdefault(key, set()).add((sc.plant_machine, sc.plant_bus))
+        assert sc.controller == "nmpc-tuned"
+    assert len(plants) == 100 and all(len(v) == 1 for v in plants.values())
