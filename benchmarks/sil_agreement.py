@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pmsg_nmpc.errors import PmsgNmpcError
 from pmsg_nmpc.export import export_c
 from pmsg_nmpc.export.board import CBoard, reference_board
 from pmsg_nmpc.export.c_library import compile_shared
@@ -60,7 +61,11 @@ def faults(tmp: Path) -> None:
     for name in shipped_faults():
         sc = load_scenario(name)
         d = tmp / name.replace("/", "_")
-        export_c(sc, d, example=False)
+        try:
+            export_c(sc, d, example=False)
+        except PmsgNmpcError as exc:  # e.g. [nmpc] adapt: the exported C has no estimator
+            print(f"| {name} | not exported: {exc} | | | | |")
+            continue
         py, c = python_run(sc), c_run(sc, compile_shared(d, d / "libctrl.so"))
         estimate = "—" if sc.load_measured else f"{largest(py, c, ('i_load_ctrl',)):.1e}"
         counts = [
