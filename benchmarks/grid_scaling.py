@@ -11,6 +11,9 @@ numbers). Beside them, in the same process, the one-generator run of case 1
 (``run_scenario``) over the same duration: the peer. With ``--backend`` (one or more of
 the NMPC's backends, e.g. ``codegen embedded``) every generator's ``[nmpc] backend`` and
 case 1's are set to each in turn, the runs of every backend interleaved in one process.
+``--model switching`` gives every generator (and case 1) the switching plant; such a
+grid runs in the Python loop whatever ``compiled`` says, so its runs are not repeated
+with ``compiled=False``.
 
     python benchmarks/grid_scaling.py [--controller pi-mtpa] [--duration 0.2] [--no-python]
     python benchmarks/grid_scaling.py --controller nmpc --backend codegen embedded
@@ -111,6 +114,7 @@ def main() -> None:
     ap.add_argument(
         "--backend", nargs="+", default=[None], help="the NMPC's backend(s), e.g. codegen embedded"
     )
+    ap.add_argument("--model", default=None, help="every generator's rectifier model")
     ap.add_argument("--shipped", action="store_true", help="the shipped grids' events instead")
     args = ap.parse_args()
     backends = args.backend
@@ -119,15 +123,17 @@ def main() -> None:
     cases, grids = {}, {}
     for be in backends:
         case1 = load_scenario("case1").with_options(
-            duration=args.duration, controller=args.controller
+            duration=args.duration, controller=args.controller, model=args.model
         )
         if be is not None:
             case1 = replace(case1, nmpc=replace(case1.nmpc, backend=be))
         cases[be] = case1
         for sizes in SIZES:
-            grids[be, sizes] = bus(*sizes, args.controller, args.duration, args.preroll, backend=be)
+            grids[be, sizes] = bus(
+                *sizes, args.controller, args.duration, args.preroll, backend=be
+            ).with_model(args.model)
         simulate_grid(grids[be, SIZES[0]])  # warm: compiled steps, designs on disk
-    loops = (True,) if args.no_python else (True, False)
+    loops = (True,) if args.no_python or args.model == "switching" else (True, False)
     times: dict = {(key, c): [] for key in grids for c in loops}
     times |= {("case1", be): [] for be in backends}
     for _ in range(args.repeats):  # interleaved: the machine's phases hit every size
@@ -141,7 +147,8 @@ def main() -> None:
                     )
     med = {k: statistics.median(v) for k, v in times.items()}
     for be in backends:
-        print(f"controller {args.controller}, backend {be or 'the default'}, "
+        print(f"controller {args.controller}, backend {be or 'the default'}, model "
+              f"{args.model or 'averaged'}, "
               f"{args.duration:g} s runs, grid pre-roll {args.preroll:g} s, medians of "
               f"{args.repeats} (CPU s)")  # fmt: skip
         c1 = med["case1", be]

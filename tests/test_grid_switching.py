@@ -100,3 +100,34 @@ def test_a_battery_on_a_switching_dc_link_is_refused():
     battery = replace(grid.batteries[0], node="g1")
     with pytest.raises(ParameterError, match="switching generator"):
         replace(grid, batteries=(battery,))
+
+
+def test_compiled_network_step_with_a_switching_unit_is_the_python_one():
+    """network.c's grid_advance_ext does Network.derivative's operations with g1 held
+    out (its plant's): bit for bit, e_ext_in included."""
+    from pmsg_nmpc.grid.network import Network
+
+    net = Network(_aircraft("switching"))
+    assert net._lib is not None, "the grid's compiled step did not build"
+    u = net.inputs()
+    rng = np.random.default_rng(2)
+    moved = 0.0
+    for _ in range(50):
+        x = net.initial_state() + rng.normal(size=net.size) * 10.0
+        x[net.sl["v"]] += 540.0
+        x[net.sl["v_dmp"]] += 540.0
+        x[net.sl["soc"]] = rng.random(net.B)
+        u.d_d[:], u.d_q[:] = rng.normal(size=net.G) * 0.3, rng.normal(size=net.G) * 0.3
+        u.omega[:] = rng.random(net.G) * 3000.0
+        u.load_kind[:] = rng.integers(0, 3, net.Lj)
+        u.load_value[:] = rng.random(net.Lj) * 3e4 + 1.0
+        u.load_knee[:] = 200.0
+        u.i_cmd[:] = rng.normal(size=net.B) * 50.0
+        u.gen_on[:], u.cable_on[:] = rng.integers(0, 2, net.G), rng.integers(0, 2, net.Cc)
+        u.node_on[:] = rng.integers(0, 2, net.N)
+        y = net.advance(x, u, 25e-6)
+        assert np.array_equal(y, net.advance_python(x, u, 25e-6))
+        g1 = [net.sl[k].start for k in ("v", "i_d", "i_q", "e_mech")]
+        assert np.array_equal(y[g1], x[g1])  # g1 is its plant's
+        moved += abs(y[net.sl["e_ext_in"].start] - x[net.sl["e_ext_in"].start])
+    assert moved > 0

@@ -123,6 +123,43 @@ void grid_advance(const int *lay, const int *idx, const double *par, const int *
     }
 }
 
+/* grid_advance with generators integrated outside the network (their switching plants):
+ * flags holds them out of service (their node and machine frozen, their node's loads and
+ * bleeder not counted here), and for each such generator g (ext[g] = 1) the energy the
+ * network receives at its node, v_g (sum of its cables' currents out - in), is the state
+ * at o_in + g (grid/network.py's e_ext_in; e_ext_out, at o_out, is the coupler's). */
+static void derivative_ext(const int *lay, const int *idx, const double *par,
+                           const int *flags, const double *in, const double *x, double *dx,
+                           double *w, const int *ext, int o_in, int o_out) {
+    int G = lay[0], N = lay[1];
+    derivative(lay, idx, par, flags, in, x, dx, w);
+    const double *v = x + lay[O_V], *f_sum = w + N, *t_sum = w + 2 * N;
+    for (int g = 0; g < G; g++) {
+        dx[o_in + g] = ext[g] ? v[g] * (f_sum[g] - t_sum[g]) : 0.0;
+        dx[o_out + g] = 0.0;
+    }
+}
+
+void grid_advance_ext(const int *lay, const int *idx, const double *par, const int *flags,
+                      const double *in, double *x, double dt, int substeps, double *work,
+                      const int *ext, int o_in, int o_out) {
+    int size = lay[6];
+    double h = dt / substeps;
+    double *k1 = work, *k2 = work + size, *k3 = work + 2 * size, *k4 = work + 3 * size;
+    double *y = work + 4 * size, *scratch = work + 5 * size;
+    for (int s = 0; s < substeps; s++) {
+        derivative_ext(lay, idx, par, flags, in, x, k1, scratch, ext, o_in, o_out);
+        for (int j = 0; j < size; j++) y[j] = x[j] + 0.5 * h * k1[j];
+        derivative_ext(lay, idx, par, flags, in, y, k2, scratch, ext, o_in, o_out);
+        for (int j = 0; j < size; j++) y[j] = x[j] + 0.5 * h * k2[j];
+        derivative_ext(lay, idx, par, flags, in, y, k3, scratch, ext, o_in, o_out);
+        for (int j = 0; j < size; j++) y[j] = x[j] + h * k3[j];
+        derivative_ext(lay, idx, par, flags, in, y, k4, scratch, ext, o_in, o_out);
+        for (int j = 0; j < size; j++)
+            x[j] = x[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+    }
+}
+
 /* ------------------------------------------------------------------ the coupler's samples
  *
  * grid_chunk runs samples of grid/simulate.py's loop in C: every generator's sensors

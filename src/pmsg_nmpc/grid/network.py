@@ -33,7 +33,8 @@ what the coupler writes (its plant's, at the end of the interval), its node's lo
 bleeder are its plant's, and the energy the network receives at its node, ∫ v_k
 (Σ i_c,out - Σ i_c,in) dt, is the state ``e_ext_in`` (``e_ext_out``, what its plant
 delivered into the cables, is the coupler's: only these two slices exist when a
-generator is external, and the network then steps in Python).
+generator is external; ``network.c``'s ``grid_advance_ext`` is that step, the same
+operations).
 """
 
 from __future__ import annotations
@@ -151,8 +152,7 @@ class Network:
         self.size = k
         self.n_physical = self.sl["e_mech"].start
 
-        # the compiled step knows no external generator
-        self._lib = None if ext else _library()
+        self._lib = _library()
         self._idle = bool(self.external.all()) and N == G and not (Cc or B or D)
         ints = lambda a: np.ascontiguousarray(a, dtype=np.int32)  # noqa: E731
         sl = self.sl
@@ -178,6 +178,13 @@ class Network:
             ptr(self._flags, _INT), ptr(self._in, _DBL), ptr(self._x, _DBL),
         )  # fmt: skip
         self._work_ptr = ptr(self._work, _DBL)
+        if ext:  # grid_advance_ext: the flags with the external generators held out
+            self._flags_ext = np.zeros_like(self._flags)
+            self._ext_on = np.zeros(G, dtype=np.int32)
+            self._ext_args = (
+                ptr(self._flags_ext, _INT), ptr(self._ext_on, _INT), sl["e_ext_in"].start,
+                sl["e_ext_out"].start,
+            )  # fmt: skip
 
     def inputs(self) -> Inputs:
         """The inputs of this network, views of the arrays its compiled step reads:
@@ -284,7 +291,20 @@ class Network:
             return x.copy()
         if self._lib is not None and u.d_d.base is self._in:
             self._x[:] = x
-            self._lib.grid_advance(*self._args, dt, SUBSTEPS, self._work_ptr)
+            if "e_ext_in" in self.sl:
+                G, f = self.G, self._flags_ext
+                flags_ptr, ext_ptr, o_in, o_out = self._ext_args
+                f[:] = self._flags
+                f[:G][self.external] = 0  # their machines ...
+                f[G : 2 * G][self.external] = 0  # ... and their nodes: their plants'
+                self._ext_on[:] = self.external & (self._flags[:G] != 0)
+                lay, idx, par, _, inp, xs = self._args
+                self._lib.grid_advance_ext(
+                    lay, idx, par, flags_ptr, inp, xs, dt, SUBSTEPS, self._work_ptr, ext_ptr,
+                    o_in, o_out,
+                )  # fmt: skip
+            else:
+                self._lib.grid_advance(*self._args, dt, SUBSTEPS, self._work_ptr)
             return self._x.copy()
         return self.advance_python(x, u, dt)
 
@@ -356,6 +376,9 @@ def _library() -> ctypes.CDLL | None:
     lib.grid_advance.restype = None
     lib.grid_advance.argtypes = [_INT, _INT, _DBL, _INT, _DBL, _DBL, ctypes.c_double,
                                  ctypes.c_int, _DBL]  # fmt: skip
+    lib.grid_advance_ext.restype = None
+    lib.grid_advance_ext.argtypes = [_INT, _INT, _DBL, _INT, _DBL, _DBL, ctypes.c_double,
+                                     ctypes.c_int, _DBL, _INT, *2 * [ctypes.c_int]]  # fmt: skip
     lib.grid_reduced_step.restype = ctypes.c_int
     lib.grid_reduced_step.argtypes = [_DBL, _DBL, *3 * [ctypes.c_double], ctypes.c_int,
                                       *3 * [ctypes.c_double], ctypes.c_int]  # fmt: skip

@@ -168,6 +168,9 @@ def summary(metrics: dict) -> list[str]:
         lines.append(f"unit {name:12s} kW per level: {powers}{extra}")
     balance = metrics["energy_balance"]["relative"]
     lines.append(f"energy balance residual: {balance:.2e} of the energy exchanged")
+    coupling = metrics["energy_balance"].get("coupling_relative")
+    if coupling is not None:  # switching units: their coupling's hold, counted apart
+        lines.append(f"switching units' coupling: {coupling:.2e} of the energy exchanged")
     lines.append("verdict: " + ("passed" if metrics["verdict"]["passed"] else "FAILED"))
     return lines
 

@@ -332,7 +332,8 @@ def simulate_grid(
 
     fast = None
     same_period = all(b.T_s == T_s for b in boards)
-    if compiled and same_period and eligible(boards, sensors, net._lib):
+    averaged = not net.external.any()  # the C samples couple averaged generators only
+    if compiled and same_period and averaged and eligible(boards, sensors, net._lib):
         arrays: dict[str, Any] = {
             "z": z, "a_hb": a_hb, "bp": np.zeros(7 * B), "p_f": p_f, "t_rec": t_rec,
             "rec_x": grid_x, "rec_cmd": grid_cmd, "rec_p": grid_p, "rec_delta": grid_delta,
