@@ -47,67 +47,71 @@
 static int finite_d(double x) { return x - x == 0.0; } /* false for inf and nan */
 static int finite_r(ctrl_real x) { return x - x == 0.0f; }
 
-/* exp(M) of a 4x4 matrix: scaling and squaring with a Taylor series (to rounding for
- * ||M/2^s|| <= 0.5 with 20 terms). */
-static void expm4(double m[4][4], double out[4][4]) {
-  double norm = 0.0, x[4][4], term[4][4], tmp[4][4];
-  int s = 0, i, j, l, n;
-  for (i = 0; i < 4; ++i) {
-    double row = 0.0;
-    for (j = 0; j < 4; ++j) row += fabs(m[i][j]);
+/* The exact ZOH model over one sample, phi = exp(A T) and gamma = int_0^T exp(A t) dt B:
+ * the top two rows of exp([[A T, B T], [0, 0]]) (design.coupled_zoh_model; its bottom rows
+ * stay [0 I], so only the 2 x 2 blocks are computed): phi = I + X psi, gamma = psi B T with
+ * psi = sum_k X^k / (k + 1)! by Horner, after scaling X = A T / 2^s to ||X|| <= 1/8, then s
+ * squarings (phi, gamma) <- (phi^2, (phi + I) gamma). Ten terms leave a truncation error
+ * of 0.125^11 / 12! ~ 2e-19, under double rounding. About 300 operations in double where
+ * the full 4 x 4 series took about 3 000: on a single-precision FPU, whose double is
+ * emulated in software, that was the NMPC period's largest cost at a speed change. */
+static void zoh_model(const double a[2][2], const double b_t[2], double phi[2][2],
+                      double gam[2][2]) {
+  static const double inv[11] = {1.0,       1.0 / 2.0, 1.0 / 3.0, 1.0 / 4.0,
+                                 1.0 / 5.0, 1.0 / 6.0, 1.0 / 7.0, 1.0 / 8.0,
+                                 1.0 / 9.0, 1.0 / 10.0, 1.0 / 11.0};
+  double x[2][2], psi[2][2], tmp[2][2], norm = 0.0, scale;
+  int s = 0, i, j, k;
+  for (i = 0; i < 2; ++i) {
+    double row = fabs(a[i][0]) + fabs(a[i][1]);
     if (row > norm) norm = row;
   }
-  while (norm > 0.5 && s < 60) {
+  while (norm > 0.125 && s < 60) {
     norm *= 0.5;
     ++s;
   }
-  for (i = 0; i < 4; ++i)
-    for (j = 0; j < 4; ++j) {
-      x[i][j] = ldexp(m[i][j], -s);
-      out[i][j] = term[i][j] = (i == j) ? 1.0 : 0.0;
+  scale = ldexp(1.0, -s);
+  for (i = 0; i < 2; ++i)
+    for (j = 0; j < 2; ++j) {
+      x[i][j] = a[i][j] * scale;
+      psi[i][j] = (i == j) ? 1.0 : 0.0;
     }
-  for (n = 1; n <= 20; ++n) {
-    for (i = 0; i < 4; ++i)
-      for (j = 0; j < 4; ++j) {
-        double acc = 0.0;
-        for (l = 0; l < 4; ++l) acc += term[i][l] * x[l][j];
-        tmp[i][j] = acc / n;
-      }
-    for (i = 0; i < 4; ++i)
-      for (j = 0; j < 4; ++j) {
-        term[i][j] = tmp[i][j];
-        out[i][j] += term[i][j];
-      }
+  for (k = 10; k >= 1; --k) { /* psi <- I + X psi / (k + 1) */
+    for (i = 0; i < 2; ++i)
+      for (j = 0; j < 2; ++j) tmp[i][j] = (x[i][0] * psi[0][j] + x[i][1] * psi[1][j]) * inv[k];
+    for (i = 0; i < 2; ++i)
+      for (j = 0; j < 2; ++j) psi[i][j] = tmp[i][j] + ((i == j) ? 1.0 : 0.0);
   }
+  for (i = 0; i < 2; ++i)
+    for (j = 0; j < 2; ++j) {
+      phi[i][j] = (x[i][0] * psi[0][j] + x[i][1] * psi[1][j]) + ((i == j) ? 1.0 : 0.0);
+      gam[i][j] = psi[i][j] * (b_t[j] * scale);
+    }
   while (s-- > 0) {
-    for (i = 0; i < 4; ++i)
-      for (j = 0; j < 4; ++j) {
-        double acc = 0.0;
-        for (l = 0; l < 4; ++l) acc += out[i][l] * out[l][j];
-        tmp[i][j] = acc;
-      }
-    memcpy(out, tmp, sizeof tmp);
+    for (i = 0; i < 2; ++i)
+      for (j = 0; j < 2; ++j)
+        tmp[i][j] = (phi[i][0] + ((i == 0) ? 1.0 : 0.0)) * gam[0][j] +
+                    (phi[i][1] + ((i == 1) ? 1.0 : 0.0)) * gam[1][j];
+    memcpy(gam, tmp, sizeof tmp);
+    for (i = 0; i < 2; ++i)
+      for (j = 0; j < 2; ++j) tmp[i][j] = phi[i][0] * phi[0][j] + phi[i][1] * phi[1][j];
+    memcpy(phi, tmp, sizeof tmp);
   }
 }
 
-/* The exact ZOH model i(k+1) = phi i(k) + gamma (v(k) + e) and the decoupling
- * v = d_u u + d_x p + v_0 at speed omega (design.coupled_zoh_model and
- * design.decoupling_matrices), computed in double when the speed changes. */
 static void current_model(ctrl_state_t* s, double omega) {
   current_law_model_t* mod = &s->model;
-  double m[4][4] = {{0.0}}, ex[4][4], phi[2][2], gam[2][2], gi[2][2], det;
+  double a[2][2], b_t[2], phi[2][2], gam[2][2], gi[2][2], det;
   int i, j;
-  m[0][0] = -CTRL_R_S / CTRL_L_D * CTRL_T_S_FAST;
-  m[0][1] = omega * CTRL_L_Q / CTRL_L_D * CTRL_T_S_FAST;
-  m[1][0] = -omega * CTRL_L_D / CTRL_L_Q * CTRL_T_S_FAST;
-  m[1][1] = -CTRL_R_S / CTRL_L_Q * CTRL_T_S_FAST;
-  m[0][2] = 1.0 / CTRL_L_D * CTRL_T_S_FAST;
-  m[1][3] = 1.0 / CTRL_L_Q * CTRL_T_S_FAST;
-  expm4(m, ex);
+  a[0][0] = -CTRL_R_S / CTRL_L_D * CTRL_T_S_FAST;
+  a[0][1] = omega * CTRL_L_Q / CTRL_L_D * CTRL_T_S_FAST;
+  a[1][0] = -omega * CTRL_L_D / CTRL_L_Q * CTRL_T_S_FAST;
+  a[1][1] = -CTRL_R_S / CTRL_L_Q * CTRL_T_S_FAST;
+  b_t[0] = 1.0 / CTRL_L_D * CTRL_T_S_FAST;
+  b_t[1] = 1.0 / CTRL_L_Q * CTRL_T_S_FAST;
+  zoh_model(a, b_t, phi, gam);
   for (i = 0; i < 2; ++i)
     for (j = 0; j < 2; ++j) {
-      phi[i][j] = ex[i][j];
-      gam[i][j] = ex[i][j + 2];
       mod->phi[i][j] = (ctrl_real)phi[i][j];
       mod->gamma[i][j] = (ctrl_real)gam[i][j];
     }
