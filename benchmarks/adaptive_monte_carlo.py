@@ -49,11 +49,7 @@ def main() -> None:
     tally: dict[tuple, list[int]] = defaultdict(lambda: [0, 0, 0, 0])  # within, held, beyond, n
     for row in rows:
         sc = scenario_of[row["key"]]
-        group = (
-            row["param.base"],
-            bool(row["param.nmpc.adapt"]),
-            bool(row["param.current_loop.integral_action"]),
-        )
+        group = (sc.name, sc.nmpc.adapt, sc.current_loop.integral_action)
         counts = tally[group]
         counts[3] += 1
         if not within_capability(sc):

@@ -286,3 +286,31 @@ def test_the_monte_carlo_draws_the_same_plants_with_and_without_adaptation():
         plants.setdefault(key, set()).add((sc.plant_machine, sc.plant_bus))
         assert sc.controller == "nmpc-tuned"
     assert len(plants) == 100 and all(len(v) == 1 for v in plants.values())
+
+
+def test_the_monte_carlo_s_capability_class(tmp_path):
+    # benchmarks/adaptive_monte_carlo.py counts a draw as beyond capability when a load
+    # level exceeds what the plant's own static optimum delivers: the shipped overload
+    # (160 kW at 7000 rpm, 142.4 kW deliverable) is beyond, case 2 within; at 140 kW
+    # case 2's nominal plant (147.8 kW deliverable at 8000 rpm) is within, the plant with
+    # 20 % less magnet flux (136.8 kW) beyond.
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "adaptive_monte_carlo.py"
+    spec = importlib.util.spec_from_file_location("adaptive_monte_carlo", path)
+    assert spec is not None and spec.loader is not None
+    mc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mc)
+    assert not mc.within_capability(load_scenario("faults/overload_beyond_capability"))
+    case2 = load_scenario("case2")
+    assert mc.within_capability(case2)
+    weak = dataclasses.replace(case2, plant_machine_changes=(("lambda_m", "-20%"),))
+    assert mc.within_capability(weak)
+    text = (files("pmsg_nmpc.sim") / "scenarios" / "case2.toml").read_text()
+    assert "bus_power_kw = 81.0" in text
+    f = tmp_path / "heavy.toml"
+    f.write_text(text.replace("bus_power_kw = 81.0", "bus_power_kw = 140.0"))
+    heavy = dataclasses.replace(load_scenario(f), plant_machine_changes=(("lambda_m", "-20%"),))
+    assert mc.within_capability(dataclasses.replace(heavy, plant_machine_changes=()))
+    assert not mc.within_capability(heavy)
