@@ -313,12 +313,12 @@ class Scenario:
             )
         if self.plant_saturation is not None:
             self._check_saturation()
-        if self.plant_temperature is not None and self.plant_temperature.is_profile:
-            if self.model != "averaged":
-                raise ParameterError(
-                    f"[plant.temperature] with a profile: only the averaged model follows one "
-                    f'(model = "{self.model}"); give constant temperatures there'
-                )
+        profile = self.plant_temperature is not None and self.plant_temperature.is_profile
+        if profile and self.model != "averaged":
+            raise ParameterError(
+                f"[plant.temperature] with a profile: only the averaged model follows one "
+                f'(model = "{self.model}"); give constant temperatures there'
+            )
         if self.current_loop.dead_time_comp_s and self.model != "switching":
             raise ParameterError(
                 f"[current_loop] dead_time_comp_s = {self.current_loop.dead_time_comp_s:g}: "
