@@ -168,15 +168,16 @@ def main() -> None:
 
 def shipped(controller: str, backends: list[str | None]) -> None:
     """The shipped grids' event table with each backend, side by side."""
-    from pmsg_nmpc.grid.metrics import energy_balance
+    from pmsg_nmpc.grid.metrics import energy_balance, grid_checks, grid_metrics
     from pmsg_nmpc.grid.model import load_grid, shipped_grids
     from pmsg_nmpc.grid.run import event_table
+    from pmsg_nmpc.sim.requirements import verdict
 
     print(f"controller {controller} on every generator; per event: pilot dip (V), lowest "
           "node (V), settling ±1 % (ms), pilot settles at (V)")  # fmt: skip
     print("| grid | sharing | backend | event (s) | pilot dip (V) | lowest node (V) | "
-          "settling (ms) | settles at (V) | CPU (s) | energy balance |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "settling (ms) | settles at (V) | CPU (s) | energy balance | verdict |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in shipped_grids():
         for sharing in ("droop", "coordinated"):
             for be in backends:
@@ -193,11 +194,13 @@ def shipped(controller: str, backends: list[str | None]) -> None:
                 result = simulate_grid(grid)
                 used = time.process_time() - t0
                 balance = energy_balance(result)["relative"]
+                passed = verdict(grid_checks(result, grid_metrics(result)))["passed"]
+                word = "passed" if passed else "FAILED"
                 for row in event_table(result):
                     print(f"| {name} | {sharing} | {be or 'default'} | {row['t_s']:.3f} | "
                           f"{_f(row['pilot_dip_V'])} | {_f(row['lowest_node_V'])} | "
                           f"{_f(row['settling_ms'])} | {_f(row['pilot_steady_V'])} | "
-                          f"{used:.2f} | {balance:.1e} |")  # fmt: skip
+                          f"{used:.2f} | {balance:.1e} | {word} |")  # fmt: skip
 
 
 def _f(value: float | None) -> str:
