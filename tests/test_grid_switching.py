@@ -38,7 +38,6 @@ def test_one_generator_switching_grid_is_todays_switching_run(name):
     diff = np.nanmax(np.abs(unit.data - ref.data), axis=0) / scale
     assert np.all(diff <= 1e-12), diff
     assert len(unit.outer_stats) == len(ref.outer_stats)
-    assert unit.switching is not None  # the unit's record of every switching interval
     balance = energy_balance(res)
     assert abs(balance["relative"]) < SWITCHING_ENERGY_REL, balance
     assert balance["loads_J"] > 0.9 * balance["mechanical_J"]

@@ -497,16 +497,15 @@ def simulate_grid(
         if ext is not None:  # the switching units first, then the network (staggered)
             if k == 0:
                 ext.start()
-            x = ext.advance(x, u, seg_now, theta, T_s)
+            x = ext.advance(x, u, seg_now, theta, T_s, t)
         x = net.advance(x, u, T_s)
         for g in range(G):
             theta[g] = (theta[g] + float(u.omega[g]) * T_s) % (2.0 * math.pi)
     if progress is not None:
         progress(1.0)
     kept = int(np.sum(np.isfinite(t_rec)))
-    records = {}
     if ext is not None:  # the switching units' flows, from their switching intervals
-        records = ext.finish(grid_x[:kept], np.arange(kept) * record_every)
+        ext.finish(grid_x[:kept], np.arange(kept) * record_every)
     units = []
     event_times = grid.event_times
     n_last = round(STEADY_CHECK_S / T_s)
@@ -520,7 +519,6 @@ def simulate_grid(
                 event_times=event_times, regulation_lost_at=lost_at[g],
                 ended_early=ended_early, wall_time_s=time.perf_counter() - wall0,
                 steady_start=steady, trips=boards[g].trips, record_every=record_every,
-                switching=records.get(g),
             )
         )  # fmt: skip
     return GridResult(

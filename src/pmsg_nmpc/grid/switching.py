@@ -20,13 +20,15 @@ term, reported apart.
 
 Energy: the plant integrates its state only, so its flows (mechanical input, copper
 loss, bleeder, its node's loads, what it delivers into the cables) are integrated here
-after the run from its record of every switching interval (``SwitchingPlant``'s
-recording: the state at every switching instant, the switch states between): between two
-instants the switch states are fixed and each flow is a smooth function of the state,
-integrated with the two-point Hermite rule (the flow and its time derivative, from the
-plant's equations, at both ends): exact for cubics, its error O(h⁵) per interval like
-the plant's RK4 itself (h ≤ 12.5 µs; the fastest rates, rotation and L–C exchange, are
-≈ 3e3 rad/s, so (λh)⁵/720 ≈ 1e-12 relative).
+from its record of every switching interval (``SwitchingPlant``'s recording: the state
+at every switching instant, the switch states between), every 0.1 s of run and at its
+end: from each interval's first state with the plant's own RK4 steps and stages (its
+step count, ≤ T/4), the flows beside the state, every interval at once. The balance's
+residual is then the plant's RK4 error on the stored energy (≈ 1e-8 of the energy
+exchanged at T/4 steps, 1e-9 at T/8: tests/test_grid_switching.py). (The two-point
+Hermite rule on the record's states was 2e-8 of the mechanical energy off on case 1,
+whatever the plant's step: the currents' curvature from the rotating switch vector
+times their steep ripple.)
 
 Loads a node's plant sees: one load of ``plant.loads`` (or, with cables and no load, the
 held cable current) runs in the compiled kernel; several on one node, or a load beside
@@ -48,9 +50,14 @@ from pmsg_nmpc.sim.build import make_plant
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
 
 
+CHUNK_PERIODS = 4000  # a plant's record is integrated and dropped every 0.1 s (at 40 kHz)
+
+
 class SwitchingUnits:
     """The switching generators of one run: their plants, what each period held, and
-    their energy flows after the run."""
+    their energy flows. A plant's record of its switching intervals is integrated and
+    dropped every ``CHUNK_PERIODS`` carrier periods: the memory is that of a chunk, not
+    of the run."""
 
     def __init__(self, net: Network) -> None:
         grid = net.grid
@@ -68,6 +75,7 @@ class SwitchingUnits:
         self.log: dict[int, list[tuple[float, float, tuple[tuple[int, float, float], ...]]]] = {
             g: [] for g in self.units
         }
+        self.done: dict[int, list[np.ndarray]] = {g: [] for g in self.units}  # flows per chunk
         self.recording = False
 
     def start(self) -> None:
@@ -76,11 +84,26 @@ class SwitchingUnits:
             plant.start_recording(0.0)
         self.recording = True
 
+    def _flush(self, g: int, t_next: float | None) -> None:
+        """Integrate unit ``g``'s record so far into per-period flows and drop it; with
+        ``t_next`` (s) its plant records again from then."""
+        rec = self.plants[g].stop_recording()
+        self.done[g].append(self._flows(g, rec))
+        self.log[g] = []
+        if t_next is not None:
+            self.plants[g].start_recording(t_next)
+
     def advance(
-        self, x: np.ndarray, u: Any, seg_now: list[Load | None], theta: list[float], T: float
+        self,
+        x: np.ndarray,
+        u: Any,
+        seg_now: list[Load | None],
+        theta: list[float],
+        T: float,
+        t: float,
     ) -> np.ndarray:
         """Step 1 of the coupling: every switching unit in service over [t, t + T] from
-        ``x`` (the grid's state at t); a copy of ``x`` with their states at t + T."""
+        ``x`` (the grid's state at t, s); a copy of ``x`` with their states at t + T."""
         x = x.copy()
         sl = self.net.sl
         i_c0 = sl["i_c"].start
@@ -112,21 +135,22 @@ class SwitchingUnits:
             if self.recording:
                 kinds = tuple(load_args(s) for s in segs)  # type: ignore[arg-type]
                 self.log[g].append((omega, i_h, kinds))
+                if len(self.log[g]) == CHUNK_PERIODS:
+                    self._flush(g, t + T)
         return x
 
-    def finish(self, grid_x: np.ndarray, k_rec: np.ndarray) -> dict[int, SwitchingRecord]:
-        """After the run: each unit's flows integrated over its switching intervals and
-        written, cumulative from t = 0, into ``grid_x``'s energy slots (the recorded
-        samples ``k_rec``, sample indices); each unit's switching record."""
-        records = {}
+    def finish(self, grid_x: np.ndarray, k_rec: np.ndarray) -> None:
+        """After the run: each unit's flows, integrated over its switching intervals,
+        written cumulative from t = 0 into ``grid_x``'s energy slots (the recorded
+        samples ``k_rec``, sample indices)."""
+        if not self.recording:
+            return
         sl = self.net.sl
         for g in self.units:
-            plant = self.plants[g]
-            rec = plant.stop_recording() if self.recording else None
-            if rec is None:
-                continue
-            records[g] = rec
-            per_period = self._flows(g, rec)  # (periods, flows)
+            if self.log[g]:
+                self._flush(g, None)
+            n_f = 4 + len(self.loads_at[g])
+            per_period = np.vstack([np.zeros((0, n_f)), *self.done[g]])  # (periods, flows)
             cum = np.vstack([np.zeros(per_period.shape[1]), np.cumsum(per_period, axis=0)])
             at = np.minimum(k_rec, len(cum) - 1)  # after the periods before each sample
             mech, cu, bleed, out, *loads = cum[at].T
@@ -136,7 +160,6 @@ class SwitchingUnits:
             grid_x[:, sl["e_ext_out"].start + g] = out
             for j, e in zip(self.loads_at[g], loads, strict=True):
                 grid_x[:, sl["e_load"].start + j] = e
-        return records
 
     def _flows(self, g: int, rec: SwitchingRecord) -> np.ndarray:
         """Per carrier period: mechanical input −∫P_e, copper loss, bleeder loss, the
