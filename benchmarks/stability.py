@@ -2,7 +2,8 @@
 
     python benchmarks/stability.py cpu [--repeats 3]
         CPU time (user + system of the child process) of ``pmsg-nmpc stability case1``
-        without and with ``--sweep``, interleaved, medians.
+        without and with ``--sweep``, on the averaged and the switching model,
+        interleaved, medians.
     python benchmarks/stability.py agreement [--model averaged|switching]
         Z_out predicted against the AC sweep from 1 Hz to 500 Hz (and to 2 kHz) at the
         paper's four load levels for nmpc, nmpc-tuned and pi-mtpa; the loop gain likewise.
@@ -79,13 +80,20 @@ def cpu(repeats: int) -> None:
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
-    runs: dict[str, list[float]] = {"without --sweep": [], "with --sweep": []}
+    variants = {  # the options, and the target CPU (none for the switching model)
+        "without --sweep": ([], "≤ 3 s"),
+        "with --sweep": (["--sweep"], "≤ 30 s"),
+        "--model switching": (["--model", "switching"], "–"),
+        "--model switching --sweep": (["--model", "switching", "--sweep"], "–"),
+    }
+    runs: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(repeats):
-        runs["without --sweep"].append(child_cpu([]))
-        runs["with --sweep"].append(child_cpu(["--sweep"]))
+        for name, (options, _) in variants.items():
+            runs[name].append(child_cpu(options))
     print("| `pmsg-nmpc stability case1` | target CPU | median CPU (s) | runs (s) |")
     print("| --- | --- | --- | --- |")
-    for (name, values), target in zip(runs.items(), ("≤ 3 s", "≤ 30 s"), strict=True):
+    for name, values in runs.items():
+        target = variants[name][1]
         listed = ", ".join(f"{v:.2f}" for v in values)
         print(f"| {name} | {target} | **{statistics.median(values):.2f}** | {listed} |")
 

@@ -367,3 +367,58 @@ def test_stability_map_marks_beyond_the_capability_and_agrees_with_the_point(cas
     point = modes(linearise(ac_sweep.steady_state(case1, "pi-mtpa", BusLoad(power_W=62e3), 7000.0)))
     assert m.magnitude[0, 1] == pytest.approx(point[0].magnitude, abs=1e-4)
     assert np.all(m.magnitude[0, :2] < 1.0)
+
+
+# `--model switching` writes the folder of the switching loop's linearisation: its Z_out is
+# the Python API's (the CSV's nine significant digits: 1e-6 dB, 1e-5°), and not the
+# averaged model's, which differs by 1.05 dB at 1 Hz for the PI at 43.5 kW (the switching
+# loop's own steady state: docs/stability.md), so a command that ignored --model fails.
+def test_stability_command_on_the_switching_model_writes_the_switching_linearisation(
+    tmp_path, case1
+):
+    from typer.testing import CliRunner
+
+    from pmsg_nmpc.cli import app
+
+    out = tmp_path / "st"
+    args = ["stability", "case1", "--model", "switching", "--sweep", "--controllers", "pi-mtpa"]
+    args += ["--out", str(out), "--frequencies", "1", "1500", "12", "--no-plots", "--no-report"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    names = {p.name for p in out.iterdir()}
+    assert {"stability.json", "impedance.csv", "modes.csv", "manifest.json"} <= names
+    assert {"sweep_impedance.csv", "sweep_loop_gain.csv"} <= names
+    data = json.loads((out / "stability.json").read_text())
+    assert data["model"] == "switching"
+    dB, deg = data["levels"][0]["sweep_agreement"]["z_out_1_500Hz_dB_deg"]
+    assert dB <= 1.0 and deg <= 5.0, (dB, deg)  # the required agreement
+    table = np.genfromtxt(out / "impedance.csv", delimiter=",", names=True)
+    rows = table[table["level"] == 0]
+    freqs = rows["frequency_Hz"]
+    switching = case1.with_options(model="switching")
+    level = load_levels(switching)[0]
+    load = BusLoad(current_A=level.load.dc_current(V_REF))
+    z = output_impedance(
+        linearise(ac_sweep.steady_state(switching, "pi-mtpa", load, level.speed_rpm)), freqs
+    )
+    assert rows["z_out_mag_dB"] == pytest.approx(20 * np.log10(np.abs(z)), abs=1e-6)
+    assert rows["z_out_phase_deg"] == pytest.approx(np.degrees(np.angle(z)), abs=1e-5)
+    averaged = output_impedance(
+        linearise(ac_sweep.steady_state(case1, "pi-mtpa", load, level.speed_rpm)), freqs[:1]
+    )
+    assert abs(rows["z_out_mag_dB"][0] - 20 * np.log10(abs(averaged[0]))) > 0.5
+
+
+def test_the_switching_model_refuses_a_filtered_load_before_any_run():
+    from dataclasses import replace
+
+    from pmsg_nmpc.analysis.stability import analyse
+
+    filtered = load_scenario("case1").with_options(model="switching")
+    segments = tuple(
+        (t, replace(seg, input_filter=LcInputFilter(100e-6, 330e-6, 0.05)))
+        for t, seg in filtered.load.segments
+    )
+    filtered = replace(filtered, load=replace(filtered.load, segments=segments))
+    with pytest.raises(ParameterError, match="input filter"):
+        analyse(filtered, ["pi-mtpa"], model="switching")

@@ -671,6 +671,12 @@ def stability(
     ] = None,
     no_plots: Annotated[bool, typer.Option("--no-plots", help="Skip the figures.")] = False,
     with_map: Annotated[bool, typer.Option("--map", help="Also map speed × power.")] = False,
+    model: Annotated[
+        str,
+        typer.Option(
+            "--model", help="averaged, or switching (the switching loop, at its own point)."
+        ),
+    ] = "averaged",
     no_report: NoReportOption = False,
 ) -> None:
     """Eigenvalues, Z_out and loop gain (model; --sweep: and AC sweep), Middlebrook with the
@@ -680,7 +686,7 @@ def stability(
     out_dir = out / Path(scenario).stem if is_default_out(out, "results/stability") else out
     names = [c.strip() for c in controllers.split(",")] if controllers else None
     try:
-        run_command(scenario, out_dir, frequencies, sweep, names, not no_plots, with_map)
+        run_command(scenario, out_dir, frequencies, sweep, names, not no_plots, with_map, model)
         if not no_report:  # report.html, listed in the folder's manifest
             from pmsg_nmpc.io.report import write_report
 

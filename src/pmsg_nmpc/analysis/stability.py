@@ -350,6 +350,7 @@ class StabilityReport:
     scenario: str
     results: list[LevelResult]
     frequencies: tuple[float, float, int]
+    model: str = "averaged"
 
 
 def analyse(
@@ -358,9 +359,14 @@ def analyse(
     frequencies: tuple[float, float, int] = (1.0, 2000.0, 40),
     sweep: bool = False,
     boundary: bool = True,
+    model: str = "averaged",
 ) -> StabilityReport:
     """The stability analysis of every load level of ``scenario`` for each controller
-    (default: the scenario's), on the averaged model."""
+    (default: the scenario's), on the ``model`` ("averaged" or "switching": the switching
+    loop linearised at its own steady state, the plant averaged over the rotor angle;
+    the sweeps, the boundary's scan and its steady states on that model too)."""
+    if model not in ("averaged", "switching"):
+        raise ParameterError(f"--model {model!r}: must be averaged or switching")
     names = list(controllers) if controllers else [scenario.controller]
     for name in names:
         if name not in REGISTRY:
@@ -370,14 +376,30 @@ def analyse(
         raise ParameterError(f"--frequencies {f_lo} {f_hi} {n}: need 0 < A < B and N ≥ 2")
     if f_lo < 0.1:
         raise ParameterError(f"--frequencies: A = {f_lo} Hz: the sweep's window is 1/A; A ≥ 0.1")
-    sc = scenario.with_options(model="averaged")
+    sc = scenario.with_options(model=model)
+    if model == "switching":
+        _check_switching(sc)
     known: dict = {}
     results = [
         analyse_level(sc, name, level, (f_lo, f_hi, int(n)), sweep, boundary, known)
         for name in names
         for level in load_levels(sc)
     ]
-    return StabilityReport(scenario.name, results, (f_lo, f_hi, int(n)))
+    return StabilityReport(scenario.name, results, (f_lo, f_hi, int(n)), model)
+
+
+def _check_switching(sc: Scenario) -> None:
+    """Refuse, before any run, what the switching plant's linearisation does not cover."""
+    if sc.plant_saturation is not None:
+        raise ParameterError(
+            "--model switching: the stability analysis linearises the switching plant without "
+            "saturation; remove the scenario's saturation or use the averaged model"
+        )
+    if any(level.load.input_filter is not None for level in load_levels(sc)):
+        raise ParameterError(
+            "--model switching: a load behind an input filter is analysed on the averaged "
+            "model only (the switching plant is linearised with the load at the bus terminals)"
+        )
 
 
 # --- the result folder ---
@@ -457,7 +479,7 @@ def summary(report: StabilityReport) -> dict:
         levels.append(entry)
     return {
         "scenario": report.scenario,
-        "model": "averaged",
+        "model": report.model,
         "frequencies_Hz": list(report.frequencies),
         "levels": levels,
     }
@@ -567,13 +589,17 @@ def run_command(
     controllers: Sequence[str] | None,
     plots: bool = True,
     with_map: bool = False,
+    model: str = "averaged",
 ) -> StabilityReport:
-    """``pmsg-nmpc stability``: analyse, write the folder, print one line per level; with
-    ``with_map`` also the stability map (``default_map``)."""
+    """``pmsg-nmpc stability``: analyse on ``model``, write the folder, print one line per
+    level; with ``with_map`` also the stability map (``default_map``, averaged model)."""
     from pmsg_nmpc.sim.scenario import load_scenario
 
+    if with_map and model != "averaged":
+        raise ParameterError("--map is computed on the averaged model: drop --model switching")
     sc = load_scenario(scenario)
-    report = analyse(sc, controllers, frequencies, sweep)
+    report = analyse(sc, controllers, frequencies, sweep, model=model)
+    print(f"{sc.name} on the {model} model")
     maps = None
     if with_map:
         names = list(controllers) if controllers else [sc.controller]
