@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 
+import pytest
 from typer.testing import CliRunner
 
 from pmsg_nmpc.cli import app
@@ -57,16 +58,24 @@ def test_compare_on_a_grid_runs_the_sharing_laws_side_by_side(tmp_path):
     assert "coordinated-NMPC" in result.output
 
 
-def test_simulate_runs_a_grid_with_the_switching_model(tmp_path):
-    """--model switching: every generator its switching plant (the aircraft with a
-    20 ms pre-roll, over 20 ms)."""
+@pytest.mark.parametrize("how", ["unit", "option"])
+def test_simulate_runs_a_grid_with_the_switching_model(tmp_path, how):
+    """g1's ``model = "switching"`` in its [[unit]], or ``--model switching`` for every
+    generator (the aircraft with a 20 ms pre-roll, over 20 ms)."""
+    text = _aircraft_text().replace("preroll_s = 0.2", "preroll_s = 0.02")
+    if how == "unit":  # g1's table: the first controller line
+        text = text.replace(
+            'controller = "pi-mtpa"', 'controller = "pi-mtpa"\nmodel = "switching"', 1
+        )
     path = tmp_path / "aircraft.toml"
-    path.write_text(_aircraft_text().replace("preroll_s = 0.2", "preroll_s = 0.02"))
+    path.write_text(text)
     out = tmp_path / "run"
-    args = ["simulate", str(path), "--model", "switching", "--duration", "0.02", "--out", str(out)]
+    args = ["simulate", str(path), "--duration", "0.02", "--out", str(out)]
+    args += ["--model", "switching"] if how == "option" else []
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "verdict: passed" in result.output
+    assert "switching units' coupling" in result.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert abs(metrics["energy_balance"]["relative"]) < 3e-8  # test_grid_switching.py
-    assert "coupling_J" in metrics["energy_balance"]
+    assert metrics["energy_balance"]["coupling_J"] != 0.0

@@ -130,3 +130,21 @@ def test_compiled_network_step_with_a_switching_unit_is_the_python_one():
         assert np.array_equal(y[g1], x[g1])  # g1 is its plant's
         moved += abs(y[net.sl["e_ext_in"].start] - x[net.sl["e_ext_in"].start])
     assert moved > 0
+
+
+def test_a_grid_sweep_takes_the_switching_model(tmp_path):
+    """``sweep --model switching``: every point's generators switching, keyed apart from
+    the averaged points (a resumed sweep does not mix them)."""
+    from pmsg_nmpc.grid.sweep import expand_grid
+    from pmsg_nmpc.sweep.spec import load_sweep
+
+    spec_file = tmp_path / "droop.toml"
+    spec_file.write_text(
+        'name = "droop"\nbase = "microgrid/aircraft"\n[grid]\n"g1.droop_V_per_kW" = [0.25, 0.5]\n'
+    )
+    spec = load_sweep(spec_file)
+    switching, averaged = expand_grid(spec, model="switching"), expand_grid(spec)
+    assert len(switching) == 2
+    for point in switching:
+        assert {g.scenario.model for g in point.scenario.generators} == {"switching"}
+    assert not {p.key for p in switching} & {p.key for p in averaged}
