@@ -582,8 +582,9 @@ static int factor_row(enmpc_work_t* w, int t) {
 static int add_row(enmpc_work_t* w, int i) {
   int t = w->n_set, u;
   if (t >= NZ_) return 0;
-  if (!w->have_m[i]) {
+  if (!w->have_m[i]) { /* once per QP: L^-1 a_i and a_i d0 + c_i (set_multipliers) */
     forward(w, w->a[i], w->lo[i], w->hi[i], w->si[i], w->m[i]);
+    w->b_set[i] = row_dot(w, i, w->d0) + w->c[i];
     w->have_m[i] = 1;
   }
   for (u = 0; u < t; ++u) w->gram[t][u] = w->gram[u][t] = m_dot(w, i, w->set[u]);
@@ -631,7 +632,7 @@ static void gram_solve(const enmpc_work_t* w, enmpc_real* b, enmpc_real* x) {
  * G lam = A_W d0 + c_W. */
 static void set_multipliers(enmpc_work_t* w) {
   int t;
-  for (t = 0; t < w->n_set; ++t) w->rhs[t] = row_dot(w, w->set[t], w->d0) + w->c[w->set[t]];
+  for (t = 0; t < w->n_set; ++t) w->rhs[t] = w->b_set[w->set[t]];
   gram_solve(w, w->rhs, w->lam_new);
 }
 

@@ -88,6 +88,7 @@ typedef struct {
   enmpc_real a[ENMPC_NC][ENMPC_NZ], c[ENMPC_NC], norm[ENMPC_NC];
   /* QP */
   enmpc_real m[ENMPC_NC][ENMPC_NZ];  /* L^-1 a_i of the rows met */
+  enmpc_real b_set[ENMPC_NC];        /* a_i d0 + c_i of the rows met */
   enmpc_real gram[ENMPC_NZ][ENMPC_NZ], chol[ENMPC_NZ][ENMPC_NZ];
   enmpc_real lam[ENMPC_NZ], lam_new[ENMPC_NZ], rhs[ENMPC_NZ], d0[ENMPC_NZ], y[ENMPC_NZ];
   int have_m[ENMPC_NC], in_set[ENMPC_NC], set[ENMPC_NZ], n_set;
