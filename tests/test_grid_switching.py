@@ -148,3 +148,20 @@ def test_a_grid_sweep_takes_the_switching_model(tmp_path):
     for point in switching:
         assert {g.scenario.model for g in point.scenario.generators} == {"switching"}
     assert not {p.key for p in switching} & {p.key for p in averaged}
+
+
+def test_a_load_on_a_switching_dc_link_beside_its_cable():
+    """The plant then carries the load and the held cable current (its Python
+    reference): the constant-power loads' energy is exact (P t summed over the levels,
+    whichever node each is on), the balance closes as with the load on the main bus."""
+    grid = _aircraft("switching")
+    loads = list(grid.loads)
+    loads[0] = replace(loads[0], node="g1")  # the avionics on g1's DC link
+    grid = replace(grid, loads=tuple(loads), duration=0.06)
+    res = simulate_grid(grid)
+    assert not res.ended_early
+    balance = energy_balance(res)
+    end = float(res.t[-1])  # the last recorded sample: 66 kW to 0.05 s, then 96 kW
+    assert balance["loads_J"] == pytest.approx(66e3 * 0.05 + 96e3 * (end - 0.05), rel=1e-12)
+    assert abs(balance["relative"]) < 1e-8, balance
+    assert 0 < abs(balance["coupling_relative"]) < 1e-4, balance
