@@ -83,8 +83,15 @@ def test_aircraft_with_a_switching_generator():
     balance = energy_balance(res)
     # every flow integrated (network: its RK4; g1: its plant's steps): 2e-10 measured
     assert abs(balance["relative"]) < 1e-8, balance
-    # the hold at g1's node (its cable current held for the plant, its voltage for the
-    # network) creates or loses ½T(I_h Δv - v Δi) per interval: 2.7e-5 measured
+    # the hold at g1's node (its cable current held for the plant, its voltage at t + T
+    # for the network): per interval I_h(t) ∫v dt - v(t+T) ∫i dt ≈ ½T (p(t) - p(t+T)),
+    # p = v i_c the power into the feeder, which telescopes: the run's coupling is ½T
+    # (p(0) - p(end)), a boundary term, not an accumulating error (the rest are the
+    # trapezoid's second-order terms: 7-17 % of it measured over 60-100 ms)
+    net, x = res.network, res.x
+    p = x[:, 0] * x[:, net.sl["i_c"].start]  # g1's node, feeder1 (from g1)
+    boundary = 0.5 * 25e-6 * (p[0] - p[-1])
+    assert abs(balance["coupling_J"] - boundary) < 0.3 * abs(boundary), (balance, boundary)
     assert 0 < abs(balance["coupling_relative"]) < 1e-4, balance
     v = node_voltages(res)
     assert np.nanmin(v) > 420.0 and np.nanmax(v) < 670.0
