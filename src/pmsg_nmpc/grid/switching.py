@@ -16,7 +16,8 @@ A one-generator grid (no cable) is therefore the one-generator run, operation fo
 operation. With cables the hold is the coupling's error: the plant delivers
 I_h ∫ v_k dt into its cables, the network receives ∫ v_k(t + T) i_c dt; both are counted
 (``e_ext_out``, ``e_ext_in``) and their difference is the energy balance's ``coupling``
-term, reported apart.
+term, reported apart. Per interval it is ≈ ½T (p(t) - p(t + T)), p = v_k i_c the power
+into the cables, so over a run it telescopes to a boundary term, ½T (p(0) - p(end)).
 
 Energy: the plant integrates its state only, so its flows (mechanical input, copper
 loss, bleeder, its node's loads, what it delivers into the cables) are integrated here
