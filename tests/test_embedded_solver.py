@@ -146,9 +146,9 @@ def test_real_time_iteration_stays_close_to_the_converged_loop(case, tuned):
 
 def test_a_qp_cut_by_its_bound_applies_a_feasible_input_and_continues_its_working_set():
     # Case 2's step to 81 kW from the 34 kW plan: the QP needs several active-set changes
-    # (the ellipse rows). Allowed one change per call, each call that is cut returns its
-    # start with u_0 in the limits and hands its working set to the next call, which
-    # continues it: within a few calls a QP completes.
+    # (beyond the ellipse rows it starts with). Allowed one change per call, each call
+    # that is cut returns its start with u_0 in the limits and hands its working set to
+    # the next call, which continues it: within a few calls a QP completes.
     params = NmpcParams()
     problem = build_problem(MACHINE, BUS, params)
     solver = embedded.EmbeddedSolver(problem, params)
@@ -171,7 +171,7 @@ def test_a_qp_cut_by_its_bound_applies_a_feasible_input_and_continues_its_workin
         assert _applicable(u, solver.p)
         cut.append(solver.stats.qp_cut)
         into, warm = 1 - into, into
-    assert cut[0] == 1 and 0 in cut
+    assert 1 in cut and 0 in cut[cut.index(1) :]  # cut, then a QP completes
 
 
 def test_non_finite_parameters_are_a_failed_solve_not_an_exception():

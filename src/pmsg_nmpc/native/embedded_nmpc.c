@@ -597,19 +597,34 @@ static int add_row(enmpc_work_t* w, int i) {
   return 1;
 }
 
-static void remove_row(enmpc_work_t* w, int t) {
-  int u, v, n = w->n_set - 1;
-  w->in_set[w->set[t]] = 0;
-  for (u = t; u < n; ++u) {
-    w->set[u] = w->set[u + 1];
-    w->lam[u] = w->lam[u + 1];
+/* Drop the working set's rows at the positions marked in drop (kept in order): the Gram
+ * matrix compacted in place (each entry moves to a position at or before its own), the
+ * factor's rows before the first dropped one kept, the rest refactored once. */
+static void remove_rows(enmpc_work_t* w, const int* drop) {
+  int keep[NZ_], u, v, n = 0, first = -1;
+  for (u = 0; u < w->n_set; ++u) {
+    if (!drop[u]) {
+      keep[n++] = u;
+      continue;
+    }
+    w->in_set[w->set[u]] = 0;
+    if (first < 0) first = u;
   }
-  for (u = 0; u <= n; ++u)
-    for (v = t; v < n; ++v) w->gram[u][v] = w->gram[u][v + 1];
-  for (u = t; u < n; ++u)
-    for (v = 0; v < n; ++v) w->gram[u][v] = w->gram[u + 1][v];
+  if (first < 0) return;
+  for (u = first; u < n; ++u) {
+    w->set[u] = w->set[keep[u]];
+    w->lam[u] = w->lam[keep[u]];
+  }
+  for (u = 0; u < n; ++u)
+    for (v = u < first ? first : 0; v < n; ++v) w->gram[u][v] = w->gram[keep[u]][keep[v]];
   w->n_set = n;
-  for (u = t; u < n; ++u) factor_row(w, u); /* the rows before t are unchanged */
+  for (u = first; u < n; ++u) factor_row(w, u);
+}
+
+static void remove_row(enmpc_work_t* w, int t) {
+  int drop[NZ_] = {0};
+  drop[t] = 1;
+  remove_rows(w, drop);
 }
 
 /* G x = b on the working set's Gram factor (b is overwritten). */
@@ -683,7 +698,8 @@ static void primal(enmpc_work_t* w) {
 }
 
 /* Solve the QP of the linearisation; the step in w->dz, its multipliers in w->mu_qp.
- * The working set starts as the rows with w->mu > 0. With factored, w->h already holds
+ * The working set starts as the rows with w->mu > 0 and the ellipse rows that the
+ * unconstrained step violates. With factored, w->h already holds
  * the Cholesky factor of the Hessian (a previous solve's). Returns 1 on success, -1 if H
  * is not positive definite, 0 if the QP failed. */
 static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int* changes) {
@@ -710,6 +726,13 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
     if ((w->mu[i] > ER(0.0) || (i >= 3 * N_ && w->c[i] >= ER(0.0))) && row_norm(w, i) > ER(0.0))
       (void)add_row(w, i);
   }
+  /* and the voltage ellipse's rows that the unconstrained step violates: at a load step
+   * they enter one at a time otherwise, a multiplier solve, a primal point and a check
+   * of every row each (case 2's step: ten); a row that is not needed leaves at zero at the
+   * first multiplier solve, together with the others at zero (remove_rows) */
+  for (i = N_; i < 2 * N_; ++i)
+    if (!w->in_set[i] && row_dot(w, i, w->d0) + w->c[i] > ER(0.0) && row_norm(w, i) > ER(0.0))
+      (void)add_row(w, i);
   for (iter = 0; iter < q->max_qp_iter; ++iter) {
     int block = -1, worst = -1;
     enmpc_real step = ER(1.0), most = tol;
@@ -723,9 +746,14 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
         }
       }
     if (block >= 0) { /* a multiplier would turn negative: step to it, drop its row */
+      int drop[NZ_] = {0};
       for (t = 0; t < w->n_set; ++t) w->lam[t] += step * (w->lam_new[t] - w->lam[t]);
-      remove_row(w, block);
-      ++*changes;
+      drop[block] = 1;
+      if (step == ER(0.0)) /* a zero step: every row at zero that would turn negative */
+        for (t = 0; t < w->n_set; ++t)
+          if (w->lam[t] == ER(0.0) && w->lam_new[t] < ER(0.0)) drop[t] = 1;
+      for (t = 0; t < w->n_set; ++t) *changes += drop[t];
+      remove_rows(w, drop);
       continue;
     }
     for (t = 0; t < w->n_set; ++t) w->lam[t] = w->lam_new[t];
