@@ -11,10 +11,10 @@ median and largest |Δu| of the real-time iterations in closed loop (after the
 pre-roll), and how many of those lie outside the current circle or the voltage ellipse.
 
     python benchmarks/pil_instructions.py [--targets cortex-m7 cortex-m4f] [--json]
-        [--opt "-O3 -funroll-loops"]
+        [--opt "-O2"]
 
-``--opt`` replaces the optimisation flags of the firmware build (default ``-O2``, the
-export's).
+``--opt`` replaces the optimisation flags of the firmware build (default
+``export.pil.OPT_FLAGS``, ``-O3 -funroll-loops``; the host library's are ``-O2``).
 """
 
 from __future__ import annotations
@@ -63,7 +63,9 @@ def main() -> None:
     parser.add_argument("--targets", nargs="+", default=list(pil.TARGETS))
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--opt", help="optimisation flags of the firmware build (default -O2)")
+    parser.add_argument(
+        "--opt", help="optimisation flags of the firmware build (default -O3 -funroll-loops)"
+    )
     args = parser.parse_args()
     if args.opt:
         pil.OPT_FLAGS = tuple(args.opt.split())  # what build_firmware compiles with

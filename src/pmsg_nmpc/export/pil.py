@@ -39,7 +39,6 @@ from pmsg_nmpc.control.protection import Trip
 from pmsg_nmpc.export.board import APPLIED, STATUS, TRIP_CAUSES
 from pmsg_nmpc.export.c_library import (
     C_FILES,
-    OPT_FLAGS,
     STRICT_FLAGS,
     ExportError,
     check_exportable,
@@ -53,6 +52,11 @@ INSTALL_HINT = (
     "libnewlib-arm-none-eabi qemu-system-arm)"
 )
 FIRMWARE_FILES = ("pil_startup.c", "pil_main.c", "pil_link.ld")
+# The board build's optimisation, not the host library's -O2: on the Cortex-M targets the
+# solver's short dense loops unrolled take 8-12 % fewer instructions per NMPC step
+# (docs/deployment.md, measured with benchmarks/pil_instructions.py --opt), for about
+# 20 kB more code (embedded_nmpc.o 13 kB -> 31 kB).
+OPT_FLAGS = ("-O3", "-funroll-loops")
 # The MPS2 boards' core clock (QEMU's SYSCLK) and -icount shift=0 (1 ns per instruction).
 CORE_CLOCK_HZ = 25e6
 INSTRUCTIONS_PER_TICK = 40

@@ -142,7 +142,7 @@ static void current_model(ctrl_state_t* s, double omega) {
     mod->d_x[1][0] = (ctrl_real)(omega * CTRL_L_D);
     mod->d_x[1][1] = 0.0f;
   }
-  s->model_omega = omega;
+  s->model_omega = (ctrl_real)omega;
   s->model_valid = 1;
 }
 
@@ -159,16 +159,14 @@ static void reset_current(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_re
   s->law.saturated = 0;
 }
 
-static void current_reference(const ctrl_state_t* s, ctrl_real v_dc, double ref[2]);
-
-/* The law with the baked gains (ctrl_params.h CTRL_LAW_GAINS) and the model at omega_r. */
+/* The law with the baked gains (ctrl_params.h CTRL_LAW_GAINS), the model at omega_r and
+ * the references of this sample (current_reference, computed once by the caller). The
+ * speed is compared in ctrl_real: on a single-precision FPU a double comparison is a
+ * library call at every sample. */
 static void current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real v_dc,
-                         ctrl_real omega_r, ctrl_real d_dq[2]) {
-  double ref[2];
-  if (!s->model_valid || (double)omega_r != s->model_omega) current_model(s, (double)omega_r);
-  current_reference(s, v_dc, ref);
-  current_law_step(&CTRL_LAW_GAINS, &s->model, &s->law, i_d, i_q, v_dc, (ctrl_real)ref[0],
-                   (ctrl_real)ref[1], d_dq);
+                         ctrl_real omega_r, const ctrl_real ref[2], ctrl_real d_dq[2]) {
+  if (!s->model_valid || omega_r != s->model_omega) current_model(s, (double)omega_r);
+  current_law_step(&CTRL_LAW_GAINS, &s->model, &s->law, i_d, i_q, v_dc, ref[0], ref[1], d_dq);
 }
 
 /* ---- NMPC (Nmpc.step) ---- */
@@ -585,11 +583,13 @@ static double load_current(const ctrl_state_t* s, const ctrl_meas_t* m) {
 
 /* The current loop, the load observer and the outputs: the second half. */
 static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t* out) {
-  double ref[2];
-  ctrl_real i_dq[2], d_now[2] = {0.0f, 0.0f};
+  double ref_d[2];
+  ctrl_real i_dq[2], ref[2], d_now[2] = {0.0f, 0.0f};
   const ctrl_real c = CTRL_COS(m->theta), sn = CTRL_SIN(m->theta);
   abc_to_dq_cs(m->i_abc, c, sn, i_dq);
-  current_reference(s, m->v_dc, ref); /* the references in use at this sample */
+  current_reference(s, m->v_dc, ref_d); /* the references in use at this sample */
+  ref[0] = (ctrl_real)ref_d[0];
+  ref[1] = (ctrl_real)ref_d[1];
   out->i_load = load_current(s, m);   /* before the observer's sample of this step */
   if (gates) {
     /* the duty applied over this interval: computed last sample (delay 1) or now */
@@ -597,7 +597,7 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t
     d_now[1] = s->law.d_applied[1];
     if (CTRL_LAW_GAINS.dt_comp != 0.0f) /* the dead-time compensation's angle: the duty's */
       s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
-    current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, out->d_dq);
+    current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, out->d_dq);
     if (!CTRL_DELAY) {
       d_now[0] = out->d_dq[0];
       d_now[1] = out->d_dq[1];
@@ -623,8 +623,8 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, int gates, ctrl_out_t
   s->vs_d_before[1] = d_now[1];
   out->d_now[0] = d_now[0];
   out->d_now[1] = d_now[1];
-  out->i_ref[0] = (ctrl_real)ref[0];
-  out->i_ref[1] = (ctrl_real)ref[1];
+  out->i_ref[0] = ref[0];
+  out->i_ref[1] = ref[1];
   out->gates_on = gates;
   out->outer_ran = 0;
   s->k++;

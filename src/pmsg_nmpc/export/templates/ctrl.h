@@ -125,7 +125,7 @@ typedef struct {
   /* current loop */
   current_law_state_t law;   /* prior, delta, d_applied (the duty being applied now), saturated */
   current_law_model_t model; /* the per-speed model at model_omega */
-  double model_omega;        /* rad/s: speed of the cached model */
+  ctrl_real model_omega;     /* rad/s: speed of the cached model */
   int model_valid;
   ctrl_real omega_hold;   /* rad/s: the speed held for one slow period */
   ctrl_real advance_c, advance_s; /* cos, sin of the modulation angle's advance at ... */
