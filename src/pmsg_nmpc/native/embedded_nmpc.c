@@ -587,7 +587,11 @@ static int add_row(enmpc_work_t* w, int i) {
     w->b_set[i] = row_dot(w, i, w->d0) + w->c[i];
     w->have_m[i] = 1;
   }
-  for (u = 0; u < t; ++u) w->gram[t][u] = w->gram[u][t] = m_dot(w, i, w->set[u]);
+  for (u = 0; u < t; ++u) { /* a slack bound against a row without its slack: zero */
+    const int j = w->set[u];
+    w->gram[t][u] = w->gram[u][t] =
+        (w->lo[i] >= NU_ || w->lo[j] >= NU_) && w->si[i] != w->si[j] ? ER(0.0) : m_dot(w, i, j);
+  }
   w->gram[t][t] = m_dot(w, i, i);
   if (!factor_row(w, t)) return 0;
   w->set[t] = i;
