@@ -11,7 +11,7 @@ median and largest |Δu| of the real-time iterations in closed loop (after the
 pre-roll), and how many of those lie outside the current circle or the voltage ellipse.
 
     python benchmarks/pil_instructions.py [--targets cortex-m7 cortex-m4f] [--json]
-        [--opt "-O2"]
+        [--opt=-O2]
 
 ``--opt`` replaces the optimisation flags of the firmware build (default
 ``export.pil.OPT_FLAGS``, ``-O3 -funroll-loops``; the host library's are ``-O2``).
