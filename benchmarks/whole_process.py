@@ -38,7 +38,8 @@ COMMANDS = {
     "optimal": ["optimal", "--speed-rpm", "7000", "--power-kw", "43.5"],
     "tune-current": ["tune-current"],
     "map": ["map", "--out", "{out}"],
-    "compare": ["compare", "case1", "--out", "{out}"],
+    # --report-only: pi-id0 fails case 1's requirements (it loses the bus), which is exit 1
+    "compare": ["compare", "case1", "--report-only", "--out", "{out}"],
 }
 LONG = {
     "10 s averaged": ["simulate", "case1", "--duration", "10", "--no-plots", "--out", "{out}"],

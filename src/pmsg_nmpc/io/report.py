@@ -87,9 +87,16 @@ class Page:
 
 @functools.cache
 def _plotly_js_gz_b64() -> str:
-    from plotly.offline import get_plotlyjs
+    """plotly.js as the page embeds it, kept in the cache folder per plotly version:
+    compressing its 4.8 MB costs ≈ 50 ms of CPU, which every report paid."""
+    from pmsg_nmpc.native.disk_cache import cached
 
-    return base64.b64encode(gzip.compress(get_plotlyjs().encode(), 1, mtime=0)).decode()
+    def compress() -> str:
+        from plotly.offline import get_plotlyjs
+
+        return base64.b64encode(gzip.compress(get_plotlyjs().encode(), 1, mtime=0)).decode()
+
+    return cached("plotly_js", (), compress, (), libraries=("plotly",))
 
 
 _STYLE = """
