@@ -1,5 +1,5 @@
-"""The grid's compiled samples (grid/coupler.py, network.c's grid_chunk) and compiled
-reduced pre-roll (grid/preroll.py) against the Python loop they replace.
+"""The grid's compiled samples (grid/coupler.py, network.c's grid_chunk) against the
+Python loop they replace.
 
 The C does the Python's operations in the same order (compiled with -ffp-contract=off),
 so the runs are the same numbers: measured bit for bit. The tests allow 1e-9 of each
@@ -16,17 +16,13 @@ import pytest
 
 from pmsg_nmpc.grid.model import Grid, grid_from_scenario, load_grid
 from pmsg_nmpc.grid.network import _library
-from pmsg_nmpc.grid.preroll import reduced_preroll
 from pmsg_nmpc.grid.simulate import simulate_grid
 from pmsg_nmpc.plant.loads import (
     ConstantCurrentLoad,
-    ConstantPowerLoad,
     LoadProfile,
     ResistiveLoad,
 )
 from pmsg_nmpc.plant.sensors import ChannelParams
-from pmsg_nmpc.sim.build import make_board
-from pmsg_nmpc.sim.loop import run_reduced_loop
 from pmsg_nmpc.sim.scenario import load_scenario
 
 REL = 1e-9
@@ -149,39 +145,6 @@ def test_one_generator_grid_takes_the_compiled_path():
     it to sim.loop's run)."""
     _, fast = _compare(grid_from_scenario(load_scenario("case1")))
     assert fast.compiled_samples > 0.9 * _samples(fast)
-
-
-@pytest.mark.parametrize("controller", ["pi-mtpa", "nmpc"])
-@pytest.mark.parametrize(
-    "load",
-    [ConstantPowerLoad(60e3), ConstantPowerLoad(30e3, v_knee=600.0), ResistiveLoad(6.0)],
-    ids=["power", "below-knee", "resistive"],
-)
-def test_reduced_preroll_is_run_reduced_loop(controller, load):
-    sc = load_scenario("case1")
-    runs = []
-    for fn in (run_reduced_loop, reduced_preroll):
-        board = make_board(sc, controller)
-        runs.append(fn(board.preroll_outer(), sc.machine, sc.bus, 7000.0,
-                       LoadProfile.constant(load), 0.05))  # fmt: skip
-    a, b = runs
-    for name in ("t", "v_dc", "i_d_ref", "i_q_ref", "i_load"):
-        _same(getattr(a, name), getattr(b, name), name)
-    assert a.v_dc_end == pytest.approx(b.v_dc_end, rel=REL, nan_ok=True)
-
-
-def test_reduced_preroll_of_a_collapsing_bus():
-    """A constant current beyond the machine's reach at 1000 rpm: the bus collapses
-    in both, at the same sample, v_dc_end NaN."""
-    sc = load_scenario("case1")
-    runs = []
-    for fn in (run_reduced_loop, reduced_preroll):
-        board = make_board(sc, "pi-mtpa")
-        load = LoadProfile.constant(ConstantCurrentLoad(400.0))
-        runs.append(fn(board.preroll_outer(), sc.machine, sc.bus, 1000.0, load, 0.2))
-    a, b = runs
-    assert np.isnan(a.v_dc_end) and np.isnan(b.v_dc_end)
-    _same(a.v_dc, b.v_dc, "v_dc")
 
 
 def test_an_outer_controller_that_raises_stops_the_run_as_in_python():

@@ -14,8 +14,14 @@ import pmsg_nmpc.native.kernels as kernels
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopParams
 from pmsg_nmpc.params import BusParams, bmw_i3
 from pmsg_nmpc.plant.averaged import AveragedPlant
-from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, ResistiveLoad
-from pmsg_nmpc.sim.build import run_scenario
+from pmsg_nmpc.plant.loads import (
+    ConstantCurrentLoad,
+    ConstantPowerLoad,
+    LoadProfile,
+    ResistiveLoad,
+)
+from pmsg_nmpc.sim.build import make_board, run_scenario
+from pmsg_nmpc.sim.loop import run_reduced_loop
 from pmsg_nmpc.sim.scenario import load_scenario
 
 # Without a C compiler both sides would run the Python code: nothing to compare.
@@ -216,3 +222,45 @@ def test_the_c_declarations_are_parsed_once_per_machine(tmp_path):
     assert [r.stdout.split() for r in runs] == [["True", "True"], ["True", "False"]], runs
     assert all(r.stderr == "" for r in runs), [r.stderr for r in runs]
     assert len(list(tmp_path.glob("pmsg_nmpc_kernels_ffi_*.py"))) == 1
+
+
+@pytest.mark.parametrize(
+    "load",
+    [ConstantPowerLoad(60e3), ConstantPowerLoad(30e3, v_knee=600.0), ResistiveLoad(6.0)],
+    ids=["power", "below-knee", "resistive"],
+)
+@pytest.mark.parametrize("controller", ["nmpc", "pi-mtpa"])
+def test_the_reduced_loop_bus_matches_the_python_reference(monkeypatch, controller, load):
+    """run_reduced_loop (the pre-roll) with the bus over each outer period in C and in
+    Python: the same trajectory (to RTOL; measured bit for bit)."""
+    sc = load_scenario("case1")
+    runs = []
+    for compiled in (True, False):
+        monkeypatch.setenv("PMSG_NMPC_COMPILED", "1" if compiled else "0")
+        board = make_board(sc, controller)
+        runs.append(
+            run_reduced_loop(
+                board.preroll_outer(), sc.machine, sc.bus, 7000.0, LoadProfile.constant(load), 0.05
+            )  # fmt: skip
+        )
+    fast, reference = runs
+    for name in ("v_dc", "i_d_ref", "i_q_ref", "i_load"):
+        a, b = getattr(fast, name), getattr(reference, name)
+        assert np.max(np.abs(a - b)) <= RTOL * max(np.max(np.abs(b)), 1.0), name
+    assert fast.v_dc_end == pytest.approx(reference.v_dc_end, rel=RTOL)
+
+
+def test_a_collapsing_reduced_bus_ends_as_in_python(monkeypatch):
+    """A constant current beyond the machine's reach at 1000 rpm: the bus collapses at
+    the same outer sample with the compiled step and without, v_dc_end NaN."""
+    sc = load_scenario("case1")
+    runs = []
+    for compiled in (True, False):
+        monkeypatch.setenv("PMSG_NMPC_COMPILED", "1" if compiled else "0")
+        board = make_board(sc, "pi-mtpa")
+        load = LoadProfile.constant(ConstantCurrentLoad(400.0))
+        runs.append(run_reduced_loop(board.preroll_outer(), sc.machine, sc.bus, 1000.0, load, 0.2))
+    fast, reference = runs
+    assert np.isnan(fast.v_dc_end) and np.isnan(reference.v_dc_end)
+    assert len(fast.v_dc) == len(reference.v_dc)
+    assert np.array_equal(fast.v_dc, reference.v_dc)

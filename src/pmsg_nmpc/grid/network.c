@@ -467,37 +467,6 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
     return k1;
 }
 
-/* ------------------------------------------------------------ the reduced pre-roll's step
- *
- * One outer period of sim/loop.py run_reduced_loop: plant/rk4.py's RK4 of
- * plant/bus.py reduced_bus_derivative with the references held, operation for operation.
- * p = (r_s, L_d, L_q, lambda_m, R, C); v is replaced by the bus voltage after dt.
- * Returns 1 without a result where a stage would divide by a zero bus (the Python step
- * then runs, as it handles that), else 0. */
-int grid_reduced_step(const double *p, double *v, double i_d, double i_q, double omega,
-                      int kind, double value, double knee, double dt, int substeps) {
-    double pe = 1.5 * omega * (p[3] * i_q + (p[1] - p[2]) * i_d * i_q);
-    double cu = 1.5 * p[0] * (pow(i_d, 2.0) + pow(i_q, 2.0));
-    double to_bus = -pe - cu, h = dt / substeps, x = *v;
-#define F(s) ((to_bus / (s) - (s) / p[4] - load_i(kind, value, knee, (s))) / p[5])
-    for (int n = 0; n < substeps; n++) {
-        if (x == 0.0) return 1;
-        double k1 = F(x), y = x + 0.5 * h * k1;
-        if (y == 0.0) return 1;
-        double k2 = F(y);
-        y = x + 0.5 * h * k2;
-        if (y == 0.0) return 1;
-        double k3 = F(y);
-        y = x + h * k3;
-        if (y == 0.0) return 1;
-        double k4 = F(y);
-        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
-    }
-#undef F
-    *v = x;
-    return 0;
-}
-
 /* The C layout of the coupler's structs, for grid/coupler.py to check its ctypes mirror
  * against: sizeof coupler_t, offsetof its ret_eint, sizeof gen_t, offsetof its ch_u. */
 void grid_coupler_layout(long *out) {

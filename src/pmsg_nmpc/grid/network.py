@@ -379,9 +379,6 @@ def _library() -> ctypes.CDLL | None:
     lib.grid_advance_ext.restype = None
     lib.grid_advance_ext.argtypes = [_INT, _INT, _DBL, _INT, _DBL, _DBL, ctypes.c_double,
                                      ctypes.c_int, _DBL, _INT, *2 * [ctypes.c_int]]  # fmt: skip
-    lib.grid_reduced_step.restype = ctypes.c_int
-    lib.grid_reduced_step.argtypes = [_DBL, _DBL, *3 * [ctypes.c_double], ctypes.c_int,
-                                      *3 * [ctypes.c_double], ctypes.c_int]  # fmt: skip
     lib.grid_chunk.restype = ctypes.c_long
     lib.grid_chunk.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
     return lib

@@ -55,7 +55,6 @@ from pmsg_nmpc.control.board import DriveController, StartState, outer_ratio
 from pmsg_nmpc.grid.coupler import CompiledSamples, eligible
 from pmsg_nmpc.grid.model import Grid
 from pmsg_nmpc.grid.network import SUBSTEPS, Network, load_args
-from pmsg_nmpc.grid.preroll import reduced_preroll
 from pmsg_nmpc.grid.switching import SwitchingUnits
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, Load, LoadProfile
 from pmsg_nmpc.plant.machine import steady_state_duty
@@ -150,8 +149,9 @@ def simulate_grid(
     """Run ``grid`` (``controller`` overrides every generator's outer controller).
 
     With ``compiled`` the samples run in C (``grid.coupler``: the outer controllers
-    called back, each generator's reduced pre-roll integrated in C, ``grid.preroll``) when
-    the grid qualifies: the same numbers, faster; without, the Python loop below."""
+    called back) when the grid qualifies; each generator's reduced pre-roll is
+    ``sim.loop.run_reduced_loop``, whose bus steps run in C too: the same numbers,
+    faster; without, the Python loop below."""
     wall0 = time.perf_counter()
     net = Network(grid)
     gens, P = grid.generators, grid.params
@@ -188,8 +188,7 @@ def simulate_grid(
     for k, (unit, board) in enumerate(zip(gens, boards, strict=True)):
         omega[k] = machines[k].omega_r(speeds[k](0.0))
         share = share_load(unit.rating / total_rating, first, bleed_w, P.v_ref)
-        preroll = reduced_preroll if compiled else run_reduced_loop
-        pre = preroll(
+        pre = run_reduced_loop(
             board.preroll_outer(), machines[k], pre_buses[k], speeds[k](0.0),
             LoadProfile.constant(share), PREROLL_REDUCED_S,
         )  # fmt: skip

@@ -4,6 +4,7 @@
  * Each function does the floating-point operations of its Python reference in the same
  * order (compiled without contraction into fused multiply-adds, -ffp-contract=off), so
  * the trajectories agree with the references to rounding, usually bit for bit:
+ *   pmsg_reduced_bus_advance  sim/loop.py  run_reduced_loop's bus over an outer period
  *   pmsg_averaged_advance   plant/averaged.py   AveragedPlant.advance (RK4 of
  *                           plant/machine.py current_derivative and plant/bus.py)
  *   pmsg_switching_advance  plant/switching.py  SwitchingPlant.advance under PWM
@@ -32,6 +33,37 @@ static void averaged_derivative(const double *p, double v, double i_d, double i_
     dx[2] = (-p[0] * i_q - omega * p[1] * i_d - omega * p[3] + v_q) / p[2];
     double i_bridge = -0.75 * (d_d * i_d + d_q * i_q);
     dx[0] = (i_bridge - v / p[4] - i_load) / p[5];
+}
+
+/* One outer period of the reduced model (sim/loop.py run_reduced_loop): plant/rk4.py's
+ * RK4 of plant/bus.py reduced_bus_derivative with the references held, operation for
+ * operation. plant = (r_s, L_d, L_q, lambda_m, R, C); *v is replaced by the bus voltage
+ * after dt. Returns 1 without a result where a stage would divide by a zero bus (the
+ * Python step then runs: it handles that), else 0. */
+int pmsg_reduced_bus_advance(const double *plant, double *v, double i_d, double i_q,
+                             double omega, int load_kind, double load_value, double v_knee,
+                             double dt, int substeps) {
+    const double *p = plant;
+    double pe = 1.5 * omega * (p[3] * i_q + (p[1] - p[2]) * i_d * i_q);
+    double cu = 1.5 * p[0] * (pow(i_d, 2.0) + pow(i_q, 2.0));
+    double to_bus = -pe - cu, h = dt / substeps, x = *v;
+#define F(s) ((to_bus / (s) - (s) / p[4] - load_current(load_kind, load_value, v_knee, (s))) / p[5])
+    for (int n = 0; n < substeps; n++) {
+        if (x == 0.0) return 1;
+        double k1 = F(x), y = x + 0.5 * h * k1;
+        if (y == 0.0) return 1;
+        double k2 = F(y);
+        y = x + 0.5 * h * k2;
+        if (y == 0.0) return 1;
+        double k3 = F(y);
+        y = x + h * k3;
+        if (y == 0.0) return 1;
+        double k4 = F(y);
+        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
+    }
+#undef F
+    *v = x;
+    return 0;
 }
 
 /* x = (v_dc, i_d, i_q), replaced by the state after dt with the duties held. */

@@ -4,6 +4,7 @@
 floating-point operations in the same order as its Python reference, which stays the
 readable definition:
 
+- ``reduced_bus_advance``: the bus of ``sim.loop.run_reduced_loop`` over an outer period;
 - ``averaged_advance``: ``plant.averaged.AveragedPlant.advance`` under PWM;
 - ``switching_advance``: ``plant.switching.SwitchingPlant.advance`` under PWM;
 - ``current_step``: ``control.current_loop.controller.CurrentController.step``, a call of
@@ -117,6 +118,8 @@ _LAYOUT = (
 # The functions of kernels.c as cffi declares them (the structs by address: their layout
 # is the ctypes mirror's above, checked at load).
 _DECLARATIONS = """
+int pmsg_reduced_bus_advance(const double *plant, double *v, double i_d, double i_q,
+    double omega, int load_kind, double load_value, double v_knee, double dt, int substeps);
 void pmsg_averaged_advance(const double *plant, double *x, double d_d, double d_q,
     double omega, int load_kind, double load_value, double v_knee, double dt, int substeps);
 int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,

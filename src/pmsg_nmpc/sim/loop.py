@@ -45,6 +45,7 @@ import numpy as np
 
 from pmsg_nmpc.control.board import Board, StartState, outer_ratio
 from pmsg_nmpc.control.outer import OuterController, OuterStats
+from pmsg_nmpc.native import kernels
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 from pmsg_nmpc.plant.bus import reduced_bus_derivative
 from pmsg_nmpc.plant.loads import (
@@ -396,6 +397,15 @@ def run_reduced_loop(
     v = bus.v_ref if v_dc0 is None else v_dc0
     rows = np.zeros((n, 5))
     stats = []
+    # The bus over each period in C (kernels.c, the same operations as the Python step
+    # below, which runs for a load the kernels do not know and at a zero bus).
+    lib = kernels.library()
+    if lib is not None:
+        ffi = kernels.ffi()
+        plant = ffi.new(
+            "double[6]", [machine.r_s, machine.L_d, machine.L_q, machine.lambda_m, bus.R, bus.C]
+        )
+        v_c = ffi.new("double[1]")
     for k in range(n):
         t = k * T_s
         seg = load.at(t)
@@ -403,14 +413,22 @@ def run_reduced_loop(
         i_d, i_q, st = controller.step(v, i_load, omega_r)
         rows[k] = (t, v, i_d, i_q, i_load)
         stats.append(st)
+        done = False
+        if lib is not None and (known := kernels.kernel_load(seg.current)) is not None:
+            v_c[0] = v
+            args = (plant, v_c, i_d, i_q, omega_r, *known, T_s, substeps)
+            done = lib.pmsg_reduced_bus_advance(*args) == 0
+            if done:
+                v = v_c[0]
+        if not done:
 
-        def f(x, i_d=i_d, i_q=i_q, seg=seg):
-            return reduced_bus_derivative(x, i_d, i_q, omega_r, seg.current(x), machine, bus)
+            def f(x, i_d=i_d, i_q=i_q, seg=seg):
+                return reduced_bus_derivative(x, i_d, i_q, omega_r, seg.current(x), machine, bus)
 
-        try:
-            v = rk4(f, v, T_s, substeps)
-        except ZeroDivisionError:  # a stage of the step at v_dc = 0: the bus is gone
-            v = 0.0
+            try:
+                v = rk4(f, v, T_s, substeps)
+            except ZeroDivisionError:  # a stage of the step at v_dc = 0: the bus is gone
+                v = 0.0
         if not v > 0.0:  # the bus collapsed (or is not a number): nothing to go on from
             rows, v = rows[: k + 1], math.nan
             break
