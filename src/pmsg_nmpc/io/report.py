@@ -1104,20 +1104,25 @@ def report_writer(build: Callable[[], Page]) -> Callable[[Path], None]:
 
 
 def simulate_report_writer(
-    result: SimResult, scenario: Scenario, metrics: dict, run: dict
+    result: SimResult,
+    scenario: Scenario,
+    metrics: dict,
+    run: dict,
+    columns: Mapping[str, np.ndarray] | None = None,
 ) -> Callable[[Path], None]:
     """report.html of ``simulate``'s folder, from the run in memory (the same page as
-    :func:`write_report` builds from the folder's files)."""
+    :func:`write_report` builds from the folder's files); ``columns`` are the run's
+    ``timeseries_columns`` where the caller has them already."""
 
     def build() -> Page:
-        columns = timeseries_columns(result, scenario.plant_machine)
+        series = timeseries_columns(result, scenario.plant_machine) if columns is None else columns
         waveform = None
         window = run.get("waveform_window_s")
         if window is not None and result.switching is not None:  # as waveform.csv holds it
             wf = result.switching.waveform
             keep = (wf.t >= window[0]) & (wf.t <= window[1])
             waveform = {name: values[keep] for name, values in wf.columns().items()}
-        return simulate_page(plain_json(run), plain_json(metrics), columns, waveform)  # type: ignore[arg-type]
+        return simulate_page(plain_json(run), plain_json(metrics), series, waveform)  # type: ignore[arg-type]
 
     return report_writer(build)
 

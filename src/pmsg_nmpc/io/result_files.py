@@ -62,20 +62,26 @@ def timeseries_table(result: SimResult, machine: MachineParams) -> np.ndarray:
 
 
 def timeseries_writers(
-    result: SimResult, machine: MachineParams, run: object = None
+    result: SimResult,
+    machine: MachineParams,
+    run: object = None,
+    columns: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, Callable[[Path], None]]:
     """Writers of timeseries.csv and timeseries.mat.
 
     The .mat file also carries ``run_json``, what was run (e.g. the scenario) as JSON
     text, so that a MATLAB user has the parameters beside the data (``jsondecode``).
+    ``columns`` are ``timeseries_columns(result, machine)`` where the caller has them
+    already (the report reads the same: one set of derived columns in memory, not two).
     """
-    columns = timeseries_columns(result, machine)
+    if columns is None:
+        columns = timeseries_columns(result, machine)
 
     def csv(path: Path) -> None:
         write_csv(path, columns)
 
     def mat(path: Path) -> None:
-        write_mat(path, columns | {"run_json": json.dumps(plain_json(run))})
+        write_mat(path, {**columns, "run_json": json.dumps(plain_json(run))})
 
     return {"timeseries.csv": csv, "timeseries.mat": mat}
 

@@ -21,7 +21,7 @@ from pmsg_nmpc.io.result_files import (
 from pmsg_nmpc.sim.build import run_scenario
 from pmsg_nmpc.sim.metrics import compute_metrics, phase_quantities
 from pmsg_nmpc.sim.requirements import Check, beyond_capability, evaluate, verdict
-from pmsg_nmpc.sim.result import SimResult
+from pmsg_nmpc.sim.result import SimResult, timeseries_columns
 from pmsg_nmpc.sim.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -223,7 +223,9 @@ def write_result_folder(
         "waveform_window_s": None if waveform_window is None else list(waveform_window),
         "record_every": result.record_every,
     }
-    writers = timeseries_writers(result, scenario.plant_machine, run)
+    # the derived columns (phase quantities, P_e, torque) once, for the files and the report
+    columns = timeseries_columns(result, scenario.plant_machine)
+    writers = timeseries_writers(result, scenario.plant_machine, run, columns)
     if plots:
         writers |= figure_writers(result, scenario)
     if waveform_window is not None and result.switching is not None:
@@ -232,7 +234,7 @@ def write_result_folder(
     if report:  # report.html: docs/reports.md
         from pmsg_nmpc.io.report import REPORT, simulate_report_writer
 
-        writers[REPORT] = simulate_report_writer(result, scenario, metrics, run)
+        writers[REPORT] = simulate_report_writer(result, scenario, metrics, run, columns)
     return write_atomically(Path(path), writers, kind="simulate", run=run)
 
 
