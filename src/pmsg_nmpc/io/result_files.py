@@ -47,6 +47,7 @@ from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from types import FrameType
+from typing import BinaryIO
 
 import numpy as np
 
@@ -86,7 +87,9 @@ def timeseries_writers(
     return {"timeseries.csv": csv, "timeseries.mat": mat}
 
 
-_CSV_CHUNK = 20_000  # rows formatted at a time: a bounded buffer (12 MB for 25 columns)
+# rows formatted at a time: a buffer of 2.4 MB for 25 columns, which stays in the CPU's
+# cache between the formatter and the write (20 000 rows, 12 MB, was slower and larger)
+_CSV_CHUNK = 4_000
 
 
 def write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
@@ -141,7 +144,7 @@ def write_mat(path: Path, variables: Mapping[str, np.ndarray | str]) -> None:
     run's 2.5 s of writing (the file is ≈ 3× larger, 8 MB per simulated second).
     """
 
-    def element(data_type: int, data: bytes | memoryview) -> list[bytes | memoryview]:
+    def element(data_type: int, data: bytes) -> list[bytes | np.ndarray]:
         # Up to 4 bytes go in the tag's second half ("small data element").
         n = len(data)
         if n <= 4:
@@ -149,19 +152,25 @@ def write_mat(path: Path, variables: Mapping[str, np.ndarray | str]) -> None:
         return [np.array([data_type, n], "<u4").tobytes(), data, b"\0" * (-n % 8)]
 
     description = f"MATLAB 5.0 MAT-file Platform: {os.name}, Created on: {time.asctime()}"
+    buffer = np.empty(_MAT_CHUNK, dtype="<f8")
     with open(path, "wb") as f:
         # 116 bytes of text, 8 of subsystem offset, version 0x0100, "IM": little-endian.
         f.write(description.encode().ljust(116, b"\0") + bytes(8) + b"\x00\x01IM")
         for name, value in variables.items():
+            data: list[bytes | np.ndarray]
             if isinstance(value, str):
                 text = value.encode("ascii")
-                mx_class, length, data = _MX_CHAR, len(value), element(_MI_UTF8, text)
+                mx_class, length = _MX_CHAR, len(value)
+                data = element(_MI_UTF8, text)
             else:
-                column = np.ascontiguousarray(value, dtype="<f8")
+                column = np.asarray(value, dtype="<f8")
                 if column.ndim != 1:
                     raise ParameterError(f"write_mat: {name} must be 1-D")
-                length, data = len(column), element(_MI_DOUBLE, column.data.cast("B"))
-                mx_class = _MX_DOUBLE
+                length, mx_class = len(column), _MX_DOUBLE
+                # the column itself, written from where it is (_write_column), 8 bytes a
+                # value: never a padding
+                tag = np.array([_MI_DOUBLE, column.nbytes], "<u4").tobytes()
+                data = [tag, column] if length else element(_MI_DOUBLE, b"")
             parts = [
                 *element(_MI_UINT32, np.array([mx_class, 0], "<u4").tobytes()),
                 # an empty value is 0 × 0, as savemat writes it
@@ -169,12 +178,30 @@ def write_mat(path: Path, variables: Mapping[str, np.ndarray | str]) -> None:
                 *element(_MI_INT8, name.encode("ascii")),
                 *data,
             ]
-            size = sum(len(part) for part in parts)
+            size = sum(part.nbytes if isinstance(part, np.ndarray) else len(part) for part in parts)
             if size >= 2**32:
                 raise ParameterError(f"write_mat: {name} is too large for a MAT-file level 5")
             f.write(np.array([_MI_MATRIX, size], "<u4").tobytes())
             for part in parts:
-                f.write(part)
+                if isinstance(part, np.ndarray):
+                    _write_column(f, part, buffer)
+                else:
+                    f.write(part)
+
+
+_MAT_CHUNK = 65_536  # values copied at a time from a strided column (a 512 kB buffer)
+
+
+def _write_column(f: BinaryIO, column: np.ndarray, buffer: np.ndarray) -> None:
+    """The column's doubles, in order: directly when contiguous, else through ``buffer``
+    a chunk at a time (a column of the run's table is a strided view: no whole copy)."""
+    if column.flags.c_contiguous:
+        f.write(column.data.cast("B"))
+        return
+    for start in range(0, len(column), len(buffer)):
+        chunk = buffer[: min(len(buffer), len(column) - start)]
+        np.copyto(chunk, column[start : start + len(chunk)])
+        f.write(chunk.data.cast("B"))
 
 
 def json_safe(obj: object) -> object:
@@ -424,6 +451,30 @@ def _file_entry(path: Path) -> dict:
     return {"name": path.name, "bytes": size, "sha256": digest.hexdigest()}
 
 
+class _Entry(threading.Thread):
+    """``_file_entry`` of a written file, in a thread while the next file is written
+    (hashing, reading and fsync release the GIL: ≈ 0.15 s of a 10 s run's files)."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(daemon=True)
+        self.path = path
+        self.entry: dict | None = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.entry = _file_entry(self.path)
+        except BaseException as exc:  # raised in the writing thread by result()
+            self.error = exc
+
+    def result(self) -> dict:
+        self.join()
+        if self.error is not None:
+            raise self.error
+        assert self.entry is not None
+        return self.entry
+
+
 class _Interrupts:
     """SIGINT/SIGTERM while a result folder is written: raise (so ``finally`` cleans up),
     or, inside :meth:`deferred`, hold the signal until the critical step is done."""
@@ -515,12 +566,18 @@ def write_atomically(
                     f"--out {out_dir}: cannot write in {parent} ({exc.strerror})"
                 ) from None
         guard.check()
-        files = []
-        for name, write in writers.items():
-            write(tmp / name)
-            if not (tmp / name).is_file():
-                raise WiringError(f"the writer of {name} wrote no file")
-            files.append(_file_entry(tmp / name))
+        entries: list[_Entry] = []
+        try:
+            for name, write in writers.items():
+                write(tmp / name)
+                if not (tmp / name).is_file():
+                    raise WiringError(f"the writer of {name} wrote no file")
+                entries.append(_Entry(tmp / name))
+                entries[-1].start()
+            files = [entry.result() for entry in entries]
+        finally:
+            for entry in entries:  # none still reads when the folder is removed
+                entry.join()
         extra = sorted(set(os.listdir(tmp)) - set(writers))
         if extra:
             raise WiringError(f"writers left unlisted files: {', '.join(extra)}")
