@@ -533,17 +533,39 @@ static int cholesky(enmpc_work_t* w) {
 }
 
 /* L x = b for b zero outside [lo, hi) and s (one slack entry or none; entries of b
- * outside are not read). */
+ * outside are not read). Only x's entries [lo, NU) and s are written: x is zero
+ * elsewhere, and its readers (m_dot, primal) read only those. */
 static void forward(const enmpc_work_t* w, const enmpc_real* b, int lo, int hi, int s,
                     enmpc_real* x) {
   int i, l;
-  for (i = 0; i < lo; ++i) x[i] = ER(0.0);
-  for (i = lo; i < NU_; ++i) {
+  for (i = lo; i + 3 < NU_; i += 4) { /* four rows per pass: each x[l] loaded once */
+    const enmpc_real *r0 = w->h[i], *r1 = w->h[i + 1], *r2 = w->h[i + 2], *r3 = w->h[i + 3];
+    enmpc_real acc0 = i < hi ? b[i] : ER(0.0), acc1 = i + 1 < hi ? b[i + 1] : ER(0.0);
+    enmpc_real acc2 = i + 2 < hi ? b[i + 2] : ER(0.0), acc3 = i + 3 < hi ? b[i + 3] : ER(0.0);
+    for (l = lo; l < i; ++l) { /* each sum in the order of one row at a time: the same bits */
+      const enmpc_real xl = x[l];
+      acc0 -= r0[l] * xl;
+      acc1 -= r1[l] * xl;
+      acc2 -= r2[l] * xl;
+      acc3 -= r3[l] * xl;
+    }
+    x[i] = acc0 / r0[i];
+    acc1 -= r1[i] * x[i];
+    x[i + 1] = acc1 / r1[i + 1];
+    acc2 -= r2[i] * x[i];
+    acc2 -= r2[i + 1] * x[i + 1];
+    x[i + 2] = acc2 / r2[i + 2];
+    acc3 -= r3[i] * x[i];
+    acc3 -= r3[i + 1] * x[i + 1];
+    acc3 -= r3[i + 2] * x[i + 2];
+    x[i + 3] = acc3 / r3[i + 3];
+  }
+  for (; i < NU_; ++i) {
     enmpc_real acc = i < hi ? b[i] : ER(0.0);
     for (l = lo; l < i; ++l) acc -= w->h[i][l] * x[l];
     x[i] = acc / w->h[i][i];
   }
-  for (i = NU_; i < NZ_; ++i) x[i] = i == s ? b[i] / w->h[i][i] : ER(0.0);
+  if (s >= 0) x[s] = b[s] / w->h[s][s];
 }
 
 static void backward(const enmpc_work_t* w, enmpc_real* x) { /* L' x = x, in place */
@@ -712,13 +734,8 @@ static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int*
   if (!factored && !cholesky(w)) return -1;
   for (i = 0; i < NC_; ++i) w->norm[i] = ER(-1.0); /* computed where needed (row_norm) */
   for (i = 0; i < NZ_; ++i) w->y[i] = -w->grad[i];
-  for (i = 0; i < NZ_; ++i) w->d0[i] = w->y[i];
-  for (i = 0; i < NU_; ++i) { /* L d0 = -g */
-    int l;
-    for (l = 0; l < i; ++l) w->d0[i] -= w->h[i][l] * w->d0[l];
-    w->d0[i] /= w->h[i][i];
-  }
-  for (i = NU_; i < NZ_; ++i) w->d0[i] /= w->h[i][i];
+  forward(w, w->y, 0, NU_, -1, w->d0); /* L d0 = -g */
+  for (i = NU_; i < NZ_; ++i) w->d0[i] = w->y[i] / w->h[i][i];
   backward(w, w->d0);
   w->n_set = 0;
   for (i = 0; i < NC_; ++i) w->have_m[i] = w->in_set[i] = 0;
