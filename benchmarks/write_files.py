@@ -4,8 +4,9 @@ this tree against another.
     python benchmarks/write_files.py --before DIR [--duration 10] [--repeats 3]
 
 A fresh process per tree simulates case 1 (averaged) for ``--duration`` s, then times
-``write_atomically`` of the files ``simulate --no-plots`` writes (wall and CPU of that
-call alone, median over the repeats in the same process) and prints the files' sizes.
+``write_atomically`` of the files ``simulate --no-plots`` writes but report.html (wall and
+CPU of that call alone, median over the repeats in the same process; the CPU is the
+process's, the manifest's hashing threads included) and prints the files' sizes.
 ``--before`` is the ``src`` folder of another checkout; the trees run one after the
 other.
 """
