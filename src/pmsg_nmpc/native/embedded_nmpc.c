@@ -581,14 +581,12 @@ static void backward(const enmpc_work_t* w, enmpc_real* x) { /* L' x = x, in pla
 /* Row t of the working set's Cholesky factor from its Gram row; 0 if dependent. */
 static int factor_row(enmpc_work_t* w, int t) {
   enmpc_real piv = w->gram[t][t];
-  int u, v, first = t;
-  for (u = 0; u < t; ++u) {
+  int u, v, first = 0;
+  /* a leading zero of the row stays zero (not stored: the factor's readers start each
+   * row at its first nonzero) */
+  while (first < t && w->gram[t][first] == ER(0.0)) ++first;
+  for (u = first; u < t; ++u) {
     enmpc_real x = w->gram[t][u];
-    if (first == t && x == ER(0.0)) { /* a leading zero of the row stays zero */
-      w->chol[t][u] = ER(0.0);
-      continue;
-    }
-    if (first == t) first = u;
     for (v = first > w->first[u] ? first : w->first[u]; v < u; ++v)
       x -= w->chol[t][v] * w->chol[u][v];
     w->chol[t][u] = x / w->chol[u][u];
