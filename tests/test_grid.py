@@ -47,6 +47,24 @@ def test_one_generator_grid_is_todays_run(name):
     assert balance["loads_J"] > 0.9 * balance["mechanical_J"]
 
 
+def random_sample(net: Network, u, rng: np.random.Generator) -> np.ndarray:
+    """A random state of ``net`` around 540 V, with random inputs written into ``u``
+    (duties, speeds, loads of every kind, battery commands, units and nodes on or off)."""
+    x = net.initial_state() + rng.normal(size=net.size) * 10.0
+    x[net.sl["v"]] += 540.0
+    x[net.sl["v_dmp"]] += 540.0
+    x[net.sl["soc"]] = rng.random(net.B)
+    u.d_d[:], u.d_q[:] = rng.normal(size=net.G) * 0.3, rng.normal(size=net.G) * 0.3
+    u.omega[:] = rng.random(net.G) * 3000.0
+    u.load_kind[:] = rng.integers(0, 3, net.Lj)
+    u.load_value[:] = rng.random(net.Lj) * 3e4 + 1.0
+    u.load_knee[:] = 200.0
+    u.i_cmd[:] = rng.normal(size=net.B) * 50.0
+    u.gen_on[:], u.cable_on[:] = rng.integers(0, 2, net.G), rng.integers(0, 2, net.Cc)
+    u.node_on[:] = rng.integers(0, 2, net.N)
+    return x
+
+
 def test_compiled_network_step_is_the_python_one():
     """network.c does network.py's operations in the same order: bit for bit."""
     net = Network(load_grid("microgrid/aircraft"))
@@ -57,18 +75,7 @@ def test_compiled_network_step_is_the_python_one():
     u = net.inputs()
     rng = np.random.default_rng(1)
     for _ in range(50):
-        x = net.initial_state() + rng.normal(size=net.size) * 10.0
-        x[net.sl["v"]] += 540.0
-        x[net.sl["v_dmp"]] += 540.0
-        x[net.sl["soc"]] = rng.random(net.B)
-        u.d_d[:], u.d_q[:] = rng.normal(size=net.G) * 0.3, rng.normal(size=net.G) * 0.3
-        u.omega[:] = rng.random(net.G) * 3000.0
-        u.load_kind[:] = rng.integers(0, 3, net.Lj)
-        u.load_value[:] = rng.random(net.Lj) * 3e4 + 1.0
-        u.load_knee[:] = 200.0
-        u.i_cmd[:] = rng.normal(size=net.B) * 50.0
-        u.gen_on[:], u.cable_on[:] = rng.integers(0, 2, net.G), rng.integers(0, 2, net.Cc)
-        u.node_on[:] = rng.integers(0, 2, net.N)
+        x = random_sample(net, u, rng)
         assert np.array_equal(net.advance(x, u, 25e-6), net.advance_python(x, u, 25e-6))
 
 

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from test_grid import random_sample
 
 import pmsg_nmpc.grid.switching as grid_switching
 from pmsg_nmpc.errors import ParameterError
@@ -119,18 +120,7 @@ def test_compiled_network_step_with_a_switching_unit_is_the_python_one():
     rng = np.random.default_rng(2)
     moved = 0.0
     for _ in range(50):
-        x = net.initial_state() + rng.normal(size=net.size) * 10.0
-        x[net.sl["v"]] += 540.0
-        x[net.sl["v_dmp"]] += 540.0
-        x[net.sl["soc"]] = rng.random(net.B)
-        u.d_d[:], u.d_q[:] = rng.normal(size=net.G) * 0.3, rng.normal(size=net.G) * 0.3
-        u.omega[:] = rng.random(net.G) * 3000.0
-        u.load_kind[:] = rng.integers(0, 3, net.Lj)
-        u.load_value[:] = rng.random(net.Lj) * 3e4 + 1.0
-        u.load_knee[:] = 200.0
-        u.i_cmd[:] = rng.normal(size=net.B) * 50.0
-        u.gen_on[:], u.cable_on[:] = rng.integers(0, 2, net.G), rng.integers(0, 2, net.Cc)
-        u.node_on[:] = rng.integers(0, 2, net.N)
+        x = random_sample(net, u, rng)
         y = net.advance(x, u, 25e-6)
         assert np.array_equal(y, net.advance_python(x, u, 25e-6))
         g1 = [net.sl[k].start for k in ("v", "i_d", "i_q", "e_mech")]
