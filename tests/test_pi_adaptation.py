@@ -16,12 +16,12 @@ import pytest
 
 from pmsg_nmpc import compute_metrics, load_scenario
 from pmsg_nmpc.control.baselines import (
-    RELEARN,
     Id0Allocation,
     MtpaAllocation,
     PiBaseline,
     PiParams,
 )
+from pmsg_nmpc.control.flux_estimator import RELEARN
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.params import bmw_i3
 from pmsg_nmpc.sim.build import make_board, run_with

@@ -33,7 +33,8 @@ Adaptation (``PiParams.adapt``, ``[pi] adapt``): the allocation is that of the m
 learnt online (the board's flux estimator, ``control.flux_estimator.Adaptation``, the one
 ``[nmpc] adapt`` gives the NMPC): at every step the learnt λ_m and L_q are read, and the
 allocation is rebuilt for them (``pi-mtpa``: its optimum table) when either has moved by
-more than ``RELEARN`` since the last rebuild. The energy PI itself is unchanged.
+more than ``flux_estimator.RELEARN`` since the last rebuild. The energy PI itself is
+unchanged.
 
 Motor sign convention: generating means i_q < 0; "power" is the positive power delivered
 to the DC node.
@@ -43,10 +44,11 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING, Protocol
 
+from pmsg_nmpc.control.flux_estimator import relearnt
 from pmsg_nmpc.control.optimal import deliverable_optimum
 from pmsg_nmpc.control.optimum_table import optimum_table
 from pmsg_nmpc.control.outer import OuterStats
@@ -55,11 +57,6 @@ from pmsg_nmpc.plant.machine import voltage_magnitude
 
 if TYPE_CHECKING:
     from pmsg_nmpc.control.flux_estimator import Adaptation
-
-# With ``adapt``: the allocation is rebuilt for the learnt machine when its λ_m or L_q has
-# moved by more than this share since the last rebuild (the NMPC's threshold: 0.1 % of
-# λ_m moves the optimum by ≈ 0.1 A; a rebuild of pi-mtpa's table costs ≈ 10 ms).
-RELEARN = 1e-3
 
 
 @dataclass(frozen=True)
@@ -311,11 +308,9 @@ class PiBaseline:
 
     def _relearn(self, adaptation: Adaptation) -> None:
         """Rebuild the allocation for the learnt machine when its λ_m or L_q has moved by
-        more than ``RELEARN`` from the one allocated for."""
-        lam, L_q = adaptation.estimate
-        m = self.allocation.machine
-        if abs(lam - m.lambda_m) > RELEARN * m.lambda_m or abs(L_q - m.L_q) > RELEARN * m.L_q:
-            learnt = replace(self.model, lambda_m=lam, L_q=L_q)
+        more than ``flux_estimator.RELEARN`` from the one allocated for."""
+        learnt = relearnt(adaptation.estimate, self.allocation.machine, self.model)
+        if learnt is not None:
             self.allocation = self.allocation.with_machine(learnt)
 
     def reset(self) -> None:

@@ -38,10 +38,11 @@ from typing import Protocol
 
 from pmsg_nmpc.params import MachineParams, ParameterError
 
-# The current loop's decoupling (``Adaptation.decouple``) is rebuilt for the learnt machine
-# when its λ_m or L_q has moved by more than this share since the last rebuild: the
-# NMPC's threshold for its optimum table (0.1 % of λ_m is 0.3 V of back-EMF at 8000 rpm).
-RELEARN_LOOP = 1e-3
+# What uses the learnt machine (the NMPC's optimum table, the PI's allocation, the current
+# loop's decoupling) renews it when its λ_m or L_q has moved by more than this share
+# since the last renewal (``Adaptation.relearnt``): 0.1 % of λ_m moves the optimum by
+# ≈ 0.1 A and is 0.3 V of back-EMF at 8000 rpm; a renewal of an optimum table costs ≈ 10 ms.
+RELEARN = 1e-3
 
 
 class LearntMachineUser(Protocol):
@@ -131,6 +132,19 @@ class FluxEstimator:
         return True
 
 
+def relearnt(
+    estimate: tuple[float, float], given: MachineParams, model: MachineParams
+) -> MachineParams | None:
+    """``model`` with the learnt (λ_m, L_q) of ``estimate`` if either has moved by more
+    than ``RELEARN`` from ``given`` (the machine its user last renewed to), else None."""
+    lam, L_q = estimate
+    if abs(lam - given.lambda_m) > RELEARN * given.lambda_m or (
+        abs(L_q - given.L_q) > RELEARN * given.L_q
+    ):
+        return replace(model, lambda_m=lam, L_q=L_q)
+    return None
+
+
 def _clamp(value: float, nominal: float, bound: float) -> float:
     low, high = (1.0 - bound) * nominal, (1.0 + bound) * nominal
     return min(max(value, low), high)
@@ -173,7 +187,7 @@ class Adaptation:
     def decouple(self, loop: LearntMachineUser) -> None:
         """Give ``loop`` (the current controller) the learnt machine for its per-speed
         model and decoupling: the model's λ_m and L_q replaced by the estimates whenever
-        either has moved by more than ``RELEARN_LOOP`` from what it was last given (the
+        either has moved by more than ``RELEARN`` from what it was last given (the
         first time at once: the model's values)."""
         self._loop = loop
         self._give(self.estimator.machine)
@@ -185,8 +199,7 @@ class Adaptation:
     def reset(self) -> None:
         """Back to the model's values (a board's start)."""
         self.estimator.reset()
-        if self._loop is not None:
-            self._give(self.estimator.machine)
+        self._give(self.estimator.machine)
 
     def _give(self, machine: MachineParams) -> None:
         self._given = machine
@@ -194,11 +207,9 @@ class Adaptation:
             self._loop.use_machine(machine)
 
     def _renew_loop(self) -> None:
-        est, given = self.estimator, self._given
-        if abs(est.lambda_m - given.lambda_m) > RELEARN_LOOP * given.lambda_m or (
-            abs(est.L_q - given.L_q) > RELEARN_LOOP * given.L_q
-        ):
-            self._give(replace(est.machine, lambda_m=est.lambda_m, L_q=est.L_q))
+        learnt = relearnt(self.estimate, self._given, self.estimator.machine)
+        if learnt is not None:
+            self._give(learnt)
 
     def restart(self) -> None:
         """After a trip: the machine is the one learnt, the filters start again (what

@@ -194,10 +194,7 @@ class CurrentController:
         i_govern = self._i_govern
         at_limit = math.hypot(x_f[0], x_f[1]) >= i_govern or math.hypot(ref[0], ref[1]) >= i_govern
         b, hold = self._b, self._hold
-        if at_limit:
-            lim = GOVERN_VOLTAGE * self._d_max * half_vdc
-        else:
-            lim = GOVERN_BEYOND * self._d_max * half_vdc
+        lim = (GOVERN_VOLTAGE if at_limit else GOVERN_BEYOND) * self._d_max * half_vdc
         # h(ref) = M ref + n, the voltage that holds ref: p its d part with n, q its q part
         n0 = -(D_u[0][0] * (delta[0] / b[0]) + D_u[0][1] * (delta[1] / b[1]))
         n1 = -(D_u[1][0] * (delta[0] / b[0]) + D_u[1][1] * (delta[1] / b[1]))

@@ -39,7 +39,7 @@ board's ``control.flux_estimator.Adaptation``): every step reads the learnt λ_m
 and puts them into the NLP's parameters; the static optimum u°, the fallbacks and the
 limits an early iterate is checked against are those of the learnt machine (the model's
 data with the learnt λ_m and L_q; its optimum table rebuilt when they have moved by
-more than ``_RELEARN`` since the last build).
+more than ``flux_estimator.RELEARN`` since the last build).
 """
 
 from __future__ import annotations
@@ -47,11 +47,12 @@ from __future__ import annotations
 import functools
 import math
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pmsg_nmpc.control.flux_estimator import relearnt
 from pmsg_nmpc.control.nmpc.backends import (
     SolveOutcome,
     SolverBackend,
@@ -79,10 +80,6 @@ _CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
 _EVENT_STEP = 0.05
 # Multiplier (scaled rows) that marks a row active in the start of the QP's active set.
 _ACTIVE_GUESS = 1e-2
-# With ``adapt``: the learnt machine (its optimum table, ≈ 10 ms to build) is renewed when
-# the estimate of λ_m or L_q has moved by more than this share since the last renewal;
-# 0.1 % of λ_m moves u° by ≈ 0.1 A.
-_RELEARN = 1e-3
 
 
 class NmpcBackendWarning(RuntimeWarning):
@@ -199,7 +196,7 @@ class Nmpc:
 
     def _learnt(self) -> tuple[float, float]:
         """The learnt (λ_m, L_q) the NLP gets; renews the learnt machine and its optimum
-        table when the estimate has moved by more than ``_RELEARN``.
+        table when the estimate has moved by more than ``flux_estimator.RELEARN``.
 
         With u° at the static optimum, a renewal also restarts the integral state from 0:
         on an exact model the steady state needs none (u° delivers the load at v*), so
@@ -211,11 +208,9 @@ class Nmpc:
         model = self._model
         if self.adaptation is None:
             return model.lambda_m, model.L_q
-        lam, L_q = self.adaptation.estimate
-        if abs(lam - model.lambda_m) > _RELEARN * model.lambda_m or (
-            abs(L_q - model.L_q) > _RELEARN * model.L_q
-        ):
-            model = self._model = replace(self.machine, lambda_m=lam, L_q=L_q)
+        learnt = relearnt(self.adaptation.estimate, model, self.machine)
+        if learnt is not None:
+            model = self._model = learnt
             self._optimum = optimum_table(model)
             if self._rest_at_optimum:
                 self.e_int = 0.0
