@@ -43,10 +43,7 @@ import ctypes
 import functools
 import hashlib
 import logging
-import os
-import shutil
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,7 +51,7 @@ import numpy as np
 
 from pmsg_nmpc.grid.model import Grid
 from pmsg_nmpc.native import kernels
-from pmsg_nmpc.native.build import build_lock, cache_dir, find_compiler
+from pmsg_nmpc.native.build import build_once, cache_dir, find_compiler
 from pmsg_nmpc.plant.loads import ConstantCurrentLoad, ConstantPowerLoad, Load, ResistiveLoad
 from pmsg_nmpc.plant.rk4 import rk4
 
@@ -350,24 +347,17 @@ def _library() -> ctypes.CDLL | None:
         return None
     source = SOURCE.read_bytes() + LAW.read_bytes()
     key = hashlib.sha256(source + repr((compiler, kernels.CFLAGS)).encode()).hexdigest()[:32]
-    directory = cache_dir()
-    target = directory / f"grid_network_{key}.so"
+
+    def compile_in(tmp: Path) -> Path:
+        so = tmp / "grid_network.so"
+        subprocess.run(
+            [compiler, *kernels.CFLAGS, "-I", str(LAW.parent), str(SOURCE), "-o", str(so), "-lm"],
+            check=True, capture_output=True, text=True,
+        )  # fmt: skip
+        return so
+
     try:
-        if not target.exists():
-            directory.mkdir(parents=True, exist_ok=True)
-            with build_lock(directory):
-                if not target.exists():
-                    tmp = Path(tempfile.mkdtemp(prefix=".grid-", dir=directory))
-                    try:
-                        so = tmp / "grid_network.so"
-                        subprocess.run(
-                            [compiler, *kernels.CFLAGS, "-I", str(LAW.parent), str(SOURCE), "-o",
-                             str(so), "-lm"],
-                            check=True, capture_output=True, text=True,
-                        )  # fmt: skip
-                        os.replace(so, target)
-                    finally:
-                        shutil.rmtree(tmp, ignore_errors=True)
+        target = build_once(cache_dir() / f"grid_network_{key}.so", compile_in)
         lib = ctypes.CDLL(str(target))
     except (OSError, subprocess.CalledProcessError) as exc:
         detail = getattr(exc, "stderr", None) or exc

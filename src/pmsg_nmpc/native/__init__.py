@@ -10,10 +10,18 @@ from __future__ import annotations
 
 from pmsg_nmpc.native.build import (
     build_lock,
+    build_once,
     cache_dir,
     child_setup,
     compiler_version,
     find_compiler,
 )
 
-__all__ = ["build_lock", "cache_dir", "child_setup", "compiler_version", "find_compiler"]
+__all__ = [
+    "build_lock",
+    "build_once",
+    "cache_dir",
+    "child_setup",
+    "compiler_version",
+    "find_compiler",
+]

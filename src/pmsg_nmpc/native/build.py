@@ -19,6 +19,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -74,6 +75,27 @@ def build_lock(directory: Path) -> Iterator[None]:
         yield
     finally:
         os.close(fd)
+
+
+def build_once(target: Path, build: Callable[[Path], Path]) -> Path:
+    """``target`` (a file of the cache folder), made by ``build(tmp)`` if it is not there
+    yet: ``build`` writes into the empty temporary folder ``tmp`` and returns the file it
+    made. The build holds the folder's lock (processes that need the same file build it
+    once) and the file is moved into place whole (readers see none or a whole one).
+    Exceptions of ``build`` propagate, and nothing is left behind."""
+    if target.exists():
+        return target
+    directory = target.parent
+    directory.mkdir(parents=True, exist_ok=True)
+    with build_lock(directory):
+        if target.exists():  # built by another process while this one waited
+            return target
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.stem}-", dir=directory))
+        try:
+            os.replace(build(tmp), target)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
 
 
 def child_setup() -> Callable[[], None] | None:

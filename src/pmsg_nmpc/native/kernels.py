@@ -33,14 +33,12 @@ import hashlib
 import importlib.util
 import logging
 import os
-import shutil
 import subprocess
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pmsg_nmpc.native.build import build_lock, cache_dir, find_compiler
+from pmsg_nmpc.native.build import build_once, cache_dir, find_compiler
 
 logger = logging.getLogger("pmsg_nmpc")
 
@@ -144,13 +142,7 @@ def ffi() -> Any:
 
     text = _DECLARATIONS + _cffi_backend.__version__
     name = "pmsg_nmpc_kernels_ffi_" + hashlib.sha256(text.encode()).hexdigest()[:16]
-    directory = cache_dir()
-    target = directory / f"{name}.py"
-    if not target.exists():
-        directory.mkdir(parents=True, exist_ok=True)
-        with build_lock(directory):
-            if not target.exists():
-                _emit_ffi_module(name, target)
+    target = build_once(cache_dir() / f"{name}.py", lambda tmp: _emit_ffi_module(name, tmp))
     spec = importlib.util.spec_from_file_location(name, target)
     assert spec is not None and spec.loader is not None  # a .py file always has both
     module = importlib.util.module_from_spec(spec)
@@ -158,20 +150,15 @@ def ffi() -> Any:
     return module.ffi
 
 
-def _emit_ffi_module(name: str, target: Path) -> None:
+def _emit_ffi_module(name: str, tmp: Path) -> Path:
     import cffi
 
     builder = cffi.FFI()
     builder.set_source(name, None, compiler_verbose=0)  # no "generating ..." on stdout
     builder.cdef(_DECLARATIONS)
-    fd, tmp = tempfile.mkstemp(prefix=".ffi-", suffix=".py", dir=target.parent)
-    os.close(fd)
-    try:
-        builder.emit_python_code(tmp)
-        os.replace(tmp, target)  # atomic: readers see no module or a whole one
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    module = tmp / f"{name}.py"
+    builder.emit_python_code(str(module))
+    return module
 
 
 def kernel_load(load_current: Callable[[float], float]) -> tuple[int, float, float] | None:
@@ -244,12 +231,8 @@ def _load() -> Any:
         return None
     source = SOURCE.read_bytes() + LAW_SOURCE.read_bytes()
     key = hashlib.sha256(source + repr((compiler, CFLAGS)).encode()).hexdigest()[:32]
-    directory = cache_dir()
-    target = directory / f"kernels_{key}.so"
     try:
-        if not target.exists():
-            _build(compiler, directory, target)
-        lib = ffi().dlopen(str(target))
+        lib = ffi().dlopen(str(_build(compiler, cache_dir() / f"kernels_{key}.so")))
     except (OSError, subprocess.CalledProcessError) as exc:
         detail = getattr(exc, "stderr", None) or exc
         logger.warning("the kernels did not build (%s): steps run in Python", str(detail)[:500])
@@ -264,21 +247,16 @@ def _load() -> Any:
     return lib
 
 
-def _build(compiler: str, directory: Path, target: Path) -> None:
-    directory.mkdir(parents=True, exist_ok=True)
-    with build_lock(directory):
-        if target.exists():  # built by another process while this one waited
-            return
-        logger.info("compiling the simulation kernels (once; cached in %s)", directory)
-        tmp = Path(tempfile.mkdtemp(prefix=".kernels-", dir=directory))
-        try:
-            so = tmp / "kernels.so"
-            subprocess.run(
-                [compiler, *CFLAGS, str(SOURCE), "-o", str(so), "-lm"],
-                check=True,
-                capture_output=True,
-                text=True,
-            )
-            os.replace(so, target)  # atomic: readers see no library or a whole one
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+def _build(compiler: str, target: Path) -> Path:
+    def compile_in(tmp: Path) -> Path:
+        logger.info("compiling the simulation kernels (once; cached in %s)", target.parent)
+        so = tmp / "kernels.so"
+        subprocess.run(
+            [compiler, *CFLAGS, str(SOURCE), "-o", str(so), "-lm"],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        return so
+
+    return build_once(target, compile_in)

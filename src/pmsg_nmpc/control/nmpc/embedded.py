@@ -18,10 +18,7 @@ import ctypes
 import functools
 import hashlib
 import math
-import os
-import shutil
 import subprocess
-import tempfile
 import time
 from collections.abc import Sequence
 from importlib import resources
@@ -33,7 +30,7 @@ import numpy as np
 from pmsg_nmpc.control.nmpc.backends import SolveOutcome, WarmStart, two_sets
 from pmsg_nmpc.control.nmpc.codegen import CodegenError
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem
-from pmsg_nmpc.native import build_lock, cache_dir, child_setup, compiler_version, find_compiler
+from pmsg_nmpc.native import build_once, cache_dir, child_setup, compiler_version, find_compiler
 
 SOURCE_NAME = "embedded_nmpc.c"
 HEADER_NAME = "embedded_nmpc.h"
@@ -161,34 +158,26 @@ def compiled_library(N: int, precision: str = "double") -> Path:
     blob = "\0".join([source, header, compiler, compiler_version(compiler), *flags])
     key = hashlib.sha256(blob.encode()).hexdigest()[:32]
     directory = cache_dir()
-    target = directory / f"enmpc_{key}.so"
-    if target.exists():
-        return target
+
+    def compile_in(tmp: Path) -> Path:
+        (tmp / SOURCE_NAME).write_text(source)
+        (tmp / HEADER_NAME).write_text(header)
+        so = tmp / "enmpc.so"
+        proc = subprocess.run(
+            [compiler, *flags, str(tmp / SOURCE_NAME), "-o", str(so), "-lm"],
+            capture_output=True,
+            text=True,
+            check=False,
+            preexec_fn=child_setup(),
+        )
+        if proc.returncode != 0:
+            raise CodegenError(f"{compiler} failed: {proc.stderr.strip()[:2000]}")
+        return so
+
     try:
-        directory.mkdir(parents=True, exist_ok=True)
-        with build_lock(directory):
-            if target.exists():
-                return target
-            tmp = Path(tempfile.mkdtemp(prefix=".enmpc-", dir=directory))
-            try:
-                (tmp / SOURCE_NAME).write_text(source)
-                (tmp / HEADER_NAME).write_text(header)
-                so = tmp / "enmpc.so"
-                proc = subprocess.run(
-                    [compiler, *flags, str(tmp / SOURCE_NAME), "-o", str(so), "-lm"],
-                    capture_output=True,
-                    text=True,
-                    check=False,
-                    preexec_fn=child_setup(),
-                )
-                if proc.returncode != 0:
-                    raise CodegenError(f"{compiler} failed: {proc.stderr.strip()[:2000]}")
-                os.replace(so, target)
-            finally:
-                shutil.rmtree(tmp, ignore_errors=True)
+        return build_once(directory / f"enmpc_{key}.so", compile_in)
     except OSError as exc:
         raise CodegenError(f"cannot build the embedded solver in {directory}: {exc}") from exc
-    return target
 
 
 class EmbeddedSolver:
