@@ -180,6 +180,7 @@ void grid_advance_ext(const int *lay, const int *idx, const double *par, const i
 #include <stddef.h>
 
 #include "current_law.h"
+#include "load_current.h"
 
 typedef struct { /* kernels.c's current_law_params_t */
     current_law_gains_t gains;
@@ -240,11 +241,6 @@ static double py_mod(double a, double b) { /* Python's float a % b */
     return r;
 }
 
-static double load_i(int kind, double value, double knee, double v) { /* plant/loads.py */
-    if (kind == 2) return v >= knee ? value / v : value * v / pow(knee, 2.0);
-    if (kind == 0) return v / value;
-    return value;
-}
 
 /* _Channel.__call__ without noise; the filter's new state into *y, *u. */
 static double channel(const chan_t *c, double x, double y0, double u0, double *y, double *u) {
@@ -315,7 +311,7 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
                 if (gen_on[g]) rating_on = rating_on + c->gen[g].rating;
             for (int j = 0; j < Lj; j++) {
                 int n = load_node[j];
-                if (node_on[n]) p += v[n] * load_i(load_kind[j], load_value[j], load_knee[j], v[n]);
+                if (node_on[n]) p += v[n] * load_current(load_kind[j], load_value[j], load_knee[j], v[n]);
             }
             for (int n = G; n < N; n++)
                 if (c->bleed_R[n] != 0.0 && node_on[n]) p += pow(v[n], 2.0) / c->bleed_R[n];
@@ -332,7 +328,7 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
             double io = 0.0;
             for (int j = 0; j < Lj; j++)
                 if (load_node[j] == g)
-                    io = io + load_i(load_kind[j], load_value[j], load_knee[j], v_dc);
+                    io = io + load_current(load_kind[j], load_value[j], load_knee[j], v_dc);
             for (int q = 0; q < Cc; q++)
                 if (cab_from[q] == g) io = io + i_c[q];
             for (int q = 0; q < Cc; q++)

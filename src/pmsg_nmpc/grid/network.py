@@ -345,7 +345,7 @@ def _library() -> ctypes.CDLL | None:
     if compiler is None:
         logger.warning("no C compiler: the grid's network steps run in Python")
         return None
-    source = SOURCE.read_bytes() + LAW.read_bytes()
+    source = SOURCE.read_bytes() + LAW.read_bytes() + kernels.LOAD_SOURCE.read_bytes()
     key = hashlib.sha256(source + repr((compiler, kernels.CFLAGS)).encode()).hexdigest()[:32]
 
     def compile_in(tmp: Path) -> Path:

@@ -16,12 +16,7 @@
  */
 #include <math.h>
 
-static double load_current(int kind, double value, double knee, double v) {
-    if (kind == 0) return v / value;
-    if (kind == 1) return value;
-    if (v >= knee) return value / v;
-    return value * v / (knee * knee);
-}
+#include "load_current.h"
 
 /* ------------------------------------------------------------------ averaged plant */
 

@@ -45,6 +45,8 @@ logger = logging.getLogger("pmsg_nmpc")
 SOURCE = Path(__file__).with_name("kernels.c")
 # The current law, included by kernels.c and shipped by export-c.
 LAW_SOURCE = Path(__file__).with_name("current_law.h")
+# The loads' current, included by kernels.c and by the grid's network.c.
+LOAD_SOURCE = Path(__file__).with_name("load_current.h")
 # No contraction into fused multiply-adds: the C code must round like Python does.
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
 
@@ -229,7 +231,7 @@ def _load() -> Any:
     if compiler is None:
         logger.warning("no C compiler: the plant and current-loop steps run in Python")
         return None
-    source = SOURCE.read_bytes() + LAW_SOURCE.read_bytes()
+    source = SOURCE.read_bytes() + LAW_SOURCE.read_bytes() + LOAD_SOURCE.read_bytes()
     key = hashlib.sha256(source + repr((compiler, CFLAGS)).encode()).hexdigest()[:32]
     try:
         lib = ffi().dlopen(str(_build(compiler, cache_dir() / f"kernels_{key}.so")))
