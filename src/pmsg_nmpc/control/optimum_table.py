@@ -25,6 +25,13 @@ end of the arc (θ is smooth in t where the power is maximal, where it is not in
 call then takes a few safeguarded Newton steps on the exact equations, so the answer is
 the optimum to ≈ 1e-9 A wherever the starting point is, and the tables cannot make it
 wrong, only slower.
+
+The arc table is solved by vectorised Newton (``_arc_table``, about six passes over its
+257 × 65 entries) from a quadratic model of T about the arc's end: a build takes
+≈ 5 ms instead of the ≈ 40 ms of sixty bisections per entry (``_arc_table_bisection``,
+kept as the reference it is tested against), which matters to an adapting controller,
+which rebuilds its table whenever the learnt machine moves (benchmarks/
+optimum_table_build.py).
 """
 
 from __future__ import annotations
@@ -83,21 +90,9 @@ class OptimumTable:
         psi = np.linspace(self._psi_lo, self._psi_hi, _N_PSI)
         self._dpsi = (self._psi_hi - self._psi_lo) / (_N_PSI - 1)
         theta_a = _arc_start(m, psi)
-        theta_end = np.array([self.arc_end(float(p)) for p in psi])
-        t = np.linspace(0.0, 1.0, _N_T)
-        sigma = 1.0 - t**2
-        t_a = _ellipse_torque(m, psi, theta_a)
-        t_end = _ellipse_torque(m, psi, theta_end)
-        target = t_a[:, None] + sigma[None, :] * (t_end - t_a)[:, None]
-        lo = np.broadcast_to(theta_a[:, None], target.shape).copy()
-        hi = np.broadcast_to(theta_end[:, None], target.shape).copy()
-        for _ in range(60):  # bisection: T increases along the arc
-            mid = 0.5 * (lo + hi)
-            below = _ellipse_torque(m, psi[:, None], mid) < target
-            lo = np.where(below, mid, lo)
-            hi = np.where(below, hi, mid)
+        theta_end = _arc_end(m, psi)
         self._theta_a = theta_a.tolist()
-        self._theta = (0.5 * (lo + hi)).tolist()
+        self._theta = _arc_table(m, psi, theta_a, theta_end).tolist()
 
     # --- exact pieces, on floats ---
 
@@ -350,6 +345,111 @@ def _ellipse_torque(m: MachineParams, psi, theta):
     i_d = (psi * np.cos(theta) - m.lambda_m) / m.L_d
     i_q = -psi * np.sin(theta) / m.L_q
     return -i_q * (m.lambda_m - (m.L_q - m.L_d) * i_d)
+
+
+def _ellipse_torque_slope(m: MachineParams, psi, theta):
+    """(T, dT/dθ) on the ellipse ψ at θ (the derivatives of ``_arc_residual``)."""
+    dl = m.L_q - m.L_d
+    cs, sn = np.cos(theta), np.sin(theta)
+    i_d = (psi * cs - m.lambda_m) / m.L_d
+    i_q = -psi * sn / m.L_q
+    back = m.lambda_m - dl * i_d
+    return -i_q * back, psi * cs / m.L_q * back - i_q * dl * psi * sn / m.L_d
+
+
+def _arc_end(m: MachineParams, psi: np.ndarray) -> np.ndarray:
+    """``OptimumTable.arc_end`` over an array of flux radii (the same expressions)."""
+    ld, lq, lam = m.L_d, m.L_q, m.lambda_m
+    a = lam * lq / ld
+    b = (lq - ld) * psi / ld
+    theta_m = np.arccos(-2.0 * b / (a + np.sqrt(a * a + 8.0 * b * b)))
+    i_d = (psi * np.cos(theta_m) - lam) / ld
+    i_q = -psi * np.sin(theta_m) / lq
+    a2 = psi * psi * (1.0 / (ld * ld) - 1.0 / (lq * lq))
+    a1 = -2.0 * psi * lam / (ld * ld)
+    a0 = lam * lam / (ld * ld) + psi * psi / (lq * lq) - m.i_peak**2
+    disc = np.maximum(a1 * a1 - 4.0 * a2 * a0, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos_c = 2.0 * a0 / (-a1 + np.sqrt(disc))
+    theta_c = np.arccos(np.clip(np.nan_to_num(cos_c, nan=1.0), -1.0, 1.0))
+    return np.where(i_d * i_d + i_q * i_q <= m.i_peak**2, theta_m, theta_c)
+
+
+def _arc_targets(m: MachineParams, psi, theta_a, theta_end) -> np.ndarray:
+    """The torques the arc table is solved for, over (ψ, t): T_a + σ (T_end - T_a),
+    σ = 1 - t², t uniform over [0, 1]."""
+    t = np.linspace(0.0, 1.0, _N_T)
+    sigma = 1.0 - t**2
+    t_a = _ellipse_torque(m, psi, theta_a)
+    t_end = _ellipse_torque(m, psi, theta_end)
+    return t_a[:, None] + sigma[None, :] * (t_end - t_a)[:, None]
+
+
+def _arc_table_bisection(m: MachineParams, psi, theta_a, theta_end) -> np.ndarray:
+    """θ over (ψ, t) by 60 bisections on [θ_a, θ_end] (T increases along the arc): the
+    reference the Newton build (``_arc_table``) is tested and measured against."""
+    target = _arc_targets(m, psi, theta_a, theta_end)
+    lo = np.broadcast_to(theta_a[:, None], target.shape).copy()
+    hi = np.broadcast_to(theta_end[:, None], target.shape).copy()
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = _ellipse_torque(m, psi[:, None], mid) < target
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+# The Newton build of the arc table stops when no entry moved by more than this (rad):
+# the convergence is quadratic, so what is left after such a step is rounding (where T
+# is flattest, next to its maximum, a converged entry still jitters by ≈ 1e-14 rad).
+_TABLE_STEP_RAD = 1e-12
+_TABLE_NEWTON = 40
+
+
+def _arc_table(m: MachineParams, psi, theta_a, theta_end) -> np.ndarray:
+    """θ over (ψ, t), the roots of T(θ) = target on [θ_a, θ_end]: vectorised Newton with
+    the bracket kept (a step that leaves it bisects), about six passes instead of the
+    reference's sixty bisections (``_arc_table_bisection``).
+
+    The start is the root of a quadratic model of T about the arc's end in u = θ_end - θ,
+    T ≈ T_end - s u - q u², with s = dT/dθ at θ_end (0 at the torque's maximum, > 0 where
+    the current circle ends the arc first) and q making it pass through (θ_a, T_a): it
+    gives u ∝ t near the maximum, the behaviour the table's t coordinate is chosen for.
+    """
+    psi2 = psi[:, None]
+    target = _arc_targets(m, psi, theta_a, theta_end)
+    t_a, _ = _ellipse_torque_slope(m, psi, theta_a)
+    t_end, s_end = _ellipse_torque_slope(m, psi, theta_end)
+    u_a = theta_end - theta_a
+    span = t_end - t_a
+    slope = np.maximum(s_end, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        curve = np.maximum((span - slope * u_a) / (u_a * u_a), 0.0)
+        rise = (t_end[:, None] - target).clip(min=0.0)  # s u + q u² to reach
+        root = slope[:, None] + np.sqrt(slope[:, None] ** 2 + 4.0 * curve[:, None] * rise)
+        u = np.where(root > 0.0, 2.0 * rise / root, 0.0)
+    u = np.nan_to_num(u, nan=0.0).clip(0.0, u_a[:, None])
+    theta = theta_end[:, None] - u
+    # t = 0 and t = 1 are the arc's ends themselves (there F = 0 exactly, so they stay;
+    # a Newton step towards a root at the bracket's end would only bisect to it)
+    theta[:, 0], theta[:, -1] = theta_end, theta_a
+    lo = np.broadcast_to(theta_a[:, None], target.shape).copy()
+    hi = np.broadcast_to(theta_end[:, None], target.shape).copy()
+    for _ in range(_TABLE_NEWTON):
+        torque, d_torque = _ellipse_torque_slope(m, psi2, theta)
+        f = torque - target
+        low = f < 0.0
+        lo = np.where(low, theta, lo)
+        hi = np.where(low, hi, theta)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            new = theta - f / d_torque
+        new = np.where((new >= lo) & (new <= hi), new, 0.5 * (lo + hi))
+        new = np.where(f == 0.0, theta, new)
+        step = float(np.max(np.abs(new - theta)))
+        theta = new
+        if step <= _TABLE_STEP_RAD:
+            break
+    return theta
 
 
 @functools.lru_cache(maxsize=32)
