@@ -44,21 +44,22 @@ def test_the_compensation_is_the_average_error_of_the_dead_time():
         2 / 3 * per_phase * sum(s * math.cos(a) for s, a in zip(signs, angles, strict=True)),
         -2 / 3 * per_phase * sum(s * math.sin(a) for s, a in zip(signs, angles, strict=True)),
     )
-    assert controller._dead_time_duty(i, theta) == pytest.approx(expected, rel=1e-12)
+    assert controller._compensation_duty(i, theta, 270.0) == pytest.approx(expected, rel=1e-12)
     # Over a turn of the rotor its mean is the square waves' fundamental, 4/π of the
     # phase's error, along the current (the dq average error; the 6th harmonic averages
     # out): to 1e-3 with 3600 angles (the band's rounding of the corners, 10 A of 170 A).
     mean = np.mean(
-        [controller._dead_time_duty(i, t) for t in np.linspace(0, 2 * math.pi, 3600)], axis=0
+        [controller._compensation_duty(i, t, 270.0) for t in np.linspace(0, 2 * math.pi, 3600)],
+        axis=0,
     )
     unit = np.divide(i, math.hypot(*i))
     assert float(np.dot(mean, unit)) == pytest.approx(4 / math.pi * per_phase, rel=2e-3)
     assert abs(float(unit[0] * mean[1] - unit[1] * mean[0])) < 1e-3 * per_phase
     # Within the band in every phase: linear, per_phase · i / band at any angle.
     for t in (0.0, 1.0, 4.0):
-        c = controller._dead_time_duty((3.0, -4.0), t)
+        c = controller._compensation_duty((3.0, -4.0), t, 270.0)
         assert c == pytest.approx((per_phase * 0.3, -per_phase * 0.4), rel=1e-12)
-    assert controller._dead_time_duty((0.0, 0.0), 2.0) == (0.0, 0.0)
+    assert controller._compensation_duty((0.0, 0.0), 2.0, 270.0) == (0.0, 0.0)
 
 
 @pytest.mark.parametrize("bad", [-1e-6, 6.25e-6, math.nan])

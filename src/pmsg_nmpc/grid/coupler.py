@@ -51,7 +51,7 @@ class _Gen(ctypes.Structure):
         ("ch", _Chan * 3),
         ("prot_enabled", _i), ("delay", _i),
         *((n, _d) for n in ("prot_alpha", "i_max", "v_high", "v_low", "v_arm", "T_s", "droop",
-                            "rating", "omega_cached", "dt_comp", "rpm")),
+                            "rating", "omega_cached", "compensates", "rpm")),
         ("law", _p), ("law_state", _p), ("rows", _p), ("v_pre", _p),
         *((n, _i) for n in ("uv_armed", "in_band", "lost", "n_rows")),
         ("theta", _d), ("omega", _d), ("i_ref", _d * 2), ("d_pending", _d * 2),
@@ -175,7 +175,7 @@ class CompiledSamples:
             u.prot_enabled, u.delay = int(prot._enabled), int(board.delay)
             u.prot_alpha, u.i_max, u.v_high = prot._alpha, prot.i_max, prot.v_high
             u.v_low, u.v_arm, u.T_s = prot.v_low, prot.v_arm, board.T_s
-            u.dt_comp = loop._dt_comp
+            u.compensates = float(loop.compensates)
             u.law, u.law_state = ctypes.addressof(loop._law), ctypes.addressof(loop._state)
             u.rows = _address(arrays["rows"][g])
             u.v_pre = _address(arrays["v_pre"][g])

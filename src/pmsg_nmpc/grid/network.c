@@ -196,7 +196,8 @@ typedef struct { /* one generator: parameters, then state */
     chan_t ch[3]; /* v_dc, delivered current, speed */
     int prot_enabled, delay;
     double prot_alpha, i_max, v_high, v_low, v_arm;
-    double T_s, droop, rating, omega_cached, dt_comp, rpm;
+    double T_s, droop, rating, omega_cached, compensates, rpm; /* compensates: 1 if the law
+                                                              * needs the angle */
     law_params_t *law;
     current_law_state_t *law_state;
     double *rows;  /* its record, 17 columns per recorded sample */
@@ -406,7 +407,7 @@ long grid_chunk(coupler_t *c, long k0, long k1) {
             }
             double om = u->omega;
             double theta_mod = u->theta + ((u->delay + 0.5) * u->T_s) * om;
-            if (u->dt_comp != 0.0) u->law_state->theta = theta_mod;
+            if (u->compensates != 0.0) u->law_state->theta = theta_mod;
             double d[2];
             current_law_step(&u->law->gains, &u->law->model, u->law_state, i_d[g], i_q[g],
                              v_seen_g[g], u->i_ref[0], u->i_ref[1], d);

@@ -63,6 +63,9 @@ typedef struct {
    * dt_comp clamp(i_x / dt_band, -1, 1) at the modulation angle; 0: none. */
   LAW_REAL dt_comp; /* -: (2/3) 2 t_d / T_s, a phase's average duty error, Park's 2/3 */
   LAW_REAL dt_band; /* A: below it a phase's compensation falls linearly to zero */
+  /* Device-drop compensation (CurrentController._compensation_duty): each phase's duty
+   * gains drop_comp / (v_dc / 2) times the same clamp; 0: none. */
+  LAW_REAL drop_comp; /* V: (2/3) v_0, a phase's conduction drop, Park's 2/3 */
   int delay;        /* 1: the duty acts one sample later, 0: at once */
 } current_law_gains_t;
 
@@ -82,12 +85,11 @@ typedef struct {
   int saturated;         /* 1 if the last duty was limited */
 } current_law_state_t;
 
-/* The dead-time compensation's duty (dq) for the currents i (A) at the modulation angle
- * theta (rad) into c: per phase x, clamp(i_x / dt_band, -1, 1) times the duty 2 t_d/T_s the
- * dead time takes from the phase against its current's sign, back to dq (amplitude-
- * invariant Park; its 2/3 is in dt_comp). */
-static inline void current_law_dead_time_duty(const current_law_gains_t* g, const LAW_REAL i[2],
-                                              LAW_REAL theta, LAW_REAL c[2]) {
+/* The compensation's sums (dq, before its gain) for the currents i (A) at the modulation
+ * angle theta (rad): per phase x, clamp(i_x / dt_band, -1, 1) along the phase's axis,
+ * back to dq (amplitude-invariant Park; its 2/3 is in the gains). */
+static inline void current_law_phase_signs(const current_law_gains_t* g, const LAW_REAL i[2],
+                                           LAW_REAL theta, LAW_REAL sums[2]) {
   LAW_REAL co = LAW_COS(theta), si = LAW_SIN(theta), r3 = 0.5f * LAW_SQRT(3.0f);
   LAW_REAL cs[3], sn[3], sum_c, sum_s;
   int x;
@@ -105,8 +107,31 @@ static inline void current_law_dead_time_duty(const current_law_gains_t* g, cons
     sum_c += cs[x] * sigma;
     sum_s += sn[x] * sigma;
   }
-  c[0] = g->dt_comp * sum_c;
-  c[1] = -(g->dt_comp * sum_s);
+  sums[0] = sum_c;
+  sums[1] = sum_s;
+}
+
+/* The dead-time compensation's duty (dq) into c: the sums times the duty 2 t_d/T_s the
+ * dead time takes from a phase against its current's sign. */
+static inline void current_law_dead_time_duty(const current_law_gains_t* g, const LAW_REAL i[2],
+                                              LAW_REAL theta, LAW_REAL c[2]) {
+  LAW_REAL sums[2];
+  current_law_phase_signs(g, i, theta, sums);
+  c[0] = g->dt_comp * sums[0];
+  c[1] = -(g->dt_comp * sums[1]);
+}
+
+/* The whole compensation's duty (dq): the dead time's and, with drop_comp, the devices'
+ * conduction drop v_0 over half the bus voltage half_vdc (V), per phase along the same
+ * clamp of its current. */
+static inline void current_law_compensation_duty(const current_law_gains_t* g,
+                                                 const LAW_REAL i[2], LAW_REAL theta,
+                                                 LAW_REAL half_vdc, LAW_REAL c[2]) {
+  LAW_REAL sums[2], k = g->dt_comp;
+  current_law_phase_signs(g, i, theta, sums);
+  if (g->drop_comp != 0.0f) k += g->drop_comp / half_vdc;
+  c[0] = k * sums[0];
+  c[1] = -(k * sums[1]);
 }
 
 /* One step: measured currents y (A), bus voltage v_dc (V), references ref (A); the duty
@@ -120,7 +145,7 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
   LAW_REAL y[2], ref[2], x_f[2], delta[2], i_pred[2], u_eff[2], u_cmd[2], u_hold[2], w[2];
   LAW_REAL du0, du1, h0, h1, g0, g1, v_limit, hh, r2, end0, end1, alpha, v_d, v_q;
   LAW_REAL comp[2] = {0.0f, 0.0f}, d_eff[2];
-  int j, dead = g->dt_comp != 0.0f;
+  int j, dead = g->dt_comp != 0.0f || g->drop_comp != 0.0f;
   y[0] = y_d;
   y[1] = y_q;
   ref[0] = ref_d;
@@ -192,8 +217,8 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
   h0 += m->d_x[0][1] * i_pred[1] + m->v_0[0];
   h1 = m->d_u[1][0] * u_hold[0] + m->d_u[1][1] * u_hold[1] + m->d_x[1][0] * i_pred[0];
   h1 += m->d_x[1][1] * i_pred[1] + m->v_0[1];
-  if (dead) { /* the holding voltage includes the dead time's average error */
-    current_law_dead_time_duty(g, i_pred, s->theta, comp);
+  if (dead) { /* the holding voltage includes the dead time's and the devices' error */
+    current_law_compensation_duty(g, i_pred, s->theta, half_vdc, comp);
     h0 += comp[0] * half_vdc;
     h1 += comp[1] * half_vdc;
   }

@@ -63,7 +63,8 @@ _pair, _matrix = _double * 2, (_double * 2) * 2
 class CurrentLawGains(ctypes.Structure):
     """``current_law_gains_t``: per axis (d, q) a, b, hold, l_i, l_delta, T, k_i, k_u;
     d_max, the reference governor's i_govern (A) and v_govern (-), the dead-time
-    compensation's dt_comp (-) and dt_band (A), delay (0 or 1)."""
+    compensation's dt_comp (-) and dt_band (A), the device-drop compensation's drop_comp
+    (V), delay (0 or 1)."""
 
     _fields_ = [
         *((name, _pair) for name in ("a", "b", "hold", "l_i", "l_delta", "T", "k_i", "k_u")),
@@ -72,6 +73,7 @@ class CurrentLawGains(ctypes.Structure):
         ("v_govern", _double),
         ("dt_comp", _double),
         ("dt_band", _double),
+        ("drop_comp", _double),
         ("delay", _int),
     ]
 

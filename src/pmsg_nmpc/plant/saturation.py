@@ -37,7 +37,7 @@ from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 from pmsg_nmpc.plant.bus import averaged_bridge_current, bus_voltage_derivative
 from pmsg_nmpc.plant.diode_bridge import DEFAULT_MAX_STEP, DiodeBridge
 from pmsg_nmpc.plant.rk4 import rk4
-from pmsg_nmpc.plant.switching import SwitchingPlant
+from pmsg_nmpc.plant.switching import SwitchingPlant, device_drop_dq
 
 # The paper's operating points (A): the static optima of case 1 (7000 rpm, 43.5 and
 # 62.25 kW) and case 2 (8000 rpm, 34 and 81 kW), `pmsg-nmpc optimal`.
@@ -232,8 +232,18 @@ class SaturatedSwitchingPlant(SwitchingPlant):
         dead_time: float = 0.0,
         *,
         max_step: float | None = None,
+        device_drop: float = 0.0,
+        device_resistance: float = 0.0,
     ) -> None:
-        super().__init__(machine, bus, f_sw, dead_time, max_step=max_step)
+        super().__init__(
+            machine,
+            bus,
+            f_sw,
+            dead_time,
+            max_step=max_step,
+            device_drop=device_drop,
+            device_resistance=device_resistance,
+        )
         self.saturation = saturation
         self._advance_c = None  # the compiled kernel integrates the linear machine
         self._last: tuple[tuple[float, float], tuple[float, float]] | None = None
@@ -258,6 +268,7 @@ class SaturatedSwitchingPlant(SwitchingPlant):
         """RK4 of (v_dc, ψ_d, ψ_q) over [t0, t1] with the switch vector held; returns
         (v_dc, i_d, i_q) at t1."""
         p, r_s, inv_C, inv_R = self.saturation, self._r_s, self._inv_C, self._inv_R
+        v_0 = self.device_drop  # the devices' drop (plant.switching); r_on is in r_s
         last = self._last
         if last is not None and last[0] == (i_d, i_q):
             psi_d, psi_q = last[1]
@@ -274,6 +285,13 @@ class SaturatedSwitchingPlant(SwitchingPlant):
             S_q = S_beta * c - S_alpha * s
             cd, cq = currents(pd, pq, p)
             dv = (-0.75 * (S_d * cd + S_q * cq) - vv * inv_R - load_current(vv)) * inv_C
+            if v_0 != 0.0:
+                e_d, e_q = device_drop_dq(v_0, cd, cq, c, s)
+                return (
+                    dv,
+                    0.5 * vv * S_d - r_s * cd + omega * pq - e_d,
+                    0.5 * vv * S_q - r_s * cq - omega * pd - e_q,
+                )
             return (
                 dv,
                 0.5 * vv * S_d - r_s * cd + omega * pq,

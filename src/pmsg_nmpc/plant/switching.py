@@ -30,6 +30,17 @@ phase current (motor convention) is positive and a falling edge when it is negat
 current sign is taken at the commanded edge; a delayed edge that would fall past the end of
 the period is dropped (only for pulses within t_d of the period edge, |d_x| → 1), and
 current clamping at zero during the gap (discontinuous conduction) is not modelled.
+
+Optional device conduction drops (``device_drop``, ``device_resistance``): whichever of a
+leg's transistor and diode conducts, its pole voltage is S_x v_dc/2 − v_0 tanh(i_x/I_k)
+− r_on i_x (motor-convention i_x: a transistor conducting towards the machine, or a
+diode from it, loses v_0 + r_on|i_x| either way; the same v_0 and r_on for both devices,
+a simplification). The tanh with I_k = ``DEVICE_KNEE_A`` = 1 A stands in for the knee of a
+real device's forward characteristic and keeps the right-hand side smooth for RK4
+(a sign function would put a jump inside the steps at every zero crossing). In dq the
+drop is −K(θ)(v_0 tanh(i_abc/I_k)) at each RK4 stage's own angle, and r_on adds to r_s.
+The DC side is unchanged (the bridge still draws Σ s_x i_x), so the devices dissipate
+the difference. The gates-off diode bridge (``plant.diode_bridge``) stays ideal.
 """
 
 from __future__ import annotations
@@ -48,6 +59,23 @@ from pmsg_nmpc.plant.diode_bridge import DiodeBridge, Mode
 
 _SQRT3_2 = math.sqrt(3.0) / 2.0
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
+DEVICE_KNEE_A = 1.0  # A, the current over which a device's drop rises to 76 % of v_0 (tanh)
+
+
+def device_drop_dq(v_0: float, i_d: float, i_q: float, c: float, s: float) -> tuple[float, float]:
+    """The devices' conduction drop in dq (V) at the electrical angle with cosine ``c``
+    and sine ``s``: each phase loses v_0 tanh(i_x / DEVICE_KNEE_A), back to dq by the
+    amplitude-invariant Park (the on-resistance is not here: it adds to r_s)."""
+    c_b = -0.5 * c + _SQRT3_2 * s  # cos(θ - 2π/3)
+    s_b = -0.5 * s - _SQRT3_2 * c  # sin(θ - 2π/3)
+    c_c = -0.5 * c - _SQRT3_2 * s  # cos(θ + 2π/3)
+    s_c = -0.5 * s + _SQRT3_2 * c  # sin(θ + 2π/3)
+    e_a = v_0 * math.tanh((i_d * c - i_q * s) / DEVICE_KNEE_A)
+    e_b = v_0 * math.tanh((i_d * c_b - i_q * s_b) / DEVICE_KNEE_A)
+    e_c = v_0 * math.tanh((i_d * c_c - i_q * s_c) / DEVICE_KNEE_A)
+    e_d = (2.0 / 3.0) * (e_a * c + e_b * c_b + e_c * c_c)
+    e_q = -((2.0 / 3.0) * (e_a * s + e_b * s_b + e_c * s_c))
+    return e_d, e_q
 
 
 @dataclass(frozen=True)
@@ -148,6 +176,10 @@ class SwitchingPlant:
         Dead time between complementary switches (s), 0 ≤ t_d < 1/(4 f_sw).
     max_step : float or None
         Largest RK4 step inside a switching interval (s); default a quarter period.
+    device_drop : float
+        Conduction drop v_0 of a transistor or a diode (V), ≥ 0 (module docstring).
+    device_resistance : float
+        On-resistance r_on of a transistor or a diode (Ω), ≥ 0.
     """
 
     def __init__(
@@ -158,6 +190,8 @@ class SwitchingPlant:
         dead_time: float = 0.0,
         *,
         max_step: float | None = None,
+        device_drop: float = 0.0,
+        device_resistance: float = 0.0,
     ) -> None:
         if not (is_number(f_sw) and f_sw > 0):
             raise ParameterError(f"f_sw = {f_sw!r}: must be a positive number (Hz)")
@@ -171,18 +205,26 @@ class SwitchingPlant:
             max_step = 0.25 * period
         if not (is_number(max_step) and max_step > 0):
             raise ParameterError(f"max_step = {max_step!r}: must be a positive number (s)")
+        for name, value, unit in (
+            ("device_drop", device_drop, "V"),
+            ("device_resistance", device_resistance, "Ω"),
+        ):
+            if not (is_number(value) and value >= 0.0):
+                raise ParameterError(f"{name} = {value!r}: must be a number ≥ 0 ({unit})")
         self.machine = machine
         self.bus = bus
         self.f_sw = float(f_sw)
         self.period = period
         self.dead_time = float(dead_time)
         self.max_step = float(max_step)
+        self.device_drop = float(device_drop)
+        self.device_resistance = float(device_resistance)
         # Precomputed constants of the derivative (plain floats: the loop is pure Python).
         self._inv_L_d = 1.0 / machine.L_d
         self._inv_L_q = 1.0 / machine.L_q
         self._L_d = machine.L_d
         self._L_q = machine.L_q
-        self._r_s = machine.r_s
+        self._r_s = machine.r_s + self.device_resistance  # r_on is in series, every state
         self._lambda_m = machine.lambda_m
         self._inv_C = 1.0 / bus.C
         self._inv_R = 1.0 / bus.R
@@ -193,7 +235,8 @@ class SwitchingPlant:
         self._advance_c = None if lib is None else lib.pmsg_switching_advance
         self._constants = np.array(
             [self._inv_L_d, self._inv_L_q, self._r_s, self._L_q, self._L_d, self._lambda_m,
-             self._inv_C, self._inv_R, self.period, self.dead_time, self.max_step]
+             self._inv_C, self._inv_R, self.period, self.dead_time, self.max_step,
+             self.device_drop]
         )  # fmt: skip
         self._x = np.zeros(3)
         self._events = np.zeros((kernels.MAX_EVENTS, 8))
@@ -427,6 +470,10 @@ class SwitchingPlant:
 
         S_dq(t) = R(-θ(t)) S_αβ: v_dq = (v_dc/2) S_dq, the bridge draws (3/4) S_dq·i_dq.
         """
+        if self.device_drop != 0.0:
+            return self._integrate_drops(
+                v, i_d, i_q, theta0, omega, t0, t1, S_alpha, S_beta, load_current
+            )
         inv_L_d = self._inv_L_d
         inv_L_q = self._inv_L_q
         r_s = self._r_s
@@ -510,6 +557,66 @@ class SwitchingPlant:
             k4v = (-0.75 * (Sd1 * d4 + Sq1 * q4) - v4 * inv_R - load_current(v4)) * inv_C
             k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1) * inv_L_d
             k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1) * inv_L_q
+            v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
+            i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d)
+            i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q)
+            c0 = c1
+            s0 = s1
+        return v, i_d, i_q
+
+    def _integrate_drops(
+        self,
+        v: float,
+        i_d: float,
+        i_q: float,
+        theta0: float,
+        omega: float,
+        t0: float,
+        t1: float,
+        S_alpha: float,
+        S_beta: float,
+        load_current: Callable[[float], float],
+    ) -> tuple[float, float, float]:
+        """``_integrate`` with the devices' drop: the same RK4, v_dq less
+        ``device_drop_dq`` of each stage's currents at its own angle (the zero vector
+        included: the devices conduct there too)."""
+        inv_L_d = self._inv_L_d
+        inv_L_q = self._inv_L_q
+        r_s = self._r_s
+        wLq = omega * self._L_q
+        wLd = omega * self._L_d
+        w_lam = omega * self._lambda_m
+        inv_C = self._inv_C
+        inv_R = self._inv_R
+        v_0 = self.device_drop
+        span = t1 - t0
+        n = max(1, math.ceil(span / self.max_step - 1e-9))
+        h = span / n
+        half = 0.5 * h
+        sixth = h / 6.0
+
+        def f(v, i_d, i_q, c, s):  # type: ignore[no-untyped-def]
+            S_d = S_alpha * c + S_beta * s
+            S_q = S_beta * c - S_alpha * s
+            e_d, e_q = device_drop_dq(v_0, i_d, i_q, c, s)
+            dv = (-0.75 * (S_d * i_d + S_q * i_q) - v * inv_R - load_current(v)) * inv_C
+            di_d = (-r_s * i_d + wLq * i_q + 0.5 * v * S_d - e_d) * inv_L_d
+            di_q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * S_q - e_q) * inv_L_q
+            return dv, di_d, di_q
+
+        angle = theta0 + omega * t0
+        c0 = math.cos(angle)
+        s0 = math.sin(angle)
+        for _ in range(n):
+            cm = math.cos(angle + omega * half)
+            sm = math.sin(angle + omega * half)
+            angle += omega * h
+            c1 = math.cos(angle)
+            s1 = math.sin(angle)
+            k1v, k1d, k1q = f(v, i_d, i_q, c0, s0)
+            k2v, k2d, k2q = f(v + half * k1v, i_d + half * k1d, i_q + half * k1q, cm, sm)
+            k3v, k3d, k3q = f(v + half * k2v, i_d + half * k2d, i_q + half * k2q, cm, sm)
+            k4v, k4d, k4q = f(v + h * k3v, i_d + h * k3d, i_q + h * k3q, c1, s1)
             v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
             i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d)
             i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q)

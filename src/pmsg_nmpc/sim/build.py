@@ -76,6 +76,8 @@ def make_plant(scenario: Scenario) -> Plant:
             f_sw=1.0 / scenario.current_loop.T_s,
             dead_time=scenario.dead_time,
         )
+            device_drop=scenario.device_drop,
+            device_resistance=scenario.device_resistance,
     if scenario.model == "switching":
         from pmsg_nmpc.plant.switching import SwitchingPlant
 
@@ -85,6 +87,8 @@ def make_plant(scenario: Scenario) -> Plant:
             f_sw=1.0 / scenario.current_loop.T_s,
             dead_time=scenario.dead_time,
         )
+            device_drop=scenario.device_drop,
+            device_resistance=scenario.device_resistance,
     if scenario.plant_saturation is not None:
         from pmsg_nmpc.plant.saturation import SaturatedAveragedPlant
 

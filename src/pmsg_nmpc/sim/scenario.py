@@ -6,7 +6,9 @@ A scenario is a TOML file (see ``scenarios/case1.toml``):
   "switching"), ``controller`` ("nmpc", "nmpc-tuned", "pi-id0", "pi-mtpa" or
   "pi-mtpa-exact"),
   ``dead_time_s`` (the switching model's dead time, default 0; refused on the averaged
-  model);
+  model), ``device_drop_V`` and ``device_resistance_ohm`` (the switching model's
+  conduction drop and on-resistance of each transistor and diode, default 0, refused on
+  the averaged model: ``plant.switching``);
 - ``[machine]`` (all MachineParams fields) and ``[bus]`` (BusParams, defaults where absent);
 - ``[speed]``: ``speed_rpm = N`` (constant) or ``points = [[t_s, rpm], ...]``
   (piecewise linear, held after the last point);
@@ -86,7 +88,8 @@ SHIPPED = ("case1", "case2")
 # that are not tables, the tables filled from a parameter dataclass, and the load types.
 TOP_LEVEL_KEYS = (
     "name", "description", "duration_s", "model", "controller", "dead_time_s",
-    "load_measured", "initial_state", "initial_v_dc",
+    "device_drop_V", "device_resistance_ohm", "load_measured", "initial_state",
+    "initial_v_dc",
 )  # fmt: skip
 PARAMETER_TABLES: dict[str, type] = {
     "machine": MachineParams,
@@ -237,6 +240,8 @@ class Scenario:
     controller: str = "nmpc"
     description: str = ""
     dead_time: float = 0.0
+    device_drop: float = 0.0
+    device_resistance: float = 0.0
     nmpc: NmpcParams = field(default_factory=NmpcParams)
     current_loop: CurrentLoopParams = field(default_factory=CurrentLoopParams)
     pi: PiParams = field(default_factory=PiParams)
@@ -311,6 +316,17 @@ class Scenario:
                 f"dead_time_s = {self.dead_time:g}: does nothing on the {self.model} model "
                 '(only the switching model has a dead time); remove it or use model = "switching"'
             )
+        for key, value in (
+            ("device_drop_V", self.device_drop),
+            ("device_resistance_ohm", self.device_resistance),
+        ):
+            if not value >= 0.0:  # NaN too
+                raise ParameterError(f"{key} = {value!r}: must be ≥ 0")
+            if value and self.model != "switching":
+                raise ParameterError(
+                    f"{key} = {value:g}: does nothing on the {self.model} model (only the "
+                    'switching model has devices); remove it or use model = "switching"'
+                )
         if self.plant_saturation is not None:
             self._check_saturation()
         profile = self.plant_temperature is not None and self.plant_temperature.is_profile
@@ -324,6 +340,12 @@ class Scenario:
                 f"[current_loop] dead_time_comp_s = {self.current_loop.dead_time_comp_s:g}: "
                 f"the {self.model} model has no dead time to compensate (the compensation "
                 'would be an error of its own); remove it or use model = "switching"'
+            )
+        if self.current_loop.device_drop_comp_V and self.model != "switching":
+            raise ParameterError(
+                f"[current_loop] device_drop_comp_V = {self.current_loop.device_drop_comp_V:g}"
+                f": the {self.model} model has no devices to compensate; remove it or use "
+                'model = "switching"'
             )
         adapt = "[nmpc] adapt" if self.nmpc.adapt else "[pi] adapt" if self.pi.adapt else ""
         if adapt and (self.dead_time or self.current_loop.dead_time_comp_s):
@@ -582,6 +604,10 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             controller=data.get("controller", "nmpc"),
             dead_time=_number(data.get("dead_time_s", 0.0), "dead_time_s", where),
             nmpc=_tuning(NmpcParams, data, "nmpc", where),
+            device_drop=_number(data.get("device_drop_V", 0.0), "device_drop_V", where),
+            device_resistance=_number(
+                data.get("device_resistance_ohm", 0.0), "device_resistance_ohm", where
+            ),
             current_loop=_tuning(CurrentLoopParams, data, "current_loop", where),
             pi=_tuning(PiParams, data, "pi", where),
             plant_machine_changes=_changes(data, "machine", where),

@@ -68,6 +68,13 @@ def dead_time_gains(params: CurrentLoopParams) -> tuple[float, float]:
     return 2.0 / 3.0 * (2.0 * params.dead_time_comp_s / params.T_s), params.dead_time_comp_band_A
 
 
+def device_drop_gain(params: CurrentLoopParams) -> float:
+    """The law's device-drop compensation drop_comp (V): a phase loses v_0 against its
+    current's sign, v_0/(v_dc/2) of duty, times the 2/3 of the amplitude-invariant Park
+    transform."""
+    return 2.0 / 3.0 * params.device_drop_comp_V
+
+
 class CurrentController:
     """Discrete current controller: ``step(i_dq_measured, v_dc, omega_r, i_dq_ref) -> (d_d, d_q)``.
 
@@ -100,6 +107,9 @@ class CurrentController:
         # learnt online (``use_machine``, with adaptation); the per-axis laws stay designed.
         self._decoupled: MachineParams = self.machine
         self._dt_comp, self._dt_band = dead_time_gains(design.params)
+        self._drop_comp = device_drop_gain(design.params)
+        # Whether the law compensates the bridge (it then needs the modulation angle).
+        self.compensates = self._dt_comp != 0.0 or self._drop_comp != 0.0
         # The compiled step (kernels.current_step: the law of native/current_law.h) reads
         # the gains and the per-speed model (filled by _model) from one struct and updates
         # the state struct in place.
@@ -112,6 +122,7 @@ class CurrentController:
         gains.d_max, gains.delay = self._d_max, int(self.delay)
         gains.i_govern, gains.v_govern = self._i_govern, GOVERN_VOLTAGE
         gains.dt_comp, gains.dt_band = self._dt_comp, self._dt_band
+        gains.drop_comp = self._drop_comp
         self._law_model = np.ctypeslib.as_array(kernels.model_array(self._law))
         self._state = kernels.CurrentLawState()
         self._addresses = tuple(
@@ -171,7 +182,7 @@ class CurrentController:
         if omega_r != self._omega_cached:
             self._model(omega_r)
         g, st = self._addresses
-        if self._dt_comp != 0.0:
+        if self.compensates:
             self._state.theta = theta
         y, ref = i_dq_measured, i_dq_ref
         out = self._out
@@ -213,10 +224,11 @@ class CurrentController:
             return ref[0], ref[1] * ((-pq + math.sqrt(pq * pq + qq * (lim * lim - pp))) / qq)
         return ref[0], 0.0
 
-    def _dead_time_duty(self, i, theta: float) -> tuple[float, float]:
-        """The duty (dq) the dead time takes from the bridge at currents ``i`` (A) and
-        modulation angle ``theta`` (rad): per phase, clamp(i_x / band, -1, 1) times
-        2 t_d/T_s, back to dq (current_law_dead_time_duty in current_law.h)."""
+    def _compensation_duty(self, i, theta: float, half_vdc: float) -> tuple[float, float]:
+        """The duty (dq) the dead time and the devices' drop take from the bridge at
+        currents ``i`` (A), modulation angle ``theta`` (rad) and half the bus voltage
+        ``half_vdc`` (V): per phase, clamp(i_x / band, -1, 1) times 2 t_d/T_s plus
+        v_0/(v_dc/2), back to dq (current_law_compensation_duty in current_law.h)."""
         co, si, r3 = math.cos(theta), math.sin(theta), 0.5 * math.sqrt(3.0)
         cs = (co, -0.5 * co + r3 * si, -0.5 * co - r3 * si)  # cos θ, θ ∓ 2π/3
         sn = (si, -0.5 * si - r3 * co, -0.5 * si + r3 * co)
@@ -228,7 +240,10 @@ class CurrentController:
             sigma = 1.0 if sigma > 1.0 else (-1.0 if sigma < -1.0 else sigma)
             sum_c += cs[x] * sigma
             sum_s += sn[x] * sigma
-        return self._dt_comp * sum_c, -(self._dt_comp * sum_s)
+        k = self._dt_comp
+        if self._drop_comp != 0.0:
+            k += self._drop_comp / half_vdc
+        return k * sum_c, -(k * sum_s)
 
     def _step_python(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref):
         """The reference of ``kernels.current_step``: ``step`` in Python on lists."""
@@ -260,7 +275,7 @@ class CurrentController:
             ]
 
         ref = self._governed(ref, x_f, delta, half_vdc, D_u, D_x, v_0)
-        dead = self._dt_comp != 0.0
+        dead = self.compensates
         comp = (0.0, 0.0)
         if self.delay:
             # i_pred: currents when the new duty takes effect. u_prev: the (effective)
@@ -287,8 +302,8 @@ class CurrentController:
         h0 += D_x[0][1] * i_pred[1] + v_0[0]
         h1 = D_u[1][0] * u_hold[0] + D_u[1][1] * u_hold[1] + D_x[1][0] * i_pred[0]
         h1 += D_x[1][1] * i_pred[1] + v_0[1]
-        if dead:  # the holding voltage includes the dead time's average error
-            comp = self._dead_time_duty(i_pred, self._theta)
+        if dead:  # the holding voltage includes the dead time's and the devices' error
+            comp = self._compensation_duty(i_pred, self._theta, half_vdc)
             h0 += comp[0] * half_vdc
             h1 += comp[1] * half_vdc
         g0 = D_u[0][0] * du[0] + D_u[0][1] * du[1]

@@ -72,6 +72,10 @@ class CurrentLoopParams:
         Current magnitude (A) below which the compensation falls linearly to zero: near
         zero current the ripple makes the sign of the phase currents, and so the error,
         uncertain.
+    device_drop_comp_V : float
+        Conduction drop v_0 of the bridge's devices the law compensates (V), 0 (default):
+        none. Each phase's duty gains v_0/(v_dc/2) along the same clamp of its current
+        as the dead-time compensation (docs/current_loop.md).
     """
 
     T_s: float = 25e-6
@@ -87,6 +91,7 @@ class CurrentLoopParams:
     d_max: float = 1.0
     dead_time_comp_s: float = 0.0
     dead_time_comp_band_A: float = 10.0
+    device_drop_comp_V: float = 0.0
 
     def __post_init__(self) -> None:
         def require(ok: bool, name: str, rule: str) -> None:
@@ -111,6 +116,11 @@ class CurrentLoopParams:
             "in [0, T_s/4) (s)",
         )
         require(self.dead_time_comp_band_A > 0, "dead_time_comp_band_A", "positive (A)")
+        require(
+            math.isfinite(self.device_drop_comp_V) and self.device_drop_comp_V >= 0.0,
+            "device_drop_comp_V",
+            "≥ 0 (V)",
+        )
 
 
 @dataclass(frozen=True)
