@@ -6,7 +6,8 @@ here: the estimates against the plant's true local values in closed loop (2 %, t
 target; where λ_m and L_d are not separable, the flux ψ_d they sum to), a run whose
 excitation is too poor (below the estimator's speed) where the estimates stay frozen
 at the model's, that adaptation helps on a mismatched plant, that the NLP with the
-model's own values is the paper's, and the refusals (export, embedded backend, dead time).
+model's own values is the paper's, and the refusals (embedded backend, an unmodelled
+dead time).
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import sys
 from importlib.resources import files
 
 import casadi as ca
@@ -22,11 +22,9 @@ import numpy as np
 import pytest
 
 from pmsg_nmpc import compute_metrics, load_scenario
-from pmsg_nmpc.cli import main
 from pmsg_nmpc.control.flux_estimator import Adaptation, FluxEstimatorParams
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, build_problem
 from pmsg_nmpc.errors import ParameterError
-from pmsg_nmpc.export import ExportError, check_exportable
 from pmsg_nmpc.params import bmw_i3
 from pmsg_nmpc.plant.saturation import SaturationParams, fluxes
 from pmsg_nmpc.sim.build import make_board, run_with
@@ -174,30 +172,14 @@ def test_the_adaptive_nlp_with_the_model_s_values_is_the_paper_s():
     assert "adapt" not in plain.data["nmpc"]  # the paper's NLP keeps its solver cache key
 
 
-def test_export_refuses_adaptation(tmp_path, capsys, monkeypatch):
-    sc = load_scenario("case1")
-    adaptive = dataclasses.replace(sc, nmpc=dataclasses.replace(sc.nmpc, adapt=True))
-    with pytest.raises(ExportError, match="adapt"):
-        check_exportable(adaptive)
-    f = tmp_path / "adaptive.toml"
-    text = (files("pmsg_nmpc.sim") / "scenarios" / "case1.toml").read_text()
-    f.write_text(text + "\n[nmpc]\nadapt = true\n")
-    for command, out in (("export-c", tmp_path / "c"), ("export-fmu", tmp_path / "a.fmu")):
-        monkeypatch.setattr(sys, "argv", ["pmsg-nmpc", command, str(f), "--out", str(out)])
-        with pytest.raises(SystemExit) as end:
-            main()
-        err = capsys.readouterr().err
-        assert end.value.code == 2 and "adapt" in err and "C controller" in err, err
-        assert not out.exists()
-
-
 def test_what_adaptation_does_not_take_is_refused():
     with pytest.raises(ParameterError, match="embedded"):
         NmpcParams(adapt=True, backend="embedded")
     with pytest.raises(ParameterError, match="adapt"):
         NmpcParams(adapt=1)  # type: ignore[arg-type]
     sc = load_scenario("case1").with_options(model="switching")
-    with pytest.raises(ParameterError, match="dead time"):
+    # a dead time the current loop does not model: the estimator cannot take its error off
+    with pytest.raises(ParameterError, match="dead_time_comp_s"):
         dataclasses.replace(sc, dead_time=2e-6, nmpc=dataclasses.replace(sc.nmpc, adapt=True))
 
 

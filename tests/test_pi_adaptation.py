@@ -68,7 +68,7 @@ def test_use_estimates_needs_the_switch_and_the_default_has_no_estimator():
     board = make_board(load_scenario("case2"), "pi-mtpa")
     assert board._adaptation is None and board.outer.adaptation is None
     sc = load_scenario("case1").with_options(model="switching")
-    with pytest.raises(ParameterError, match=r"\[pi\] adapt.*dead time"):
+    with pytest.raises(ParameterError, match=r"\[pi\] adapt.*dead_time_comp_s"):
         dataclasses.replace(sc, dead_time=2e-6, pi=PiParams(adapt=True))
 
 

@@ -22,12 +22,15 @@ import ctypes
 import math
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from pmsg_nmpc.control.board import BoardOutput, DriveController, StartState
+from pmsg_nmpc.control.nmpc.backends import SolveOutcome, WarmStart
+from pmsg_nmpc.control.nmpc.embedded import EmbeddedBackend
+from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem
 from pmsg_nmpc.control.outer import OuterStats
 from pmsg_nmpc.control.protection import Trip
 from pmsg_nmpc.export.c_library import ExportError, check_exportable
@@ -52,11 +55,48 @@ def reference_board(scenario: Scenario) -> DriveController:
     ``embedded`` backend (the exported solver's C) and its host-clock deadline off
     (``deadline_share`` 0). The exported solver has no host clock
     (its solves are bounded by the iteration cap), and without the deadline the Python
-    run does not depend on this machine's speed either."""
+    run does not depend on this machine's speed either.
+
+    With ``[nmpc] adapt`` the ``embedded`` backend is not a choice of ``NmpcParams`` (its
+    binding passes the paper's nine parameters): the board is built with the ``sqp``
+    backend and its NMPC then solves with ``LearntEmbeddedBackend``, the same solver with
+    the learnt λ_m and L_q written into its problem data, as ``ctrl.c`` does."""
+    from pmsg_nmpc.control.nmpc.controller import Nmpc
     from pmsg_nmpc.sim.build import make_board
 
-    nmpc = replace(scenario.nmpc, deadline_share=0.0, backend="embedded")
-    return make_board(scenario.with_options(nmpc=nmpc))
+    if not scenario.nmpc.adapt:
+        nmpc = replace(scenario.nmpc, deadline_share=0.0, backend="embedded")
+        return make_board(scenario.with_options(nmpc=nmpc))
+    nmpc = replace(scenario.nmpc, deadline_share=0.0, backend="sqp")
+    board = make_board(scenario.with_options(nmpc=nmpc))
+    outer = board.outer
+    if not isinstance(outer, Nmpc):
+        raise ExportError(f"controller = {scenario.controller!r}: only the NMPC is exported")
+    embedded = replace(nmpc, adapt=False, backend="embedded")
+    outer.backend = LearntEmbeddedBackend(outer.problem, embedded)
+    outer.backend_name = outer.backend.name
+    return board
+
+
+class LearntEmbeddedBackend:
+    """The ``embedded`` backend for the adaptive NLP (eleven parameters: the paper's nine,
+    then the learnt λ_m and L_q): before each solve the two are written into the
+    solver's problem data (``enmpc_params_t``), which the solver's prediction, limits
+    and cold start read; the nine go to the solver as they do without adaptation. It is
+    what ``ctrl.c`` does with its copy of the problem data."""
+
+    name = "embedded"
+
+    def __init__(self, problem: NmpcProblem, params: NmpcParams) -> None:
+        self._inner = EmbeddedBackend(problem, params)
+        self._data = self._inner._c.params  # the ctypes enmpc_params_t the solver reads
+
+    def accept(self, outcome: SolveOutcome) -> None:
+        self._inner.accept(outcome)
+
+    def solve(self, start: WarmStart | None, p: Sequence[float]) -> SolveOutcome:
+        self._data.lambda_m, self._data.L_q = p[9], p[10]
+        return self._inner.solve(start, p[:9])
 
 
 class _OuterResult(ctypes.Structure):
@@ -188,6 +228,16 @@ class CBoard:
     @property
     def trips(self) -> tuple[Trip, ...]:
         return tuple(self._trips)
+
+    @property
+    def flux_estimate(self) -> tuple[float, float]:
+        """The C's flux estimator (λ_m in V·s, L_q in H; ``ctrl_flux_estimate``): with
+        ``[nmpc] adapt`` what it has learnt, else the model's values."""
+        out = (ctypes.c_double * 2)()
+        fn = self.lib.ctrl_flux_estimate
+        fn.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)]
+        fn(self.state, out)
+        return float(out[0]), float(out[1])
 
     def preroll_outer(self) -> PrerollOuter:
         self._outer.reset()

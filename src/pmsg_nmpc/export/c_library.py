@@ -35,6 +35,7 @@ from pmsg_nmpc.control.current_loop.controller import (
     GOVERN_VOLTAGE,
     dead_time_gains,
 )
+from pmsg_nmpc.control.flux_estimator import RELEARN, FluxEstimatorParams
 from pmsg_nmpc.control.load_observer import LoadObserver
 from pmsg_nmpc.control.nmpc.embedded import HEADER_NAME, SOURCE_NAME, solver_params, source_text
 from pmsg_nmpc.control.nmpc.formulation import NmpcParams, NmpcProblem, build_problem
@@ -77,7 +78,7 @@ _KNOWN_FIELDS = {
     NmpcParams: {
         "T_s", "N", "Q_diag", "R_diag", "slack_linear", "slack_quadratic", "backend",
         "warm_start", "time_budget", "max_iter", "tol", "ipopt_tol", "voltage_margin",
-        "learn_voltage", "current_lag",
+        "learn_voltage", "current_lag", "adapt",
         # The host-clock deadline: the exported solver has no host clock and is bounded
         # by the iteration cap (and ctrl.c's optional CTRL_NOW_US budget) instead.
         "deadline_share",
@@ -169,6 +170,7 @@ def _template_values(scenario: Scenario, problem: NmpcProblem) -> dict:
         "DELAY": str(cl.delay),
         "LOAD_MEASURED": str(int(scenario.load_measured)),
         "LEARN_VOLTAGE": str(int(nmpc.learn_voltage)),
+        "ADAPT": str(int(nmpc.adapt)),
         "N": str(nmpc.N),
         "NW": str(problem.n_w),
         "NG": str(problem.n_g),
@@ -251,6 +253,7 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
         _scalar("double", "CTRL_VS_MIN", KAPPA_RANGE[0], "-, kappa's range"),
         _scalar("double", "CTRL_VS_MAX", KAPPA_RANGE[1], "-"),
         "",
+        *(_estimator_params(scenario) if nmpc.adapt else []),
         "/* NMPC: solver settings, the NLP's bounds and layout (formulation.build_problem). */",
         _scalar("double", "CTRL_NMPC_TOL", nmpc.tol, "primal and dual infeasibility"),
         _scalar("int", "CTRL_NMPC_MAX_ITER", nmpc.max_iter, "SQP iterations"),
@@ -294,6 +297,31 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _estimator_params(scenario: Scenario) -> list[str]:
+    """The flux estimator's tuning as ctrl_real constants (with ``[nmpc] adapt``): the
+    numbers ``FluxEstimator`` computes with (its filters' steps, thresholds and bounds),
+    each the same double."""
+    m, T_s, est = scenario.machine, scenario.current_loop.T_s, FluxEstimatorParams()
+    a = T_s / (est.time_constant_s + T_s)
+    k = est.bound
+    return [
+        "/* The flux estimator (FluxEstimator, Adaptation), with CTRL_ADAPT. */",
+        _scalar("ctrl_real", "CTRL_EST_A", a, "-, slow filters' step per fast sample"),
+        _scalar("ctrl_real", "CTRL_EST_B", min(4.0 * a, 1.0), "-, fast filters' step"),
+        _scalar("ctrl_real", "CTRL_EST_STEADY_A", est.steady_A, "A, steady currents"),
+        _scalar("ctrl_real", "CTRL_EST_OMEGA_MIN", est.omega_min, "rad/s, excited above"),
+        _scalar("ctrl_real", "CTRL_EST_I_Q_MIN", est.i_q_min, "A, L_q learnt above"),
+        _scalar("ctrl_real", "CTRL_EST_R_S", m.r_s, "Ohm, the model's"),
+        _scalar("ctrl_real", "CTRL_EST_L_D", m.L_d, "H, the model's"),
+        _scalar("ctrl_real", "CTRL_EST_LAMBDA_M_LO", (1.0 - k) * m.lambda_m, "V s, bounds"),
+        _scalar("ctrl_real", "CTRL_EST_LAMBDA_M_HI", (1.0 + k) * m.lambda_m, "V s"),
+        _scalar("ctrl_real", "CTRL_EST_L_Q_LO", (1.0 - k) * m.L_q, "H"),
+        _scalar("ctrl_real", "CTRL_EST_L_Q_HI", (1.0 + k) * m.L_q, "H"),
+        _scalar("ctrl_real", "CTRL_RELEARN", RELEARN, "-, the users' renewal threshold"),
+        "",
+    ]
 
 
 def _solver_params(name: str, values: dict[str, float]) -> str:

@@ -13,6 +13,7 @@ import numpy as np
 from pmsg_nmpc.control.board import Board, DriveController, StartState
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
 from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
+from pmsg_nmpc.control.current_loop.controller import dead_time_gains
 from pmsg_nmpc.control.flux_estimator import Adaptation
 from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
 from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_power
@@ -75,9 +76,9 @@ def make_plant(scenario: Scenario) -> Plant:
             scenario.plant_saturation,
             f_sw=1.0 / scenario.current_loop.T_s,
             dead_time=scenario.dead_time,
-        )
             device_drop=scenario.device_drop,
             device_resistance=scenario.device_resistance,
+        )
     if scenario.model == "switching":
         from pmsg_nmpc.plant.switching import SwitchingPlant
 
@@ -86,9 +87,9 @@ def make_plant(scenario: Scenario) -> Plant:
             scenario.plant_bus,
             f_sw=1.0 / scenario.current_loop.T_s,
             dead_time=scenario.dead_time,
-        )
             device_drop=scenario.device_drop,
             device_resistance=scenario.device_resistance,
+        )
     if scenario.plant_saturation is not None:
         from pmsg_nmpc.plant.saturation import SaturatedAveragedPlant
 
@@ -192,11 +193,13 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     if nlp and scenario.nmpc.learn_voltage:
         voltage_scale = VoltageScale(machine, T_s)
     outer = make_outer_loop(scenario, controller, voltage_scale)
+    # the estimator takes the dead time's error off the duty as the current loop models it
+    dead_time = dead_time_gains(scenario.current_loop)
     if nlp and scenario.nmpc.adapt:
-        adaptation = Adaptation(machine, T_s)
+        adaptation = Adaptation(machine, T_s, dead_time=dead_time)
         cast("Nmpc", outer).use_estimates(adaptation)  # an NLP controller is an Nmpc
     elif not nlp and scenario.pi.adapt:  # [pi] adapt: the baselines allocate with it
-        adaptation = Adaptation(machine, T_s)
+        adaptation = Adaptation(machine, T_s, dead_time=dead_time)
         cast("PiBaseline", outer).use_estimates(adaptation)  # the others are PiBaselines
     current_loop = make_current_loop(scenario)
     if adaptation is not None:  # the current loop decouples with the learnt machine too

@@ -348,11 +348,12 @@ class Scenario:
                 'model = "switching"'
             )
         adapt = "[nmpc] adapt" if self.nmpc.adapt else "[pi] adapt" if self.pi.adapt else ""
-        if adapt and (self.dead_time or self.current_loop.dead_time_comp_s):
+        if adapt and self.dead_time and not self.current_loop.dead_time_comp_s:
             raise ParameterError(
-                f"{adapt} = true: the flux estimator takes the applied duty as the "
-                "machine's voltage, which a dead time (or its compensation) moves by up to "
-                "t_d/T_s of v_dc; adaptation with a dead time is not built (docs/saturation.md)"
+                f"{adapt} = true with dead_time_s = {self.dead_time:g}: the flux estimator "
+                "takes the dead time's error off the applied duty as the current loop's "
+                "compensation models it, and there is none; set [current_loop] "
+                "dead_time_comp_s (docs/saturation.md)"
             )
         top = max(n for _, n in self.speed.points)
         if top > self.machine.n_max_rpm:

@@ -41,6 +41,7 @@ typedef CTRL_FLOAT ctrl_real;
 #define CTRL_DELAY @DELAY@                /* samples between a measurement and its duty */
 #define CTRL_LEARN_VOLTAGE @LEARN_VOLTAGE@        /* 1: the NMPC plans on the learnt ellipse */
 #define CTRL_LOAD_MEASURED @LOAD_MEASURED@        /* 0: the NMPC uses the load observer's i_L */
+#define CTRL_ADAPT @ADAPT@                /* 1: the flux estimator learns lambda_m and L_q */
 
 /* Sizes of the NMPC's NLP. */
 #define CTRL_NMPC_N @N@
@@ -162,6 +163,17 @@ typedef struct {
   /* learnt voltage requirement (VoltageScale, used when CTRL_LEARN_VOLTAGE is 1) */
   double vs_kappa;           /* -: |v applied| / |v model(i)|, low-pass filtered */
   ctrl_real vs_d_before[2];  /* -: duty applied over the interval that ended now */
+#if CTRL_ADAPT
+  /* flux estimator (FluxEstimator, Adaptation; [nmpc] adapt) and what uses its estimates */
+  ctrl_real est_f[5];      /* V, V, A, A, rad/s: filtered v_d - r_s i_d, v_q - r_s i_q, i_d,
+                            * i_q, omega (the slow filters) */
+  ctrl_real est_fast[2];   /* A: i_d, i_q through the fast filters */
+  int est_started;         /* 0: the next sample starts the filters */
+  ctrl_real est_lambda_m, est_L_q;  /* V s, H: the estimates */
+  ctrl_real cl_lambda_m, cl_L_q;    /* V s, H: the machine of the current loop's model */
+  ctrl_real nmpc_lambda_m, nmpc_L_q; /* V s, H: the machine the NMPC predicts with ... */
+  enmpc_params_t nmpc_prm;           /* ... and the solver's data holding it */
+#endif
   /* protection */
   int gates_on;
   int uv_armed;
@@ -205,6 +217,8 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
 const ctrl_outer_result_t* ctrl_outer_result(const ctrl_state_t* s);
 long ctrl_fallback_count(const ctrl_state_t* s); /* NMPC steps not solved since reset */
 int ctrl_trip_cause(const ctrl_state_t* s);      /* CTRL_TRIP_* of the trip, if any */
+/* The flux estimator's (lambda_m in V s, L_q in H) with CTRL_ADAPT; else the model's. */
+void ctrl_flux_estimate(const ctrl_state_t* s, double lambda_m_l_q[2]);
 double ctrl_trip_value(const ctrl_state_t* s);   /* A, V, rad/s or rad: the value that tripped */
 
 /* Park and inverse Park (amplitude-invariant, zero sequence dropped). */

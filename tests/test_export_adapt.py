@@ -1,0 +1,212 @@
+"""``[nmpc] adapt`` in the exported C: the flux estimator of ``control/flux_estimator.py``
+in ``ctrl.c``, fed every sample as the Python board feeds it, its estimates in the NMPC's
+problem data (λ_m, L_q: the adaptive NLP's two parameters) and in the current loop's
+per-speed model. The C board is the Python board (``export.board.reference_board``, whose
+NMPC then runs the same solver with the learnt λ_m and L_q in its data) on a plant that
+is not the model, on the switching model with a dead time, and through the shipped
+warm-up; the export compiles strictly for every target the other C does.
+
+And adaptation with a dead time (Python): the estimator takes the dead time's average
+error off the duty, so the learnt flux stays within 2 % of the plant's with a 3 µs dead
+time on the switching model.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pmsg_nmpc.control.nmpc.formulation import TUNED
+from pmsg_nmpc.errors import ParameterError
+from pmsg_nmpc.export.board import CBoard, reference_board
+from pmsg_nmpc.export.c_library import STRICT_FLAGS, compile_shared, export_c
+from pmsg_nmpc.plant.temperature import magnet_flux
+from pmsg_nmpc.sim.build import current_loop_lag, make_board, run_with
+from pmsg_nmpc.sim.scenario import Scenario, load_scenario
+
+CC = shutil.which("cc") or shutil.which("gcc")
+pytestmark = pytest.mark.skipif(CC is None, reason="needs a C compiler (cc or gcc)")
+# A hot, saturated machine: the plant's λ_m and L_q each 15 % off the controller's model.
+MISMATCH = (("lambda_m", "-15%"), ("L_q", "+15%"))
+
+
+def adaptive_case2(model: str = "averaged", dead_time: float = 0.0) -> Scenario:
+    """case 2 with ``[nmpc] adapt`` on the mismatched plant; with a dead time, the current
+    loop compensating it (which the estimator then takes off the duty)."""
+    sc = load_scenario("case2").with_options(model=model)
+    sc = replace(sc, nmpc=replace(sc.nmpc, adapt=True), plant_machine_changes=MISMATCH)
+    if dead_time:
+        loop = replace(sc.current_loop, dead_time_comp_s=dead_time)
+        sc = replace(sc, dead_time=dead_time, current_loop=loop)
+    return sc
+
+
+def exportable_warm_up() -> Scenario:
+    """``faults/warm_up`` as the C has it: the NMPC with the tuned preset's weights and
+    ``current_lag`` (the export's NMPC is ``nmpc``), its inputs weighed about 0 instead of
+    the static optimum (``input_reference``, which the C does not have)."""
+    sc = load_scenario("faults/warm_up")
+    weights = {k: v for k, v in TUNED.items() if k != "input_reference"}
+    nmpc = replace(sc.nmpc, current_lag=current_loop_lag(sc), **weights)
+    return replace(sc, controller="nmpc", nmpc=nmpc)
+
+
+@pytest.fixture(scope="module")
+def libraries(tmp_path_factory):
+    """scenario's controller → its double library (-O0, which computes what -O2 does on
+    x86-64: no FMA contraction under -std=c99)."""
+    built: dict = {}
+
+    def get(sc: Scenario) -> Path:
+        key = (sc.machine, sc.bus, sc.nmpc, sc.current_loop, sc.protection, sc.load_measured)
+        if key not in built:
+            d = tmp_path_factory.mktemp("adapt")
+            export_c(sc, d, example=False)
+            built[key] = compile_shared(d, d / "libctrl.so", extra=("-O0",))
+        return built[key]
+
+    return get
+
+
+def assert_c_is_python(sc: Scenario, library: Path) -> tuple:
+    """The same run with both boards: duties to 1e-9 at every sample (the tolerance of
+    tests/test_export_c.py: the same operations in double, the matrix exponential and a
+    few sums in another order; measured ≤ 3e-14), the same SQP iterations and what was
+    applied at every NMPC step, no fallback, and the same estimate at the end (1e-9
+    relative)."""
+    python_board, c_board = reference_board(sc), CBoard(library, sc)
+    py, c = run_with(sc, python_board), run_with(sc, c_board)
+    assert py.data.shape == c.data.shape and len(py.data) > 0
+    for col in ("d_d", "d_q"):
+        assert float(np.max(np.abs(py[col] - c[col]))) <= 1e-9, col
+    assert [s.iterations for s in py.outer_stats] == [s.iterations for s in c.outer_stats]
+    assert [s.applied for s in py.outer_stats] == [s.applied for s in c.outer_stats]
+    assert not any(s.fallback for s in c.outer_stats)
+    assert python_board._adaptation is not None
+    learnt = python_board._adaptation.estimate
+    assert c_board.flux_estimate == pytest.approx(learnt, rel=1e-9)
+    return py, c, learnt
+
+
+@pytest.mark.parametrize("model", ["averaged", "switching"])
+def test_adaptive_c_board_is_the_python_board_on_a_mismatched_plant(libraries, model) -> None:
+    """case 2, the plant's λ_m −15 % and L_q +15 %: the C learns what Python learns (the
+    plant's values to 0.1 %) and applies the same duties; without adaptation the duties
+    are others (by more than 0.05: the estimates reach the NMPC and the current loop)."""
+    sc = adaptive_case2(model)
+    py, _, learnt = assert_c_is_python(sc, libraries(sc))
+    plant = sc.plant_machine
+    assert learnt == pytest.approx((plant.lambda_m, plant.L_q), rel=1e-3)
+    fixed = replace(sc, nmpc=replace(sc.nmpc, adapt=False))
+    other = run_with(fixed, CBoard(libraries(fixed), fixed))
+    assert float(np.max(np.abs(other["d_q"] - py["d_q"]))) > 0.05
+
+
+def test_adaptive_c_board_through_the_warm_up(libraries) -> None:
+    """``faults/warm_up`` (magnets and winding 20 → 120 °C over 0.4 s, four load steps),
+    exported: the C follows the drifting machine as Python does; the learnt λ_m at the end
+    is within 2 % of the plant's at the run's end (120 °C; measured −0.07 %: the 2 ms
+    filter lags the drift by about 0.5 K)."""
+    sc = exportable_warm_up()
+    _, _, learnt = assert_c_is_python(sc, libraries(sc))
+    temperature = sc.plant_temperature
+    assert temperature is not None
+    hot = magnet_flux(sc.machine.lambda_m, 120.0, temperature.alpha_Br_per_K)
+    assert learnt[0] == pytest.approx(hot, rel=0.02)
+    assert learnt[0] < 0.95 * sc.machine.lambda_m  # it has learnt the drift
+
+
+def test_adaptive_c_board_with_a_dead_time(libraries) -> None:
+    """The switching model with a 3 µs dead time, compensated: the C's estimator takes the
+    same average error off the duty as Python's (current_law_dead_time_duty)."""
+    sc = adaptive_case2("switching", dead_time=3e-6)
+    assert_c_is_python(sc, libraries(sc))
+
+
+def test_float_build_of_the_adaptive_export_stays_close_to_double(libraries, tmp_path) -> None:
+    """-DCTRL_FLOAT=float (the estimator in float too): the bus within 0.5 V and the
+    currents within 0.5 A of the double build at every sample (the float tolerance of
+    tests/test_export_c.py), and the same estimate to 1e-4 relative (float's filters)."""
+    sc = adaptive_case2()
+    d = libraries(sc).parent
+    single = CBoard(compile_shared(d, tmp_path / "libf.so", precision="float"), sc)
+    double = CBoard(libraries(sc), sc)
+    a, b = run_with(sc, double), run_with(sc, single)
+    assert float(np.max(np.abs(a["v_dc"] - b["v_dc"]))) < 0.5
+    for col in ("i_d", "i_q"):
+        assert float(np.max(np.abs(a[col] - b[col]))) < 0.5
+    assert single.flux_estimate == pytest.approx(double.flux_estimate, rel=1e-4)
+
+
+def compilers() -> list[tuple[str, list[str]]]:
+    """The strict builds every exported file passes: host double and float, -m32, and the
+    two Cortex-M targets with newlib (docs/deployment.md)."""
+    m7 = ["-mcpu=cortex-m7", "-mthumb", "-mfpu=fpv5-d16", "-mfloat-abi=hard"]
+    m4f = ["-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
+    return [
+        (CC or "cc", []),
+        (CC or "cc", ["-DCTRL_FLOAT=float"]),
+        (CC or "cc", ["-m32"]),
+        ("arm-none-eabi-gcc", m7),
+        ("arm-none-eabi-gcc", m7 + ["-DCTRL_FLOAT=float"]),
+        ("arm-none-eabi-gcc", m4f + ["-DCTRL_FLOAT=float"]),
+    ]
+
+
+@pytest.mark.parametrize(("cc", "flags"), compilers(), ids=lambda x: " ".join(x) or "host")
+def test_the_adaptive_export_compiles_strictly_for_every_target(libraries, cc, flags) -> None:
+    sc = adaptive_case2()
+    d = libraries(sc).parent
+    text = (d / "ctrl_params.h").read_text()
+    assert "CTRL_EST_A" in text and "#define CTRL_ADAPT 1" in (d / "ctrl.h").read_text()
+    command = [cc, *STRICT_FLAGS, "-O2", *flags, "-c", str(d / "ctrl.c"), "-o", "/dev/null"]
+    proc = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_export_fmu_takes_adaptation(tmp_path) -> None:
+    from pmsg_nmpc.export.fmu import export_fmu
+
+    path = export_fmu(adaptive_case2(), tmp_path / "adapt.fmu")
+    assert path.is_file() and path.stat().st_size > 0
+
+
+# --- adaptation with a dead time (the Python board) ---
+
+
+def learnt_flux_error(sc: Scenario) -> tuple[float, float]:
+    """The board's filtered flux estimate ψ at the run's end against the plant's ψ at the
+    estimator's filtered currents (relative, d and q)."""
+    board = make_board(sc)
+    run_with(sc, board)
+    assert board._adaptation is not None
+    est = board._adaptation.estimator
+    assert est._filtered is not None and est.psi is not None
+    i_d, i_q = est._filtered[2], est._filtered[3]
+    m = sc.plant_machine
+    true = (m.L_d * i_d + m.lambda_m, m.L_q * i_q)
+    return est.psi[0] / true[0] - 1.0, est.psi[1] / true[1] - 1.0
+
+
+def test_the_learnt_flux_stays_within_2_percent_with_a_3us_dead_time() -> None:
+    """Case 2 on the switching model with a 3 µs dead time (compensated by the current
+    loop) and the mismatched plant: the learnt ψ_d and ψ_q within 2 % of the plant's
+    (measured +0.9 % and −1.6 %; the target of docs/saturation.md). Without the
+    correction the duty's voltage holds the dead time's 43 V and ψ_d comes out half the
+    plant's (measured −51 %)."""
+    sc = adaptive_case2("switching", dead_time=3e-6)
+    error = learnt_flux_error(sc)
+    assert max(abs(e) for e in error) < 0.02, error
+
+
+def test_adaptation_with_an_uncompensated_dead_time_is_refused() -> None:
+    sc = load_scenario("case2").with_options(model="switching")
+    with pytest.raises(ParameterError, match="dead_time_comp_s"):
+        replace(sc, dead_time=3e-6, nmpc=replace(sc.nmpc, adapt=True))
+    loop = replace(sc.current_loop, dead_time_comp_s=3e-6)
+    replace(sc, dead_time=3e-6, current_loop=loop, nmpc=replace(sc.nmpc, adapt=True))  # fine
