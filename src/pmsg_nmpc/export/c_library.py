@@ -14,7 +14,10 @@ simulator in place of the Python board (whose NMPC then uses the ``embedded`` ba
 What the C controller does not have is refused with the reason (``ExportError``): an
 outer controller other than the NMPC. Where it differs from
 the Python controller (docs/deployment.md): the NMPC's cold start and its last fallback,
-which in Python use the static optimum (a nonlinear solve with scipy).
+which in Python use the static optimum (a nonlinear solve with scipy); with
+``[nmpc] adapt`` the C has the flux estimator (``ctrl_params.h``'s ``CTRL_EST_*``) and
+its estimates in the NMPC's problem data and the current loop's model, but not the
+learnt machine's static optimum.
 """
 
 from __future__ import annotations
