@@ -73,7 +73,7 @@ def make_plant(scenario: Scenario) -> Plant:
         return SaturatedSwitchingPlant(
             scenario.plant_machine,
             scenario.plant_bus,
-            scenario.plant_saturation,
+            scenario.plant_magnetics,  # [plant.saturation] at the magnets' temperature
             f_sw=1.0 / scenario.current_loop.T_s,
             dead_time=scenario.dead_time,
             device_drop=scenario.device_drop,
@@ -94,7 +94,7 @@ def make_plant(scenario: Scenario) -> Plant:
         from pmsg_nmpc.plant.saturation import SaturatedAveragedPlant
 
         return SaturatedAveragedPlant(
-            scenario.plant_machine, scenario.plant_bus, scenario.plant_saturation
+            scenario.plant_machine, scenario.plant_bus, scenario.plant_magnetics
         )
     plant = AveragedPlant(scenario.plant_machine, scenario.plant_bus)
     temperature = scenario.plant_temperature

@@ -69,7 +69,7 @@ from pmsg_nmpc.plant.loads import (
 )
 from pmsg_nmpc.plant.saturation import SaturationParams
 from pmsg_nmpc.plant.sensors import CHANNELS, ChannelParams, SensorParams
-from pmsg_nmpc.plant.temperature import TemperatureParams, machine_at
+from pmsg_nmpc.plant.temperature import TemperatureParams, machine_at, magnet_flux
 from pmsg_nmpc.sim.loop import V_CEILING_FRACTION
 from pmsg_nmpc.sim.requirements import Requirements
 
@@ -269,15 +269,32 @@ class Scenario:
             machine = machine_at(machine, self.plant_temperature)
         return machine
 
+    @property
+    def plant_magnetics(self) -> SaturationParams | None:
+        """The saturated plant's magnetics: ``plant_saturation`` (its data at 20 °C) with
+        the no-load flux ψ_f at the magnets' temperature of ``[plant.temperature]`` (the
+        remanence law λ_m follows on the linear plant); None without saturation."""
+        sat, temperature = self.plant_saturation, self.plant_temperature
+        if sat is None or temperature is None:
+            return sat
+        assert isinstance(temperature.magnet_C, float | int)  # a profile is refused
+        psi_f = magnet_flux(sat.psi_f, temperature.magnet_C, temperature.alpha_Br_per_K)
+        return replace(sat, psi_f=psi_f)
+
     def _check_saturation(self) -> None:
         """[plant.saturation] is the plant's magnetics: not with what would change the
-        same quantities another way."""
+        same quantities another way; constant temperatures move its ψ_f and r_s."""
         magnetic = sorted({k for k, _ in self.plant_machine_changes} & {"L_d", "L_q", "lambda_m"})
-        if magnetic or self.plant_temperature is not None:
-            what = ", ".join(f"[plant.machine] {k}" for k in magnetic) or "[plant.temperature]"
+        if magnetic:
+            what = ", ".join(f"[plant.machine] {k}" for k in magnetic)
             raise ParameterError(
                 f"[plant.saturation] with {what}: the saturation model's parameters are the "
                 "plant's magnetics; set them there (docs/saturation.md)"
+            )
+        if self.plant_temperature is not None and self.plant_temperature.is_profile:
+            raise ParameterError(
+                "[plant.saturation] with a [plant.temperature] profile: the saturated plant "
+                "takes constant temperatures (docs/saturation.md)"
             )
 
     @property
