@@ -6,11 +6,12 @@
  *   min 1/2 dz' H dz + g' dz   s.t.  A dz <= -c
  * with H = 2 J'J + 2 R + 2 rho2 I (Gauss-Newton on the squared cost terms) plus the
  * constraints' convex curvature times their multipliers (circle, the ellipse's input
- * part, the bus rows), and solves it by a dual active-set method on the Cholesky factor
- * L of H (Goldfarb-Idnani in the form of a primal active set on the dual, as DAQP):
- * the Gram matrix of L^-1 a_i over the working set is factored incrementally. Full
- * steps, no line search. Converged when the largest row violation is within tol_pr and
- * the gradient of the Lagrangian within tol_du. */
+ * part, the bus rows), and solves it by a dual active-set method on H^-1 (formed from
+ * the Cholesky factor of H whenever H is new, and kept with it; Goldfarb-Idnani in the
+ * form of a primal active set on the dual, as DAQP): the Gram matrix a_i' H^-1 a_j over
+ * the working set is factored incrementally. Full steps, no line search. Converged when
+ * the largest row violation is within tol_pr and the gradient of the Lagrangian within
+ * tol_du. */
 #include "embedded_nmpc.h"
 
 #include <math.h>
@@ -65,19 +66,33 @@ static enmpc_real row_dot(const enmpc_work_t* w, int i, const enmpc_real* x) {
   return acc;
 }
 
-/* m_i m_j (L^-1 a_i is zero before lo_i and has at most the slack entry of a_i). */
-static enmpc_real m_dot(const enmpc_work_t* w, int i, int j) {
-  const int lo = w->lo[i] > w->lo[j] ? w->lo[i] : w->lo[j], s = w->si[i];
-  enmpc_real acc = lo < NU_ ? dot(w->m[i] + lo, w->m[j] + lo, NU_ - lo) : ER(0.0);
-  if (s >= 0 && s == w->si[j]) acc += w->m[i][s] * w->m[j][s];
+/* The Gram entry a_i' H^-1 a_j, as a_i' pa_j over the input entries of the row with
+ * fewer of them (pa_j = H^-1 a_j), plus the slack entry. H^-1 is block diagonal (inputs,
+ * slacks), so a slack entry meets only the same slack; a slack bound has no input entries,
+ * so its pa's (zero, not written) are never read. */
+static inline enmpc_real gram_entry(const enmpc_work_t* w, int i, int j) {
+  const int lo_i = w->lo[i], n_i = w->hi[i] - lo_i, lo_j = w->lo[j], n_j = w->hi[j] - lo_j;
+  const int s = w->si[i];
+  enmpc_real acc;
+  if (n_j < n_i) {
+    acc = dot(w->a[j] + lo_j, w->pa[i] + lo_j, n_j);
+    if (s >= 0 && s == w->si[j]) acc += w->a[j][s] * w->pa[i][s];
+  } else {
+    acc = dot(w->a[i] + lo_i, w->pa[j] + lo_i, n_i);
+    if (s >= 0 && s == w->si[j]) acc += w->a[i][s] * w->pa[j][s];
+  }
   return acc;
 }
 
 /* The rows' structure: circle k on u_k, ellipse k on u_0..u_k, bus k on u_0..u_k-1 and
- * s_k, s_k >= 0 on s_k. */
+ * s_k, s_k >= 0 on s_k. The ellipse's and the bus row's entries before u_k are a multiple
+ * of the sensitivity row sv_k (their stage's bus voltage): sens = k. */
 static void structure(enmpc_work_t* w) {
   int k;
+  for (k = 0; k < NC_; ++k) w->sens[k] = -1;
   for (k = 0; k < N_; ++k) {
+    if (k) w->sens[N_ + k] = k;
+    w->sens[2 * N_ + k] = k + 1;
     w->lo[k] = 2 * k;
     w->hi[k] = 2 * k + 2;
     w->si[k] = -1;
@@ -311,7 +326,7 @@ static enmpc_real linearize(const enmpc_params_t* q, const enmpc_real* p, enmpc_
   enmpc_real f;
   int i, j, k;
   for (i = 0; i < NZ_; ++i) w->grad[i] = ER(0.0);
-  for (j = 0; j < NU_; ++j) w->sv[0][j] = w->se[0][j] = ER(0.0);
+  /* sv_0 = se_0 = 0 is not stored: its readers' loops over j < 2k are empty at k = 0 */
   w->v[0] = p[0];
   w->e[0] = p[1];
   f = q->q_v * (p[0] - v_ref) * (p[0] - v_ref) + q->q_e * p[1] * p[1];
@@ -336,15 +351,21 @@ static enmpc_real linearize(const enmpc_params_t* q, const enmpc_real* p, enmpc_
     w->v[k + 1] = v + q->T_s * (pw / v - v / q->R_bus - i_load) / q->C - drop;
     w->e[k + 1] = w->e[k] + q->T_s * (v_ref - v);
     gv = ER(1.0) + q->T_s * (-pw / (v * v) - ER(1.0) / q->R_bus) / q->C + drop / v;
+    w->scale[N_ + k] = -es * ER(2.0) * mg * v; /* the ellipse row's entries on sv_k */
     for (j = 0; j < 2 * k; ++j) {
       w->sv[k + 1][j] = gv * w->sv[k][j];
       w->se[k + 1][j] = w->se[k][j] - q->T_s * w->sv[k][j];
+      w->a[N_ + k][j] = w->scale[N_ + k] * w->sv[k][j];
     }
-    w->sv[k + 1][2 * k] = (q->T_s * dpa - dea) / cv;
-    w->sv[k + 1][2 * k + 1] = (q->T_s * dpb - deb) / cv;
+    w->sv[k + 1][2 * k] = w->dsv[k][2] = (q->T_s * dpa - dea) / cv;
+    w->sv[k + 1][2 * k + 1] = w->dsv[k][3] = (q->T_s * dpb - deb) / cv;
     w->se[k + 1][2 * k] = w->se[k + 1][2 * k + 1] = ER(0.0);
     /* entries 2k + 2 and on of sv[k + 1], se[k + 1] are never read */
+    w->gv[k] = gv;
+    w->dsv[k][0] = w->dsv[k][1] = ER(0.0);
     if (k) {
+      w->dsv[k][0] = -(deua / cv);
+      w->dsv[k][1] = -(deub / cv);
       w->sv[k + 1][2 * k - 2] -= deua / cv;
       w->sv[k + 1][2 * k - 1] -= deub / cv;
     }
@@ -377,18 +398,26 @@ static enmpc_real linearize(const enmpc_params_t* q, const enmpc_real* p, enmpc_
     w->c[N_ + k] = es * (kw2 * (sq_lq * i_q * i_q + flux_d * flux_d) - mg * v * v);
     w->a[N_ + k][2 * k] = es * ER(2.0) * kw2 * q->L_d * flux_d;
     w->a[N_ + k][2 * k + 1] = es * ER(2.0) * kw2 * sq_lq * i_q;
-    for (j = 0; j < 2 * k; ++j) w->a[N_ + k][j] = -es * ER(2.0) * mg * v * w->sv[k][j];
   }
   for (k = 1; k <= N_; ++k) {
     const int is = NU_ + k - 1, rb = 2 * N_ + k - 1, rs = 3 * N_ + k - 1;
-    const enmpc_real s = w->z[is], dv = w->v[k] - q->v_centre;
-    add_square(w, q->q_v, w->v[k] - v_ref, w->sv[k], 2 * k, &f);
-    add_square(w, q->q_e, w->e[k], w->se[k], 2 * k, &f);
+    const enmpc_real s = w->z[is], dv = w->v[k] - q->v_centre, rv = w->v[k] - v_ref;
+    const enmpc_real re = w->e[k], two_v = ER(2.0) * q->q_v * rv, two_e = ER(2.0) * q->q_e * re;
+    const enmpc_real *sv = w->sv[k], *se = w->se[k];
+    /* the squared terms q_v (v_k - v*)^2 and q_e e_k^2 (add_square's), and the bus row's
+     * entries on sv_k, in one pass */
+    w->scale[rb] = dv / q->v_half;
+    f += q->q_v * rv * rv;
+    f += q->q_e * re * re;
+    for (j = 0; j < 2 * k; ++j) {
+      w->grad[j] += two_v * sv[j];
+      w->grad[j] += two_e * se[j];
+      w->a[rb][j] = w->scale[rb] * sv[j];
+    }
     f += q->rho1 * s + q->rho2 * s * s;
     w->grad[is] += q->rho1 + ER(2.0) * q->rho2 * s;
     /* the bus bounds, one soft row: ((v - c)^2 - h^2) / (2 h) <= s */
     w->c[rb] = (dv * dv - q->v_half * q->v_half) / (ER(2.0) * q->v_half) - s;
-    for (j = 0; j < 2 * k; ++j) w->a[rb][j] = dv / q->v_half * w->sv[k][j];
     w->a[rb][is] = ER(-1.0);
     w->c[rs] = -s;
     w->a[rs][is] = ER(-1.0);
@@ -498,7 +527,7 @@ static void kkt(enmpc_work_t* w, enmpc_real* pr, enmpc_real* du) {
 
 /* ---- the QP: min 1/2 d' H d + g' d  s.t. a_i d <= -c_i ---- */
 
-/* |a_i|, computed once per QP where a row is violated or starts in the working set. */
+/* |a_i|, computed once per QP where a row is violated (to scale its violation). */
 static enmpc_real row_norm(enmpc_work_t* w, int i) {
   if (w->norm[i] < ER(0.0)) w->norm[i] = ENMPC_SQRT(row_dot(w, i, w->a[i]));
   return w->norm[i];
@@ -532,98 +561,188 @@ static int cholesky(enmpc_work_t* w) {
   return 1;
 }
 
-/* L x = b for b zero outside [lo, hi) and s (one slack entry or none; entries of b
- * outside are not read). Only x's entries [lo, NU) and s are written: x is zero
- * elsewhere, and its readers (m_dot, primal) read only those. */
-static void forward(const enmpc_work_t* w, const enmpc_real* b, int lo, int hi, int s,
-                    enmpc_real* x) {
-  int i, l;
-  for (i = lo; i + 3 < NU_; i += 4) { /* four rows per pass: each x[l] loaded once */
-    const enmpc_real *r0 = w->h[i], *r1 = w->h[i + 1], *r2 = w->h[i + 2], *r3 = w->h[i + 3];
-    enmpc_real acc0 = i < hi ? b[i] : ER(0.0), acc1 = i + 1 < hi ? b[i + 1] : ER(0.0);
-    enmpc_real acc2 = i + 2 < hi ? b[i + 2] : ER(0.0), acc3 = i + 3 < hi ? b[i + 3] : ER(0.0);
-    for (l = lo; l < i; ++l) { /* each sum in the order of one row at a time: the same bits */
-      const enmpc_real xl = x[l];
-      acc0 -= r0[l] * xl;
-      acc1 -= r1[l] * xl;
-      acc2 -= r2[l] * xl;
-      acc3 -= r3[l] * xl;
+/* H^-1 from the Cholesky factor L of H (in w->h), kept with it over the calls that
+ * keep the factor: the columns of L^-1 by forward substitution (column c in pa[c],
+ * scratch here, entries c and on), then H^-1 = L^-T L^-1 (both triangles). With it a
+ * row's H^-1 a_i costs its input entries times 2N, and its Gram entries its own input
+ * entries (gram_entry), instead of a dense L^-1 a_i and products of 2N. */
+static void invert(enmpc_work_t* w) {
+  enmpc_real* inv_diag = w->pa[NU_];
+  int c, r, l;
+  for (r = 0; r < NU_; ++r) inv_diag[r] = ER(1.0) / w->h[r][r];
+  for (c = 0; c < NU_; ++c) { /* L x = e_c, x zero before c; four rows of L per pass */
+    enmpc_real* x = w->pa[c];
+    x[c] = inv_diag[c];
+    for (r = c + 1; r + 3 < NU_; r += 4) {
+      const enmpc_real *r0 = w->h[r], *r1 = w->h[r + 1], *r2 = w->h[r + 2], *r3 = w->h[r + 3];
+      enmpc_real acc0 = ER(0.0), acc1 = ER(0.0), acc2 = ER(0.0), acc3 = ER(0.0);
+      for (l = c; l < r; ++l) {
+        const enmpc_real xl = x[l];
+        acc0 -= r0[l] * xl;
+        acc1 -= r1[l] * xl;
+        acc2 -= r2[l] * xl;
+        acc3 -= r3[l] * xl;
+      }
+      x[r] = acc0 * inv_diag[r];
+      acc1 -= r1[r] * x[r];
+      x[r + 1] = acc1 * inv_diag[r + 1];
+      acc2 -= r2[r] * x[r] + r2[r + 1] * x[r + 1];
+      x[r + 2] = acc2 * inv_diag[r + 2];
+      acc3 -= r3[r] * x[r] + r3[r + 1] * x[r + 1] + r3[r + 2] * x[r + 2];
+      x[r + 3] = acc3 * inv_diag[r + 3];
     }
-    x[i] = acc0 / r0[i];
-    acc1 -= r1[i] * x[i];
-    x[i + 1] = acc1 / r1[i + 1];
-    acc2 -= r2[i] * x[i];
-    acc2 -= r2[i + 1] * x[i + 1];
-    x[i + 2] = acc2 / r2[i + 2];
-    acc3 -= r3[i] * x[i];
-    acc3 -= r3[i + 1] * x[i + 1];
-    acc3 -= r3[i + 2] * x[i + 2];
-    x[i + 3] = acc3 / r3[i + 3];
+    for (; r < NU_; ++r) {
+      enmpc_real acc = ER(0.0);
+      for (l = c; l < r; ++l) acc -= w->h[r][l] * x[l];
+      x[r] = acc * inv_diag[r];
+    }
   }
-  for (; i < NU_; ++i) {
-    enmpc_real acc = i < hi ? b[i] : ER(0.0);
-    for (l = lo; l < i; ++l) acc -= w->h[i][l] * x[l];
-    x[i] = acc / w->h[i][i];
+  for (r = 0; r < NU_; ++r) { /* (L^-1)_lr (L^-1)_lc over l >= r, for c <= r, four c per pass */
+    const enmpc_real* xr = w->pa[r];
+    for (c = 0; c + 3 <= r; c += 4) {
+      const enmpc_real *x0 = w->pa[c], *x1 = w->pa[c + 1], *x2 = w->pa[c + 2], *x3 = w->pa[c + 3];
+      enmpc_real acc0 = ER(0.0), acc1 = ER(0.0), acc2 = ER(0.0), acc3 = ER(0.0);
+      for (l = r; l < NU_; ++l) {
+        const enmpc_real xl = xr[l];
+        acc0 += x0[l] * xl;
+        acc1 += x1[l] * xl;
+        acc2 += x2[l] * xl;
+        acc3 += x3[l] * xl;
+      }
+      w->hinv[r][c] = w->hinv[c][r] = acc0;
+      w->hinv[r][c + 1] = w->hinv[c + 1][r] = acc1;
+      w->hinv[r][c + 2] = w->hinv[c + 2][r] = acc2;
+      w->hinv[r][c + 3] = w->hinv[c + 3][r] = acc3;
+    }
+    for (; c <= r; ++c) {
+      const enmpc_real* xc = w->pa[c];
+      enmpc_real acc = ER(0.0);
+      for (l = r; l < NU_; ++l) acc += xc[l] * xr[l];
+      w->hinv[r][c] = w->hinv[c][r] = acc;
+    }
   }
-  if (s >= 0) x[s] = b[s] / w->h[s][s];
+  for (l = 0; l < N_; ++l) {
+    const enmpc_real d = w->h[NU_ + l][NU_ + l];
+    w->hinv_s[l] = ER(1.0) / (d * d);
+  }
 }
 
-static void backward(const enmpc_work_t* w, enmpc_real* x) { /* L' x = x, in place */
-  int i, l;
-  for (i = NU_; i < NZ_; ++i) x[i] /= w->h[i][i];
-  for (i = NU_ - 1; i >= 0; --i) {
-    enmpc_real acc = x[i];
-    for (l = i + 1; l < NU_; ++l) acc -= w->h[l][i] * x[l];
-    x[i] = acc / w->h[i][i];
+/* x = scale base + H^-1 e_c coef[c - c0] summed over the columns c in [c0, c1) (the
+ * rows of hinv, which is symmetric), over every input entry (the inputs' block of H^-1 is
+ * dense); no base: without its term. */
+static void combine(const enmpc_work_t* w, enmpc_real* x, const enmpc_real* base,
+                    enmpc_real scale, const enmpc_real* coef, int c0, int c1) {
+  int r, c;
+  if (c1 - c0 == 2) {
+    const enmpc_real a0 = coef[0], a1 = coef[1], *h0 = w->hinv[c0], *h1 = w->hinv[c0 + 1];
+    if (base)
+      for (r = 0; r < NU_; ++r) x[r] = scale * base[r] + a0 * h0[r] + a1 * h1[r];
+    else
+      for (r = 0; r < NU_; ++r) x[r] = a0 * h0[r] + a1 * h1[r];
+  } else if (c1 - c0 == 4 && base) {
+    const enmpc_real a0 = coef[0], a1 = coef[1], a2 = coef[2], a3 = coef[3];
+    const enmpc_real *h0 = w->hinv[c0], *h1 = w->hinv[c0 + 1], *h2 = w->hinv[c0 + 2],
+                     *h3 = w->hinv[c0 + 3];
+    for (r = 0; r < NU_; ++r)
+      x[r] = scale * base[r] + a0 * h0[r] + a1 * h1[r] + a2 * h2[r] + a3 * h3[r];
+  } else {
+    for (r = 0; r < NU_; ++r) {
+      enmpc_real acc = base ? scale * base[r] : ER(0.0);
+      for (c = c0; c < c1; ++c) acc += coef[c - c0] * w->hinv[c][r];
+      x[r] = acc;
+    }
   }
 }
 
-/* Row t of the working set's Cholesky factor from its Gram row; 0 if dependent. */
-static int factor_row(enmpc_work_t* w, int t) {
-  enmpc_real piv = w->gram[t][t];
-  int u, v, first = 0;
+/* H^-1 sv_j for j <= k, each from the one before (sv_j+1 = gv_j sv_j + dsv_j, dsv_j on four
+ * inputs): four rows of H^-1 per stage instead of 2j for each sensitivity row. */
+static void sensitivities(enmpc_work_t* w, int k) {
+  for (; w->n_hsv <= k; ++w->n_hsv) {
+    const int j = w->n_hsv;
+    if (j == 1)
+      combine(w, w->hsv[1], 0, ER(0.0), w->dsv[0] + 2, 0, 2);
+    else if (w->dsv[j - 1][0] == ER(0.0) && w->dsv[j - 1][1] == ER(0.0)) /* lag 0 */
+      combine(w, w->hsv[j], w->hsv[j - 1], w->gv[j - 1], w->dsv[j - 1] + 2, 2 * j - 2, 2 * j);
+    else
+      combine(w, w->hsv[j], w->hsv[j - 1], w->gv[j - 1], w->dsv[j - 1], 2 * j - 4, 2 * j);
+  }
+}
+
+/* pa_i = H^-1 a_i: every input entry (the inputs' block of H^-1 is dense) and the slack
+ * entry. A row on sv_k is scale_i H^-1 sv_k plus its own columns (2k on); the others, its
+ * columns [lo, hi). A slack bound's input entries are zero and not written (gram_entry
+ * and primal do not read them). */
+static void solve_row(enmpc_work_t* w, int i) {
+  const enmpc_real* a = w->a[i];
+  const int k = w->sens[i], s = w->si[i];
+  if (k > 0) {
+    sensitivities(w, k);
+    combine(w, w->pa[i], w->hsv[k], w->scale[i], a + 2 * k, 2 * k, w->hi[i]);
+  } else if (w->lo[i] < w->hi[i]) {
+    combine(w, w->pa[i], 0, ER(0.0), a + w->lo[i], w->lo[i], w->hi[i]);
+  }
+  if (s >= 0) w->pa[i][s] = a[s] * w->hinv_s[s - NU_];
+}
+
+/* Row t of the working set's Cholesky factor from its Gram row, whose entries before
+ * first are zero; 0 if dependent. */
+static int factor_row(enmpc_work_t* w, int t, int first) {
+  const enmpc_real* g = w->gram[t];
+  enmpc_real* row = w->chol[t];
+  enmpc_real piv = g[t];
+  int u, v;
   /* a leading zero of the row stays zero (not stored: the factor's readers start each
    * row at its first nonzero) */
-  while (first < t && w->gram[t][first] == ER(0.0)) ++first;
+  while (first < t && g[first] == ER(0.0)) ++first;
   for (u = first; u < t; ++u) {
-    enmpc_real x = w->gram[t][u];
-    for (v = first > w->first[u] ? first : w->first[u]; v < u; ++v)
-      x -= w->chol[t][v] * w->chol[u][v];
-    w->chol[t][u] = x / w->chol[u][u];
-    piv -= w->chol[t][u] * w->chol[t][u];
+    const enmpc_real* other = w->chol[u];
+    enmpc_real x = g[u];
+    for (v = first > w->first[u] ? first : w->first[u]; v < u; ++v) x -= row[v] * other[v];
+    x /= other[u];
+    row[u] = x;
+    piv -= x * x;
   }
   w->first[t] = first;
-  if (!(piv > ER(1e3) * ENMPC_EPS * w->gram[t][t])) return 0;
-  w->chol[t][t] = ENMPC_SQRT(piv);
+  if (!(piv > ER(1e3) * ENMPC_EPS * g[t])) return 0;
+  row[t] = ENMPC_SQRT(piv);
   return 1;
 }
 
 /* Add row i to the working set (multiplier 0); 0 if it depends on the set. */
 static int add_row(enmpc_work_t* w, int i) {
-  int t = w->n_set, u;
+  const int bound = w->lo[i] >= NU_; /* a slack bound */
+  int t = w->n_set, u, start = 0;
   if (t >= NZ_) return 0;
-  if (!w->have_m[i]) { /* once per QP: L^-1 a_i and a_i d0 + c_i (set_multipliers) */
-    forward(w, w->a[i], w->lo[i], w->hi[i], w->si[i], w->m[i]);
+  if (!w->have_m[i]) { /* once per QP: H^-1 a_i and a_i d0 + c_i (set_multipliers) */
+    solve_row(w, i);
     w->b_set[i] = row_dot(w, i, w->d0) + w->c[i];
     w->have_m[i] = 1;
   }
-  for (u = 0; u < t; ++u) { /* a slack bound against a row without its slack: zero */
+  /* the Gram row's entries before start are zero by structure (not stored: factor_row
+   * starts there, remove_rows writes them as zeros): a row without a slack against the
+   * slack bounds that lead the set, a slack bound without its bus row against all */
+  if (w->si[i] < 0)
+    start = w->n_lead;
+  else if (bound && !w->in_set[i - N_])
+    start = t;
+  for (u = start; u < t; ++u) { /* a slack bound against a row without its slack: zero */
     const int j = w->set[u];
-    w->gram[t][u] = w->gram[u][t] =
-        (w->lo[i] >= NU_ || w->lo[j] >= NU_) && w->si[i] != w->si[j] ? ER(0.0) : m_dot(w, i, j);
+    w->gram[t][u] = bound && w->si[j] != w->si[i] ? ER(0.0) : gram_entry(w, i, j);
   }
-  w->gram[t][t] = m_dot(w, i, i);
-  if (!factor_row(w, t)) return 0;
+  w->gram[t][t] = gram_entry(w, i, i);
+  if (!factor_row(w, t, start)) return 0;
   w->set[t] = i;
   w->lam[t] = ER(0.0);
   w->in_set[i] = 1;
   w->n_set = t + 1;
+  if (bound && w->n_lead == t) w->n_lead = t + 1;
   return 1;
 }
 
 /* Drop the working set's rows at the positions marked in drop (kept in order): the Gram
- * matrix compacted in place (each entry moves to a position at or before its own), the
- * factor's rows before the first dropped one kept, the rest refactored once. */
+ * matrix's lower triangle compacted in place (each entry moves to a position at or
+ * before its own), the factor's rows before the first dropped one kept, the rest
+ * refactored once. */
 static void remove_rows(enmpc_work_t* w, const int* drop) {
   int keep[NZ_], u, v, n = 0, first = -1;
   for (u = 0; u < w->n_set; ++u) {
@@ -639,10 +758,14 @@ static void remove_rows(enmpc_work_t* w, const int* drop) {
     w->set[u] = w->set[keep[u]];
     w->lam[u] = w->lam[keep[u]];
   }
-  for (u = 0; u < n; ++u)
-    for (v = u < first ? first : 0; v < n; ++v) w->gram[u][v] = w->gram[keep[u]][keep[v]];
+  for (u = first; u < n; ++u) { /* the lower triangle (the only one stored) */
+    const int zero_before = w->first[keep[u]]; /* the row's leading zeros, not stored */
+    for (v = 0; v <= u; ++v)
+      w->gram[u][v] = keep[v] < zero_before ? ER(0.0) : w->gram[keep[u]][keep[v]];
+  }
   w->n_set = n;
-  for (u = first; u < n; ++u) factor_row(w, u);
+  for (u = first; u < n; ++u) factor_row(w, u, 0);
+  for (w->n_lead = 0; w->n_lead < n && w->lo[w->set[w->n_lead]] >= NU_;) ++w->n_lead;
 }
 
 static void remove_row(enmpc_work_t* w, int t) {
@@ -654,17 +777,20 @@ static void remove_row(enmpc_work_t* w, int t) {
 /* G x = b on the working set's Gram factor (b is overwritten). */
 static void gram_solve(const enmpc_work_t* w, enmpc_real* b, enmpc_real* x) {
   int t, u, n = w->n_set;
-  for (t = 0; t < n; ++t) { /* row t of the factor is zero before first[t] */
+  for (t = 0; t < w->n_lead; ++t) b[t] /= w->chol[t][t]; /* the leading slack bounds' rows */
+  for (; t < n; ++t) { /* row t of the factor is zero before first[t] */
+    const enmpc_real* row = w->chol[t];
     enmpc_real acc = b[t];
-    for (u = w->first[t]; u < t; ++u) acc -= w->chol[t][u] * b[u];
-    b[t] = acc / w->chol[t][t];
+    for (u = w->first[t]; u < t; ++u) acc -= row[u] * b[u];
+    b[t] = acc / row[t];
   }
-  for (t = n - 1; t >= 0; --t) {
-    enmpc_real acc = b[t];
-    for (u = t + 1; u < n; ++u)
-      if (w->first[u] <= t) acc -= w->chol[u][t] * x[u];
-    x[t] = acc / w->chol[t][t];
+  for (t = n - 1; t >= w->n_lead; --t) { /* by columns of the transpose: row t's nonzeros */
+    const enmpc_real* row = w->chol[t];
+    const enmpc_real xt = b[t] / row[t];
+    x[t] = xt;
+    for (u = w->first[t]; u < t; ++u) b[u] -= row[u] * xt;
   }
+  for (; t >= 0; --t) x[t] = b[t] / w->chol[t][t];
 }
 
 /* Solve the working set's equality QP for its multipliers (into lam_new):
@@ -686,7 +812,7 @@ static int add_dependent(enmpc_work_t* w, int i) {
   for (tries = 0; tries < NZ_; ++tries) {
     enmpc_real step = ER(0.0);
     int t, block = -1;
-    for (t = 0; t < w->n_set; ++t) w->rhs[t] = m_dot(w, i, w->set[t]);
+    for (t = 0; t < w->n_set; ++t) w->rhs[t] = gram_entry(w, i, w->set[t]);
     gram_solve(w, w->rhs, w->y);
     for (t = 0; t < w->n_set; ++t)
       if (w->y[t] > ER(1e3) * ENMPC_EPS) {
@@ -708,50 +834,69 @@ static int add_dependent(enmpc_work_t* w, int i) {
   return 0;
 }
 
-/* The primal point of the working set's multipliers w->lam: d = d0 - L'^-1 sum lam_t m_t. */
+/* The primal point of the working set's multipliers w->lam: d = d0 - sum lam_t pa_t. */
 static void primal(enmpc_work_t* w) {
   int t, j;
-  for (j = 0; j < NZ_; ++j) w->y[j] = ER(0.0);
+  int dense[NZ_], n = 0;
+  for (j = 0; j < NZ_; ++j) w->dz[j] = w->d0[j];
   for (t = 0; t < w->n_set; ++t) {
     const int i = w->set[t], s = w->si[i];
-    for (j = w->lo[i]; j < NU_; ++j) w->y[j] += w->lam[t] * w->m[i][j];
-    if (s >= 0) w->y[s] += w->lam[t] * w->m[i][s];
+    if (w->lam[t] == ER(0.0)) continue; /* a row just added */
+    if (s >= 0) w->dz[s] -= w->lam[t] * w->pa[i][s];
+    if (w->lo[i] < w->hi[i]) dense[n++] = t;
   }
-  backward(w, w->y);
-  for (j = 0; j < NZ_; ++j) w->dz[j] = w->d0[j] - w->y[j];
+  for (t = 0; t + 1 < n; t += 2) { /* the input entries, two rows per pass */
+    const enmpc_real l0 = w->lam[dense[t]], l1 = w->lam[dense[t + 1]];
+    const enmpc_real *p0 = w->pa[w->set[dense[t]]], *p1 = w->pa[w->set[dense[t + 1]]];
+    for (j = 0; j < NU_; ++j) w->dz[j] -= l0 * p0[j] + l1 * p1[j];
+  }
+  if (t < n) {
+    const enmpc_real l0 = w->lam[dense[t]], *p0 = w->pa[w->set[dense[t]]];
+    for (j = 0; j < NU_; ++j) w->dz[j] -= l0 * p0[j];
+  }
 }
 
 /* Solve the QP of the linearisation; the step in w->dz, its multipliers in w->mu_qp.
  * The working set starts as the rows with w->mu > 0 and the ellipse rows that the
- * unconstrained step violates. With factored, w->h already holds
- * the Cholesky factor of the Hessian (a previous solve's). Returns 1 on success, -1 if H
- * is not positive definite, 0 if the QP failed. */
+ * unconstrained step violates. With factored, w->hinv and w->hinv_s already hold the
+ * inverse of the Hessian (a previous solve's). Returns 1 on success, -1 if H is not
+ * positive definite, 0 if the QP failed. */
 static int solve_qp(const enmpc_params_t* q, enmpc_work_t* w, int factored, int* changes) {
   int i, t, iter;
   const enmpc_real tol = ER(1e4) * ENMPC_EPS;
-  if (!factored && !cholesky(w)) return -1;
+  if (!factored) {
+    if (!cholesky(w)) return -1;
+    invert(w);
+  }
   for (i = 0; i < NC_; ++i) w->norm[i] = ER(-1.0); /* computed where needed (row_norm) */
-  for (i = 0; i < NZ_; ++i) w->y[i] = -w->grad[i];
-  forward(w, w->y, 0, NU_, -1, w->d0); /* L d0 = -g */
-  for (i = NU_; i < NZ_; ++i) w->d0[i] = w->y[i] / w->h[i][i];
-  backward(w, w->d0);
-  w->n_set = 0;
+  for (i = 0; i < NU_; i += 2) { /* d0 = -H^-1 g, two rows per pass (each g_c loaded once) */
+    const enmpc_real *h0 = w->hinv[i], *h1 = w->hinv[i + 1], *g = w->grad;
+    enmpc_real acc0 = ER(0.0), acc1 = ER(0.0);
+    for (t = 0; t < NU_; ++t) {
+      acc0 -= h0[t] * g[t];
+      acc1 -= h1[t] * g[t];
+    }
+    w->d0[i] = acc0;
+    w->d0[i + 1] = acc1;
+  }
+  for (i = NU_; i < NZ_; ++i) w->d0[i] = -w->grad[i] * w->hinv_s[i - NU_];
+  w->n_set = w->n_lead = 0;
   for (i = 0; i < NC_; ++i) w->have_m[i] = w->in_set[i] = 0;
+  w->n_hsv = 1; /* H^-1 sv_k computed as the rows need them (sensitivities) */
   for (t = 0; t < NC_; ++t) {
     /* the slack bounds first (their factor rows are then short, and the other rows'
      * start past them, factor_row); and a slack at zero starts with its bound (the
      * cold start's ten s >= 0 rows, which the QP would otherwise add one at a time) */
-    i = (t + 3 * N_) % NC_;
-    if ((w->mu[i] > ER(0.0) || (i >= 3 * N_ && w->c[i] >= ER(0.0))) && row_norm(w, i) > ER(0.0))
-      (void)add_row(w, i);
+    i = t < N_ ? 3 * N_ + t : t - N_;
+    if (w->mu[i] > ER(0.0) || (i >= 3 * N_ && w->c[i] >= ER(0.0)))
+      (void)add_row(w, i); /* (a zero row is dependent: add_row refuses it) */
   }
   /* and the voltage ellipse's rows that the unconstrained step violates: at a load step
    * they enter one at a time otherwise, a multiplier solve, a primal point and a check
    * of every row each (case 2's step: ten); a row that is not needed leaves at zero at the
    * first multiplier solve, together with the others at zero (remove_rows) */
   for (i = N_; i < 2 * N_; ++i)
-    if (!w->in_set[i] && row_dot(w, i, w->d0) + w->c[i] > ER(0.0) && row_norm(w, i) > ER(0.0))
-      (void)add_row(w, i);
+    if (!w->in_set[i] && row_dot(w, i, w->d0) + w->c[i] > ER(0.0)) (void)add_row(w, i);
   for (iter = 0; iter < q->max_qp_iter; ++iter) {
     int block = -1, worst = -1;
     enmpc_real step = ER(1.0), most = tol;

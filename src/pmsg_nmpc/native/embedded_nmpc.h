@@ -76,28 +76,38 @@ typedef struct {
                        * returned, u_0 within the limits) */
 } enmpc_stats_t;
 
-/* Work memory of a solve (about 40 kB in double for N = 10; one per controller), zeroed
+/* Work memory of a solve (57 kB in double for N = 10; one per controller), zeroed
  * by its owner before the first solve (a static object, or memset). */
 typedef struct {
-  enmpc_real z[ENMPC_NZ], mu[ENMPC_NC], dz[ENMPC_NZ], mu_qp[ENMPC_NC];
-  enmpc_real v[ENMPC_N + 1], e[ENMPC_N + 1];
-  enmpc_real sv[ENMPC_N + 1][2 * ENMPC_N], se[ENMPC_N + 1][2 * ENMPC_N];
-  enmpc_real lp[ENMPC_N][2 * ENMPC_N]; /* gradients of the low points below v* */
-  int lp_on[ENMPC_N];
-  enmpc_real grad[ENMPC_NZ], h[ENMPC_NZ][ENMPC_NZ];
-  enmpc_real a[ENMPC_NC][ENMPC_NZ], c[ENMPC_NC], norm[ENMPC_NC];
-  /* QP */
-  enmpc_real m[ENMPC_NC][ENMPC_NZ];  /* L^-1 a_i of the rows met */
-  enmpc_real b_set[ENMPC_NC];        /* a_i d0 + c_i of the rows met */
-  enmpc_real gram[ENMPC_NZ][ENMPC_NZ], chol[ENMPC_NZ][ENMPC_NZ];
-  enmpc_real lam[ENMPC_NZ], lam_new[ENMPC_NZ], rhs[ENMPC_NZ], d0[ENMPC_NZ], y[ENMPC_NZ];
+  /* the rows' structure and the working set first: short offsets for a board's loads */
+  int lo[ENMPC_NC], hi[ENMPC_NC], si[ENMPC_NC]; /* the rows' structure */
+  int sens[ENMPC_NC]; /* k > 0: the row's entries before 2k are scale_i sv_k */
   int have_m[ENMPC_NC], in_set[ENMPC_NC], set[ENMPC_NZ], n_set;
   int first[ENMPC_NZ]; /* the first nonzero of each row of chol */
-  int lo[ENMPC_NC], hi[ENMPC_NC], si[ENMPC_NC]; /* the rows' structure */
-  int factor_kept;     /* h holds a Cholesky factor of the last QP's Hessian */
+  int n_lead;          /* the working set's leading slack bounds */
+  int n_hsv;           /* hsv holds H^-1 sv_k for 0 < k < n_hsv */
+  int lp_on[ENMPC_N];
+  int factor_kept;     /* hinv, hinv_s hold the inverse of the last QP's Hessian */
   int h_age;           /* rti: calls since that factor was computed */
+  int structured;      /* lo, hi, si, sens are set */
   enmpc_real p_factor[4]; /* rti: v_dc, e_int, i_L, omega_r when it was computed */
-  int structured;      /* lo, hi, si are set */
+  enmpc_real z[ENMPC_NZ], mu[ENMPC_NC], dz[ENMPC_NZ], mu_qp[ENMPC_NC];
+  enmpc_real v[ENMPC_N + 1], e[ENMPC_N + 1];
+  enmpc_real grad[ENMPC_NZ], c[ENMPC_NC], norm[ENMPC_NC];
+  enmpc_real gv[ENMPC_N], dsv[ENMPC_N][4];  /* sv_k+1 = gv_k sv_k + dsv_k (at 2k-2..2k+1) */
+  enmpc_real scale[ENMPC_NC];
+  /* QP */
+  enmpc_real b_set[ENMPC_NC];        /* a_i d0 + c_i of the rows met */
+  enmpc_real lam[ENMPC_NZ], lam_new[ENMPC_NZ], rhs[ENMPC_NZ], d0[ENMPC_NZ], y[ENMPC_NZ];
+  enmpc_real hinv_s[ENMPC_N];                /* H^-1, the slacks' (diagonal) */
+  enmpc_real sv[ENMPC_N + 1][2 * ENMPC_N], se[ENMPC_N + 1][2 * ENMPC_N];
+  enmpc_real lp[ENMPC_N][2 * ENMPC_N]; /* gradients of the low points below v* */
+  enmpc_real h[ENMPC_NZ][ENMPC_NZ];
+  enmpc_real a[ENMPC_NC][ENMPC_NZ];
+  enmpc_real hinv[2 * ENMPC_N][2 * ENMPC_N]; /* H^-1, the inputs' block (full) */
+  enmpc_real pa[ENMPC_NC][ENMPC_NZ]; /* H^-1 a_i of the rows met (and H^-1's scratch) */
+  enmpc_real hsv[ENMPC_N + 1][2 * ENMPC_N]; /* H^-1 sv_k (sensitivities()) */
+  enmpc_real gram[ENMPC_NZ][ENMPC_NZ], chol[ENMPC_NZ][ENMPC_NZ];
 } enmpc_work_t;
 
 /* Solve from (w0, lam_w0, lam_g0) (the NLP's layout; the states of w0 are not read:
