@@ -30,8 +30,10 @@ I_peak, the bus inside [v_min, v_max] and every level ending within 0.05 V of v_
 With ``--load-unmeasured`` every controller runs without a load-current sensor (the load
 observer and its feed-forward, docs/load_observer.md); ``--sensors-from`` takes the
 ``[sensors]`` of a shipped scenario (``faults/sensor_noise_12bit``: 12-bit ADCs, 0.5 A /
-0.5 V of noise). Runs are sequential (one process); the wall time is printed, not the
-point.
+0.5 V of noise). The summary line also gives the verdict on dip and settling alone, and
+how far the v_dc sensor's own error puts a level end's 1 ms mean off v_ref (what a
+controller holding its measurement's mean on v_ref would be judged by). Runs are
+sequential (one process); the wall time is printed, not the point.
 """
 
 from __future__ import annotations
@@ -105,6 +107,7 @@ def run(sc: Scenario, controller: str) -> dict:
         "settle_ms": [e["settling_time_ms"] for e in m["events"]],
         "i_max_pu": m["i_abs_max_A"] / sc.machine.i_peak,
         "end_error_V": end_error(result, m["levels"], bus.v_ref),
+        "end_sensor_error_V": end_sensor_error(result, m["levels"]),
         "v_range_V": (m["v_dc_min_V"], m["v_dc_max_V"]),
         "inside": bus.v_min <= m["v_dc_min_V"] and m["v_dc_max_V"] <= bus.v_max,
         "held": bool(m["regulation"]["held"]) and not m["trips"],
@@ -131,6 +134,19 @@ def end_error(result, levels: list[dict], v_ref: float) -> float:
     for lv in levels:
         window = (t > lv["t_end_s"] - END_WINDOW_S) & (t <= lv["t_end_s"])
         worst = max(worst, abs(float(np.mean(v[window])) - v_ref))
+    return worst
+
+
+def end_sensor_error(result, levels: list[dict]) -> float:
+    """The largest |mean (v_dc measured - v_dc)| (V) over the same windows: how far the
+    bus is from v_ref at a level's end when a controller holds the mean of what its
+    v_dc sensor reads exactly at v_ref (0 with ideal sensors)."""
+    t = np.asarray(result["t"])
+    error = np.asarray(result["v_dc_meas"]) - np.asarray(result["v_dc"])
+    worst = 0.0
+    for lv in levels:
+        window = (t > lv["t_end_s"] - END_WINDOW_S) & (t <= lv["t_end_s"])
+        worst = max(worst, abs(float(np.mean(error[window]))))
     return worst
 
 
@@ -210,10 +226,14 @@ def main() -> None:
     n_win = sum(r["wins"] for r in rows)
     n_fixed = sum(r["wins_fixed_pi"] for r in rows)
     n_adapt = sum(r["pi_adapt"] for r in rows)
+    # the verdict on dip and settling alone, as if every level ended on v_ref
+    n_transient = sum(wins({**r["adaptive"], "end_error_V": 0.0}, r["pi"]) for r in rows)
+    sensor = max(r[k]["end_sensor_error_V"] for r in rows for k in ("adaptive", "pi"))
     print(
         f"\nadaptive wins {n_win} of {len(rows)} against the best PI ({n_fixed} against the "
-        f"best PI without adaptation; the best PI adapts on {n_adapt}); "
-        f"wall time {time.perf_counter() - t0:.0f} s"
+        f"best PI without adaptation; the best PI adapts on {n_adapt}; {n_transient} on dip "
+        f"and settling alone); the v_dc sensor's own error of a level end's 1 ms mean: up "
+        f"to {sensor:.3f} V; wall time {time.perf_counter() - t0:.0f} s"
     )
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:

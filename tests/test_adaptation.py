@@ -296,3 +296,131 @@ def test_the_monte_carlo_s_capability_class(tmp_path):
     heavy = dataclasses.replace(load_scenario(f), plant_machine_changes=(("lambda_m", "-20%"),))
     assert mc.within_capability(dataclasses.replace(heavy, plant_machine_changes=()))
     assert not mc.within_capability(heavy)
+
+
+# --- the tuned preset with adapt: the voltage reserve, the integral's restart, the
+# references in force under the load feed-forward (docs/robustness.md) ---
+
+
+def test_with_adapt_the_tuned_preset_rests_inside_the_voltage_limit():
+    # u° of case 2's 81 kW (8000 rpm, on the ellipse): with the preset's reserve it lies
+    # on the ellipse of 0.92 v_dc (to the table's Newton tolerance, 1e-6 relative),
+    # and costs at most 4 % more current than the full ellipse's optimum (measured
+    # 3.5 %: 229.2 A against 221.5 A). Where the reserve's ellipse cannot deliver the
+    # load, u° is the full ellipse's optimum, bit for bit (no bias near the edge).
+    # Without adapt the preset has no reserve: the fixed preset's u° is unchanged.
+    from pmsg_nmpc.control.nmpc.controller import Nmpc
+    from pmsg_nmpc.control.nmpc.formulation import TUNED_ADAPT, tuned_params
+
+    sc = load_scenario("case2")
+    m, bus = sc.machine, sc.bus
+    lag = 6.66e-5
+    adaptive = tuned_params(NmpcParams(adapt=True), lag)
+    assert adaptive.voltage_reserve == TUNED_ADAPT["voltage_reserve"] == 0.08
+    assert tuned_params(NmpcParams(), lag).voltage_reserve is None
+    mine = tuned_params(NmpcParams(adapt=True, voltage_reserve=0.03), lag)
+    assert mine.voltage_reserve == 0.03  # a reserve of the scenario's own is kept
+    with pytest.raises(ParameterError, match="voltage_reserve"):
+        NmpcParams(voltage_reserve=0.5)
+    omega, v_dc = m.omega_r(8000.0), bus.v_ref
+    rested = Nmpc(m, bus, adaptive)
+    full = Nmpc(m, bus, dataclasses.replace(adaptive, voltage_reserve=0.0))
+
+    def point(nmpc, power):
+        i_load = (power - v_dc**2 / bus.R) / v_dc
+        return nmpc._static_point((v_dc, 0.0, i_load, omega))
+
+    i_d, i_q, bound = point(rested, 81e3)
+    radius = math.hypot(m.L_q * i_q, m.L_d * i_d + m.lambda_m) * omega
+    assert radius == pytest.approx(0.92 * 0.5 * v_dc, rel=1e-6)
+    assert not bound  # inside the NLP's ellipse
+    d_full, q_full, bound_full = point(full, 81e3)
+    assert bound_full
+    assert math.hypot(d_full, q_full) < math.hypot(i_d, i_q) <= 1.04 * math.hypot(d_full, q_full)
+    assert point(rested, 145e3) == point(full, 145e3)  # beyond the reserve's reach
+    assert point(rested, 34e3) == point(full, 34e3)  # inside both: MTPA
+
+
+def _drop_overshoot_and_end(sc: Scenario):
+    result, _ = _run(sc)
+    metrics = compute_metrics(result, sc.plant_machine, sc.plant_bus)
+    t, v = np.asarray(result["t"]), np.asarray(result["v_dc"])
+    ends = []
+    for lv in metrics["levels"]:  # the benchmark's end error: the last 1 ms's mean
+        window = (t > lv["t_end_s"] - 1e-3) & (t <= lv["t_end_s"])
+        ends.append(abs(float(np.mean(v[window])) - sc.bus.v_ref))
+    return metrics["events"][1]["v_dc_dev_max_V"], max(ends), metrics
+
+
+def test_the_reserve_takes_the_currents_off_the_limit_on_a_load_drop():
+    # Case 2 with 20 % less magnet flux, the tuned NMPC adapting: resting on the plant's
+    # real voltage limit at 81 kW, its 81 -> 34 kW drop overshot 42.8 V (the currents
+    # had no voltage to leave the limit with); with the preset's 8 % reserve 28.1 V
+    # (measured), below the 32.6 V of the best PI there. Asserted: at least 10 V less
+    # (the measured gap is 14.7 V; the bus capacitor's 1 mF makes 1 V ≈ 0.55 J), every
+    # level ending within the benchmark's 0.05 V, |i| within 1.05 I_peak.
+    sc = _adaptive(load_scenario("case2"), (("lambda_m", "-20%"),))
+    rested, end, metrics = _drop_overshoot_and_end(sc)
+    on_limit, _, _ = _drop_overshoot_and_end(
+        dataclasses.replace(sc, nmpc=dataclasses.replace(sc.nmpc, voltage_reserve=0.0))
+    )
+    assert rested < on_limit - 10.0, (rested, on_limit)
+    assert end <= 0.05
+    assert metrics["i_abs_max_A"] <= 1.05 * sc.machine.i_peak
+
+
+class _Estimates:
+    """An estimator's face for the NMPC: the model's values, learning or frozen."""
+
+    def __init__(self, machine, excited: bool) -> None:
+        self.estimate = (machine.lambda_m, machine.L_q)
+        self.estimator = dataclasses.make_dataclass("E", [("excited", bool)])(excited)
+
+
+def test_the_integral_restarts_when_the_estimator_learns_again():
+    # With adapt and u° at the static optimum, e_int starts again from 0 at the first
+    # step the estimator learns after a freeze (the currents steady at a new operating
+    # point: what e_int holds then is the event's own dip integrated), and only then:
+    # not while it learns on, not while frozen, not at the estimator's first learning
+    # after a start. The fixed preset (no adapt) never restarts.
+    from pmsg_nmpc.control.nmpc.controller import Nmpc
+    from pmsg_nmpc.control.nmpc.formulation import tuned_params
+
+    sc = load_scenario("case1")
+    m, bus = sc.machine, sc.bus
+    nmpc = Nmpc(m, bus, tuned_params(NmpcParams(adapt=True), 6.66e-5))
+    est = _Estimates(m, excited=True)
+    nmpc.use_estimates(est)  # type: ignore[arg-type]
+    omega, i_load = m.omega_r(7000.0), 43.5e3 / 540.0
+    e_before = []
+    for excited in (True, True, False, False, True, True):
+        est.estimator.excited = excited
+        nmpc.e_int = 1e-3  # as after a dip
+        nmpc.step(530.0, i_load, omega)
+        e_before.append(nmpc.e_int)
+    # a restart leaves only this step's own integration, T_s (v* - v_dc) = 5e-3 V·s
+    restarted = [abs(e - 0.5e-3 * 10.0) < 1e-12 for e in e_before]
+    assert restarted == [False, False, False, False, True, False]
+
+
+def test_under_the_load_observer_the_transient_starts_from_the_references_in_force():
+    # No load-current sensor (the observer and its feed-forward, case 1, λ_m 20 % low):
+    # between outer steps the feed-forward has already moved i_q*; the adaptive preset's
+    # transient model starts from those references, and its first step after the load
+    # step no longer asks for the energy of a current step already made: the dip was
+    # 19.6 V from the last step's own references, 18.7 V from the ones in force
+    # (measured). Asserted: at least 0.5 V less. Without adapt the hook is off.
+    from pmsg_nmpc.control.nmpc.controller import Nmpc
+
+    base = dataclasses.replace(load_scenario("case1"), load_measured=False)
+    sc = _adaptive(base, (("lambda_m", "-20%"),))
+    board = make_board(sc, "nmpc-tuned")
+    assert board.outer.feedforward is board.load_feedforward is not None
+    in_force = compute_metrics(run_with(sc, board), sc.plant_machine, sc.plant_bus)
+    own = make_board(sc, "nmpc-tuned")
+    own.outer.feedforward = None  # the last step's own references, as before
+    before = compute_metrics(run_with(sc, own), sc.plant_machine, sc.plant_bus)
+    dip, dip_before = (x["events"][0]["v_dc_dev_max_V"] for x in (in_force, before))
+    assert dip < dip_before - 0.5, (dip, dip_before)
+    fixed = make_board(_adaptive(base, adapt=False), "nmpc-tuned")
+    assert isinstance(fixed.outer, Nmpc) and fixed.outer.feedforward is None

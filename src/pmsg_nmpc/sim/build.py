@@ -198,6 +198,8 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     if nlp and scenario.nmpc.adapt:
         adaptation = Adaptation(machine, T_s, dead_time=dead_time)
         cast("Nmpc", outer).use_estimates(adaptation)  # an NLP controller is an Nmpc
+        if feedforward is not None:  # its transient starts from the references in force
+            cast("Nmpc", outer).use_feedforward(feedforward)
     elif not nlp and scenario.pi.adapt:  # [pi] adapt: the baselines allocate with it
         adaptation = Adaptation(machine, T_s, dead_time=dead_time)
         cast("PiBaseline", outer).use_estimates(adaptation)  # the others are PiBaselines

@@ -68,6 +68,7 @@ from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 
 if TYPE_CHECKING:
     from pmsg_nmpc.control.flux_estimator import Adaptation
+    from pmsg_nmpc.control.load_observer import LoadFeedforward
 
 # The NLP's parameter vector p = (v_dc, e_int, i_L, ω_r, κ, i_d*₋₁, i_q*₋₁, i_d°, i_q°)
 # (formulation.py).
@@ -154,6 +155,8 @@ class Nmpc:
         self.backend_name = self.backend.name
         self._previous = self.params.warm_start == "previous"
         self._rest_at_optimum = self.params.input_reference == "static_optimum"
+        # u° rests this share of v_dc/2 inside the ellipse where it can (voltage_reserve)
+        self._reserve = (self.params.voltage_reserve or 0.0) if self._rest_at_optimum else 0.0
         self._v_ref = bus.v_ref
         self._optimum = optimum_table(machine)
         # The machine the static optimum and the limits use: the model's, or with
@@ -161,6 +164,8 @@ class Nmpc:
         self._model = machine
         self._adapt = self.params.adapt
         self.adaptation: Adaptation | None = None
+        self.feedforward: LoadFeedforward | None = None
+        self._learning: bool = True  # reset() below
         self.reset()
         self._first_solves()
         self.reset()
@@ -194,6 +199,21 @@ class Nmpc:
             raise ParameterError("use_estimates needs NmpcParams.adapt = True")
         self.adaptation = adaptation
 
+    def use_feedforward(self, feedforward: LoadFeedforward) -> None:
+        """The board's load feed-forward (no load-current sensor): with ``adapt`` and u°
+        at the static optimum, the currents' transient is predicted from the references
+        in force at the step, the feed-forward's, not from the last step's own.
+
+        Between outer steps the feed-forward moves i_q* by the change of the load
+        estimate; from the last step's references instead, the transient model counted
+        that move again (case 1, λ_m 20 % low: 4.4 J it thought the first step would
+        store, of which most was stored already), and the first step asked for more
+        power than needed: the bus dipped 19.6 V, 18.7 V from the references in force
+        (benchmarks/adaptive_robustness.py --load-unmeasured). Off otherwise, so the
+        fixed presets and the exported ``nmpc`` keep theirs."""
+        if self._adapt and self._rest_at_optimum:
+            self.feedforward = feedforward
+
     def _learnt(self) -> tuple[float, float]:
         """The learnt (λ_m, L_q) the NLP gets; renews the learnt machine and its optimum
         table when the estimate has moved by more than ``flux_estimator.RELEARN``.
@@ -204,7 +224,15 @@ class Nmpc:
         and kept it would take the bus tens of milliseconds to unwind (measured, without
         the restart: levels ending up to 1.6 V from v* in benchmarks/adaptive_robustness.py,
         against 0.1 V with it). The currents it was correcting to are what the new u°
-        gives, so the restart is nearly bumpless."""
+        gives, so the restart is nearly bumpless.
+
+        It restarts from 0 too when the estimator learns again after it was frozen (at
+        this step and not at the last: the currents are steady at a new operating
+        point, after an event), renewal or not. What e_int holds then is mostly the
+        event's own dip or overshoot integrated, not a model bias, and paying it back
+        keeps the bus off v* for tens of milliseconds: with r_s 20 % low, case 2's
+        81 kW level ended 0.057 V above v* without this restart, 0.031 V with it
+        (benchmarks/adaptive_robustness.py, with the preset's ``voltage_reserve``)."""
         model = self._model
         if self.adaptation is None:
             return model.lambda_m, model.L_q
@@ -214,6 +242,10 @@ class Nmpc:
             self._optimum = optimum_table(model)
             if self._rest_at_optimum:
                 self.e_int = 0.0
+        learning = bool(self.adaptation.estimator.excited)
+        if self._rest_at_optimum and learning and not self._learning:
+            self.e_int = 0.0
+        self._learning = learning
         return model.lambda_m, model.L_q
 
     def reset(self, e_int: float = 0.0) -> None:
@@ -227,6 +259,9 @@ class Nmpc:
         self._plan_age = 0  # steps since the plan in self._start was computed
         self._last_u: tuple[float, float] = (0.0, 0.0)
         self._rest: tuple[float, float] | None = None  # the last u° (input_reference)
+        # whether the estimator was learning at the last step (adapt; True at a start,
+        # so that only a freeze and its end restart e_int, not the estimator's start)
+        self._learning = True
         self.fallback_count = 0
 
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
@@ -235,7 +270,10 @@ class Nmpc:
         learnt = self._learnt() if self._adapt else ()  # (λ_m, L_q) with adapt; may reset e_int
         e_int = self.e_int
         kappa = self.voltage_scale.value if self.voltage_scale is not None else 1.0
-        p = (v_dc, e_int, i_L, omega_r, kappa, *self._last_u, 0.0, 0.0, *learnt)  # NLP parameters
+        before = self._last_u  # the references in force, from which the currents step
+        if self.feedforward is not None:
+            before = self.feedforward.reference(before, i_L, v_dc)
+        p = (v_dc, e_int, i_L, omega_r, kappa, *before, 0.0, 0.0, *learnt)  # NLP parameters
         point = self._static_point(p) if self._rest_at_optimum else None
         if point is not None:
             p = (*p[:7], point[0], point[1], *p[9:])
@@ -406,6 +444,14 @@ class Nmpc:
         power = v_dc * i_load + v_dc**2 / self.bus.R
         if not power > 0.0:
             return 0.0, 0.0, False
+        if self._reserve > 0.0:
+            # Inside the NLP's ellipse, so it does not bind there; where the reserve's
+            # ellipse cannot deliver the load, the full one below (no bias near the edge).
+            found = self._optimum.solve(
+                power, (1.0 - self._reserve) * v_dc, omega_r, self.machine.r_s
+            )
+            if found is not None and not found.limited:
+                return found.i_d, found.i_q, False
         found = self._optimum.solve(power, v_dc, omega_r, self.machine.r_s)
         if found is None:
             return None

@@ -164,6 +164,15 @@ class NmpcParams:
         (``control/flux_estimator.py``, fed by the board every inner sample) become
         parameters of the NLP, and the static optimum u° and the fallbacks are those of
         the learnt machine. False (the paper's): the model's constants.
+    voltage_reserve : float or None
+        Share of v_dc/2 the static optimum u° leaves unused where the voltage ellipse
+        binds (dimensionless, in [0, 0.5)): u° is the optimum on the ellipse of
+        (1 - reserve) v_dc, or on the full ellipse where that one cannot deliver the
+        load. The plan may still use the whole ellipse (the NLP is unchanged): the
+        reserve is where the steady state rests, so that on a load decrease the current
+        loop has voltage to move the currents with. None: the preset's, 0 but for
+        ``nmpc-tuned`` with ``adapt`` (``TUNED_ADAPT``); 0: none. Used only with
+        ``input_reference = "static_optimum"``.
     """
 
     T_s: float = 0.5e-3
@@ -185,6 +194,7 @@ class NmpcParams:
     current_lag: float = 0.0
     input_reference: str = "zero"
     adapt: bool = False
+    voltage_reserve: float | None = None
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ParameterError:
@@ -223,6 +233,9 @@ class NmpcParams:
             raise bad("learn_voltage", "true or false")
         if not isinstance(self.adapt, bool):
             raise bad("adapt", "true or false")
+        reserve = self.voltage_reserve
+        if reserve is not None and not (is_number(reserve) and 0.0 <= reserve < 0.5):
+            raise bad("voltage_reserve", "None or in [0, 0.5)")
         if self.adapt and self.backend == "embedded":
             raise ParameterError(
                 "adapt = true: the embedded backend solves the paper's NLP (nine "
@@ -425,9 +438,23 @@ TUNED: dict[str, Any] = {
 }
 
 
+# What the tuned preset adds with ``adapt``: with the machine learnt, the static optimum
+# u° sits on the plant's real voltage limit, and from there the current loop has no
+# voltage to take the currents off it when the load falls (case 2's 81 -> 34 kW drop
+# overshot 43-49 V, against 30-36 V for a PI whose wrong model happened to leave
+# headroom). Resting 8 % inside the ellipse costs 7.7 A more at case 2's 81 kW (229.2 A
+# against 221.5 A) and halves the time the currents take to leave
+# (docs/robustness.md, benchmarks/adaptive_robustness.py).
+TUNED_ADAPT: dict[str, Any] = {"voltage_reserve": 0.08}
+
+
 def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
-    """``params`` with the tuned preset and the current loop's lag (s)."""
-    return replace(params, current_lag=current_lag, **TUNED)
+    """``params`` with the tuned preset and the current loop's lag (s); with ``adapt``
+    also ``TUNED_ADAPT`` where ``params`` leaves it to the preset (None)."""
+    extra = {}
+    if params.adapt:
+        extra = {k: v for k, v in TUNED_ADAPT.items() if getattr(params, k) is None}
+    return replace(params, current_lag=current_lag, **TUNED, **extra)
 
 
 def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):
