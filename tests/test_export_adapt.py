@@ -1,10 +1,13 @@
 """``[nmpc] adapt`` in the exported C: the flux estimator of ``control/flux_estimator.py``
-in ``ctrl.c``, fed every sample as the Python board feeds it, its estimates in the NMPC's
-problem data (λ_m, L_q: the adaptive NLP's two parameters) and in the current loop's
-per-speed model. The C board is the Python board (``export.board.reference_board``, whose
-NMPC then runs the same solver with the learnt λ_m and L_q in its data) on a plant that
-is not the model, on the switching model with a dead time, and through the shipped
-warm-up; the export compiles strictly for every target the other C does.
+in ``ctrl.c``, its estimates in the NMPC's problem data (λ_m, L_q: the adaptive NLP's two
+parameters) and in the current loop's per-speed model. With ``CTRL_ADAPT_EVERY_SAMPLE``
+(the estimator in every fast step, as the Python board runs it) the C board is the Python
+board (``export.board.reference_board``, whose NMPC then runs the same solver with the
+learnt λ_m and L_q in its data) to 1e-9 on a plant that is not the model, on the
+switching model with a dead time, and through the shipped warm-up; as exported (the
+estimator in the slow period, the current loop's model renewed at a period's start) it
+is within the bound that delay explains. The export compiles strictly for every target
+the other C does.
 
 And adaptation with a dead time (Python): the estimator takes the dead time's average
 error off the duty, so the learnt flux stays within 2 % of the plant's with a 3 µs dead
@@ -25,9 +28,10 @@ from pmsg_nmpc.control.nmpc.formulation import TUNED
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.export.board import CBoard, reference_board
 from pmsg_nmpc.export.c_library import STRICT_FLAGS, compile_shared, export_c
+from pmsg_nmpc.plant.loads import ConstantPowerLoad, LoadProfile
 from pmsg_nmpc.plant.temperature import magnet_flux
 from pmsg_nmpc.sim.build import current_loop_lag, make_board, run_with
-from pmsg_nmpc.sim.scenario import Scenario, load_scenario
+from pmsg_nmpc.sim.scenario import Scenario, SpeedProfile, load_scenario
 
 CC = shutil.which("cc") or shutil.which("gcc")
 pytestmark = pytest.mark.skipif(CC is None, reason="needs a C compiler (cc or gcc)")
@@ -56,18 +60,22 @@ def exportable_warm_up() -> Scenario:
     return replace(sc, controller="nmpc", nmpc=nmpc)
 
 
+# The estimator in every fast step, the Python board's timing (ctrl.h).
+EVERY_SAMPLE = "-DCTRL_ADAPT_EVERY_SAMPLE=1"
+
+
 @pytest.fixture(scope="module")
 def libraries(tmp_path_factory):
-    """scenario's controller → its double library (-O0, which computes what -O2 does on
-    x86-64: no FMA contraction under -std=c99)."""
+    """(scenario's controller, extra flags) → its double library (-O0, which computes what
+    -O2 does on x86-64: no FMA contraction under -std=c99)."""
     built: dict = {}
 
-    def get(sc: Scenario) -> Path:
-        key = (sc.machine, sc.bus, sc.nmpc, sc.current_loop, sc.protection, sc.load_measured)
+    def get(sc: Scenario, *extra: str) -> Path:
+        key = (sc.machine, sc.bus, sc.nmpc, sc.current_loop, sc.protection, extra)
         if key not in built:
             d = tmp_path_factory.mktemp("adapt")
             export_c(sc, d, example=False)
-            built[key] = compile_shared(d, d / "libctrl.so", extra=("-O0",))
+            built[key] = compile_shared(d, d / "libctrl.so", extra=("-O0", *extra))
         return built[key]
 
     return get
@@ -95,16 +103,46 @@ def assert_c_is_python(sc: Scenario, library: Path) -> tuple:
 
 @pytest.mark.parametrize("model", ["averaged", "switching"])
 def test_adaptive_c_board_is_the_python_board_on_a_mismatched_plant(libraries, model) -> None:
-    """case 2, the plant's λ_m −15 % and L_q +15 %: the C learns what Python learns (the
-    plant's values to 0.1 %) and applies the same duties; without adaptation the duties
-    are others (by more than 0.05: the estimates reach the NMPC and the current loop)."""
+    """case 2, the plant's λ_m −15 % and L_q +15 %, the estimator in every fast step: the C
+    learns what Python learns (the plant's values to 0.1 %) and applies the same duties;
+    without adaptation the duties are others (by more than 0.05: the estimates reach the
+    NMPC and the current loop)."""
     sc = adaptive_case2(model)
-    py, _, learnt = assert_c_is_python(sc, libraries(sc))
+    py, _, learnt = assert_c_is_python(sc, libraries(sc, EVERY_SAMPLE))
     plant = sc.plant_machine
     assert learnt == pytest.approx((plant.lambda_m, plant.L_q), rel=1e-3)
     fixed = replace(sc, nmpc=replace(sc.nmpc, adapt=False))
     other = run_with(fixed, CBoard(libraries(fixed), fixed))
     assert float(np.max(np.abs(other["d_q"] - py["d_q"]))) > 0.05
+
+
+@pytest.mark.parametrize(
+    "make",
+    [adaptive_case2, lambda: adaptive_case2("switching"), exportable_warm_up],
+    ids=["case2", "case2-switching", "warm_up"],
+)
+def test_the_estimator_in_the_slow_period_is_within_its_delay_of_python(libraries, make):
+    """As exported (``CTRL_ADAPT_EVERY_SAMPLE`` 0): the slow period runs the estimator over
+    its twenty samples before the NMPC, so the NMPC reads the estimates Python's reads, but
+    the current loop's model follows a renewal at the next period's start instead of the
+    sample the estimate moved (up to 19 samples, 0.475 ms, later). The bounds are that
+    delay's: each renewal moves the decoupling's back-EMF by ω Δλ_m, 0.1 % of λ_m at least
+    (0.17 V at 8000 rpm, 6e-4 of duty), the first, from the model's values, by the whole
+    15 % (measured: duties within 3.8e-3 (case 2) and 6.8e-3 (warm-up), the bus within
+    0.12 V, the currents within 0.35 A); asked: 1e-2, 0.25 V, 0.5 A and the same SQP
+    iterations at every NMPC step. The C's estimate at the run's end is that of the last
+    slow period, up to 19 samples behind Python's, over which the warm-up moves λ_m by
+    1.4e-4: asked the same to 1e-3 (measured 3e-8 on case 2, 1.6e-4 on the warm-up)."""
+    sc = make()
+    python_board, c_board = reference_board(sc), CBoard(libraries(sc), sc)
+    py, c = run_with(sc, python_board), run_with(sc, c_board)
+    assert py.data.shape == c.data.shape
+    assert max(float(np.max(np.abs(py[x] - c[x]))) for x in ("d_d", "d_q")) <= 1e-2
+    assert float(np.max(np.abs(py["v_dc"] - c["v_dc"]))) <= 0.25
+    assert max(float(np.max(np.abs(py[x] - c[x]))) for x in ("i_d", "i_q")) <= 0.5
+    assert [s.iterations for s in py.outer_stats] == [s.iterations for s in c.outer_stats]
+    assert python_board._adaptation is not None
+    assert c_board.flux_estimate == pytest.approx(python_board._adaptation.estimate, rel=1e-3)
 
 
 def test_adaptive_c_board_through_the_warm_up(libraries) -> None:
@@ -113,7 +151,7 @@ def test_adaptive_c_board_through_the_warm_up(libraries) -> None:
     is within 2 % of the plant's at the run's end (120 °C; measured −0.07 %: the 2 ms
     filter lags the drift by about 0.5 K)."""
     sc = exportable_warm_up()
-    _, _, learnt = assert_c_is_python(sc, libraries(sc))
+    _, _, learnt = assert_c_is_python(sc, libraries(sc, EVERY_SAMPLE))
     temperature = sc.plant_temperature
     assert temperature is not None
     hot = magnet_flux(sc.machine.lambda_m, 120.0, temperature.alpha_Br_per_K)
@@ -125,7 +163,37 @@ def test_adaptive_c_board_with_a_dead_time(libraries) -> None:
     """The switching model with a 3 µs dead time, compensated: the C's estimator takes the
     same average error off the duty as Python's (current_law_dead_time_duty)."""
     sc = adaptive_case2("switching", dead_time=3e-6)
-    assert_c_is_python(sc, libraries(sc))
+    assert_c_is_python(sc, libraries(sc, EVERY_SAMPLE))
+
+
+def test_trips_and_restarts_with_adaptation_agree(libraries) -> None:
+    """Case 2's controller adapting at 10 000 rpm under a 4 ms pulse of 170 kW, beyond the
+    machine, with restarts after 2 ms (``tests/test_export_c.py``'s restarting runs): the
+    drive trips on undervoltage and restarts seventeen times; a restart keeps what was
+    learnt and starts the filters again in C as in Python: the same trips and restarts at
+    the same samples, duties to 1e-9 (measured 2.8e-11). (Of the four runs there, two more
+    agree to 3e-11; the 180 kW one parts 0.1 ms before its first trip: the beyond-capability
+    transient turns the two boards' 1e-14 into different samples where the estimator's
+    steadiness test, |fast − slow| ≤ 1 A, holds.)"""
+    c2 = load_scenario("case2")
+    segments = ((0.0, 50.0), (0.03, 170.0), (0.034, 50.0))
+    load = LoadProfile(
+        tuple((t, ConstantPowerLoad.from_bus_power(1e3 * kw, c2.bus)) for t, kw in segments)
+    )
+    sc = replace(
+        adaptive_case2(),
+        speed=SpeedProfile(((0.0, 10000.0),)),
+        load=load,
+        duration=0.07,
+        protection=replace(c2.protection, restart_after_s=2e-3),
+    )
+    lib = libraries(sc, EVERY_SAMPLE)
+    py, c = run_with(sc, reference_board(sc)), run_with(sc, CBoard(lib, sc))
+    assert len(py.trips) > 10
+    assert [(t.t_s, t.cause, t.restarted_s) for t in py.trips] == [
+        (t.t_s, t.cause, t.restarted_s) for t in c.trips
+    ]
+    assert max(float(np.max(np.abs(py[x] - c[x]))) for x in ("d_d", "d_q")) <= 1e-9
 
 
 def test_float_build_of_the_adaptive_export_stays_close_to_double(libraries, tmp_path) -> None:
@@ -158,13 +226,14 @@ def compilers() -> list[tuple[str, list[str]]]:
     ]
 
 
+@pytest.mark.parametrize("every", [(), (EVERY_SAMPLE,)], ids=["slow-period", "every-sample"])
 @pytest.mark.parametrize(("cc", "flags"), compilers(), ids=lambda x: " ".join(x) or "host")
-def test_the_adaptive_export_compiles_strictly_for_every_target(libraries, cc, flags) -> None:
+def test_the_adaptive_export_compiles_strictly_for_every_target(libraries, cc, flags, every):
     sc = adaptive_case2()
     d = libraries(sc).parent
     text = (d / "ctrl_params.h").read_text()
     assert "CTRL_EST_A" in text and "#define CTRL_ADAPT 1" in (d / "ctrl.h").read_text()
-    command = [cc, *STRICT_FLAGS, "-O2", *flags, "-c", str(d / "ctrl.c"), "-o", "/dev/null"]
+    command = [cc, *STRICT_FLAGS, "-O2", *flags, *every, "-c", str(d / "ctrl.c"), "-o", "/dev/null"]
     proc = subprocess.run(command, capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
 

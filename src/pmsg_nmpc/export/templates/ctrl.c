@@ -204,21 +204,24 @@ static void reset_estimator(ctrl_state_t* s) {
   s->cl_lambda_m = s->est_lambda_m;
   s->cl_L_q = s->est_L_q;
   s->model_valid = 0;
+  s->est_fill = s->est_n = 0;
+  s->est_count[0] = s->est_count[1] = 0;
+  s->est_restart_at[0] = s->est_restart_at[1] = -1;
+  s->cl_pending = 0;
 }
 
-/* One sample (Adaptation.update) while the gates are on: the measured dq currents and
- * v_dc, the duty applied over the interval that ended now, the held speed, the angle of
- * this sample. The voltage the machine received is the duty times v_dc / 2, less the
- * average error of the dead time at the interval's middle angle (from the currents'
- * signs, current_law_dead_time_duty) when the law compensates one. Then the estimates
- * change only while excited; the current loop's machine is renewed when they have moved
- * by more than CTRL_RELEARN (its model rebuilt at this sample's step). */
-static void estimator_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v_dc,
-                             const ctrl_real d[2], ctrl_real omega, ctrl_real theta) {
+/* One sample of the estimator (FluxEstimator.update through Adaptation.update): the
+ * measured dq currents and v_dc, the duty applied over the interval that ended at the
+ * sample, the held speed and the sample's angle. The voltage the machine received is the
+ * duty times v_dc / 2, less the average error of the dead time at the interval's middle
+ * angle (from the currents' signs, current_law_dead_time_duty) when the law compensates
+ * one. The estimates change only while excited; 1 if they did. */
+static int estimator_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v_dc,
+                            const ctrl_real d[2], ctrl_real omega, ctrl_real theta) {
   const ctrl_real half = 0.5f * v_dc;
   ctrl_real x[5], e_d, e_q, f_d, f_q, w, d_d = d[0], d_q = d[1];
   int j;
-  if (!finite_r(half * omega + i_dq[0] + i_dq[1] + d[0] + d[1])) return;
+  if (!finite_r(half * omega + i_dq[0] + i_dq[1] + d[0] + d[1])) return 0;
   if (CTRL_LAW_GAINS.dt_comp != 0.0f) {
     ctrl_real dt[2];
     current_law_dead_time_duty(&CTRL_LAW_GAINS, i_dq,
@@ -248,14 +251,65 @@ static void estimator_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real
   w = s->est_f[4];
   if (!(CTRL_FABS(s->est_fast[0] - f_d) <= CTRL_EST_STEADY_A &&
         CTRL_FABS(s->est_fast[1] - f_q) <= CTRL_EST_STEADY_A && CTRL_FABS(w) >= CTRL_EST_OMEGA_MIN))
-    return; /* not excited: the estimates are held */
+    return 0; /* not excited: the estimates are held */
   s->est_lambda_m = clamp_r(e_q / w - CTRL_EST_L_D * f_d, CTRL_EST_LAMBDA_M_LO, CTRL_EST_LAMBDA_M_HI);
   if (CTRL_FABS(f_q) >= CTRL_EST_I_Q_MIN)
     s->est_L_q = clamp_r(-e_d / w / f_q, CTRL_EST_L_Q_LO, CTRL_EST_L_Q_HI);
+  return 1;
+}
+
+/* The fast step's part (while the gates are on). Every sample (CTRL_ADAPT_EVERY_SAMPLE 1):
+ * the estimator's sample, and the current loop's machine renewed at once when the
+ * estimate has moved by more than CTRL_RELEARN (its model rebuilt at this sample's step),
+ * as the Python board does. Otherwise: the sample kept for the slow task (the five
+ * numbers and the angle), the buffer handed over at the first sample of a slow period. */
+static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v_dc,
+                           const ctrl_real d[2], ctrl_real omega, ctrl_real theta, int gates) {
+  if (CTRL_ADAPT_EVERY_SAMPLE) {
+    if (gates && estimator_update(s, i_dq, v_dc, d, omega, theta) &&
+        relearnt(s->est_lambda_m, s->est_L_q, s->cl_lambda_m, s->cl_L_q)) {
+      s->cl_lambda_m = s->est_lambda_m;
+      s->cl_L_q = s->est_L_q;
+      s->model_valid = 0;
+    }
+    return;
+  }
+  if (gates) {
+    ctrl_real* e = s->est_buf[s->est_fill][s->est_n++];
+    e[0] = i_dq[0];
+    e[1] = i_dq[1];
+    e[2] = v_dc;
+    e[3] = d[0];
+    e[4] = d[1];
+    if (CTRL_LAW_GAINS.dt_comp != 0.0f) e[5] = theta; /* read only with a dead time */
+    e[6] = omega;
+  }
+  if (s->phase == 0) { /* the period's samples (this one the last) go to the slow task */
+    s->est_count[s->est_fill] = s->est_n;
+    s->est_fill = 1 - s->est_fill;
+    s->est_n = 0;
+    s->est_restart_at[s->est_fill] = -1;
+  }
+}
+
+/* The slow task's part (CTRL_ADAPT_EVERY_SAMPLE 0), before the NMPC: the estimator over
+ * the samples the fast step handed over, in their order (the same arithmetic as at every
+ * sample: the NMPC reads the estimates Python's reads), then the current loop's machine
+ * renewed if the estimate has moved by more than CTRL_RELEARN; the fast step applies it
+ * at the first sample of the next period it reaches (ctrl_step: this one). */
+static void estimator_slow(ctrl_state_t* s) {
+  int b = 1 - s->est_fill, n = s->est_count[b], k;
+  if (CTRL_ADAPT_EVERY_SAMPLE) return;
+  for (k = 0; k < n; ++k) {
+    const ctrl_real* e = s->est_buf[b][k];
+    if (k == s->est_restart_at[b]) s->est_started = 0;
+    estimator_update(s, e, e[2], e + 3, e[6], e[5]);
+  }
+  s->est_count[b] = 0;
   if (relearnt(s->est_lambda_m, s->est_L_q, s->cl_lambda_m, s->cl_L_q)) {
-    s->cl_lambda_m = s->est_lambda_m;
-    s->cl_L_q = s->est_L_q;
-    s->model_valid = 0;
+    s->cl_next[0] = s->est_lambda_m;
+    s->cl_next[1] = s->est_L_q;
+    s->cl_pending = 1;
   }
 }
 #endif
@@ -684,7 +738,10 @@ static void restart(ctrl_state_t* s, const ctrl_meas_t* m) {
   reset_current(s, i_dq[0], i_dq[1], (ctrl_real)(2.0 * v_dq[0] / v),
                 (ctrl_real)(2.0 * v_dq[1] / v));
 #if CTRL_ADAPT /* Adaptation.restart: what was learnt is kept, the filters start again */
-  s->est_started = 0;
+  if (CTRL_ADAPT_EVERY_SAMPLE)
+    s->est_started = 0;
+  else /* the sample this step keeps is the first of the filters' new start */
+    s->est_restart_at[s->est_fill] = s->est_n;
 #endif
 }
 
@@ -739,6 +796,14 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
     /* the duty applied over this interval: computed last sample (delay 1) or now */
     d_now[0] = s->law.d_applied[0];
     d_now[1] = s->law.d_applied[1];
+#if CTRL_ADAPT /* the current loop's machine the slow task renewed, from a period's start */
+    if (s->cl_pending && s->phase == 0) {
+      s->cl_lambda_m = s->cl_next[0];
+      s->cl_L_q = s->cl_next[1];
+      s->cl_pending = 0;
+      s->model_valid = 0;
+    }
+#endif
     if (CTRL_LAW_GAINS.dt_comp != 0.0f) /* the dead-time compensation's angle: the duty's */
       s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
     current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, out->d_dq);
@@ -784,15 +849,25 @@ static void learn_voltage(ctrl_state_t* s, const ctrl_meas_t* m, int gates) {
   voltage_scale_update(s, i_dq, m->v_dc, s->vs_d_before, s->omega_hold);
 }
 
-/* The flux estimator's sample (after kappa's, before the NMPC step, as in the simulator). */
+/* The flux estimator's sample (after kappa's, before the NMPC step, as in the simulator);
+ * without CTRL_ADAPT_EVERY_SAMPLE the sample is kept, and learn_flux_slow runs the
+ * estimator in the slow period, before the NMPC. */
 static void learn_flux(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int gates) {
 #if CTRL_ADAPT
-  if (gates) estimator_update(s, f->i_dq, m->v_dc, s->vs_d_before, s->omega_hold, m->theta);
+  estimator_fast(s, f->i_dq, m->v_dc, s->vs_d_before, s->omega_hold, m->theta, gates);
 #else
   (void)s;
   (void)m;
   (void)f;
   (void)gates;
+#endif
+}
+
+static void learn_flux_slow(ctrl_state_t* s) {
+#if CTRL_ADAPT
+  estimator_slow(s);
+#else
+  (void)s;
 #endif
 }
 
@@ -802,6 +877,7 @@ int ctrl_step(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
   learn_voltage(s, m, gates);
   sample_frame(m, &f);
   learn_flux(s, m, &f, gates);
+  if (s->phase == 0) learn_flux_slow(s);
   if (outer) ctrl_outer_step(s, (double)m->v_dc, load_current(s, m), (double)s->omega_hold);
   fast_end(s, m, &f, gates, out);
   out->outer_ran = outer;
@@ -818,6 +894,7 @@ int ctrl_step_fast(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
 }
 
 void ctrl_step_slow(ctrl_state_t* s, const ctrl_meas_t* m) {
+  learn_flux_slow(s);
   if (s->gates_on) ctrl_outer_step(s, (double)m->v_dc, load_current(s, m), (double)m->omega_r);
 }
 

@@ -42,6 +42,14 @@ typedef CTRL_FLOAT ctrl_real;
 #define CTRL_LEARN_VOLTAGE @LEARN_VOLTAGE@        /* 1: the NMPC plans on the learnt ellipse */
 #define CTRL_LOAD_MEASURED @LOAD_MEASURED@        /* 0: the NMPC uses the load observer's i_L */
 #define CTRL_ADAPT @ADAPT@                /* 1: the flux estimator learns lambda_m and L_q */
+/* With CTRL_ADAPT: 1 runs the flux estimator in every fast step, as the Python board does
+ * (and rebuilds the current loop's model at the sample its estimate moves); 0 (default)
+ * keeps each sample for the slow period, which runs the estimator over them before the
+ * NMPC (the fast step's cost stays within the current loop's budget; the current loop's
+ * model follows at a slow period's start). docs/deployment.md, "Adaptation in the C". */
+#ifndef CTRL_ADAPT_EVERY_SAMPLE
+#define CTRL_ADAPT_EVERY_SAMPLE 0
+#endif
 
 /* Sizes of the NMPC's NLP. */
 #define CTRL_NMPC_N @N@
@@ -173,6 +181,15 @@ typedef struct {
   ctrl_real cl_lambda_m, cl_L_q;    /* V s, H: the machine of the current loop's model */
   ctrl_real nmpc_lambda_m, nmpc_L_q; /* V s, H: the machine the NMPC predicts with ... */
   enmpc_params_t nmpc_prm;           /* ... and the solver's data holding it */
+  /* without CTRL_ADAPT_EVERY_SAMPLE: the samples of a slow period for the slow task, two
+   * buffers (the fast step fills est_fill), each sample i_d, i_q, v_dc, d_d, d_q (the duty
+   * applied over the interval before), theta (kept with a dead time), omega */
+  ctrl_real est_buf[2][CTRL_SLOW_RATIO][7];
+  int est_fill, est_n;               /* the buffer being filled, its samples so far */
+  int est_count[2];                  /* samples in each buffer once handed over */
+  int est_restart_at[2];             /* the first sample after a restart (-1: none) */
+  ctrl_real cl_next[2];              /* V s, H: the current loop's next machine ... */
+  volatile int cl_pending;           /* ... to apply at the next slow period's start */
 #endif
   /* protection */
   int gates_on;
