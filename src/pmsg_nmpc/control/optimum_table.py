@@ -28,10 +28,10 @@ wrong, only slower.
 
 The arc table is solved by vectorised Newton (``_arc_table``, about six passes over its
 257 × 65 entries) from a quadratic model of T about the arc's end: a build takes
-≈ 5 ms instead of the ≈ 40 ms of sixty bisections per entry (``_arc_table_bisection``,
-kept as the reference it is tested against), which matters to an adapting controller,
-which rebuilds its table whenever the learnt machine moves (benchmarks/
-optimum_table_build.py).
+≈ 4 ms instead of the ≈ 27 ms of sixty bisections per entry (``_arc_table_bisection``,
+kept as the reference it is tested against). It matters to an adapting controller, which
+rebuilds its table whenever the learnt machine moves (benchmarks/optimum_table_build.py,
+docs/benchmarks.md).
 """
 
 from __future__ import annotations
