@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -202,8 +202,12 @@ def max_deliverable_power_saturated(
     maximum only where the copper loss outweighs it, near standstill: a grid of the flux
     plane gives that one, unrefined.) In the linear limit it is ``max_deliverable_power``
     (``tests/test_saturated_capability.py``)."""
-    from pmsg_nmpc.plant.saturation import current_jacobian, currents
+    from pmsg_nmpc.plant import saturation as model
 
+    # The model's functions are written for floats; numpy arrays pass through them
+    # elementwise (abs, powers, products), which is how they are used here.
+    currents: Any = model.currents
+    current_jacobian: Any = model.current_jacobian
     p, w = saturation, float(omega_r)
     if not (w > 0.0 and v_dc > 0.0 and i_peak > 0.0):
         raise ParameterError("omega_r, v_dc and i_peak must be positive")

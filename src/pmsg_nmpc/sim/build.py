@@ -67,13 +67,14 @@ def max_deliverable_power(
 def make_plant(scenario: Scenario) -> Plant:
     """The plant model the scenario names ("averaged" or "switching"), built from what the
     plant is (``plant_machine``, ``plant_bus``)."""
-    if scenario.model == "switching" and scenario.plant_saturation is not None:
+    magnetics = scenario.plant_magnetics  # [plant.saturation] at the magnets' temperature
+    if scenario.model == "switching" and magnetics is not None:
         from pmsg_nmpc.plant.saturation import SaturatedSwitchingPlant
 
         return SaturatedSwitchingPlant(
             scenario.plant_machine,
             scenario.plant_bus,
-            scenario.plant_magnetics,  # [plant.saturation] at the magnets' temperature
+            magnetics,
             f_sw=1.0 / scenario.current_loop.T_s,
             dead_time=scenario.dead_time,
             device_drop=scenario.device_drop,
@@ -90,12 +91,10 @@ def make_plant(scenario: Scenario) -> Plant:
             device_drop=scenario.device_drop,
             device_resistance=scenario.device_resistance,
         )
-    if scenario.plant_saturation is not None:
+    if magnetics is not None:
         from pmsg_nmpc.plant.saturation import SaturatedAveragedPlant
 
-        return SaturatedAveragedPlant(
-            scenario.plant_machine, scenario.plant_bus, scenario.plant_magnetics
-        )
+        return SaturatedAveragedPlant(scenario.plant_machine, scenario.plant_bus, magnetics)
     plant = AveragedPlant(scenario.plant_machine, scenario.plant_bus)
     temperature = scenario.plant_temperature
     if temperature is not None and temperature.is_profile:  # a warm-up over the run
