@@ -11,9 +11,9 @@ v_ref and the level's speed, copper loss included: ``max_deliverable_power`` of 
 plant's machine, or ``max_deliverable_power_saturated`` of its flux map when the plant is
 saturated), and if so, was it held (no trip, regulation held, the bus inside
 [v_min, v_max]) with every event settled within ±1 % in ``SETTLING_MS``? Prints, per
-case, ``nmpc.adapt`` and ``current_loop.integral_action``, the draws within capability,
-the share of them held with settling ≤ 15 ms, and the draws beyond capability (reported
-as such, not as lost regulation).
+case, ``nmpc.adapt`` and ``current_loop.integral_action``: the draws beyond capability
+(reported as such, not as lost regulation), the draws within it, and of those the ones
+held with settling ≤ 15 ms, the ones held but settling slower, and the ones lost.
 
 Where the sweep kept its time series (``keep_timeseries``), a draw within capability at
 v_ref is also judged in its steps: a constant-power load stepped up near the capability
