@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pmsg_nmpc.control.current_loop.controller import GOVERN_VOLTAGE
-from pmsg_nmpc.control.optimal import max_deliverable_power_saturated
+from pmsg_nmpc.plant.saturation import max_deliverable_power_saturated
 from pmsg_nmpc.sim.build import max_deliverable_power
 from pmsg_nmpc.sweep.report import current_rows
 from pmsg_nmpc.sweep.run import plan

@@ -1,6 +1,6 @@
 """The saturated plant's own static optimum (its capability) and its magnets' temperature.
 
-``control.optimal.max_deliverable_power_saturated`` is what the robustness Monte Carlo
+``plant.saturation.max_deliverable_power_saturated`` is what the robustness Monte Carlo
 judges a drawn saturated plant's capability by (benchmarks/adaptive_monte_carlo.py).
 Checked two ways: in the linear limit of the saturation model (no saturation terms,
 a_d0 = 1/L_d, a_q0 = 1/L_q, ψ_f = λ_m) against ``max_deliverable_power`` of the linear
@@ -19,9 +19,9 @@ from importlib.resources import files
 import numpy as np
 import pytest
 
-from pmsg_nmpc.control.optimal import max_deliverable_power, max_deliverable_power_saturated
+from pmsg_nmpc.control.optimal import max_deliverable_power
 from pmsg_nmpc.params import MachineParams, ParameterError, bmw_i3
-from pmsg_nmpc.plant.saturation import SaturationParams, fluxes
+from pmsg_nmpc.plant.saturation import SaturationParams, fluxes, max_deliverable_power_saturated
 from pmsg_nmpc.sim.build import make_plant
 from pmsg_nmpc.sim.scenario import load_scenario
 

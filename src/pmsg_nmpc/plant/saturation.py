@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -350,3 +351,83 @@ def fit_table_i() -> SaturationParams:
     z0 = [1.0, 0.2, 1.0, 0.3, 0.1]
     solution = least_squares(residuals, z0, bounds=([0.1, 0, 0.1, 0, 0], [10, 10, 10, 10, 10]))
     return params(solution.x)
+
+
+def max_deliverable_power_saturated(
+    saturation: SaturationParams, r_s: float, i_peak: float, omega_r: float, v_dc: float
+) -> tuple[float, float, float]:
+    """(largest power (W) deliverable to the DC node, i_d, i_q (A) at it) of the saturated
+    machine, its own static optimum's limits with its flux map: the current circle
+    |i| ≤ I_peak and the voltage circle ω_r |ψ(i)| ≤ v_dc/2 (r_s neglected in the voltage,
+    as in ``control.optimal``'s ellipse), the copper loss taken from the power,
+    P = -1.5 ω_r (ψ_d i_q - ψ_q i_d) - 1.5 r_s |i|².
+
+    The maximum is on a limit: along the current circle (the flux of each current by
+    vectorised Newton on the model's explicit i(ψ)) within the voltage circle, or along
+    the voltage circle (a circle in the flux plane: the currents explicit) within the
+    current circle, or where they cross; each is searched on 2001 points and refined by
+    zooms of ±2 cells on the best feasible one. (Inside both limits the power has a
+    maximum only where the copper loss outweighs it, near standstill: a grid of the flux
+    plane gives that one, unrefined.) In the linear limit it is
+    ``control.optimal.max_deliverable_power`` (``tests/test_saturated_capability.py``)."""
+    # The model's functions are written for floats; numpy arrays pass through them
+    # elementwise (abs, powers, products), which is how they are used here.
+    currents_of: Any = currents
+    jacobian_of: Any = current_jacobian
+    p, w = saturation, float(omega_r)
+    if not (w > 0.0 and v_dc > 0.0 and i_peak > 0.0):
+        raise ParameterError("omega_r, v_dc and i_peak must be positive")
+    psi_max = 0.5 * v_dc / w
+
+    def flux(i_d: np.ndarray, i_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        psi_d, psi_q = p.psi_f + i_d / p.a_d0, i_q / p.a_q0  # the unsaturated flux
+        for _ in range(60):
+            c_d, c_q = currents_of(psi_d, psi_q, p)
+            r_d, r_q = c_d - i_d, c_q - i_q
+            if max(np.abs(r_d).max(), np.abs(r_q).max()) <= 1e-9:
+                break
+            jac = jacobian_of(psi_d, psi_q, p)
+            det = jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0]
+            psi_d = psi_d - (jac[1][1] * r_d - jac[0][1] * r_q) / det
+            psi_q = psi_q - (jac[0][0] * r_q - jac[1][0] * r_d) / det
+        return psi_d, psi_q
+
+    def on_current_circle(beta: np.ndarray):
+        i_d, i_q = i_peak * np.cos(beta), i_peak * np.sin(beta)
+        psi_d, psi_q = flux(i_d, i_q)
+        return psi_d, psi_q, i_d, i_q, psi_d**2 + psi_q**2 <= psi_max**2
+
+    def on_voltage_circle(phi: np.ndarray):
+        psi_d, psi_q = psi_max * np.cos(phi), psi_max * np.sin(phi)
+        i_d, i_q = currents_of(psi_d, psi_q, p)
+        return psi_d, psi_q, i_d, i_q, i_d**2 + i_q**2 <= i_peak**2
+
+    def best(curve, x: np.ndarray) -> tuple[float, float, float, float]:
+        psi_d, psi_q, i_d, i_q, ok = curve(x)
+        value = -1.5 * w * (psi_d * i_q - psi_q * i_d) - 1.5 * r_s * (i_d**2 + i_q**2)
+        value = np.where(ok, value, -np.inf)
+        j = int(np.argmax(value))
+        return float(value[j]), float(i_d[j]), float(i_q[j]), float(x[j])
+
+    found = []
+    for curve in (on_current_circle, on_voltage_circle):
+        step = 2.0 * np.pi / 2000
+        top = best(curve, np.linspace(-np.pi, np.pi, 2001))
+        for _ in range(12):  # each window ±2 cells of the last, in 41 points
+            if not np.isfinite(top[0]):
+                break
+            top = best(curve, top[3] + step * np.linspace(-2.0, 2.0, 41))
+            step *= 0.1
+        found.append(top[:3])
+    radius = np.linspace(0.0, psi_max, 201)[:, None]
+    angle = np.linspace(-np.pi, np.pi, 721)[None, :]
+    psi_d, psi_q = radius * np.cos(angle), radius * np.sin(angle)
+    i_d, i_q = currents_of(psi_d, psi_q, p)
+    value = -1.5 * w * (psi_d * i_q - psi_q * i_d) - 1.5 * r_s * (i_d**2 + i_q**2)
+    value = np.where(i_d**2 + i_q**2 <= i_peak**2, value, -np.inf)
+    j = np.unravel_index(np.argmax(value), value.shape)
+    found.append((float(value[j]), float(i_d[j]), float(i_q[j])))
+    top3 = max(found)
+    if not np.isfinite(top3[0]):
+        return 0.0, 0.0, 0.0
+    return top3
