@@ -261,11 +261,21 @@ def test_the_adaptive_firmware_on_a_cortex_m7_is_the_host_c(tmp_path) -> None:
     assert host_board.flux_estimate == pytest.approx((plant.lambda_m, plant.L_q), rel=1e-3)
 
 
-def test_export_fmu_takes_adaptation(tmp_path) -> None:
+def test_the_adaptive_fmu_is_the_c_library(libraries, tmp_path) -> None:
+    """export-fmu takes adaptation: the FMU (FMPy's FMI 2.0 slave) applies the C library's
+    duties over the mismatched case 2 (the same ctrl.c, the same flags: measured equal)."""
+    from pmsg_nmpc.export.board import FmuBoard
     from pmsg_nmpc.export.fmu import export_fmu
 
-    path = export_fmu(adaptive_case2(), tmp_path / "adapt.fmu")
-    assert path.is_file() and path.stat().st_size > 0
+    sc = adaptive_case2()
+    board = FmuBoard(export_fmu(sc, tmp_path / "adapt.fmu"), sc)
+    try:
+        fmu = run_with(sc, board)
+    finally:
+        board.close()
+    c = run_with(sc, CBoard(libraries(sc), sc))
+    for col in ("d_d", "d_q"):
+        assert float(np.max(np.abs(fmu[col] - c[col]))) <= 1e-9
 
 
 # --- adaptation with a dead time (the Python board) ---
