@@ -53,9 +53,9 @@ INSTALL_HINT = (
 )
 FIRMWARE_FILES = ("pil_startup.c", "pil_main.c", "pil_link.ld")
 # The board build's optimisation, not the host library's -O2: on the Cortex-M targets the
-# solver's short dense loops unrolled take 8-12 % fewer instructions per NMPC step
+# solver's short dense loops unrolled take 4-9 % fewer instructions per NMPC step
 # (docs/deployment.md, measured with benchmarks/pil_instructions.py --opt), for about
-# 20 kB more code (embedded_nmpc.o 13 kB -> 31 kB).
+# 20 kB more code (embedded_nmpc.o 15 kB -> 36 kB on the M7).
 OPT_FLAGS = ("-O3", "-funroll-loops")
 # The MPS2 boards' core clock (QEMU's SYSCLK) and -icount shift=0 (1 ns per instruction).
 CORE_CLOCK_HZ = 25e6
