@@ -117,9 +117,11 @@ def test_below_the_estimator_s_speed_the_estimate_stays_frozen(tmp_path):
     assert outer.adaptation.estimator.psi is None  # not one sample updated it
     metrics = compute_metrics(result, slow.plant_machine, slow.plant_bus)
     assert metrics["regulation"]["held"]
-    # Frozen at the model's values, the adaptive NLP is the fixed one: the same run to
-    # the solver's rounding (1e-6 V; measured 1e-12 V).
-    fixed, _ = _run(dataclasses.replace(slow, nmpc=dataclasses.replace(slow.nmpc, adapt=False)))
+    # Frozen at the model's values, the adaptive NLP is the fixed one of the same tuning
+    # (the preset's with adapt, TUNED_ADAPT, run as plain nmpc): the same run to the
+    # solver's rounding (1e-6 V; measured 1e-12 V).
+    same = dataclasses.replace(outer.params, adapt=False)
+    fixed, _ = _run(dataclasses.replace(slow, nmpc=same), "nmpc")
     np.testing.assert_allclose(result["v_dc"], fixed["v_dc"], rtol=0, atol=1e-6)
 
 
@@ -310,14 +312,16 @@ def test_with_adapt_the_tuned_preset_rests_inside_the_voltage_limit():
     # load, u° is the full ellipse's optimum, bit for bit (no bias near the edge).
     # Without adapt the preset has no reserve: the fixed preset's u° is unchanged.
     from pmsg_nmpc.control.nmpc.controller import Nmpc
-    from pmsg_nmpc.control.nmpc.formulation import TUNED_ADAPT, tuned_params
+    from pmsg_nmpc.control.nmpc.formulation import TUNED, TUNED_ADAPT, tuned_params
 
     sc = load_scenario("case2")
     m, bus = sc.machine, sc.bus
     lag = 6.66e-5
     adaptive = tuned_params(NmpcParams(adapt=True), lag)
     assert adaptive.voltage_reserve == TUNED_ADAPT["voltage_reserve"] == 0.08
-    assert tuned_params(NmpcParams(), lag).voltage_reserve is None
+    assert adaptive.Q_diag == TUNED_ADAPT["Q_diag"]
+    fixed = tuned_params(NmpcParams(), lag)
+    assert fixed.voltage_reserve is None and fixed.Q_diag == TUNED["Q_diag"]
     mine = tuned_params(NmpcParams(adapt=True, voltage_reserve=0.03), lag)
     assert mine.voltage_reserve == 0.03  # a reserve of the scenario's own is kept
     with pytest.raises(ParameterError, match="voltage_reserve"):
@@ -408,7 +412,7 @@ def test_under_the_load_observer_the_transient_starts_from_the_references_in_for
     # between outer steps the feed-forward has already moved i_q*; the adaptive preset's
     # transient model starts from those references, and its first step after the load
     # step no longer asks for the energy of a current step already made: the dip was
-    # 19.6 V from the last step's own references, 18.7 V from the ones in force
+    # 19.7 V from the last step's own references, 18.8 V from the ones in force
     # (measured). Asserted: at least 0.5 V less. Without adapt the hook is off.
     from pmsg_nmpc.control.nmpc.controller import Nmpc
 

@@ -208,7 +208,7 @@ class Nmpc:
         estimate; from the last step's references instead, the transient model counted
         that move again (case 1, λ_m 20 % low: 4.4 J it thought the first step would
         store, of which most was stored already), and the first step asked for more
-        power than needed: the bus dipped 19.6 V, 18.7 V from the references in force
+        power than needed: the bus dipped 19.7 V, 18.8 V from the references in force
         (benchmarks/adaptive_robustness.py --load-unmeasured). Off otherwise, so the
         fixed presets and the exported ``nmpc`` keep theirs."""
         if self._adapt and self._rest_at_optimum:
@@ -231,8 +231,8 @@ class Nmpc:
         point, after an event), renewal or not. What e_int holds then is mostly the
         event's own dip or overshoot integrated, not a model bias, and paying it back
         keeps the bus off v* for tens of milliseconds: with r_s 20 % low, case 2's
-        81 kW level ended 0.057 V above v* without this restart, 0.031 V with it
-        (benchmarks/adaptive_robustness.py, with the preset's ``voltage_reserve``)."""
+        81 kW level ends 0.030 V above v* without this restart, 0.016 V with it
+        (benchmarks/adaptive_robustness.py, the preset with ``TUNED_ADAPT``)."""
         model = self._model
         if self.adaptation is None:
             return model.lambda_m, model.L_q

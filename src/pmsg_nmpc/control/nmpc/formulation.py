@@ -438,23 +438,29 @@ TUNED: dict[str, Any] = {
 }
 
 
-# What the tuned preset adds with ``adapt``: with the machine learnt, the static optimum
-# u° sits on the plant's real voltage limit, and from there the current loop has no
-# voltage to take the currents off it when the load falls (case 2's 81 -> 34 kW drop
-# overshot 43-49 V, against 30-36 V for a PI whose wrong model happened to leave
-# headroom). Resting 8 % inside the ellipse costs 7.7 A more at case 2's 81 kW (229.2 A
-# against 221.5 A) and halves the time the currents take to leave
-# (docs/robustness.md, benchmarks/adaptive_robustness.py).
-TUNED_ADAPT: dict[str, Any] = {"voltage_reserve": 0.08}
+# What the tuned preset changes with ``adapt`` (docs/nmpc.md, docs/robustness.md,
+# benchmarks/adaptive_robustness.py). With the machine learnt, the static optimum u°
+# sits on the plant's real voltage limit, and from there the current loop has no voltage
+# to take the currents off it when the load falls (case 2's 81 -> 34 kW drop overshot
+# 43-49 V, against 30-36 V for a PI whose wrong model happened to leave headroom):
+# resting 8 % inside the ellipse costs 7.7 A at case 2's 81 kW (229.2 A against
+# 221.5 A) and takes 12-21 V off that overshoot. And with the model right, the integral
+# has only what is not learnt to make up (L_d, r_s): Q_e 1.5 times the fixed preset's
+# ends the levels nearer v* (within 0.05 V on both models, where 9·10⁴ left two of case
+# 2's L_d plants 0.06-0.07 V off on the switching model).
+TUNED_ADAPT: dict[str, Any] = {"voltage_reserve": 0.08, "Q_diag": (3.0, 1.35e5)}
 
 
 def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
     """``params`` with the tuned preset and the current loop's lag (s); with ``adapt``
-    also ``TUNED_ADAPT`` where ``params`` leaves it to the preset (None)."""
-    extra = {}
+    ``TUNED_ADAPT`` on top (its ``voltage_reserve`` only where ``params`` leaves it to
+    the preset: None)."""
+    preset = dict(TUNED)
     if params.adapt:
-        extra = {k: v for k, v in TUNED_ADAPT.items() if getattr(params, k) is None}
-    return replace(params, current_lag=current_lag, **TUNED, **extra)
+        preset.update(TUNED_ADAPT)
+        if params.voltage_reserve is not None:
+            del preset["voltage_reserve"]
+    return replace(params, current_lag=current_lag, **preset)
 
 
 def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):
