@@ -68,6 +68,60 @@ def test_exact_hessian_is_the_derivative_of_the_gradient(lag, with_multipliers, 
     assert np.abs(fd_hess - h).max() < 1e-7 * np.abs(h).max()
 
 
+@pytest.mark.parametrize("lag", [0.0, 66.6e-6])
+def test_the_qp_step_is_the_kkt_point_of_its_qp(lag, monkeypatch):
+    # The QP solver (on H^-1, its rows' H^-1 a_i from the sensitivity chain, the slack
+    # bounds' structural zeros skipped) against the KKT conditions of the QP it was given,
+    # checked in numpy from that QP's own data: at 11000 rpm (the voltage ellipse binds)
+    # from random points, multipliers and slacks (some zero: their bounds start in the
+    # set), v_dc across and beyond the bus bounds (bus rows with their slacks and
+    # bounds). Each point is solved with a new Hessian, then a nearby one on the inverse
+    # the first left (the real-time iteration's kept factor). The QP stops at violations
+    # of 1e4 eps on its scaled rows; measured: rows and complementarity within 2e-13 of
+    # their norms, stationarity 2e-16 relative (H^-1's condition number is 10-25 here).
+    # 1e-9 bounds them with a wide margin; a wrong Gram entry or row of H^-1 fails it
+    # (tried: a slack entry of the Gram halved, a column of the sensitivity chain left out).
+    params = NmpcParams(current_lag=lag)
+    solver, _ = _hooked_solver(params, monkeypatch)
+    fn = solver._lib.enmpc_debug_qp
+    fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int] + [ctypes.c_void_p] * 7
+    rng = np.random.default_rng(3)
+    omega = MACHINE.omega_r(11000)
+    solved = active_bus = 0
+    h = np.zeros((30, 30))
+    for _ in range(40):
+        v_dc = rng.uniform(400.0, 690.0)  # the bus bounds: 420 and 670 V
+        p = np.array([v_dc, 0.01, rng.uniform(0, 400), omega, 1.0, -150.0, -200.0, 0.0, 0.0])
+        z = np.concatenate(
+            [np.tile([-150.0, -200.0], 10) + rng.normal(0, 40, 20), rng.uniform(0, 2, 10)]
+        )
+        z[20:][rng.random(10) < 0.5] = 0.0
+        mu = rng.uniform(0, 1, 40) * (rng.random(40) < 0.5)
+        for kept in (0, 1):
+            if kept:
+                z = z + rng.normal(0, 2, 30) * np.r_[np.ones(20), np.zeros(10)]
+            g, a, c = np.zeros(30), np.zeros((40, 30)), np.zeros(40)
+            dz, mu_qp = np.zeros(30), np.zeros(40)
+            ptrs = (p.ctypes.data, z.ctypes.data, mu.ctypes.data, kept)
+            outs = (h.ctypes.data, g.ctypes.data, a.ctypes.data, c.ctypes.data)
+            rc = fn(ctypes.addressof(solver.params), *ptrs, ctypes.addressof(solver._work),
+                    *outs, dz.ctypes.data, mu_qp.ctypes.data)  # fmt: skip
+            if rc != 1:  # cut by its bound, or (linearised rows) infeasible: not judged
+                break
+            solved += 1
+            norm = np.linalg.norm(a, axis=1)
+            rows = a @ dz + c
+            assert np.all(mu_qp >= 0.0)
+            assert np.all(rows <= 1e-9 * norm)  # feasible
+            assert np.all(np.abs(mu_qp * rows) <= 1e-9 * norm * (1.0 + mu_qp))  # complementary
+            stationarity = h @ dz + g + a.T @ mu_qp
+            scale = max(np.abs(g).max(), np.abs(a.T @ mu_qp).max(), np.abs(h @ dz).max())
+            assert np.abs(stationarity).max() <= 1e-9 * scale
+            active_bus += int(np.any(mu_qp[20:30] > 0))
+    # most points solve, both ways, some with a bus row active
+    assert solved >= 60 and active_bus >= 5, (solved, active_bus)
+
+
 def _replay_pair(params: NmpcParams, case: tuple[float, tuple[float, float]], steps: int = 40):
     """The closed loop driven by codegen; the embedded solver's SQP (iterations to tol,
     not the real-time iteration) replays its measurements."""

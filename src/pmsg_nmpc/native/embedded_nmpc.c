@@ -1171,4 +1171,39 @@ void enmpc_debug_linearize(const enmpc_params_t* q, const enmpc_real* p, const e
       h[i * NZ_ + j] = (hi >= NU_ && lo != hi) ? ER(0.0) : w->h[hi][lo]; /* s: diagonal */
     }
 }
+
+/* The Gauss-Newton QP at z with multipliers mu (its working set's start), solved: its data
+ * (h full, g, a dense with zeros outside each row's structure, c) into the out arrays
+ * and its step and multipliers into dz, mu_qp. With kept, the QP is solved on the inverse
+ * the last call left in w (the real-time iteration's kept factor): h is then not written.
+ * Returns solve_qp's code. */
+int enmpc_debug_qp(const enmpc_params_t* q, const enmpc_real* p, const enmpc_real* z,
+                   const enmpc_real* mu, int kept, enmpc_work_t* w, enmpc_real* h,
+                   enmpc_real* g, enmpc_real* a, enmpc_real* c, enmpc_real* dz,
+                   enmpc_real* mu_qp) {
+  int i, j, changes = 0, rc;
+  structure(w);
+  w->structured = 1;
+  for (i = 0; i < NZ_; ++i) w->z[i] = z[i];
+  for (i = 0; i < NC_; ++i) w->mu[i] = mu[i];
+  (void)linearize(q, p, w);
+  if (!kept) {
+    hessian(q, p, w, 0);
+    for (i = 0; i < NZ_; ++i)
+      for (j = 0; j < NZ_; ++j) {
+        const int hi = i > j ? i : j, lo = i > j ? j : i;
+        h[i * NZ_ + j] = (hi >= NU_ && lo != hi) ? ER(0.0) : w->h[hi][lo];
+      }
+  }
+  for (i = 0; i < NZ_; ++i) g[i] = w->grad[i];
+  for (i = 0; i < NC_; ++i) {
+    c[i] = w->c[i];
+    for (j = 0; j < NZ_; ++j)
+      a[i * NZ_ + j] = (j >= w->lo[i] && j < w->hi[i]) || j == w->si[i] ? w->a[i][j] : ER(0.0);
+  }
+  rc = solve_qp(q, w, kept, &changes);
+  for (i = 0; i < NZ_; ++i) dz[i] = w->dz[i];
+  for (i = 0; i < NC_; ++i) mu_qp[i] = w->mu_qp[i];
+  return rc;
+}
 #endif
