@@ -258,6 +258,15 @@ static int estimator_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real 
   return 1;
 }
 
+/* The current loop's machine: the one the slow task renewed (its model rebuilt at the
+ * next current step). */
+static void renew_current_loop(ctrl_state_t* s) {
+  s->cl_lambda_m = s->cl_next[0];
+  s->cl_L_q = s->cl_next[1];
+  s->cl_pending = 0;
+  s->model_valid = 0;
+}
+
 /* The fast step's part (while the gates are on). Every sample (CTRL_ADAPT_EVERY_SAMPLE 1):
  * the estimator's sample, and the current loop's machine renewed at once when the
  * estimate has moved by more than CTRL_RELEARN (its model rebuilt at this sample's step),
@@ -289,15 +298,17 @@ static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v
     s->est_fill = 1 - s->est_fill;
     s->est_n = 0;
     s->est_restart_at[s->est_fill] = -1;
+    if (s->cl_pending) renew_current_loop(s); /* what the slow task renewed last period */
   }
 }
 
 /* The slow task's part (CTRL_ADAPT_EVERY_SAMPLE 0), before the NMPC: the estimator over
  * the samples the fast step handed over, in their order (the same arithmetic as at every
  * sample: the NMPC reads the estimates Python's reads), then the current loop's machine
- * renewed if the estimate has moved by more than CTRL_RELEARN; the fast step applies it
- * at the first sample of the next period it reaches (ctrl_step: this one). */
-static void estimator_slow(ctrl_state_t* s) {
+ * renewed if the estimate has moved by more than CTRL_RELEARN: at once when the caller is
+ * ctrl_step (now, the first sample of a period), else by the fast step at the first
+ * sample of the next period. */
+static void estimator_slow(ctrl_state_t* s, int now) {
   int b = 1 - s->est_fill, n = s->est_count[b], k;
   if (CTRL_ADAPT_EVERY_SAMPLE) return;
   for (k = 0; k < n; ++k) {
@@ -310,6 +321,7 @@ static void estimator_slow(ctrl_state_t* s) {
     s->cl_next[0] = s->est_lambda_m;
     s->cl_next[1] = s->est_L_q;
     s->cl_pending = 1;
+    if (now) renew_current_loop(s);
   }
 }
 #endif
@@ -796,14 +808,6 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
     /* the duty applied over this interval: computed last sample (delay 1) or now */
     d_now[0] = s->law.d_applied[0];
     d_now[1] = s->law.d_applied[1];
-#if CTRL_ADAPT /* the current loop's machine the slow task renewed, from a period's start */
-    if (s->cl_pending && s->phase == 0) {
-      s->cl_lambda_m = s->cl_next[0];
-      s->cl_L_q = s->cl_next[1];
-      s->cl_pending = 0;
-      s->model_valid = 0;
-    }
-#endif
     if (CTRL_LAW_GAINS.dt_comp != 0.0f) /* the dead-time compensation's angle: the duty's */
       s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
     current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, out->d_dq);
@@ -863,11 +867,12 @@ static void learn_flux(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, 
 #endif
 }
 
-static void learn_flux_slow(ctrl_state_t* s) {
+static void learn_flux_slow(ctrl_state_t* s, int now) {
 #if CTRL_ADAPT
-  estimator_slow(s);
+  estimator_slow(s, now);
 #else
   (void)s;
+  (void)now;
 #endif
 }
 
@@ -877,7 +882,7 @@ int ctrl_step(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
   learn_voltage(s, m, gates);
   sample_frame(m, &f);
   learn_flux(s, m, &f, gates);
-  if (s->phase == 0) learn_flux_slow(s);
+  if (s->phase == 0) learn_flux_slow(s, 1);
   if (outer) ctrl_outer_step(s, (double)m->v_dc, load_current(s, m), (double)s->omega_hold);
   fast_end(s, m, &f, gates, out);
   out->outer_ran = outer;
@@ -894,7 +899,7 @@ int ctrl_step_fast(ctrl_state_t* s, const ctrl_meas_t* m, ctrl_out_t* out) {
 }
 
 void ctrl_step_slow(ctrl_state_t* s, const ctrl_meas_t* m) {
-  learn_flux_slow(s);
+  learn_flux_slow(s, 0);
   if (s->gates_on) ctrl_outer_step(s, (double)m->v_dc, load_current(s, m), (double)m->omega_r);
 }
 
