@@ -90,6 +90,9 @@ def assert_c_is_python(sc: Scenario, library: Path) -> tuple:
     python_board, c_board = reference_board(sc), CBoard(library, sc)
     py, c = run_with(sc, python_board), run_with(sc, c_board)
     assert py.data.shape == c.data.shape and len(py.data) > 0
+    # Python's second fallback, the learnt machine's static optimum, has no C counterpart
+    # (docs/deployment.md): none may occur where the two are compared.
+    assert "static_optimum" not in {s.applied for s in py.outer_stats}
     for col in ("d_d", "d_q"):
         assert float(np.max(np.abs(py[col] - c[col]))) <= 1e-9, col
     assert [s.iterations for s in py.outer_stats] == [s.iterations for s in c.outer_stats]
