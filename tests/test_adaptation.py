@@ -329,6 +329,16 @@ def test_with_adapt_the_tuned_preset_rests_inside_the_voltage_limit():
     omega, v_dc = m.omega_r(8000.0), bus.v_ref
     rested = Nmpc(m, bus, adaptive)
     full = Nmpc(m, bus, dataclasses.replace(adaptive, voltage_reserve=0.0))
+    # it rests only in a steady state: not from a load event (the power moved by more
+    # than 5 % of p_max since the last step) until the bus is back within ±1 % of v*
+    i_81 = (81e3 - v_dc**2 / bus.R) / v_dc
+    assert not rested._rests(v_dc, i_81)  # the first step: nothing to compare with
+    assert rested._rests(v_dc, i_81)
+    assert not rested._rests(v_dc, 0.5 * i_81)  # the event
+    assert not rested._rests(0.98 * v_dc, 0.5 * i_81)  # the bus 2 % off
+    assert rested._rests(0.995 * v_dc, 0.5 * i_81)  # back within 1 %
+    assert rested._rests(0.98 * v_dc, 0.5 * i_81)  # and on until the next event
+    rested._resting = True  # a steady state, for the points below
 
     def point(nmpc, power):
         i_load = (power - v_dc**2 / bus.R) / v_dc
