@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pmsg_nmpc.control.nmpc.formulation import TUNED
+from pmsg_nmpc.control.nmpc.formulation import TUNED, TUNED_ADAPT
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.export.board import CBoard, reference_board
 from pmsg_nmpc.export.c_library import STRICT_FLAGS, compile_shared, export_c
@@ -51,11 +51,13 @@ def adaptive_case2(model: str = "averaged", dead_time: float = 0.0) -> Scenario:
 
 
 def exportable_warm_up() -> Scenario:
-    """``faults/warm_up`` as the C has it: the NMPC with the tuned preset's weights and
-    ``current_lag`` (the export's NMPC is ``nmpc``), its inputs weighed about 0 instead of
-    the static optimum (``input_reference``, which the C does not have)."""
+    """``faults/warm_up`` as the C has it: the NMPC with the adaptive tuned preset's weights
+    and ``current_lag`` (the export's NMPC is ``nmpc``), its inputs weighed about 0 instead
+    of the static optimum (``input_reference`` and the ``voltage_reserve`` that goes with
+    it, which the C does not have)."""
     sc = load_scenario("faults/warm_up")
-    weights = {k: v for k, v in TUNED.items() if k != "input_reference"}
+    preset = {**TUNED, **TUNED_ADAPT}
+    weights = {k: v for k, v in preset.items() if k not in ("input_reference", "voltage_reserve")}
     nmpc = replace(sc.nmpc, current_lag=current_loop_lag(sc), **weights)
     return replace(sc, controller="nmpc", nmpc=nmpc)
 
@@ -131,11 +133,11 @@ def test_the_estimator_in_the_slow_period_is_within_its_delay_of_python(librarie
     sample the estimate moved (up to 19 samples, 0.475 ms, later). The bounds are that
     delay's: each renewal moves the decoupling's back-EMF by ω Δλ_m, 0.1 % of λ_m at least
     (0.17 V at 8000 rpm, 6e-4 of duty), the first, from the model's values, by the whole
-    15 % (measured: duties within 3.8e-3 (case 2) and 6.8e-3 (warm-up), the bus within
+    15 % (measured: duties within 3.8e-3 (case 2) and 7.1e-3 (warm-up), the bus within
     0.12 V, the currents within 0.35 A); asked: 1e-2, 0.25 V, 0.5 A and the same SQP
     iterations at every NMPC step. The C's estimate at the run's end is that of the last
     slow period, up to 19 samples behind Python's, over which the warm-up moves λ_m by
-    1.4e-4: asked the same to 1e-3 (measured 3e-8 on case 2, 1.6e-4 on the warm-up)."""
+    1.4e-4: asked the same to 1e-3 (measured 3e-8 on case 2, 1.7e-4 on the warm-up)."""
     sc = make()
     python_board, c_board = reference_board(sc), CBoard(libraries(sc), sc)
     py, c = run_with(sc, python_board), run_with(sc, c_board)
