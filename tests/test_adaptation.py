@@ -309,7 +309,7 @@ def test_with_adapt_the_tuned_preset_rests_inside_the_voltage_limit():
     # on the ellipse of 0.92 v_dc (to the table's Newton tolerance, 1e-6 relative),
     # and costs at most 4 % more current than the full ellipse's optimum (measured
     # 3.5 %: 229.2 A against 221.5 A). Where the reserve's ellipse cannot deliver the
-    # load, u° is the full ellipse's optimum, bit for bit (no bias near the edge).
+    # load, or near the current limit, u° is the full ellipse's optimum, bit for bit.
     # Without adapt the preset has no reserve: the fixed preset's u° is unchanged.
     from pmsg_nmpc.control.nmpc.controller import Nmpc
     from pmsg_nmpc.control.nmpc.formulation import TUNED, TUNED_ADAPT, tuned_params
@@ -329,16 +329,6 @@ def test_with_adapt_the_tuned_preset_rests_inside_the_voltage_limit():
     omega, v_dc = m.omega_r(8000.0), bus.v_ref
     rested = Nmpc(m, bus, adaptive)
     full = Nmpc(m, bus, dataclasses.replace(adaptive, voltage_reserve=0.0))
-    # it rests only in a steady state: not from a load event (the power moved by more
-    # than 5 % of p_max since the last step) until the bus is back within ±1 % of v*
-    i_81 = (81e3 - v_dc**2 / bus.R) / v_dc
-    assert not rested._rests(v_dc, i_81)  # the first step: nothing to compare with
-    assert rested._rests(v_dc, i_81)
-    assert not rested._rests(v_dc, 0.5 * i_81)  # the event
-    assert not rested._rests(0.98 * v_dc, 0.5 * i_81)  # the bus 2 % off
-    assert rested._rests(0.995 * v_dc, 0.5 * i_81)  # back within 1 %
-    assert rested._rests(0.98 * v_dc, 0.5 * i_81)  # and on until the next event
-    rested._resting = True  # a steady state, for the points below
 
     def point(nmpc, power):
         i_load = (power - v_dc**2 / bus.R) / v_dc
@@ -351,7 +341,13 @@ def test_with_adapt_the_tuned_preset_rests_inside_the_voltage_limit():
     d_full, q_full, bound_full = point(full, 81e3)
     assert bound_full
     assert math.hypot(d_full, q_full) < math.hypot(i_d, i_q) <= 1.04 * math.hypot(d_full, q_full)
-    assert point(rested, 145e3) == point(full, 145e3)  # beyond the reserve's reach
+    # Near the current limit the reserve fades out: none where the full optimum takes
+    # 0.9 I_peak or more (145 kW: 391.7 A), half of it at 0.8 I_peak (120 kW: 320.6 A,
+    # so between the two ellipses).
+    assert point(rested, 145e3) == point(full, 145e3)
+    d_120, q_120, _ = point(rested, 120e3)
+    radius = math.hypot(m.L_q * q_120, m.L_d * d_120 + m.lambda_m) * omega / (0.5 * v_dc)
+    assert 0.92 < radius < 0.975
     assert point(rested, 34e3) == point(full, 34e3)  # inside both: MTPA
 
 

@@ -79,11 +79,10 @@ _CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
 # more than this share of I_peak in one period (20 A for the BMW i3; a speed ramp into
 # flux weakening moves it by < 3 A a period).
 _EVENT_STEP = 0.05
-# A load event for the voltage reserve: the load's power moved by more than this share of
-# the machine's rated power in one period (6.25 kW for the BMW i3); the bus is settled
-# again within this share of v* (the ±1 % of the settling time).
-_EVENT_POWER = 0.05
-_SETTLED = 0.01
+# The voltage reserve fades out near the current limit: whole where the full ellipse's
+# optimum takes at most RESERVE_FULL of I_peak, none from RESERVE_NONE on (Nmpc._reserved).
+RESERVE_FULL = 0.7
+RESERVE_NONE = 0.9
 # Multiplier (scaled rows) that marks a row active in the start of the QP's active set.
 _ACTIVE_GUESS = 1e-2
 
@@ -267,17 +266,12 @@ class Nmpc:
         # whether the estimator was learning at the last step (adapt; True at a start,
         # so that only a freeze and its end restart e_int, not the estimator's start)
         self._learning = True
-        self._resting = False  # u° rests in the voltage reserve at this step
-        self._settled = False  # the bus settled since the last load event (_rests)
-        self._last_power: float | None = None  # the load power of the last step (W)
         self.fallback_count = 0
 
     def step(self, v_dc: float, i_L: float, omega_r: float) -> tuple[float, float, OuterStats]:
         """Current references (A) for the measured bus voltage v_dc (V), load current
         i_L (A) and electrical speed omega_r (rad/s); then e_int is integrated."""
         learnt = self._learnt() if self._adapt else ()  # (λ_m, L_q) with adapt; may reset e_int
-        if self._reserve > 0.0:
-            self._resting = self._rests(v_dc, i_L)
         e_int = self.e_int
         kappa = self.voltage_scale.value if self.voltage_scale is not None else 1.0
         before = self._last_u  # the references in force, from which the currents step
@@ -441,22 +435,6 @@ class Nmpc:
             return *optimum, failure, "static_optimum"
         return *self._last_u, failure, "hold"
 
-    def _rests(self, v_dc: float, i_L: float) -> bool:
-        """Whether u° rests in the voltage reserve at this step: not from a load event
-        (the load's power moved by more than ``_EVENT_POWER`` of p_max since the last
-        step) until the bus is back within ``_SETTLED`` of v*. Meanwhile u° is the full
-        ellipse's optimum, the least current for the new load: near the capability edge
-        (case 2 stepped to 130 kW, at the current limit) a step to the reserve's point,
-        with more i_d and less i_q, let the bus sag until it collapsed on two drawn
-        plants the full optimum holds (sweeps/adaptive_robustness_edge.toml)."""
-        power = v_dc * i_L + v_dc**2 / self.bus.R
-        last, self._last_power = self._last_power, power
-        if last is None or not abs(power - last) <= _EVENT_POWER * self.machine.p_max:
-            self._settled = False
-        elif abs(v_dc - self._v_ref) <= _SETTLED * self._v_ref:
-            self._settled = True
-        return self._settled
-
     def _static_optimum(self, p: NlpParams) -> tuple[float, float] | None:
         point = self._static_point(p)
         return None if point is None else (point[0], point[1])
@@ -470,18 +448,36 @@ class Nmpc:
         power = v_dc * i_load + v_dc**2 / self.bus.R
         if not power > 0.0:
             return 0.0, 0.0, False
-        if self._reserve > 0.0 and self._resting:
-            # Inside the NLP's ellipse, so it does not bind there; where the reserve's
-            # ellipse cannot deliver the load, the full one below (no bias near the edge).
-            found = self._optimum.solve(
-                power, (1.0 - self._reserve) * v_dc, omega_r, self.machine.r_s
-            )
-            if found is not None and not found.limited:
-                return found.i_d, found.i_q, False
         found = self._optimum.solve(power, v_dc, omega_r, self.machine.r_s)
         if found is None:
             return None
+        if self._reserve > 0.0:  # (inside the full ellipse, the reserve's may bind)
+            rested = self._reserved(power, v_dc, omega_r, math.hypot(found.i_d, found.i_q))
+            if rested is not None:
+                return rested
         return found.i_d, found.i_q, found.voltage_bound
+
+    def _reserved(
+        self, power: float, v_dc: float, omega_r: float, current: float
+    ) -> tuple[float, float, bool] | None:
+        """u° in the voltage reserve (``voltage_reserve``), for a load whose optimum on
+        the full ellipse takes ``current`` (A): the optimum on the ellipse of
+        (1 - r) v_dc, r the reserve faded out linearly between ``RESERVE_FULL`` and
+        ``RESERVE_NONE`` of I_peak; None where that ellipse cannot deliver the load.
+        Near the current limit more i_d costs the i_q the load needs: at case 2's
+        130 kW edge step (≈ 396 A) the whole reserve let the bus sag until it collapsed
+        on two drawn plants the full optimum holds (sweeps/adaptive_robustness_edge.toml).
+        Inside the NLP's ellipse, so that ellipse does not bind at u°."""
+        share = (RESERVE_NONE * self.machine.i_peak - current) / (
+            (RESERVE_NONE - RESERVE_FULL) * self.machine.i_peak
+        )
+        reserve = self._reserve * min(max(share, 0.0), 1.0)
+        if reserve <= 0.0:
+            return None
+        found = self._optimum.solve(power, (1.0 - reserve) * v_dc, omega_r, self.machine.r_s)
+        if found is None or found.limited:
+            return None
+        return found.i_d, found.i_q, False
 
     def _moved(self, point: tuple[float, float, bool]) -> bool:
         """Whether u° moved by more than ``_EVENT_STEP`` of I_peak since the last step (a
