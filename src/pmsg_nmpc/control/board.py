@@ -261,7 +261,7 @@ class DriveController:
         if self.voltage_scale is not None and gates:
             self.voltage_scale.update(i_dq, v_dc, self._d_before, omega)
         if self._adaptation is not None and gates:  # [nmpc] adapt: the flux estimator
-            self._adaptation.update(i_dq, v_dc, self._d_before, omega, m.theta)
+            self._adaptation.update(i_dq, v_dc, self._d_before, omega)
         stats = None
         if outer_sample and gates:
             i_d_ref, i_q_ref, stats = self.outer.step(v_dc, i_load, omega)

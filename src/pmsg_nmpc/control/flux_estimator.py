@@ -11,8 +11,8 @@ so wherever the currents are steady (dψ/dt = 0) and the speed is not small,
     ψ_d = (v_q − r_s i_q)/ω,    ψ_q = −(v_d − r_s i_d)/ω,
 
 from the measured currents and speed and the voltage applied over the sample (the duty
-times v_dc/2, less the dead time's average error where the current loop compensates one:
-the voltage the machine receives). The estimator low-pass filters v − r_s i, i and ω
+times v_dc/2, less the bridge's average error where the current loop compensates it: the
+voltage the machine receives). The estimator low-pass filters v − r_s i, i and ω
 (``time_constant_s``) and updates its estimates only while excited: |ω| ≥ ``omega_min``
 and the currents steady (two filters of different time constants agree within
 ``steady_A``). Otherwise it holds them (frozen). From the flux:
@@ -31,10 +31,10 @@ ended at the sample, the held speed, the angle) and the NMPC reads
 
 With a dead time t_d the bridge takes from each phase, against its current's sign, about
 t_d/T_s of v_dc (43 V at 3 µs and 40 kHz, a quarter of the back-EMF at 7000 rpm): the duty
-is not the voltage. ``Adaptation`` then subtracts that average error voltage, the
-current loop's own model of it (``dead_time_duty``, the compensation's: per phase the
-sign of its measured current, blended linearly to zero within the band, at the angle of
-the middle of the interval), so the estimator sees the voltage the machine received.
+is not the voltage. Where the current loop compensates it (``dead_time_comp_s``, and the
+devices' drops, ``device_drop_comp_V``), the duty it returns holds that compensation, its
+own model of the error; ``Adaptation`` takes it off the duty applied (the loop's
+``compensation`` of that duty), so the estimator sees the voltage the machine received.
 """
 
 from __future__ import annotations
@@ -53,9 +53,16 @@ RELEARN = 1e-3
 
 
 class LearntMachineUser(Protocol):
-    """What takes the learnt machine: ``CurrentController.use_machine``."""
+    """What takes the learnt machine, ``CurrentController``: ``use_machine``; and what the
+    estimator reads of it: its ``delay`` (0 or 1 samples between a measurement and its
+    duty) and the ``compensation`` (dq duty) in the duty its last step returned."""
+
+    delay: int
 
     def use_machine(self, machine: MachineParams) -> None: ...
+
+    @property
+    def compensation(self) -> tuple[float, float]: ...
 
 
 @dataclass(frozen=True)
@@ -152,27 +159,6 @@ def relearnt(
     return None
 
 
-def dead_time_duty(
-    i_dq: tuple[float, float], theta: float, dt_comp: float, dt_band: float
-) -> tuple[float, float]:
-    """The duty (dq) the dead time takes from the bridge at currents ``i_dq`` (A) and angle
-    ``theta`` (rad): per phase clamp(i_x/dt_band, -1, 1) times ``dt_comp`` (the current
-    loop's ``dead_time_gains``: 2/3 of 2 t_d/T_s), back to dq. The operations of the law's
-    compensation (``current_law_dead_time_duty`` in native/current_law.h), which the
-    exported C's estimator calls."""
-    co, si, r3 = math.cos(theta), math.sin(theta), 0.5 * math.sqrt(3.0)
-    cs = (co, -0.5 * co + r3 * si, -0.5 * co - r3 * si)  # cos θ, θ ∓ 2π/3
-    sn = (si, -0.5 * si - r3 * co, -0.5 * si + r3 * co)
-    sum_c = 0.0
-    sum_s = 0.0
-    for x in range(3):
-        sigma = (i_dq[0] * cs[x] - i_dq[1] * sn[x]) / dt_band
-        sigma = 1.0 if sigma > 1.0 else (-1.0 if sigma < -1.0 else sigma)
-        sum_c += cs[x] * sigma
-        sum_s += sn[x] * sigma
-    return dt_comp * sum_c, -(dt_comp * sum_s)
-
-
 def _clamp(value: float, nominal: float, bound: float) -> float:
     low, high = (1.0 - bound) * nominal, (1.0 + bound) * nominal
     return min(max(value, low), high)
@@ -198,26 +184,25 @@ def estimate_run(
 
 class Adaptation:
     """The estimator as the board runs it (``[nmpc] adapt``): ``update(i_dq, v_dc, d_dq,
-    omega_r, theta)`` every inner sample ``T_s`` (s) with the measured currents (A) and
-    v_dc (V), the duty applied over the interval that ended at this sample (sine PWM: the
-    voltage is d v_dc/2), the electrical speed (rad/s) and the sample's angle (rad);
-    ``estimate`` is the learnt (λ_m in V·s, L_q in H) the NMPC predicts with. The board
-    calls it only while the gates are on.
+    omega_r)`` every inner sample ``T_s`` (s) with the measured currents (A) and v_dc
+    (V), the duty applied over the interval that ended at this sample (sine PWM: the
+    voltage is d v_dc/2) and the electrical speed (rad/s), before the current loop's step
+    of the sample; ``estimate`` is the learnt (λ_m in V·s, L_q in H) the NMPC predicts
+    with. The board calls it only while the gates are on.
 
-    ``dead_time`` is the current loop's dead-time compensation (dt_comp, dt_band), its
-    ``dead_time_gains``: with dt_comp ≠ 0 the duty's voltage is taken less the dead
-    time's average error at the angle of the interval's middle (``dead_time_duty``)."""
+    With the current loop given (``decouple``), the compensation that duty holds (the
+    dead time's and the devices' average error, as the loop models it) is taken off it:
+    with the one-sample delay the compensation of the duty the loop returned two steps
+    before, else one."""
 
     def __init__(
-        self,
-        machine: MachineParams,
-        T_s: float,
-        params: FluxEstimatorParams | None = None,
-        dead_time: tuple[float, float] = (0.0, 1.0),
+        self, machine: MachineParams, T_s: float, params: FluxEstimatorParams | None = None
     ) -> None:
         self.estimator = FluxEstimator(machine, params)
         self.T_s = float(T_s)
-        self._dt_comp, self._dt_band = float(dead_time[0]), float(dead_time[1])
+        # the loop's compensation in the duty it returned last (read at the last update):
+        # with the delay, that of the duty applied over the interval ending at the next
+        self._comp_next = (0.0, 0.0)
         self._loop: LearntMachineUser | None = None
         self._given = machine  # the machine last given to the current loop
 
@@ -236,6 +221,7 @@ class Adaptation:
     def reset(self) -> None:
         """Back to the model's values (a board's start)."""
         self.estimator.reset()
+        self._comp_next = (0.0, 0.0)
         self._give(self.estimator.machine)
 
     def _give(self, machine: MachineParams) -> None:
@@ -255,23 +241,21 @@ class Adaptation:
         learnt = (est.lambda_m, est.L_q, est.psi)
         est.reset()
         est.lambda_m, est.L_q, est.psi = learnt
+        self._comp_next = (0.0, 0.0)  # the loop restarts from a duty without one
 
     def update(
-        self,
-        i_dq: tuple[float, float],
-        v_dc: float,
-        d_dq: tuple[float, float],
-        omega_r: float,
-        theta: float = 0.0,
+        self, i_dq: tuple[float, float], v_dc: float, d_dq: tuple[float, float], omega_r: float
     ) -> None:
+        comp = (0.0, 0.0)
+        loop = self._loop
+        if loop is not None:  # the compensation held in d_dq (0 without one)
+            comp = loop.compensation
+            if loop.delay:
+                comp, self._comp_next = self._comp_next, comp
         half = 0.5 * v_dc
         if not math.isfinite(half * omega_r + i_dq[0] + i_dq[1] + d_dq[0] + d_dq[1]):
             return  # a non-finite sample would poison the filters: nothing learnt
-        d_d, d_q = d_dq
-        if self._dt_comp != 0.0:  # the voltage the machine received: less the dead time's
-            middle = theta - (0.5 * self.T_s) * omega_r
-            lost = dead_time_duty(i_dq, middle, self._dt_comp, self._dt_band)
-            d_d, d_q = d_d - lost[0], d_q - lost[1]
+        d_d, d_q = d_dq[0] - comp[0], d_dq[1] - comp[1]  # the voltage the machine received
         updated = self.estimator.update(i_dq, (d_d * half, d_q * half), omega_r, self.T_s)
         if updated and self._loop is not None:
             self._renew_loop()

@@ -13,7 +13,6 @@ import numpy as np
 from pmsg_nmpc.control.board import Board, DriveController, StartState
 from pmsg_nmpc.control.current_loop import CurrentController, CurrentLoopDesign, CurrentLoopParams
 from pmsg_nmpc.control.current_loop import design_current_loop as _design_current_loop
-from pmsg_nmpc.control.current_loop.controller import dead_time_gains
 from pmsg_nmpc.control.flux_estimator import Adaptation
 from pmsg_nmpc.control.load_observer import LoadFeedforward, LoadObserver
 from pmsg_nmpc.control.optimal import max_deliverable_power as _max_deliverable_power
@@ -192,19 +191,17 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     if nlp and scenario.nmpc.learn_voltage:
         voltage_scale = VoltageScale(machine, T_s)
     outer = make_outer_loop(scenario, controller, voltage_scale)
-    # the estimator takes the dead time's error off the duty as the current loop models it
-    dead_time = dead_time_gains(scenario.current_loop)
     if nlp and scenario.nmpc.adapt:
-        adaptation = Adaptation(machine, T_s, dead_time=dead_time)
+        adaptation = Adaptation(machine, T_s)
         cast("Nmpc", outer).use_estimates(adaptation)  # an NLP controller is an Nmpc
         if feedforward is not None:  # its transient starts from the references in force
             cast("Nmpc", outer).use_feedforward(feedforward)
     elif not nlp and scenario.pi.adapt:  # [pi] adapt: the baselines allocate with it
-        adaptation = Adaptation(machine, T_s, dead_time=dead_time)
+        adaptation = Adaptation(machine, T_s)
         cast("PiBaseline", outer).use_estimates(adaptation)  # the others are PiBaselines
     current_loop = make_current_loop(scenario)
-    if adaptation is not None:  # the current loop decouples with the learnt machine too
-        adaptation.decouple(current_loop)
+    if adaptation is not None:  # the current loop decouples with the learnt machine too,
+        adaptation.decouple(current_loop)  # and the estimator takes its compensation off
     return DriveController(
         machine,
         bus,

@@ -144,6 +144,16 @@ class CurrentController:
         st.saturated = 0
         self.saturated = False
 
+    @property
+    def compensation(self) -> tuple[float, float]:
+        """The bridge compensation (dq duty: the dead time's and the devices' average error,
+        0 without one) in the duty the last ``step`` returned: what that duty holds beyond
+        the voltage the machine is meant to receive (the flux estimator takes it off)."""
+        if self._step_c is None:
+            return self._comp
+        comp = self._state.comp
+        return comp[0], comp[1]
+
     def use_machine(self, machine: MachineParams) -> None:
         """Predict and decouple with ``machine`` from the next step on (the machine as
         learnt online: the flux estimator's λ_m and L_q, ``Adaptation.decouple``): the

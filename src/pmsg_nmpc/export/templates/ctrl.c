@@ -207,30 +207,27 @@ static void reset_estimator(ctrl_state_t* s) {
   s->est_fill = s->est_n = 0;
   s->est_count[0] = s->est_count[1] = 0;
   s->est_restart_at[0] = s->est_restart_at[1] = -1;
+  s->est_comp_before[0] = s->est_comp_before[1] = 0.0f; /* the start's duty holds none */
   s->cl_pending = 0;
 }
 
+/* Whether the law compensates the bridge (the dead time, the devices' drops): its duty
+ * then holds that compensation beyond the voltage the machine is meant to receive. */
+#define CTRL_COMPENSATES (CTRL_LAW_GAINS.dt_comp != 0.0f || CTRL_LAW_GAINS.drop_comp != 0.0f)
+
 /* One sample of the estimator (FluxEstimator.update through Adaptation.update): the
  * measured dq currents and v_dc, the duty applied over the interval that ended at the
- * sample, the held speed and the sample's angle. The voltage the machine received is the
- * duty times v_dc / 2, less the average error of the dead time at the interval's middle
- * angle (from the currents' signs, current_law_dead_time_duty) when the law compensates
- * one. The estimates change only while excited; 1 if they did. */
+ * sample, less the compensation it holds (the voltage the machine received is that
+ * times v_dc / 2), and the held speed. The estimates change only while excited; 1 if
+ * they did. */
 static int estimator_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v_dc,
-                            const ctrl_real d[2], ctrl_real omega, ctrl_real theta) {
+                            const ctrl_real d[2], ctrl_real omega) {
   const ctrl_real half = 0.5f * v_dc;
-  ctrl_real x[5], e_d, e_q, f_d, f_q, w, d_d = d[0], d_q = d[1];
+  ctrl_real x[5], e_d, e_q, f_d, f_q, w;
   int j;
   if (!finite_r(half * omega + i_dq[0] + i_dq[1] + d[0] + d[1])) return 0;
-  if (CTRL_LAW_GAINS.dt_comp != 0.0f) {
-    ctrl_real dt[2];
-    current_law_dead_time_duty(&CTRL_LAW_GAINS, i_dq,
-                               theta - (ctrl_real)(0.5 * CTRL_T_S_FAST) * omega, dt);
-    d_d -= dt[0];
-    d_q -= dt[1];
-  }
-  x[0] = d_d * half - CTRL_EST_R_S * i_dq[0];
-  x[1] = d_q * half - CTRL_EST_R_S * i_dq[1];
+  x[0] = d[0] * half - CTRL_EST_R_S * i_dq[0];
+  x[1] = d[1] * half - CTRL_EST_R_S * i_dq[1];
   x[2] = i_dq[0];
   x[3] = i_dq[1];
   x[4] = omega;
@@ -267,15 +264,24 @@ static void renew_current_loop(ctrl_state_t* s) {
   s->model_valid = 0;
 }
 
-/* The fast step's part (while the gates are on). Every sample (CTRL_ADAPT_EVERY_SAMPLE 1):
- * the estimator's sample, and the current loop's machine renewed at once when the
- * estimate has moved by more than CTRL_RELEARN (its model rebuilt at this sample's step),
- * as the Python board does. Otherwise: the sample kept for the slow task (the five
- * numbers and the angle), the buffer handed over at the first sample of a slow period. */
+/* The fast step's part (while the gates are on), with the duty applied over the interval
+ * that ended and the compensation it holds. Every sample (CTRL_ADAPT_EVERY_SAMPLE 1): the
+ * estimator's sample, and the current loop's machine renewed at once when the estimate
+ * has moved by more than CTRL_RELEARN (its model rebuilt at this sample's step), as the
+ * Python board does. Otherwise: the sample kept for the slow task, the buffer handed over
+ * at the first sample of a slow period. */
 static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v_dc,
-                           const ctrl_real d[2], ctrl_real omega, ctrl_real theta, int gates) {
+                           const ctrl_real d_before[2], const ctrl_real comp[2],
+                           ctrl_real omega, int gates) {
+  ctrl_real d[2];
+  d[0] = d_before[0];
+  d[1] = d_before[1];
+  if (CTRL_COMPENSATES) {
+    d[0] -= comp[0];
+    d[1] -= comp[1];
+  }
   if (CTRL_ADAPT_EVERY_SAMPLE) {
-    if (gates && estimator_update(s, i_dq, v_dc, d, omega, theta) &&
+    if (gates && estimator_update(s, i_dq, v_dc, d, omega) &&
         relearnt(s->est_lambda_m, s->est_L_q, s->cl_lambda_m, s->cl_L_q)) {
       s->cl_lambda_m = s->est_lambda_m;
       s->cl_L_q = s->est_L_q;
@@ -290,8 +296,7 @@ static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v
     e[2] = v_dc;
     e[3] = d[0];
     e[4] = d[1];
-    if (CTRL_LAW_GAINS.dt_comp != 0.0f) e[5] = theta; /* read only with a dead time */
-    e[6] = omega;
+    e[5] = omega;
   }
   if (s->phase == 0) { /* the period's samples (this one the last) go to the slow task */
     s->est_count[s->est_fill] = s->est_n;
@@ -314,7 +319,7 @@ static void estimator_slow(ctrl_state_t* s, int now) {
   for (k = 0; k < n; ++k) {
     const ctrl_real* e = s->est_buf[b][k];
     if (k == s->est_restart_at[b]) s->est_started = 0;
-    estimator_update(s, e, e[2], e + 3, e[6], e[5]);
+    estimator_update(s, e, e[2], e + 3, e[5]);
   }
   s->est_count[b] = 0;
   if (relearnt(s->est_lambda_m, s->est_L_q, s->cl_lambda_m, s->cl_L_q)) {
@@ -754,6 +759,7 @@ static void restart(ctrl_state_t* s, const ctrl_meas_t* m) {
     s->est_started = 0;
   else /* the sample this step keeps is the first of the filters' new start */
     s->est_restart_at[s->est_fill] = s->est_n;
+  s->est_comp_before[0] = s->est_comp_before[1] = 0.0f; /* the gates were off */
 #endif
 }
 
@@ -797,6 +803,9 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
                     ctrl_out_t* out) {
   double ref_d[2];
   ctrl_real i_dq[2], ref[2], d_now[2] = {0.0f, 0.0f};
+#if CTRL_ADAPT
+  ctrl_real comp_now[2] = {0.0f, 0.0f};
+#endif
   const ctrl_real c = f->c, sn = f->sn;
   i_dq[0] = f->i_dq[0];
   i_dq[1] = f->i_dq[1];
@@ -808,12 +817,20 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
     /* the duty applied over this interval: computed last sample (delay 1) or now */
     d_now[0] = s->law.d_applied[0];
     d_now[1] = s->law.d_applied[1];
+#if CTRL_ADAPT /* and the compensation it holds, for the estimator's next sample */
+    comp_now[0] = s->law.comp[0];
+    comp_now[1] = s->law.comp[1];
+#endif
     if (CTRL_LAW_GAINS.dt_comp != 0.0f) /* the dead-time compensation's angle: the duty's */
       s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
     current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, out->d_dq);
     if (!CTRL_DELAY) {
       d_now[0] = out->d_dq[0];
       d_now[1] = out->d_dq[1];
+#if CTRL_ADAPT
+      comp_now[0] = s->law.comp[0];
+      comp_now[1] = s->law.comp[1];
+#endif
     }
     /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period,
      * the angle advanced by (CTRL_DELAY + 1/2) T_s at the held speed (its cosine and
@@ -834,6 +851,10 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
   if (!CTRL_LOAD_MEASURED) load_observer_update(s, m->v_dc, i_dq, d_now);
   s->vs_d_before[0] = d_now[0]; /* the next sample's "interval before" */
   s->vs_d_before[1] = d_now[1];
+#if CTRL_ADAPT
+  s->est_comp_before[0] = comp_now[0];
+  s->est_comp_before[1] = comp_now[1];
+#endif
   out->d_now[0] = d_now[0];
   out->d_now[1] = d_now[1];
   out->i_ref[0] = ref[0];
@@ -858,7 +879,7 @@ static void learn_voltage(ctrl_state_t* s, const ctrl_meas_t* m, int gates) {
  * estimator in the slow period, before the NMPC. */
 static void learn_flux(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int gates) {
 #if CTRL_ADAPT
-  estimator_fast(s, f->i_dq, m->v_dc, s->vs_d_before, s->omega_hold, m->theta, gates);
+  estimator_fast(s, f->i_dq, m->v_dc, s->vs_d_before, s->est_comp_before, s->omega_hold, gates);
 #else
   (void)s;
   (void)m;

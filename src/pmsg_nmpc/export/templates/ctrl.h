@@ -183,11 +183,12 @@ typedef struct {
   enmpc_params_t nmpc_prm;           /* ... and the solver's data holding it */
   /* without CTRL_ADAPT_EVERY_SAMPLE: the samples of a slow period for the slow task, two
    * buffers (the fast step fills est_fill), each sample i_d, i_q, v_dc, d_d, d_q (the duty
-   * applied over the interval before), theta (kept with a dead time), omega */
-  ctrl_real est_buf[2][CTRL_SLOW_RATIO][7];
+   * applied over the interval before, less its compensation), omega */
+  ctrl_real est_buf[2][CTRL_SLOW_RATIO][6];
   int est_fill, est_n;               /* the buffer being filled, its samples so far */
   int est_count[2];                  /* samples in each buffer once handed over */
   int est_restart_at[2];             /* the first sample after a restart (-1: none) */
+  ctrl_real est_comp_before[2];      /* -: the compensation in the duty vs_d_before */
   ctrl_real cl_next[2];              /* V s, H: the current loop's next machine ... */
   volatile int cl_pending;           /* ... to apply at the next slow period's start */
 #endif
