@@ -818,8 +818,10 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
     d_now[0] = s->law.d_applied[0];
     d_now[1] = s->law.d_applied[1];
 #if CTRL_ADAPT /* and the compensation it holds, for the estimator's next sample */
-    comp_now[0] = s->law.comp[0];
-    comp_now[1] = s->law.comp[1];
+    if (CTRL_COMPENSATES) {
+      comp_now[0] = s->law.comp[0];
+      comp_now[1] = s->law.comp[1];
+    }
 #endif
     if (CTRL_LAW_GAINS.dt_comp != 0.0f) /* the dead-time compensation's angle: the duty's */
       s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
@@ -828,8 +830,10 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
       d_now[0] = out->d_dq[0];
       d_now[1] = out->d_dq[1];
 #if CTRL_ADAPT
-      comp_now[0] = s->law.comp[0];
-      comp_now[1] = s->law.comp[1];
+      if (CTRL_COMPENSATES) {
+        comp_now[0] = s->law.comp[0];
+        comp_now[1] = s->law.comp[1];
+      }
 #endif
     }
     /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period,
@@ -852,8 +856,10 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
   s->vs_d_before[0] = d_now[0]; /* the next sample's "interval before" */
   s->vs_d_before[1] = d_now[1];
 #if CTRL_ADAPT
-  s->est_comp_before[0] = comp_now[0];
-  s->est_comp_before[1] = comp_now[1];
+  if (CTRL_COMPENSATES) {
+    s->est_comp_before[0] = comp_now[0];
+    s->est_comp_before[1] = comp_now[1];
+  }
 #endif
   out->d_now[0] = d_now[0];
   out->d_now[1] = d_now[1];
