@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+import pmsg_nmpc.native.kernels as kernels
 from pmsg_nmpc.frames import abc_to_dq0, dq0_to_abc
 from pmsg_nmpc.params import BusParams, ParameterError, bmw_i3
 from pmsg_nmpc.plant.averaged import AveragedPlant
@@ -392,6 +393,79 @@ def test_dead_time_delays_the_edge_against_the_current():
         expected_fall = fall0[0] + (t_d if i_x < 0 else 0.0)
         assert rise1[0] == pytest.approx(expected_rise, abs=1e-12)
         assert fall1[0] == pytest.approx(expected_fall, abs=1e-12)
+
+
+def _carried_case(t_d):
+    """Two periods around the peak of phase a's duty at the 62.25 kW point (|d| = 0.87,
+    i_a ≈ -175 A): its low pulse at the carrier peak between them is 2 t_on ≈ 1.6 µs."""
+    i_d, i_q = CASE1_POINTS[1]
+    d_d, d_q = fixed_duties(i_d, i_q)
+    theta0 = -math.atan2(d_q, d_d) - OMEGA * T_SW  # d_a peaks at the periods' boundary
+    t_on = []
+    for k in range(2):
+        mid = theta0 + OMEGA * T_SW * (k + 0.5)
+        t_on.append((1.0 - (d_d * math.cos(mid) - d_q * math.sin(mid))) * T_SW / 4.0)
+    plant = SwitchingPlant(MACHINE, BusParams(), dead_time=t_d)
+    x0 = np.array([540.0, i_d, i_q])
+    _, rec = record_periods(plant, x0, [(d_d, d_q)] * 2, theta0, OMEGA, lambda v: 0.0)
+    wf = rec.waveform
+    assert dq0_to_abc([i_d, i_q, 0.0], theta0 + OMEGA * T_SW)[0] < -150.0
+    return wf, t_on, plant
+
+
+def test_a_falling_edge_delayed_past_the_period_end_falls_in_the_next_period():
+    # A negative phase current delays the falling edge by t_d; at T - t_on with t_on < t_d
+    # that is past the period's end: the leg is still high at the carrier peak and falls
+    # t_d - t_on into the next period, before that period's rising edge (at its t_on):
+    # the low pulse loses t_d of its 2 t_on, as in a real bridge.
+    t_d = 1e-6
+    wf, (t_on1, t_on2), plant = _carried_case(t_d)
+    assert t_on1 < t_d < t_on1 + t_on2
+    fall = wf.t[1:][np.diff(wf.s_a) == -1]
+    rise = wf.t[1:][np.diff(wf.s_a) == 1]
+    np.testing.assert_allclose(rise, [t_on1, T_SW + t_on2], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(fall, [T_SW + t_d - t_on1], rtol=0, atol=1e-15)
+    assert wf.s_a[wf.t == T_SW][0] == 1  # high at the sample instant between them
+    # The plant keeps the last period's delayed edge for the next call, and only that
+    assert plant.carried[0] >= 0.0 and plant.carried[1:] == [-1.0, -1.0]
+    plant.advance(np.array([540.0, 0.0, 0.0]), (0.0, 0.0), 0.0, 0.0, lambda v: 0.0, T_SW, False)
+    assert plant.carried == [-1.0, -1.0, -1.0]  # gates off: every switch off, none held
+
+
+def test_a_low_pulse_shorter_than_the_dead_time_is_lost_whole():
+    # With t_d > 2 t_on the next period's rising command comes before the delayed fall
+    # and supersedes it: the leg stays high through the carrier peak.
+    t_d = 2e-6
+    wf, (t_on1, t_on2), _ = _carried_case(t_d)
+    assert t_on1 + t_on2 < t_d
+    changes = wf.t[1:][np.diff(wf.s_a) != 0]
+    np.testing.assert_allclose(changes, [t_on1], rtol=0, atol=1e-15)  # high from then on
+
+
+@pytest.mark.skipif(kernels.library() is None, reason="no C compiler")
+def test_the_compiled_period_carries_edges_as_its_python_reference():
+    # High modulation (|d| = 0.87) with 3 µs: falling edges are carried in a third of the
+    # periods; the compiled kernel and the Python reference agree bit for bit, records too.
+    i_d, i_q = CASE1_POINTS[1]
+    duties = [fixed_duties(i_d, i_q)] * 400
+    plants = [SwitchingPlant(MACHINE, BusParams(), dead_time=3e-6) for _ in range(2)]
+    plants[0]._advance_c = None
+    assert plants[1]._advance_c is not None
+    ends, records, carried = [], [], 0
+    for plant in plants:
+        x, theta = np.array([540.0, i_d, i_q]), 0.3
+        plant.start_recording(0.0)
+        for d in duties:
+            x = plant.advance(x, d, theta, OMEGA, lambda v: v / 6.7, T_SW)
+            theta += OMEGA * T_SW
+            carried += plant is plants[0] and max(plant.carried) >= 0.0
+        ends.append(x)
+        records.append(plant.stop_recording())
+    assert carried > 100
+    np.testing.assert_array_equal(ends[0], ends[1])
+    for part in ("waveform", "ripple"):
+        for name, column in vars(getattr(records[0], part)).items():
+            np.testing.assert_array_equal(getattr(getattr(records[1], part), name), column)
 
 
 def test_bad_arguments_are_parameter_errors():

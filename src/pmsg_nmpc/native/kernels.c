@@ -270,8 +270,11 @@ static double phase_current(double i_d, double i_q, double angle, int leg) {
     return i_d * cos(shifted) - i_q * sin(shifted);
 }
 
-/* One carrier period under PWM; x = (v_dc, i_d, i_q) replaced by the state at its end.
- * events (rows of 8: t, theta, v, i_d, i_q, S_a, S_b, S_c; at most 7 rows) gets the
+/* One carrier period under PWM; x = (v_dc, i_d, i_q, carried_a, carried_b, carried_c)
+ * replaced by the state at its end: carried_x (SwitchingPlant.carried) is the time into
+ * the period at which a falling edge the dead time delayed past the previous period's end
+ * falls (-1: none), replaced by the one this period leaves to the next.
+ * events (rows of 8: t, theta, v, i_d, i_q, S_a, S_b, S_c; at most 10 rows) gets the
  * period's start and every change of the leg states, as SwitchingPlant records them;
  * returns the number of rows. */
 int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
@@ -298,6 +301,17 @@ int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
         }
     }
     edge_sort(edges, n_edges);
+    double carried[3] = {x[3], x[4], x[5]};
+    for (int k = 0; k < 3; k++) {
+        x[3 + k] = -1.0;
+        /* the previous period's last falling edge, still held: the leg starts high and
+         * falls then, unless it is commanded high from the start */
+        if (carried[k] >= 0.0 && legs[k] < 0) {
+            legs[k] = 1;
+            delayed[n_delayed++] = (Edge){carried[k], k, -1};
+        }
+    }
+    edge_sort(delayed, n_delayed);
 #define EVENT(tt)                                                                 \
     do {                                                                          \
         double *r = events + 8 * n_events++;                                      \
@@ -365,6 +379,8 @@ int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
                     if (t + dead < T) {
                         delayed[n_delayed++] = (Edge){t + dead, leg, target};
                         edge_sort(delayed, n_delayed);
+                    } else { /* a falling edge past the period's end: the next one's */
+                        x[3 + leg] = t + dead - T;
                     }
                     continue;
                 }

@@ -53,8 +53,9 @@ CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
 # Load kinds (plant.loads): i_L = v/R, a constant current, P/v (resistive below the knee).
 LOAD_RESISTIVE, LOAD_CURRENT, LOAD_POWER = 0, 1, 2
 
-# Rows the switching kernel reports per carrier period (start + at most 6 edges).
-MAX_EVENTS = 8
+# Rows the switching kernel reports per carrier period (start + at most 6 commanded
+# edges + 3 falling edges the dead time carried over from the previous period).
+MAX_EVENTS = 10
 
 _double, _int, _ptr = ctypes.c_double, ctypes.c_int, ctypes.c_void_p
 _pair, _matrix = _double * 2, (_double * 2) * 2

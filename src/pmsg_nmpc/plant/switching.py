@@ -27,9 +27,12 @@ against an adaptive reference (scipy, rtol 1e-10).
 Optional dead time t_d: at a commanded edge the complementary switch turns on t_d later;
 during the gap the phase current picks the diode, so a rising edge is delayed when the
 phase current (motor convention) is positive and a falling edge when it is negative. The
-current sign is taken at the commanded edge; a delayed edge that would fall past the end of
-the period is dropped (only for pulses within t_d of the period edge, |d_x| → 1), and
-current clamping at zero during the gap (discontinuous conduction) is not modelled.
+current sign is taken at the commanded edge. A falling edge delayed past the end of the
+period (t_on < t_d, a low pulse at the carrier peak shorter than 2 t_d) falls in the next
+period, as in a real bridge: the plant keeps it (``carried``, its only state between
+calls) and the leg starts that period high, unless a new command supersedes it (the
+leg's rising edge comes first: the low pulse is lost whole). Current clamping at zero
+during the gap (discontinuous conduction) is not modelled.
 
 Optional device conduction drops (``device_drop``, ``device_resistance``): whichever of a
 leg's transistor and diode conducts, its pole voltage is S_x v_dc/2 − v_0 tanh(i_x/I_k)
@@ -180,6 +183,13 @@ class SwitchingPlant:
         Conduction drop v_0 of a transistor or a diode (V), ≥ 0 (module docstring).
     device_resistance : float
         On-resistance r_on of a transistor or a diode (Ω), ≥ 0.
+
+    Attributes
+    ----------
+    carried : list of float
+        Per leg, the time (s) into the next period at which a falling edge the dead time
+        delayed past the last period's end falls, -1 for none: the plant's only state
+        from one :meth:`advance` to the next (cleared with the gates off).
     """
 
     def __init__(
@@ -238,7 +248,10 @@ class SwitchingPlant:
              self._inv_C, self._inv_R, self.period, self.dead_time, self.max_step,
              self.device_drop]
         )  # fmt: skip
-        self._x = np.zeros(3)
+        # Per leg, the time into the next period at which a falling edge the dead time
+        # delayed past this period's end falls (s; -1: none); x[3:6] of the kernel.
+        self.carried = [-1.0, -1.0, -1.0]
+        self._x = np.zeros(6)
         self._events = np.zeros((kernels.MAX_EVENTS, 8))
         self._addresses = tuple(
             kernels.double_pointer(a.ctypes.data) for a in (self._constants, self._x)
@@ -310,6 +323,7 @@ class SwitchingPlant:
             )
         rec = self._period_recorder()
         if not gates_on:
+            self.carried = [-1.0, -1.0, -1.0]  # every switch off: no edge to finish
             return self._advance_gates_off(x, theta, omega_r, load_current, T, rec)
         compiled = self._advance_c
         load = kernels.kernel_load(load_current) if compiled is not None else None
@@ -349,11 +363,22 @@ class SwitchingPlant:
                 edges.append((T - t_on, k, -1))
         edges.sort()
 
+        dead = self.dead_time
+        delayed: list[tuple[float, int, int]] = []  # (time, leg, S) edges held by dead time
+        carried = self.carried
+        self.carried = [-1.0, -1.0, -1.0]
+        for k in range(3):
+            # The previous period's last falling edge, still held: the leg starts high and
+            # falls then, unless it is commanded high from the start (d_x ≥ 1: that
+            # command supersedes it).
+            if carried[k] >= 0.0 and legs[k] < 0:
+                legs[k] = 1
+                delayed.append((carried[k], k, -1))
+        delayed.sort()
+
         if rec is not None:
             rec.begin_period(theta, omega, v, i_d, i_q, legs)
 
-        dead = self.dead_time
-        delayed: list[tuple[float, int, int]] = []  # (time, leg, S) edges held by dead time
         t = 0.0
         n_edges = len(edges)
         j = 0
@@ -395,6 +420,8 @@ class SwitchingPlant:
                         if t + dead < T:
                             delayed.append((t + dead, leg, target))
                             delayed.sort()
+                        else:  # a falling edge past the period's end: the next one's
+                            self.carried[leg] = t + dead - T
                         continue
                 legs[leg] = target
             if rec is not None:
@@ -416,16 +443,18 @@ class SwitchingPlant:
         """``advance`` under PWM by the compiled kernel (the code above is its reference);
         the recorder gets the same calls from the events the kernel reports."""
         constants, state = self._addresses
-        self._x[:] = x
+        self._x[:3] = x
+        self._x[3:] = self.carried
         n = compiled(constants, state, d_dq[0], d_dq[1], theta, omega, *load, self._events_address)
+        self.carried = self._x[3:].tolist()
         if rec is not None:
             rows = self._events[:n].tolist()
             _, _, v, i_d, i_q, *legs = rows[0]
             rec.begin_period(theta, omega, v, i_d, i_q, [int(s) for s in legs])
             for t, angle, v, i_d, i_q, s_a, s_b, s_c in rows[1:]:
                 rec.add(t, angle, v, i_d, i_q, (int(s_a), int(s_b), int(s_c)))
-            rec.end_period(self.period, theta + omega * self.period, *self._x.tolist())
-        return self._x.copy()
+            rec.end_period(self.period, theta + omega * self.period, *self._x[:3].tolist())
+        return self._x[:3].copy()
 
     def _advance_gates_off(
         self,
