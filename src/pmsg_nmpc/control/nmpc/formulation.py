@@ -444,7 +444,7 @@ TUNED: dict[str, Any] = {
 # to take the currents off it when the load falls (case 2's 81 -> 34 kW drop overshot
 # 43-49 V, against 30-36 V for a PI whose wrong model happened to leave headroom):
 # resting 8 % inside the ellipse costs 7.7 A at case 2's 81 kW (229.2 A against
-# 221.5 A) and takes 12-21 V off that overshoot. And with the model right, the integral
+# 221.5 A) and takes 8-18 V off that overshoot. And with the model right, the integral
 # has only what is not learnt to make up (L_d, r_s): Q_e 1.5 times the fixed preset's
 # ends the levels nearer v* (within 0.05 V on both models, where 9·10⁴ left two of case
 # 2's L_d plants 0.06-0.07 V off on the switching model).
