@@ -196,12 +196,34 @@ def test_the_compensated_drop_leaves_a_fraction_of_its_error():
     assert abs(after[0]) < 1.0 and abs(after[1]) < 1.0
 
 
-def test_the_export_refuses_the_drop_compensation():
-    from pmsg_nmpc.export.c_library import ExportError, check_exportable
+@pytest.mark.skipif(kernels.find_compiler() is None, reason="needs a C compiler")
+def test_the_exported_c_board_compensates_the_drop_as_the_python_board(tmp_path):
+    # The gain the exporter bakes (drop_comp) and the law the C board compiles: the same
+    # duties as the Python board at every sample, to 1e-9 (tests/test_export_c.py's
+    # tolerance, for the same reasons), with the drop and the dead time compensated.
+    from pmsg_nmpc.export.board import CBoard, reference_board
+    from pmsg_nmpc.export.c_library import compile_shared, export_c
+    from pmsg_nmpc.sim.build import run_with
 
-    sc = load_scenario("faults/dead_time_3us")
-    sc = dataclasses.replace(
-        sc, current_loop=dataclasses.replace(sc.current_loop, device_drop_comp_V=0.9)
+    sc = load_scenario("faults/dead_time_3us").with_options(
+        duration=0.01, device_drop=V_0, device_resistance=R_ON
     )
-    with pytest.raises(ExportError, match="device_drop_comp_V"):
-        check_exportable(sc)
+    sc = dataclasses.replace(
+        sc,
+        current_loop=dataclasses.replace(
+            sc.current_loop, dead_time_comp_s=3e-6, device_drop_comp_V=V_0
+        ),
+    )
+    export_c(sc, tmp_path, example=False)
+    assert ".drop_comp = " in (tmp_path / "ctrl_params.h").read_text()
+    library = compile_shared(tmp_path, tmp_path / "libctrl.so", extra=("-O0",))
+    py, c = run_with(sc, reference_board(sc)), run_with(sc, CBoard(library, sc))
+    assert py.data.shape == c.data.shape and len(py.data) > 0
+    for column in ("d_d", "d_q"):
+        assert float(np.max(np.abs(py[column] - c[column]))) <= 1e-9
+    # and the drop's compensation is in those duties
+    off = dataclasses.replace(
+        sc, current_loop=dataclasses.replace(sc.current_loop, device_drop_comp_V=0.0)
+    )
+    plain = run_with(off, reference_board(off))
+    assert float(np.max(np.abs(plain["d_d"] - py["d_d"]))) > 1e-3

@@ -37,6 +37,7 @@ from pmsg_nmpc.control.current_loop.controller import (
     GOVERN_CURRENT,
     GOVERN_VOLTAGE,
     dead_time_gains,
+    device_drop_gain,
 )
 from pmsg_nmpc.control.flux_estimator import RELEARN, FluxEstimatorParams
 from pmsg_nmpc.control.load_observer import LoadObserver
@@ -90,7 +91,7 @@ _KNOWN_FIELDS = {
     CurrentLoopParams: {
         "T_s", "delay", "pole_radius", "pole_center", "gain_bound", "integral_action",
         "current_noise_std", "process_noise_std", "disturbance_noise_std", "decoupling",
-        "d_max", "dead_time_comp_s", "dead_time_comp_band_A",
+        "d_max", "dead_time_comp_s", "dead_time_comp_band_A", "device_drop_comp_V",
     },
     ProtectionParams: {
         "enabled", "overcurrent_factor", "overcurrent_filter_s", "overvoltage_factor",
@@ -240,6 +241,7 @@ def params_header(scenario: Scenario, problem: NmpcProblem) -> str:
             (GOVERN_CURRENT * design.machine.i_peak, GOVERN_VOLTAGE),
             delay,
             dead_time_gains(design.params),
+            device_drop_gain(design.params),
         ),
         _array("double", "CTRL_MODEL_A0", [a.a for a in ax], "-, a in double for the model"),
         _array("double", "CTRL_MODEL_B0", [a.b for a in ax], "A/V, b in double for the model"),
@@ -354,11 +356,12 @@ def _law_gains(
     govern: tuple[float, float],
     delay: int,
     dead_time: tuple[float, float],
+    drop_comp: float,
 ) -> str:
     """The current law's gains as a static const ``current_law_gains_t`` (current_law.h);
     ``axes``: field → (its d and q values, unit); ``govern``: the reference governor's
     i_govern (A) and v_govern (-); ``dead_time``: the compensation's dt_comp (-) and
-    dt_band (A)."""
+    dt_band (A); ``drop_comp``: the device-drop compensation's gain (V)."""
     lines = [f"static const current_law_gains_t {name} = {{"]
     for field, (values, unit) in axes.items():
         items = ", ".join(c_double(v) for v in values)
@@ -368,6 +371,7 @@ def _law_gains(
     lines.append(f"  .v_govern = {c_double(govern[1])}, /* -, its share of the circle */")
     lines.append(f"  .dt_comp = {c_double(dead_time[0])}, /* -, dead-time compensation */")
     lines.append(f"  .dt_band = {c_double(dead_time[1])}, /* A, its blend to zero */")
+    lines.append(f"  .drop_comp = {c_double(drop_comp)}, /* V, device-drop compensation */")
     lines.append(f"  .delay = {int(delay)}}}; /* 1: the duty acts one sample later */")
     return "\n".join(lines)
 

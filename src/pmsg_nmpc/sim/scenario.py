@@ -621,11 +621,11 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             model=data.get("model", "averaged"),
             controller=data.get("controller", "nmpc"),
             dead_time=_number(data.get("dead_time_s", 0.0), "dead_time_s", where),
-            nmpc=_tuning(NmpcParams, data, "nmpc", where),
             device_drop=_number(data.get("device_drop_V", 0.0), "device_drop_V", where),
             device_resistance=_number(
                 data.get("device_resistance_ohm", 0.0), "device_resistance_ohm", where
             ),
+            nmpc=_tuning(NmpcParams, data, "nmpc", where),
             current_loop=_tuning(CurrentLoopParams, data, "current_loop", where),
             pi=_tuning(PiParams, data, "pi", where),
             plant_machine_changes=_changes(data, "machine", where),

@@ -182,6 +182,10 @@ static void current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_rea
 
 /* ---- flux estimator (FluxEstimator.update, Adaptation; with CTRL_ADAPT) ---- */
 
+/* Whether the law compensates the bridge (the dead time, the devices' drops): its duty
+ * then holds that compensation beyond the voltage the machine is meant to receive. */
+#define CTRL_COMPENSATES (CTRL_LAW_GAINS.dt_comp != 0.0f || CTRL_LAW_GAINS.drop_comp != 0.0f)
+
 #if CTRL_ADAPT
 /* Whether the estimate (lam, l_q) has moved from what its user was last given by more
  * than CTRL_RELEARN of it (flux_estimator.relearnt). */
@@ -210,10 +214,6 @@ static void reset_estimator(ctrl_state_t* s) {
   s->est_comp_before[0] = s->est_comp_before[1] = 0.0f; /* the start's duty holds none */
   s->cl_pending = 0;
 }
-
-/* Whether the law compensates the bridge (the dead time, the devices' drops): its duty
- * then holds that compensation beyond the voltage the machine is meant to receive. */
-#define CTRL_COMPENSATES (CTRL_LAW_GAINS.dt_comp != 0.0f || CTRL_LAW_GAINS.drop_comp != 0.0f)
 
 /* One sample of the estimator (FluxEstimator.update through Adaptation.update): the
  * measured dq currents and v_dc, the duty applied over the interval that ended at the
@@ -823,7 +823,7 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
       comp_now[1] = s->law.comp[1];
     }
 #endif
-    if (CTRL_LAW_GAINS.dt_comp != 0.0f) /* the dead-time compensation's angle: the duty's */
+    if (CTRL_COMPENSATES) /* the compensation's angle: the duty's */
       s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
     current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, out->d_dq);
     if (!CTRL_DELAY) {
