@@ -634,6 +634,9 @@ def test_envelope_traces_follow_the_requirement():
     assert list(y) == [560.0, 548.0, 545.0, 545.0]
     x, y = values(traces[1], "x"), values(traces[1], "y")
     assert list(x) == [70.0, 80.0, 90.0, 100.0] and list(y) == [560.0, 548.0, 545.0, 545.0]
+    # a run with one load level has no event, so no envelope (and no error)
+    one_level = {**scenario, "load": {"segments": [[0.0, {}]]}}
+    assert envelope_traces(one_level, 100.0) == []
 
 
 def test_report_of_a_folder_without_one_is_listed_in_its_manifest(sim_folder, tmp_path):

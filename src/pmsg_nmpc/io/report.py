@@ -27,6 +27,7 @@ import functools
 import gzip
 import hashlib
 import html
+import itertools
 import json
 import os
 import secrets
@@ -462,7 +463,7 @@ def envelope_traces(scenario: Mapping, x1: float) -> list[dict]:
     traces: list[dict] = []
     for sign, key in ((1.0, "envelope_upper_V"), (-1.0, "envelope_lower_V")):
         poly = req.get(key) or []
-        for t_e, t_next in zip(events, [*events[1:], x1], strict=True):
+        for t_e, t_next in itertools.pairwise([*events, x1]):  # none without an event
             if not poly:
                 continue
             xs = [t_e + p[0] for p in poly if t_e + p[0] < t_next] + [t_next]
