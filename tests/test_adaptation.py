@@ -414,23 +414,53 @@ def test_the_integral_restarts_when_the_estimator_learns_again():
 
 
 def test_under_the_load_observer_the_transient_starts_from_the_references_in_force():
-    # No load-current sensor (the observer and its feed-forward, case 1, λ_m 20 % low):
-    # between outer steps the feed-forward has already moved i_q*; the adaptive preset's
-    # transient model starts from those references, and its first step after the load
-    # step no longer asks for the energy of a current step already made: the dip was
-    # 19.7 V from the last step's own references, 18.8 V from the ones in force
-    # (measured). Asserted: at least 0.5 V less. Without adapt the hook is off.
+    # No load-current sensor (the observer and its feed-forward, case 1, λ_m 20 % low).
+    # Between outer steps the feed-forward has already moved the references; the
+    # adaptive preset's transient model starts from those, and its first step after the
+    # load step no longer asks for the energy of a current step already made: dip
+    # 19.7 V from the last step's own references, 18.8 V from the ones in force, the
+    # feed-forward in q alone (measured). And it gives the feed-forward the slope of its
+    # static optimum, along which a load increase goes (d and q): 16.1 V (measured).
+    # Asserted: at least 0.5 V and 1.5 V less. Without adapt the hook is off.
     from pmsg_nmpc.control.nmpc.controller import Nmpc
 
     base = dataclasses.replace(load_scenario("case1"), load_measured=False)
     sc = _adaptive(base, (("lambda_m", "-20%"),))
+
+    def dip(board) -> float:
+        metrics = compute_metrics(run_with(sc, board), sc.plant_machine, sc.plant_bus)
+        return metrics["events"][0]["v_dc_dev_max_V"]
+
     board = make_board(sc, "nmpc-tuned")
     assert board.outer.feedforward is board.load_feedforward is not None
-    in_force = compute_metrics(run_with(sc, board), sc.plant_machine, sc.plant_bus)
+    along = dip(board)
+    in_q = make_board(sc, "nmpc-tuned")
+    in_q.outer._optimum_slope = lambda p, point: None  # the feed-forward in q alone
+    in_force = dip(in_q)
     own = make_board(sc, "nmpc-tuned")
     own.outer.feedforward = None  # the last step's own references, as before
-    before = compute_metrics(run_with(sc, own), sc.plant_machine, sc.plant_bus)
-    dip, dip_before = (x["events"][0]["v_dc_dev_max_V"] for x in (in_force, before))
-    assert dip < dip_before - 0.5, (dip, dip_before)
+    before = dip(own)
+    assert in_force < before - 0.5, (in_force, before)
+    assert along < in_force - 1.5, (along, in_force)
     fixed = make_board(_adaptive(base, adapt=False), "nmpc-tuned")
     assert isinstance(fixed.outer, Nmpc) and fixed.outer.feedforward is None
+
+
+def test_the_feed_forward_along_a_direction():
+    # LoadFeedforward.use_direction: a load increase along the direction (A/W), within
+    # the current circle; a decrease in q alone, as without a direction (exactly).
+    from pmsg_nmpc.control.load_observer import LoadFeedforward
+
+    m = bmw_i3()
+    omega, v_dc, ref = m.omega_r(7000.0), 540.0, (-60.0, -130.0)
+    along, plain = LoadFeedforward(m), LoadFeedforward(m)
+    for ff in (along, plain):
+        ff.latch(80.0, ref[0], omega)
+    along.use_direction((-1e-3, -2e-3))
+    d_rise = along.reference(ref, 80.0 + 10.0 / v_dc, v_dc)  # 10 W more
+    assert d_rise == pytest.approx((-60.01, -130.02), abs=1e-12)
+    assert along.reference(ref, 70.0, v_dc) == plain.reference(ref, 70.0, v_dc)
+    far = along.reference(ref, 80.0 + 1e6 / v_dc, v_dc)  # beyond the circle
+    assert math.hypot(*far) == pytest.approx(m.i_peak, rel=1e-12)
+    along.use_direction((math.nan, 0.0))  # not finite: in q alone
+    assert along.reference(ref, 90.0, v_dc) == plain.reference(ref, 90.0, v_dc)

@@ -114,6 +114,16 @@ class LoadFeedforward:
     current circle |i| ≤ I_peak. At the next outer step Δî_L is zero again and the outer
     controller plans from the new estimate. Built from the machine the controllers
     believe in.
+
+    An outer controller may give a direction instead (``use_direction``, the adaptive
+    tuned NMPC: the change of its static optimum per watt at its last step, A/W): a load
+    increase is then fed forward along it, (i_d*, i_q*) + v_dc Δî_L (∂i_d°/∂P, ∂i_q°/∂P),
+    within the current circle, so that the currents go towards the new load's optimum
+    and the outer controller's next step has little left to move (in q alone, its step
+    in d after the period cost the bus up to 2.6 V more dip in case 1). A decrease stays
+    in q: reducing |i_q| first frees voltage where the ellipse binds, and along the
+    optimum (i_d towards zero) it would need more (case 2's 81 -> 34 kW drop overshot
+    35-48 V so, against 27-38 V).
     """
 
     def __init__(self, machine: MachineParams) -> None:
@@ -124,6 +134,13 @@ class LoadFeedforward:
         """Nothing to feed forward until the next outer step."""
         self._i_L = math.nan
         self._gain = 0.0  # ∂i_q/∂P_bus (A/W); 0: no feed-forward
+        self._direction: tuple[float, float] | None = None  # (A/W), use_direction
+
+    def use_direction(self, direction: tuple[float, float] | None) -> None:
+        """Feed a load increase forward along ``direction`` (A/W, d and q; finite), or
+        in q alone (None), from now until it is given another."""
+        finite = direction is not None and math.isfinite(direction[0] + direction[1])
+        self._direction = direction if finite else None
 
     def latch(self, i_L_estimate: float, i_d_ref: float, omega_r: float) -> None:
         """At an outer step: the estimate it used (A), its i_d reference (A) and ω_r (rad/s)."""
@@ -139,6 +156,11 @@ class LoadFeedforward:
     ) -> tuple[float, float]:
         """The current reference (A) for this inner sample, from the outer controller's."""
         i_d, i_q = i_ref
+        rise = v_dc * (i_L_estimate - self._i_L)  # W; NaN before the first latch
+        if self._direction is not None and rise > 0.0:
+            d = (i_d + self._direction[0] * rise, i_q + self._direction[1] * rise)
+            scale = self.machine.i_peak / max(math.hypot(*d), self.machine.i_peak)
+            return d[0] * scale, d[1] * scale
         extra = self._gain * v_dc * (i_L_estimate - self._i_L)
         if not (self._gain and math.isfinite(extra)):
             return i_ref

@@ -79,6 +79,9 @@ _CALL_MARGIN_S = 5e-6  # of the deadline, for the solver call's entry and exit
 # more than this share of I_peak in one period (20 A for the BMW i3; a speed ramp into
 # flux weakening moves it by < 3 A a period).
 _EVENT_STEP = 0.05
+# The step of load power (W) over which u°'s slope is taken for the load feed-forward's
+# direction (Nmpc._optimum_slope): 1 kW, 1-2 % of the paper's levels.
+_SLOPE_POWER = 1e3
 # The voltage reserve fades out near the current limit: whole where the full ellipse's
 # optimum takes at most RESERVE_FULL of I_peak, none from RESERVE_NONE on (Nmpc._reserved).
 RESERVE_FULL = 0.7
@@ -206,7 +209,10 @@ class Nmpc:
     def use_feedforward(self, feedforward: LoadFeedforward) -> None:
         """The board's load feed-forward (no load-current sensor): with ``adapt`` and u°
         at the static optimum, the currents' transient is predicted from the references
-        in force at the step, the feed-forward's, not from the last step's own.
+        in force at the step, the feed-forward's, not from the last step's own; and
+        every step gives the feed-forward the slope of u° per watt, along which it feeds
+        a load increase forward (``LoadFeedforward.use_direction``: case 1 with λ_m 20 %
+        low dipped 18.8 V with the feed-forward in q alone, 16.1 V along the slope).
 
         Between outer steps the feed-forward moves i_q* by the change of the load
         estimate; from the last step's references instead, the transient model counted
@@ -336,6 +342,8 @@ class Nmpc:
                 # before the event.
                 i_d, i_q = optimum
                 applied = "static_optimum"
+        if self.feedforward is not None:  # the direction of the next load increase
+            self.feedforward.use_direction(self._optimum_slope(p, point))
         if v_dc == v_dc and abs(v_dc) != math.inf:  # a bad sample must not poison e_int
             self.e_int = e_int + self.T_s * (self._v_ref - v_dc)
         self._last_u = (i_d, i_q)
@@ -434,6 +442,18 @@ class Nmpc:
         if optimum is not None:
             return *optimum, failure, "static_optimum"
         return *self._last_u, failure, "hold"
+
+    def _optimum_slope(
+        self, p: NlpParams, point: tuple[float, float, bool] | None
+    ) -> tuple[float, float] | None:
+        """The change of u° per watt of load (A/W, d and q) at this step's u° ``point``:
+        a finite difference over ``_SLOPE_POWER``. None where either has no optimum."""
+        if point is None or not p[0] > 0.0:
+            return None
+        more = self._static_point((p[0], p[1], p[2] + _SLOPE_POWER / p[0], *p[3:]))
+        if more is None:
+            return None
+        return (more[0] - point[0]) / _SLOPE_POWER, (more[1] - point[1]) / _SLOPE_POWER
 
     def _static_optimum(self, p: NlpParams) -> tuple[float, float] | None:
         point = self._static_point(p)
