@@ -421,7 +421,7 @@ def test_under_the_load_observer_the_transient_starts_from_the_references_in_for
     # 19.7 V from the last step's own references, 18.8 V from the ones in force, the
     # feed-forward in q alone (measured). And it gives the feed-forward the slope of its
     # static optimum, along which a load increase goes (d and q): 16.1 V (measured).
-    # Asserted: at least 0.5 V and 1.5 V less. Without adapt the hook is off.
+    # Asserted: at least 0.5 V and 1.5 V less.
     from pmsg_nmpc.control.nmpc.controller import Nmpc
 
     base = dataclasses.replace(load_scenario("case1"), load_measured=False)
@@ -442,8 +442,33 @@ def test_under_the_load_observer_the_transient_starts_from_the_references_in_for
     before = dip(own)
     assert in_force < before - 0.5, (in_force, before)
     assert along < in_force - 1.5, (along, in_force)
-    fixed = make_board(_adaptive(base, adapt=False), "nmpc-tuned")
-    assert isinstance(fixed.outer, Nmpc) and fixed.outer.feedforward is None
+    paper = make_board(base, "nmpc")  # u° = 0: the paper's NMPC keeps its feed-forward
+    assert isinstance(paper.outer, Nmpc) and paper.outer.feedforward is None
+
+
+def test_the_fixed_tuned_preset_under_the_load_observer_beats_the_pi():
+    # faults/unmeasured_load (case 1 on the model's machine, no load-current sensor): the
+    # tuned preset without adapt takes the same hook (references in force, the optimum's
+    # slope): dip 17.1 -> 15.2 V, settling 1.13 -> 1.48 ms, against pi-mtpa's 16.7 V,
+    # 1.75 ms (measured). Asserted: 1 V less than without the hook, and a smaller dip and
+    # a faster settling than pi-mtpa's.
+    sc = load_scenario("faults/unmeasured_load")
+
+    def event(board) -> dict:
+        metrics = compute_metrics(run_with(sc, board), sc.plant_machine, sc.plant_bus)
+        return metrics["events"][0]
+
+    board = make_board(sc, "nmpc-tuned")
+    assert board.outer.feedforward is board.load_feedforward is not None
+    hooked = event(board)
+    plain_board = make_board(sc, "nmpc-tuned")
+    plain_board.outer.feedforward = None
+    plain_board.outer._optimum_slope = lambda p, point: None
+    plain = event(plain_board)
+    pi = event(make_board(sc, "pi-mtpa"))
+    assert hooked["v_dc_dev_max_V"] < plain["v_dc_dev_max_V"] - 1.0, (hooked, plain)
+    assert hooked["v_dc_dev_max_V"] < pi["v_dc_dev_max_V"], (hooked, pi)
+    assert hooked["settling_time_ms"] < pi["settling_time_ms"], (hooked, pi)
 
 
 def test_the_feed_forward_along_a_direction():

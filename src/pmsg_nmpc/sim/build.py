@@ -194,11 +194,11 @@ def make_board(scenario: Scenario, controller: str | None = None) -> DriveContro
     if nlp and scenario.nmpc.adapt:
         adaptation = Adaptation(machine, T_s)
         cast("Nmpc", outer).use_estimates(adaptation)  # an NLP controller is an Nmpc
-        if feedforward is not None:  # its transient starts from the references in force
-            cast("Nmpc", outer).use_feedforward(feedforward)
     elif not nlp and scenario.pi.adapt:  # [pi] adapt: the baselines allocate with it
         adaptation = Adaptation(machine, T_s)
         cast("PiBaseline", outer).use_estimates(adaptation)  # the others are PiBaselines
+    if nlp and feedforward is not None:  # its transient starts from the references in force
+        cast("Nmpc", outer).use_feedforward(feedforward)
     current_loop = make_current_loop(scenario)
     if adaptation is not None:  # the current loop decouples with the learnt machine too,
         adaptation.decouple(current_loop)  # and the estimator takes its compensation off

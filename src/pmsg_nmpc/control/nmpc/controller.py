@@ -207,9 +207,10 @@ class Nmpc:
         self.adaptation = adaptation
 
     def use_feedforward(self, feedforward: LoadFeedforward) -> None:
-        """The board's load feed-forward (no load-current sensor): with ``adapt`` and u°
-        at the static optimum, the currents' transient is predicted from the references
-        in force at the step, the feed-forward's, not from the last step's own; and
+        """The board's load feed-forward (no load-current sensor): with u° at the static
+        optimum (the tuned preset, with or without ``adapt``), the currents' transient is
+        predicted from the references in force at the step, the feed-forward's, not from
+        the last step's own; and
         every step gives the feed-forward the slope of u° per watt, along which it feeds
         a load increase forward (``LoadFeedforward.use_direction``: case 1 with λ_m 20 %
         low dipped 18.8 V with the feed-forward in q alone, 16.1 V along the slope).
@@ -219,9 +220,11 @@ class Nmpc:
         that move again (case 1, λ_m 20 % low: 4.4 J it thought the first step would
         store, of which most was stored already), and the first step asked for more
         power than needed: the bus dipped 19.7 V, 18.8 V from the references in force
-        (benchmarks/adaptive_robustness.py --load-unmeasured). Off otherwise, so the
-        fixed presets and the exported ``nmpc`` keep theirs."""
-        if self._adapt and self._rest_at_optimum:
+        (benchmarks/adaptive_robustness.py --load-unmeasured). The fixed tuned preset on
+        the model's machine (faults/unmeasured_load): dip 17.1 -> 15.2 V, settling
+        1.13 -> 1.48 ms, against pi-mtpa's 16.7 V and 1.75 ms. Off for the paper's
+        ``nmpc`` (u° = 0), so it and the exported ``nmpc`` keep theirs."""
+        if self._rest_at_optimum:
             self.feedforward = feedforward
 
     def _learnt(self) -> tuple[float, float]:
