@@ -63,7 +63,7 @@ def faults(tmp: Path) -> None:
         d = tmp / name.replace("/", "_")
         try:
             export_c(sc, d, example=False)
-        except PmsgNmpcError as exc:  # e.g. [nmpc] adapt: the exported C has no estimator
+        except PmsgNmpcError as exc:  # e.g. nmpc-tuned: only the NMPC with u° = 0 is exported
             print(f"| {name} | not exported: {exc} | | | | |")
             continue
         py, c = python_run(sc), c_run(sc, compile_shared(d, d / "libctrl.so"))
