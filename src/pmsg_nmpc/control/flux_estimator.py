@@ -88,7 +88,7 @@ class FluxEstimatorParams:
     omega_min: float = 500.0
     steady_A: float = 1.0
     i_q_min: float = 20.0
-    bound: float = 0.3
+    bound: float = 0.4
 
     def __post_init__(self) -> None:
         for name in ("time_constant_s", "omega_min", "steady_A", "i_q_min"):
