@@ -109,11 +109,11 @@ static void device_drop_dq(double v_0, double i_d, double i_q, double c, double 
     *e_q = -((2.0 / 3.0) * (e_a * s + e_b * s_b + e_c * s_c));
 }
 
-/* switching_integrate with the devices' drop v_0 = sw[11] (SwitchingPlant._integrate_drops):
- * the same RK4, every stage's phase currents at its own angle. */
-static void switching_integrate_drops(const double *sw, double *x, double theta0,
-                                      double omega, double t0, double t1, double S_alpha,
-                                      double S_beta, int kind, double value, double knee) {
+/* sw = (1/L_d, 1/L_q, r_s, L_q, L_d, lambda_m, 1/C, 1/R, period, dead_time, max_step,
+ * device drop v_0); r_s includes the devices' on-resistance. */
+static void switching_integrate(const double *sw, double *x, double theta0, double omega,
+                                double t0, double t1, double S_alpha, double S_beta,
+                                int kind, double value, double knee) {
     double inv_L_d = sw[0], inv_L_q = sw[1], r_s = sw[2];
     double wLq = omega * sw[3], wLd = omega * sw[4], w_lam = omega * sw[5];
     double inv_C = sw[6], inv_R = sw[7], v_0 = sw[11];
@@ -122,64 +122,8 @@ static void switching_integrate_drops(const double *sw, double *x, double theta0
     int n = (int)ceil(span / sw[10] - 1e-9);
     if (n < 1) n = 1;
     double h = span / n, half = 0.5 * h, sixth = h / 6.0;
-    double angle = theta0 + omega * t0;
-    double c0 = cos(angle), s0 = sin(angle);
-    for (int k = 0; k < n; k++) {
-        double cm = cos(angle + omega * half), sm = sin(angle + omega * half);
-        angle += omega * h;
-        double c1 = cos(angle), s1 = sin(angle);
-        double Sd0 = S_alpha * c0 + S_beta * s0, Sq0 = S_beta * c0 - S_alpha * s0;
-        double Sdm = S_alpha * cm + S_beta * sm, Sqm = S_beta * cm - S_alpha * sm;
-        double Sd1 = S_alpha * c1 + S_beta * s1, Sq1 = S_beta * c1 - S_alpha * s1;
-        double e_d, e_q;
-        device_drop_dq(v_0, i_d, i_q, c0, s0, &e_d, &e_q);
-        double k1v = (-0.75 * (Sd0 * i_d + Sq0 * i_q) - v * inv_R
-                      - load_current(kind, value, knee, v)) * inv_C;
-        double k1d = (-r_s * i_d + wLq * i_q + 0.5 * v * Sd0 - e_d) * inv_L_d;
-        double k1q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * Sq0 - e_q) * inv_L_q;
-        double v2 = v + half * k1v, d2 = i_d + half * k1d, q2 = i_q + half * k1q;
-        device_drop_dq(v_0, d2, q2, cm, sm, &e_d, &e_q);
-        double k2v = (-0.75 * (Sdm * d2 + Sqm * q2) - v2 * inv_R
-                      - load_current(kind, value, knee, v2)) * inv_C;
-        double k2d = (-r_s * d2 + wLq * q2 + 0.5 * v2 * Sdm - e_d) * inv_L_d;
-        double k2q = (-r_s * q2 - wLd * d2 - w_lam + 0.5 * v2 * Sqm - e_q) * inv_L_q;
-        double v3 = v + half * k2v, d3 = i_d + half * k2d, q3 = i_q + half * k2q;
-        device_drop_dq(v_0, d3, q3, cm, sm, &e_d, &e_q);
-        double k3v = (-0.75 * (Sdm * d3 + Sqm * q3) - v3 * inv_R
-                      - load_current(kind, value, knee, v3)) * inv_C;
-        double k3d = (-r_s * d3 + wLq * q3 + 0.5 * v3 * Sdm - e_d) * inv_L_d;
-        double k3q = (-r_s * q3 - wLd * d3 - w_lam + 0.5 * v3 * Sqm - e_q) * inv_L_q;
-        double v4 = v + h * k3v, d4 = i_d + h * k3d, q4 = i_q + h * k3q;
-        device_drop_dq(v_0, d4, q4, c1, s1, &e_d, &e_q);
-        double k4v = (-0.75 * (Sd1 * d4 + Sq1 * q4) - v4 * inv_R
-                      - load_current(kind, value, knee, v4)) * inv_C;
-        double k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1 - e_d) * inv_L_d;
-        double k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1 - e_q) * inv_L_q;
-        v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v);
-        i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d);
-        i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q);
-        c0 = c1;
-        s0 = s1;
-    }
-    x[0] = v;
-    x[1] = i_d;
-    x[2] = i_q;
-}
-
-/* sw = (1/L_d, 1/L_q, r_s, L_q, L_d, lambda_m, 1/C, 1/R, period, dead_time, max_step,
- * device drop v_0); r_s includes the devices' on-resistance. */
-static void switching_integrate(const double *sw, double *x, double theta0, double omega,
-                                double t0, double t1, double S_alpha, double S_beta,
-                                int kind, double value, double knee) {
-    double inv_L_d = sw[0], inv_L_q = sw[1], r_s = sw[2];
-    double wLq = omega * sw[3], wLd = omega * sw[4], w_lam = omega * sw[5];
-    double inv_C = sw[6], inv_R = sw[7];
-    double v = x[0], i_d = x[1], i_q = x[2];
-    double span = t1 - t0;
-    int n = (int)ceil(span / sw[10] - 1e-9);
-    if (n < 1) n = 1;
-    double h = span / n, half = 0.5 * h, sixth = h / 6.0;
-    if (!(S_alpha != 0.0 || S_beta != 0.0)) {
+    if (!(S_alpha != 0.0 || S_beta != 0.0) && v_0 == 0.0) {
+        /* the zero vector without drops: no stator voltage, no trigonometry */
         for (int k = 0; k < n; k++) {
             double k1v = -(v * inv_R + load_current(kind, value, knee, v)) * inv_C;
             double k1d = (-r_s * i_d + wLq * i_q) * inv_L_d;
@@ -201,6 +145,9 @@ static void switching_integrate(const double *sw, double *x, double theta0, doub
             i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q);
         }
     } else {
+        /* e: the devices' drop (device_drop_dq) at each stage, 0 without one (a
+         * subtraction of 0.0 changes no bit) */
+        double e_d = 0.0, e_q = 0.0;
         double angle = theta0 + omega * t0;
         double c0 = cos(angle), s0 = sin(angle);
         for (int k = 0; k < n; k++) {
@@ -210,25 +157,29 @@ static void switching_integrate(const double *sw, double *x, double theta0, doub
             double Sd0 = S_alpha * c0 + S_beta * s0, Sq0 = S_beta * c0 - S_alpha * s0;
             double Sdm = S_alpha * cm + S_beta * sm, Sqm = S_beta * cm - S_alpha * sm;
             double Sd1 = S_alpha * c1 + S_beta * s1, Sq1 = S_beta * c1 - S_alpha * s1;
+            if (v_0 != 0.0) device_drop_dq(v_0, i_d, i_q, c0, s0, &e_d, &e_q);
             double k1v = (-0.75 * (Sd0 * i_d + Sq0 * i_q) - v * inv_R
                           - load_current(kind, value, knee, v)) * inv_C;
-            double k1d = (-r_s * i_d + wLq * i_q + 0.5 * v * Sd0) * inv_L_d;
-            double k1q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * Sq0) * inv_L_q;
+            double k1d = (-r_s * i_d + wLq * i_q + 0.5 * v * Sd0 - e_d) * inv_L_d;
+            double k1q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * Sq0 - e_q) * inv_L_q;
             double v2 = v + half * k1v, d2 = i_d + half * k1d, q2 = i_q + half * k1q;
+            if (v_0 != 0.0) device_drop_dq(v_0, d2, q2, cm, sm, &e_d, &e_q);
             double k2v = (-0.75 * (Sdm * d2 + Sqm * q2) - v2 * inv_R
                           - load_current(kind, value, knee, v2)) * inv_C;
-            double k2d = (-r_s * d2 + wLq * q2 + 0.5 * v2 * Sdm) * inv_L_d;
-            double k2q = (-r_s * q2 - wLd * d2 - w_lam + 0.5 * v2 * Sqm) * inv_L_q;
+            double k2d = (-r_s * d2 + wLq * q2 + 0.5 * v2 * Sdm - e_d) * inv_L_d;
+            double k2q = (-r_s * q2 - wLd * d2 - w_lam + 0.5 * v2 * Sqm - e_q) * inv_L_q;
             double v3 = v + half * k2v, d3 = i_d + half * k2d, q3 = i_q + half * k2q;
+            if (v_0 != 0.0) device_drop_dq(v_0, d3, q3, cm, sm, &e_d, &e_q);
             double k3v = (-0.75 * (Sdm * d3 + Sqm * q3) - v3 * inv_R
                           - load_current(kind, value, knee, v3)) * inv_C;
-            double k3d = (-r_s * d3 + wLq * q3 + 0.5 * v3 * Sdm) * inv_L_d;
-            double k3q = (-r_s * q3 - wLd * d3 - w_lam + 0.5 * v3 * Sqm) * inv_L_q;
+            double k3d = (-r_s * d3 + wLq * q3 + 0.5 * v3 * Sdm - e_d) * inv_L_d;
+            double k3q = (-r_s * q3 - wLd * d3 - w_lam + 0.5 * v3 * Sqm - e_q) * inv_L_q;
             double v4 = v + h * k3v, d4 = i_d + h * k3d, q4 = i_q + h * k3q;
+            if (v_0 != 0.0) device_drop_dq(v_0, d4, q4, c1, s1, &e_d, &e_q);
             double k4v = (-0.75 * (Sd1 * d4 + Sq1 * q4) - v4 * inv_R
                           - load_current(kind, value, knee, v4)) * inv_C;
-            double k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1) * inv_L_d;
-            double k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1) * inv_L_q;
+            double k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1 - e_d) * inv_L_d;
+            double k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1 - e_q) * inv_L_q;
             v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v);
             i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d);
             i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q);
@@ -353,12 +304,8 @@ int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
         if (t_next > t) {
             double S_alpha = (2.0 * legs[0] - legs[1] - legs[2]) / 3.0;
             double S_beta = (legs[1] - legs[2]) * INV_SQRT3;
-            if (sw[11] != 0.0)
-                switching_integrate_drops(sw, x, theta, omega, t, t_next, S_alpha, S_beta,
-                                          kind, value, knee);
-            else
-                switching_integrate(sw, x, theta, omega, t, t_next, S_alpha, S_beta, kind,
-                                    value, knee);
+            switching_integrate(sw, x, theta, omega, t, t_next, S_alpha, S_beta, kind, value,
+                                knee);
             t = t_next;
         }
         if (leg < 0) break;

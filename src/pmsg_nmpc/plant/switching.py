@@ -497,12 +497,10 @@ class SwitchingPlant:
     ) -> tuple[float, float, float]:
         """RK4 over [t0, t1] with the stationary-frame switch vector (S_alpha, S_beta) held.
 
-        S_dq(t) = R(-θ(t)) S_αβ: v_dq = (v_dc/2) S_dq, the bridge draws (3/4) S_dq·i_dq.
+        S_dq(t) = R(-θ(t)) S_αβ: v_dq = (v_dc/2) S_dq less the devices' drop
+        (``device_drop_dq`` at each stage's angle; the zero vector conducts too), the
+        bridge draws (3/4) S_dq·i_dq.
         """
-        if self.device_drop != 0.0:
-            return self._integrate_drops(
-                v, i_d, i_q, theta0, omega, t0, t1, S_alpha, S_beta, load_current
-            )
         inv_L_d = self._inv_L_d
         inv_L_q = self._inv_L_q
         r_s = self._r_s
@@ -511,14 +509,16 @@ class SwitchingPlant:
         w_lam = omega * self._lambda_m
         inv_C = self._inv_C
         inv_R = self._inv_R
+        v_0 = self.device_drop
         span = t1 - t0
         n = max(1, math.ceil(span / self.max_step - 1e-9))
         h = span / n
         half = 0.5 * h
         sixth = h / 6.0
         active = S_alpha != 0.0 or S_beta != 0.0
-        if not active:
-            # Zero vector: no stator voltage and no DC current; same RK4 without trig.
+        if not active and v_0 == 0.0:
+            # Zero vector without drops: no stator voltage and no DC current; same RK4
+            # without trig.
             for _ in range(n):
                 k1v = -(v * inv_R + load_current(v)) * inv_C
                 k1d = (-r_s * i_d + wLq * i_q) * inv_L_d
@@ -548,6 +548,9 @@ class SwitchingPlant:
 
         cos = math.cos
         sin = math.sin
+        # e: the devices' drop (device_drop_dq) at each stage, 0 without one (a
+        # subtraction of 0.0 changes no bit)
+        e_d = e_q = 0.0
         angle = theta0 + omega * t0
         c0 = cos(angle)
         s0 = sin(angle)
@@ -565,87 +568,35 @@ class SwitchingPlant:
             Sd1 = S_alpha * c1 + S_beta * s1
             Sq1 = S_beta * c1 - S_alpha * s1
 
+            if v_0 != 0.0:
+                e_d, e_q = device_drop_dq(v_0, i_d, i_q, c0, s0)
             k1v = (-0.75 * (Sd0 * i_d + Sq0 * i_q) - v * inv_R - load_current(v)) * inv_C
-            k1d = (-r_s * i_d + wLq * i_q + 0.5 * v * Sd0) * inv_L_d
-            k1q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * Sq0) * inv_L_q
+            k1d = (-r_s * i_d + wLq * i_q + 0.5 * v * Sd0 - e_d) * inv_L_d
+            k1q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * Sq0 - e_q) * inv_L_q
             v2 = v + half * k1v
             d2 = i_d + half * k1d
             q2 = i_q + half * k1q
+            if v_0 != 0.0:
+                e_d, e_q = device_drop_dq(v_0, d2, q2, cm, sm)
             k2v = (-0.75 * (Sdm * d2 + Sqm * q2) - v2 * inv_R - load_current(v2)) * inv_C
-            k2d = (-r_s * d2 + wLq * q2 + 0.5 * v2 * Sdm) * inv_L_d
-            k2q = (-r_s * q2 - wLd * d2 - w_lam + 0.5 * v2 * Sqm) * inv_L_q
+            k2d = (-r_s * d2 + wLq * q2 + 0.5 * v2 * Sdm - e_d) * inv_L_d
+            k2q = (-r_s * q2 - wLd * d2 - w_lam + 0.5 * v2 * Sqm - e_q) * inv_L_q
             v3 = v + half * k2v
             d3 = i_d + half * k2d
             q3 = i_q + half * k2q
+            if v_0 != 0.0:
+                e_d, e_q = device_drop_dq(v_0, d3, q3, cm, sm)
             k3v = (-0.75 * (Sdm * d3 + Sqm * q3) - v3 * inv_R - load_current(v3)) * inv_C
-            k3d = (-r_s * d3 + wLq * q3 + 0.5 * v3 * Sdm) * inv_L_d
-            k3q = (-r_s * q3 - wLd * d3 - w_lam + 0.5 * v3 * Sqm) * inv_L_q
+            k3d = (-r_s * d3 + wLq * q3 + 0.5 * v3 * Sdm - e_d) * inv_L_d
+            k3q = (-r_s * q3 - wLd * d3 - w_lam + 0.5 * v3 * Sqm - e_q) * inv_L_q
             v4 = v + h * k3v
             d4 = i_d + h * k3d
             q4 = i_q + h * k3q
+            if v_0 != 0.0:
+                e_d, e_q = device_drop_dq(v_0, d4, q4, c1, s1)
             k4v = (-0.75 * (Sd1 * d4 + Sq1 * q4) - v4 * inv_R - load_current(v4)) * inv_C
-            k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1) * inv_L_d
-            k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1) * inv_L_q
-            v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
-            i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d)
-            i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q)
-            c0 = c1
-            s0 = s1
-        return v, i_d, i_q
-
-    def _integrate_drops(
-        self,
-        v: float,
-        i_d: float,
-        i_q: float,
-        theta0: float,
-        omega: float,
-        t0: float,
-        t1: float,
-        S_alpha: float,
-        S_beta: float,
-        load_current: Callable[[float], float],
-    ) -> tuple[float, float, float]:
-        """``_integrate`` with the devices' drop: the same RK4, v_dq less
-        ``device_drop_dq`` of each stage's currents at its own angle (the zero vector
-        included: the devices conduct there too)."""
-        inv_L_d = self._inv_L_d
-        inv_L_q = self._inv_L_q
-        r_s = self._r_s
-        wLq = omega * self._L_q
-        wLd = omega * self._L_d
-        w_lam = omega * self._lambda_m
-        inv_C = self._inv_C
-        inv_R = self._inv_R
-        v_0 = self.device_drop
-        span = t1 - t0
-        n = max(1, math.ceil(span / self.max_step - 1e-9))
-        h = span / n
-        half = 0.5 * h
-        sixth = h / 6.0
-
-        def f(v, i_d, i_q, c, s):  # type: ignore[no-untyped-def]
-            S_d = S_alpha * c + S_beta * s
-            S_q = S_beta * c - S_alpha * s
-            e_d, e_q = device_drop_dq(v_0, i_d, i_q, c, s)
-            dv = (-0.75 * (S_d * i_d + S_q * i_q) - v * inv_R - load_current(v)) * inv_C
-            di_d = (-r_s * i_d + wLq * i_q + 0.5 * v * S_d - e_d) * inv_L_d
-            di_q = (-r_s * i_q - wLd * i_d - w_lam + 0.5 * v * S_q - e_q) * inv_L_q
-            return dv, di_d, di_q
-
-        angle = theta0 + omega * t0
-        c0 = math.cos(angle)
-        s0 = math.sin(angle)
-        for _ in range(n):
-            cm = math.cos(angle + omega * half)
-            sm = math.sin(angle + omega * half)
-            angle += omega * h
-            c1 = math.cos(angle)
-            s1 = math.sin(angle)
-            k1v, k1d, k1q = f(v, i_d, i_q, c0, s0)
-            k2v, k2d, k2q = f(v + half * k1v, i_d + half * k1d, i_q + half * k1q, cm, sm)
-            k3v, k3d, k3q = f(v + half * k2v, i_d + half * k2d, i_q + half * k2q, cm, sm)
-            k4v, k4d, k4q = f(v + h * k3v, i_d + h * k3d, i_q + h * k3q, c1, s1)
+            k4d = (-r_s * d4 + wLq * q4 + 0.5 * v4 * Sd1 - e_d) * inv_L_d
+            k4q = (-r_s * q4 - wLd * d4 - w_lam + 0.5 * v4 * Sq1 - e_q) * inv_L_q
             v += sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
             i_d += sixth * (k1d + 2.0 * (k2d + k3d) + k4d)
             i_q += sixth * (k1q + 2.0 * (k2q + k3q) + k4q)
