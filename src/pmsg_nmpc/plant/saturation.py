@@ -27,6 +27,7 @@ dψ_d/dt = v_d − r_s i_d + ω ψ_q, dψ_q/dt = v_q − r_s i_q − ω ψ_d.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -37,6 +38,7 @@ import numpy as np
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 from pmsg_nmpc.plant.bus import averaged_bridge_current, bus_voltage_derivative
 from pmsg_nmpc.plant.diode_bridge import DEFAULT_MAX_STEP, DiodeBridge
+from pmsg_nmpc.plant.flux_map import FluxMap, MapMagnetics
 from pmsg_nmpc.plant.rk4 import rk4
 from pmsg_nmpc.plant.switching import SwitchingPlant, device_drop_dq
 
@@ -146,15 +148,39 @@ def incremental_inductances(i_d: float, i_q: float, p: SaturationParams) -> np.n
     return np.linalg.inv(current_jacobian(psi[0], psi[1], p))
 
 
+# The saturated plants' magnetics: the algebraic model's parameters or a flux map
+# (``plant.flux_map``, docs/saturation.md).
+Magnetics = SaturationParams | FluxMap
+
+
+def magnetics_functions(
+    saturation: Magnetics,
+) -> tuple[Callable[[float, float], tuple[float, float]], Callable[..., tuple[float, float]]]:
+    """(currents of the flux (ψ_d, ψ_q) -> (i_d, i_q), fluxes of the currents (i_d, i_q,
+    guess=...) -> (ψ_d, ψ_q)) of a plant's magnetics: the algebraic model's functions, or
+    a flux map's (with the warm start of one plant's ``MapMagnetics``)."""
+    if isinstance(saturation, FluxMap):
+        m = MapMagnetics(saturation)
+        return m.currents, m.fluxes
+    return functools.partial(currents, p=saturation), functools.partial(fluxes, p=saturation)
+
+
 def saturated_derivative(
     s, d_dq, omega_r: float, i_load: float, machine: MachineParams, bus: BusParams,
     p: SaturationParams,
 ) -> np.ndarray:  # fmt: skip
     """d/dt of (v_dc, ψ_d, ψ_q) (V/s, V, V) of the averaged bridge and the saturated
     machine (its r_s from ``machine``)."""
+    return _derivative(s, d_dq, omega_r, i_load, machine, bus, functools.partial(currents, p=p))
+
+
+def _derivative(
+    s, d_dq, omega_r: float, i_load: float, machine: MachineParams, bus: BusParams,
+    currents_of: Callable[[float, float], tuple[float, float]],
+) -> np.ndarray:  # fmt: skip
     v_dc, psi_d, psi_q = s
     d_d, d_q = d_dq
-    i_d, i_q = currents(psi_d, psi_q, p)
+    i_d, i_q = currents_of(psi_d, psi_q)
     dpsi_d = 0.5 * d_d * v_dc - machine.r_s * i_d + omega_r * psi_q
     dpsi_q = 0.5 * d_q * v_dc - machine.r_s * i_q - omega_r * psi_d
     dv = bus_voltage_derivative(v_dc, averaged_bridge_current(d_d, d_q, i_d, i_q), i_load, bus)
@@ -168,16 +194,18 @@ class SaturatedAveragedPlant:
     of the state it returned, so a step from that state starts from that flux; from any
     other state the flux is solved from the currents. RK4, 2 substeps per interval, in
     Python (no compiled kernel). ``machine`` gives r_s (and to the simulator, which uses
-    it for its pre-roll, the linear model); the magnetics are ``saturation``'s. With the
-    gates off the diode bridge runs on the linear ``machine`` (not saturated).
+    it for its pre-roll, the linear model); the magnetics are ``saturation``'s (the
+    algebraic model's parameters or a ``FluxMap``). With the gates off the diode bridge
+    runs on the linear ``machine`` (not saturated).
     """
 
     substeps = 2
 
-    def __init__(self, machine: MachineParams, bus: BusParams, saturation: SaturationParams):
+    def __init__(self, machine: MachineParams, bus: BusParams, saturation: Magnetics):
         self.machine = machine
         self.bus = bus
         self.saturation = saturation
+        self._currents, self._fluxes = magnetics_functions(saturation)
         self._last: tuple[tuple[float, float], tuple[float, float]] | None = None
 
     def flux_of(self, i_d: float, i_q: float) -> tuple[float, float]:
@@ -186,7 +214,7 @@ class SaturatedAveragedPlant:
         last = self._last
         if last is not None and last[0] == (i_d, i_q):
             return last[1]
-        return fluxes(i_d, i_q, self.saturation, None if last is None else last[1])
+        return self._fluxes(i_d, i_q, guess=None if last is None else last[1])
 
     def advance(
         self,
@@ -205,13 +233,13 @@ class SaturatedAveragedPlant:
             return np.array(bridge.advance(x, theta, omega_r, load_current, dt))
         v_dc, i_d, i_q = float(x[0]), float(x[1]), float(x[2])
         psi = self.flux_of(i_d, i_q)
-        p, machine, bus = self.saturation, self.machine, self.bus
+        currents_of, machine, bus = self._currents, self.machine, self.bus
 
         def f(s: np.ndarray) -> np.ndarray:
-            return saturated_derivative(s, d_dq, omega_r, load_current(s[0]), machine, bus, p)
+            return _derivative(s, d_dq, omega_r, load_current(s[0]), machine, bus, currents_of)
 
         s = rk4(f, np.array([v_dc, psi[0], psi[1]]), dt, self.substeps)
-        i_end = currents(float(s[1]), float(s[2]), p)
+        i_end = currents_of(float(s[1]), float(s[2]))
         self._last = (i_end, (float(s[1]), float(s[2])))
         return np.array([float(s[0]), i_end[0], i_end[1]])
 
@@ -228,7 +256,7 @@ class SaturatedSwitchingPlant(SwitchingPlant):
         self,
         machine: MachineParams,
         bus: BusParams,
-        saturation: SaturationParams,
+        saturation: Magnetics,
         f_sw: float = 40e3,
         dead_time: float = 0.0,
         *,
@@ -246,6 +274,7 @@ class SaturatedSwitchingPlant(SwitchingPlant):
             device_resistance=device_resistance,
         )
         self.saturation = saturation
+        self._currents, self._fluxes = magnetics_functions(saturation)
         self._advance_c = None  # the compiled kernel integrates the linear machine
         self._last: tuple[tuple[float, float], tuple[float, float]] | None = None
 
@@ -268,13 +297,13 @@ class SaturatedSwitchingPlant(SwitchingPlant):
     ) -> tuple[float, float, float]:
         """RK4 of (v_dc, ψ_d, ψ_q) over [t0, t1] with the switch vector held; returns
         (v_dc, i_d, i_q) at t1."""
-        p, r_s, inv_C, inv_R = self.saturation, self._r_s, self._inv_C, self._inv_R
+        currents_of, r_s, inv_C, inv_R = self._currents, self._r_s, self._inv_C, self._inv_R
         v_0 = self.device_drop  # the devices' drop (plant.switching); r_on is in r_s
         last = self._last
         if last is not None and last[0] == (i_d, i_q):
             psi_d, psi_q = last[1]
         else:
-            psi_d, psi_q = fluxes(i_d, i_q, p, None if last is None else last[1])
+            psi_d, psi_q = self._fluxes(i_d, i_q, guess=None if last is None else last[1])
         span = t1 - t0
         n = max(1, math.ceil(span / self.max_step - 1e-9))
         h = span / n
@@ -284,7 +313,7 @@ class SaturatedSwitchingPlant(SwitchingPlant):
             c, s = math.cos(angle), math.sin(angle)
             S_d = S_alpha * c + S_beta * s
             S_q = S_beta * c - S_alpha * s
-            cd, cq = currents(pd, pq, p)
+            cd, cq = currents_of(pd, pq)
             dv = (-0.75 * (S_d * cd + S_q * cq) - vv * inv_R - load_current(vv)) * inv_C
             if v_0 != 0.0:
                 e_d, e_q = device_drop_dq(v_0, cd, cq, c, s)
@@ -313,7 +342,7 @@ class SaturatedSwitchingPlant(SwitchingPlant):
             psi_d += h / 6.0 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
             psi_q += h / 6.0 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
             t += h
-        i_end = currents(psi_d, psi_q, p)
+        i_end = currents_of(psi_d, psi_q)
         self._last = (i_end, (psi_d, psi_q))
         return v, i_end[0], i_end[1]
 

@@ -58,6 +58,7 @@ from pmsg_nmpc.params import (
     is_number,
     read_toml,
 )
+from pmsg_nmpc.plant.flux_map import FluxMap, read_flux_map
 from pmsg_nmpc.plant.loads import (
     BrakeChopper,
     ConstantCurrentLoad,
@@ -67,7 +68,7 @@ from pmsg_nmpc.plant.loads import (
     LoadProfile,
     ResistiveLoad,
 )
-from pmsg_nmpc.plant.saturation import SaturationParams
+from pmsg_nmpc.plant.saturation import Magnetics, SaturationParams
 from pmsg_nmpc.plant.sensors import CHANNELS, ChannelParams, SensorParams
 from pmsg_nmpc.plant.temperature import TemperatureParams, machine_at, magnet_flux
 from pmsg_nmpc.sim.loop import V_CEILING_FRACTION
@@ -139,6 +140,7 @@ def scenario_keys() -> dict[str, tuple[str, ...]]:
     for table, cls in PARAMETER_TABLES.items():
         keys[table] = tuple(f.name for f in fields(cls) if (table, f.name) not in SET_BY_THE_RUN)
     keys["bus"] = (*keys["bus"], "chopper")
+    keys["plant.saturation"] = (*keys["plant.saturation"], "flux_map")
     return keys
 
 
@@ -248,7 +250,7 @@ class Scenario:
     plant_machine_changes: ParameterChanges = ()
     plant_bus_changes: ParameterChanges = ()
     plant_temperature: TemperatureParams | None = None
-    plant_saturation: SaturationParams | None = None
+    plant_saturation: Magnetics | None = None
     sensors: SensorParams = field(default_factory=SensorParams)
     load_measured: bool = True
     load_observer: LoadObserverParams = field(default_factory=LoadObserverParams)
@@ -270,15 +272,18 @@ class Scenario:
         return machine
 
     @property
-    def plant_magnetics(self) -> SaturationParams | None:
+    def plant_magnetics(self) -> Magnetics | None:
         """The saturated plant's magnetics: ``plant_saturation`` (its data at 20 °C) with
         the no-load flux ψ_f at the magnets' temperature of ``[plant.temperature]`` (the
-        remanence law λ_m follows on the linear plant); None without saturation."""
+        remanence law λ_m follows on the linear plant; a flux map is shifted along i_d to
+        it, ``FluxMap.with_no_load_flux``); None without saturation."""
         sat, temperature = self.plant_saturation, self.plant_temperature
         if sat is None or temperature is None:
             return sat
         assert isinstance(temperature.magnet_C, float | int)  # a profile is refused
         psi_f = magnet_flux(sat.psi_f, temperature.magnet_C, temperature.alpha_Br_per_K)
+        if isinstance(sat, FluxMap):
+            return sat if psi_f == sat.psi_f else sat.with_no_load_flux(psi_f)
         return replace(sat, psi_f=psi_f)
 
     def _check_saturation(self) -> None:
@@ -296,6 +301,9 @@ class Scenario:
                 "[plant.saturation] with a [plant.temperature] profile: the saturated plant "
                 "takes constant temperatures (docs/saturation.md)"
             )
+        magnetics = self.plant_magnetics
+        if isinstance(magnetics, FluxMap):
+            magnetics.check_covers(self.plant_machine.i_peak)
 
     @property
     def plant_bus(self) -> BusParams:
@@ -536,12 +544,33 @@ def _plant_temperature(data: dict, where: str) -> TemperatureParams | None:
     return from_table(TemperatureParams, table, f"{where} [plant.temperature]")
 
 
-def _plant_saturation(data: dict, where: str) -> SaturationParams | None:
-    """``[plant.saturation]`` (docs/saturation.md), or None without it."""
+def _plant_saturation(data: dict, where: str, folder: Path | None) -> Magnetics | None:
+    """``[plant.saturation]`` (docs/saturation.md), or None without it: the algebraic
+    model's parameters, or ``flux_map`` (a file relative to the scenario's ``folder``)."""
     table = data.get("plant", {}).get("saturation")
     if table is None:
         return None
-    return from_table(SaturationParams, table, f"{where} [plant.saturation]")
+    where = f"{where} [plant.saturation]"
+    known = scenario_keys()["plant.saturation"]
+    unknown = sorted(set(table) - set(known)) if isinstance(table, dict) else []
+    if unknown:
+        allowed = ", ".join(sorted(known))
+        raise ParameterError(f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {allowed}")
+    if not isinstance(table, dict) or "flux_map" not in table:
+        return from_table(SaturationParams, table, where)
+    others = sorted(set(table) - {"flux_map"})
+    if others:
+        raise ParameterError(
+            f"{where}: flux_map with {', '.join(others)}: a map replaces the algebraic "
+            "model's parameters; give one or the other"
+        )
+    name = table["flux_map"]
+    if not isinstance(name, str) or not name:
+        raise ParameterError(f"{where}: flux_map = {name!r}: must be a file name (a string)")
+    path = Path(name).expanduser()
+    if not path.is_absolute() and folder is not None:
+        path = folder / path
+    return read_flux_map(path)
 
 
 def load_scenario(source: str | Path) -> Scenario:
@@ -550,17 +579,17 @@ def load_scenario(source: str | Path) -> Scenario:
     if str(source) in (*SHIPPED, *shipped_faults(), *shipped_limit_cases()):
         text_file = resources.files("pmsg_nmpc.sim.scenarios") / f"{source}.toml"
         with resources.as_file(text_file) as path:
-            return _scenario_from(read_toml(path), str(source))
+            return _scenario_from(read_toml(path), str(source), folder=path.parent)
     path = Path(source)
     if path.suffix != ".toml" and not path.exists():
         raise ParameterError(
             f"scenario {source!r}: not a shipped scenario ({', '.join(SHIPPED)}, "
             "faults/<name>: pmsg-nmpc faults) nor a file"
         )
-    return _scenario_from(read_toml(path), str(path))
+    return _scenario_from(read_toml(path), str(path), folder=path.parent)
 
 
-def _scenario_from(data: dict, where: str) -> Scenario:
+def _scenario_from(data: dict, where: str, folder: Path | None = None) -> Scenario:
     known = scenario_keys()[""]
     unknown = sorted(set(data) - set(known))
     if unknown:
@@ -631,7 +660,7 @@ def _scenario_from(data: dict, where: str) -> Scenario:
             plant_machine_changes=_changes(data, "machine", where),
             plant_bus_changes=_changes(data, "bus", where),
             plant_temperature=_plant_temperature(data, where),
-            plant_saturation=_plant_saturation(data, where),
+            plant_saturation=_plant_saturation(data, where, folder),
             sensors=SensorParams.from_table(data.get("sensors", {}), f"{where} [sensors]"),
             load_measured=data.get("load_measured", True),
             load_observer=_tuning(LoadObserverParams, data, "load_observer", where),
