@@ -208,7 +208,7 @@ static void reset_estimator(ctrl_state_t* s) {
   s->cl_lambda_m = s->est_lambda_m;
   s->cl_L_q = s->est_L_q;
   s->model_valid = 0;
-  s->est_fill = s->est_n = 0;
+  s->est_fill = s->est_at = 0;
   s->est_count[0] = s->est_count[1] = 0;
   s->est_restart_at[0] = s->est_restart_at[1] = -1;
   s->est_comp_before[0] = s->est_comp_before[1] = 0.0f; /* the start's duty holds none */
@@ -289,8 +289,8 @@ static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v
     }
     return;
   }
-  if (gates) {
-    ctrl_real* e = s->est_buf[s->est_fill][s->est_n++];
+  if (gates) { /* one index into both buffers: the least the fast step computes */
+    ctrl_real* e = s->est_buf[s->est_at++];
     e[0] = i_dq[0];
     e[1] = i_dq[1];
     e[2] = v_dc;
@@ -299,9 +299,9 @@ static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v
     e[5] = omega;
   }
   if (s->phase == 0) { /* the period's samples (this one the last) go to the slow task */
-    s->est_count[s->est_fill] = s->est_n;
+    s->est_count[s->est_fill] = s->est_at - s->est_fill * CTRL_SLOW_RATIO;
     s->est_fill = 1 - s->est_fill;
-    s->est_n = 0;
+    s->est_at = s->est_fill * CTRL_SLOW_RATIO;
     s->est_restart_at[s->est_fill] = -1;
     if (s->cl_pending) renew_current_loop(s); /* what the slow task renewed last period */
   }
@@ -317,7 +317,7 @@ static void estimator_slow(ctrl_state_t* s, int now) {
   int b = 1 - s->est_fill, n = s->est_count[b], k;
   if (CTRL_ADAPT_EVERY_SAMPLE) return;
   for (k = 0; k < n; ++k) {
-    const ctrl_real* e = s->est_buf[b][k];
+    const ctrl_real* e = s->est_buf[b * CTRL_SLOW_RATIO + k];
     if (k == s->est_restart_at[b]) s->est_started = 0;
     estimator_update(s, e, e[2], e + 3, e[5]);
   }
@@ -495,6 +495,8 @@ void ctrl_outer_step(ctrl_state_t* s, double v_dc, double i_load, double omega_r
   next = 1 - s->ref_idx;
   s->ref_buf[next][0] = u[0];
   s->ref_buf[next][1] = u[1];
+  s->ref_buf_r[next][0] = (ctrl_real)u[0];
+  s->ref_buf_r[next][1] = (ctrl_real)u[1];
   s->ref_idx = next;
   s->outer.i_ref[0] = u[0];
   s->outer.i_ref[1] = u[1];
@@ -660,19 +662,22 @@ static void reset_feedforward(ctrl_state_t* s) {
 
 /* The current reference the current loop uses at this sample: the NMPC's, plus (without
  * a load-current sensor) the q current that delivers the change of the load estimate
- * since the NMPC's last step, within the current circle. */
-static void current_reference(const ctrl_state_t* s, ctrl_real v_dc, double ref[2]) {
-  const double* published = s->ref_buf[s->ref_idx];
+ * since the NMPC's last step, within the current circle. The NMPC's is read as it was
+ * published in ctrl_real: on a single-precision FPU each conversion from double is a
+ * library call, two at every sample where they were converted here. */
+static void current_reference(const ctrl_state_t* s, ctrl_real v_dc, ctrl_real ref[2]) {
+  const int idx = s->ref_idx;
+  const double* published = s->ref_buf[idx];
   double extra, room, i_q;
-  ref[0] = published[0];
-  ref[1] = published[1];
+  ref[0] = s->ref_buf_r[idx][0];
+  ref[1] = s->ref_buf_r[idx][1];
   if (CTRL_LOAD_MEASURED || s->ff_gain == 0.0) return;
   extra = s->ff_gain * (double)v_dc * ((double)s->obs_i - s->ff_i_latched);
   if (!finite_d(extra)) return;
-  room = CTRL_I_PEAK * CTRL_I_PEAK - ref[0] * ref[0];
+  room = CTRL_I_PEAK * CTRL_I_PEAK - published[0] * published[0];
   room = sqrt(room > 0.0 ? room : 0.0);
-  i_q = ref[1] + extra;
-  ref[1] = i_q < -room ? -room : (i_q > room ? room : i_q);
+  i_q = published[1] + extra;
+  ref[1] = (ctrl_real)(i_q < -room ? -room : (i_q > room ? room : i_q));
 }
 
 /* ---- frames ---- */
@@ -735,7 +740,10 @@ void ctrl_start(ctrl_state_t* s, const ctrl_start_t* start) {
     i_load = -0.75 * (d_d * i_d + d_q * i_q) - (double)start->v_dc / CTRL_BUS_R;
   }
   reset_load_observer(s, start->v_dc, (ctrl_real)i_load);
-  for (j = 0; j < 2; ++j) s->ref_buf[0][j] = s->ref_buf[1][j] = start->i_ref[j];
+  for (j = 0; j < 2; ++j) {
+    s->ref_buf[0][j] = s->ref_buf[1][j] = start->i_ref[j];
+    s->ref_buf_r[0][j] = s->ref_buf_r[1][j] = (ctrl_real)start->i_ref[j];
+  }
 #if CTRL_ADAPT
   reset_estimator(s);
 #endif
@@ -758,7 +766,7 @@ static void restart(ctrl_state_t* s, const ctrl_meas_t* m) {
   if (CTRL_ADAPT_EVERY_SAMPLE)
     s->est_started = 0;
   else /* the sample this step keeps is the first of the filters' new start */
-    s->est_restart_at[s->est_fill] = s->est_n;
+    s->est_restart_at[s->est_fill] = s->est_at - s->est_fill * CTRL_SLOW_RATIO;
   s->est_comp_before[0] = s->est_comp_before[1] = 0.0f; /* the gates were off */
 #endif
 }
@@ -766,7 +774,7 @@ static void restart(ctrl_state_t* s, const ctrl_meas_t* m) {
 /* The speed held for the slow period and the protection: the first half of a fast step.
  * The held speed and the angle are checked here, where they are used: the protection
  * sees the phase currents and v_dc. */
-static int fast_begin(ctrl_state_t* s, const ctrl_meas_t* m) {
+static inline int fast_begin(ctrl_state_t* s, const ctrl_meas_t* m) {
   int gates, was_on = s->gates_on;
   if (s->phase == 0 || !s->omega_held) {
     s->omega_hold = m->omega_r;
@@ -801,7 +809,6 @@ static void sample_frame(const ctrl_meas_t* m, frame_t* f) {
 /* The current loop, the load observer and the outputs: the second half. */
 static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int gates,
                     ctrl_out_t* out) {
-  double ref_d[2];
   ctrl_real i_dq[2], ref[2], d_now[2] = {0.0f, 0.0f};
 #if CTRL_ADAPT
   ctrl_real comp_now[2] = {0.0f, 0.0f};
@@ -809,9 +816,7 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
   const ctrl_real c = f->c, sn = f->sn;
   i_dq[0] = f->i_dq[0];
   i_dq[1] = f->i_dq[1];
-  current_reference(s, m->v_dc, ref_d); /* the references in use at this sample */
-  ref[0] = (ctrl_real)ref_d[0];
-  ref[1] = (ctrl_real)ref_d[1];
+  current_reference(s, m->v_dc, ref); /* the references in use at this sample */
   out->i_load = load_current(s, m);   /* before the observer's sample of this step */
   if (gates) {
     /* the duty applied over this interval: computed last sample (delay 1) or now */

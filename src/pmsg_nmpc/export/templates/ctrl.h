@@ -145,6 +145,7 @@ typedef struct {
   int phase;              /* fast steps since the last slow period began, 0..ratio-1 */
   /* references, double-buffered: the slow step writes the other half, then flips */
   double ref_buf[2][2];
+  ctrl_real ref_buf_r[2][2]; /* the same in ctrl_real, what the current loop reads */
   volatile int ref_idx;
   /* NMPC */
   double e_int;           /* V s: integral of v_ref - v_dc */
@@ -183,9 +184,11 @@ typedef struct {
   enmpc_params_t nmpc_prm;           /* ... and the solver's data holding it */
   /* without CTRL_ADAPT_EVERY_SAMPLE: the samples of a slow period for the slow task, two
    * buffers (the fast step fills est_fill), each sample i_d, i_q, v_dc, d_d, d_q (the duty
-   * applied over the interval before, less its compensation), omega */
-  ctrl_real est_buf[2][CTRL_SLOW_RATIO][6];
-  int est_fill, est_n;               /* the buffer being filled, its samples so far */
+   * applied over the interval before, less its compensation), omega; buffer b's samples
+   * are est_buf[b * CTRL_SLOW_RATIO + k] */
+  ctrl_real est_buf[2 * CTRL_SLOW_RATIO][6];
+  int est_fill;                      /* the buffer being filled ... */
+  int est_at;                        /* ... and the place of its next sample in est_buf */
   int est_count[2];                  /* samples in each buffer once handed over */
   int est_restart_at[2];             /* the first sample after a restart (-1: none) */
   ctrl_real est_comp_before[2];      /* -: the compensation in the duty vs_d_before */
