@@ -216,20 +216,31 @@ class FluxMap:
         (i_d, i_q) = self.currents(psi_d, psi_q, guess)
         return np.linalg.inv(self.inductances(i_d, i_q))
 
-    def currents_array(self, psi_d: np.ndarray, psi_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``currents`` of arrays of flux linkages, elementwise (vectorised Newton)."""
+    def currents_array(
+        self, psi_d: np.ndarray, psi_q: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``currents`` of arrays of flux linkages, elementwise (vectorised Newton on the
+        points not yet converged); NaN where it does not converge in 30 steps (fluxes
+        far beyond the grid's)."""
         psi_d, psi_q = np.asarray(psi_d, dtype=float), np.asarray(psi_q, dtype=float)
-        i_d, i_q = self._linear_guess(psi_d, psi_q)
-        for _ in range(50):
+        g_d, g_q = self._linear_guess(psi_d.ravel(), psi_q.ravel())
+        out_d, out_q = np.full(g_d.shape, np.nan), np.full(g_q.shape, np.nan)
+        todo = np.arange(g_d.size)
+        i_d, i_q, p_d, p_q = g_d, g_q, psi_d.ravel(), psi_q.ravel()
+        for _ in range(30):
             f_d, f_q = self.flux_array(i_d, i_q)
             (a, b), (c, d) = self.inductances_array(i_d, i_q)
-            r_d, r_q = psi_d - f_d, psi_q - f_q
+            r_d, r_q = p_d - f_d, p_q - f_q
             det = a * d - b * c
             step_d, step_q = (d * r_d - b * r_q) / det, (a * r_q - c * r_d) / det
             i_d, i_q = i_d + step_d, i_q + step_q
-            if max(np.abs(step_d).max(), np.abs(step_q).max()) <= NEWTON_TOL_A:
-                return i_d, i_q
-        raise ParameterError(f"{self.source}: Newton did not converge on the flux plane")
+            done = (np.abs(step_d) <= NEWTON_TOL_A) & (np.abs(step_q) <= NEWTON_TOL_A)
+            out_d[todo[done]], out_q[todo[done]] = i_d[done], i_q[done]
+            keep = ~done
+            if not keep.any():
+                break
+            todo, i_d, i_q, p_d, p_q = todo[keep], i_d[keep], i_q[keep], p_d[keep], p_q[keep]
+        return out_d.reshape(psi_d.shape), out_q.reshape(psi_q.shape)
 
     def _linear_guess(self, psi_d, psi_q):  # type: ignore[no-untyped-def]
         (p_d, p_q), ((a, b), (c, d)) = self.flux_and_inductances(0.0, 0.0)

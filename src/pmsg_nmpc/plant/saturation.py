@@ -383,7 +383,7 @@ def fit_table_i() -> SaturationParams:
 
 
 def max_deliverable_power_saturated(
-    saturation: SaturationParams, r_s: float, i_peak: float, omega_r: float, v_dc: float
+    saturation: Magnetics, r_s: float, i_peak: float, omega_r: float, v_dc: float
 ) -> tuple[float, float, float]:
     """(largest power (W) deliverable to the DC node, i_d, i_q (A) at it) of the saturated
     machine, its own static optimum's limits with its flux map: the current circle
@@ -398,12 +398,15 @@ def max_deliverable_power_saturated(
     zooms of ±2 cells on the best feasible one. (Inside both limits the power has a
     maximum only where the copper loss outweighs it, near standstill: a grid of the flux
     plane gives that one, unrefined.) In the linear limit it is
-    ``control.optimal.max_deliverable_power`` (``tests/test_saturated_capability.py``)."""
+    ``control.optimal.max_deliverable_power`` (``tests/test_saturated_capability.py``).
+    With a flux map the flux of a current is read off the map and the currents of a flux
+    found by its vectorised Newton."""
     # The model's functions are written for floats; numpy arrays pass through them
     # elementwise (abs, powers, products), which is how they are used here.
     currents_of: Any = currents
     jacobian_of: Any = current_jacobian
-    p, w = saturation, float(omega_r)
+    p: Any = saturation
+    w = float(omega_r)
     if not (w > 0.0 and v_dc > 0.0 and i_peak > 0.0):
         raise ParameterError("omega_r, v_dc and i_peak must be positive")
     psi_max = 0.5 * v_dc / w
@@ -420,6 +423,14 @@ def max_deliverable_power_saturated(
             psi_d = psi_d - (jac[1][1] * r_d - jac[0][1] * r_q) / det
             psi_q = psi_q - (jac[0][0] * r_q - jac[1][0] * r_d) / det
         return psi_d, psi_q
+
+    if isinstance(p, FluxMap):  # explicit ψ(i), Newton for i(ψ)
+        flux = p.flux_array
+
+        def map_currents(psi_d: np.ndarray, psi_q: np.ndarray, _: Any) -> Any:
+            return p.currents_array(psi_d, psi_q)
+
+        currents_of = map_currents
 
     def on_current_circle(beta: np.ndarray):
         i_d, i_q = i_peak * np.cos(beta), i_peak * np.sin(beta)
