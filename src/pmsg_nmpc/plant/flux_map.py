@@ -37,7 +37,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
@@ -59,6 +59,8 @@ MIN_POINTS = 4  # per axis: a cubic spline needs four
 RECIPROCITY_WARNING = 0.05
 RECIPROCITY_ERROR = 0.5
 NEWTON_TOL_A = 1e-9
+# Points per axis of the inverse map's flux grid (``FluxMap.inverse_map``).
+INVERSE_POINTS = 120
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +89,9 @@ class FluxMap:
     i_d_shift: float = 0.0
     _spline_d: RectBivariateSpline = field(init=False, repr=False)
     _spline_q: RectBivariateSpline = field(init=False, repr=False)
+    # The inverse map, built on first use and shared with ``with_no_load_flux``'s copies
+    # (the shift moves the currents, not the fluxes): [(flux box, i_d spline, i_q spline)].
+    _inverse: list = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         where = self.source
@@ -126,6 +131,7 @@ class FluxMap:
         object.__setattr__(self, "i_q", axes["i_q"])
         for name, m in (("_spline_d", self.psi_d), ("_spline_q", self.psi_q)):
             object.__setattr__(self, name, RectBivariateSpline(self.i_d, self.i_q, m, s=0))
+        object.__setattr__(self, "_inverse", [])
 
     # --- the map: ψ(i) and ∂ψ/∂i -------------------------------------------------------
 
@@ -183,14 +189,48 @@ class FluxMap:
     def currents(
         self, psi_d: float, psi_q: float, guess: tuple[float, float] | None = None
     ) -> tuple[float, float]:
-        """(i_d, i_q) (A) that carry the flux linkages (V·s): Newton's method on the map
-        from ``guess`` (default the currents of the no-load inductances), to 1e-9 A."""
+        """(i_d, i_q) (A) that carry the flux linkages (V·s): the inverse map within the
+        fluxes of the grid (``inverse_map``), Newton's method on the map beyond them
+        (from ``guess``, default the currents of the no-load inductances)."""
+        (lo_d, hi_d, lo_q, hi_q), spline_d, spline_q = self.inverse_map()
+        if lo_d <= psi_d <= hi_d and lo_q <= psi_q <= hi_q:
+            i_d = float(spline_d(psi_d, psi_q, grid=False)) - self.i_d_shift
+            return i_d, float(spline_q(psi_d, psi_q, grid=False))
         return self.currents_and_inductances(psi_d, psi_q, guess)[0]
+
+    def inverse_map(self) -> tuple[tuple[float, float, float, float], Any, Any]:
+        """((ψ_d min, ψ_d max, ψ_q min, ψ_q max) (V·s), i_d(ψ), i_q(ψ) splines of the map
+        without ``i_d_shift``): the map's inverse solved once by Newton at the nodes of
+        an ``INVERSE_POINTS`` square grid over the fluxes of the map's grid and
+        interpolated by bicubic splines (benchmarks/flux_map.py: within 3e-6 A of Newton
+        on the shipped map, a tenth of the time per call)."""
+        if not self._inverse:
+            box = (
+                float(self.psi_d.min()),
+                float(self.psi_d.max()),
+                float(self.psi_q.min()),
+                float(self.psi_q.max()),
+            )
+            pd = np.linspace(box[0], box[1], INVERSE_POINTS)
+            pq = np.linspace(box[2], box[3], INVERSE_POINTS)
+            D, Q = np.meshgrid(pd, pq, indexing="ij")
+            i_d, i_q = self.currents_array(D, Q)
+            if not (np.isfinite(i_d).all() and np.isfinite(i_q).all()):
+                k = np.argwhere(~np.isfinite(i_d) | ~np.isfinite(i_q))[0]
+                raise ParameterError(
+                    f"{self.source}: no currents found for psi = ({pd[k[0]]:g}, "
+                    f"{pq[k[1]]:g}) V·s, within the map's fluxes: not invertible there"
+                )
+            spline_d = RectBivariateSpline(pd, pq, i_d + self.i_d_shift, s=0)
+            self._inverse.append((box, spline_d, RectBivariateSpline(pd, pq, i_q, s=0)))
+        return self._inverse[0]
 
     def currents_and_inductances(
         self, psi_d: float, psi_q: float, guess: tuple[float, float] | None = None
     ) -> tuple[tuple[float, float], tuple[tuple[float, float], tuple[float, float]]]:
-        """``currents`` and the incremental inductances there (the last Newton step's)."""
+        """The currents (A) of the flux linkages (V·s) by Newton's method on the map from
+        ``guess`` (default the currents of the no-load inductances), to 1e-9 A, and the
+        incremental inductances there (the last Newton step's)."""
         if guess is None:
             i_d, i_q = self._linear_guess(psi_d, psi_q)
         else:
@@ -216,9 +256,7 @@ class FluxMap:
         (i_d, i_q) = self.currents(psi_d, psi_q, guess)
         return np.linalg.inv(self.inductances(i_d, i_q))
 
-    def currents_array(
-        self, psi_d: np.ndarray, psi_q: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def currents_array(self, psi_d: np.ndarray, psi_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``currents`` of arrays of flux linkages, elementwise (vectorised Newton on the
         points not yet converged); NaN where it does not converge in 30 steps (fluxes
         far beyond the grid's)."""
@@ -266,7 +304,9 @@ class FluxMap:
             step = (psi_f - f_d) / float(sd(x, 0.0, dx=1, grid=False))
             shift += step
             if abs(step) <= NEWTON_TOL_A:
-                return FluxMap(self.i_d, self.i_q, self.psi_d, self.psi_q, self.source, shift)
+                shifted = FluxMap(self.i_d, self.i_q, self.psi_d, self.psi_q, self.source, shift)
+                object.__setattr__(shifted, "_inverse", self._inverse)  # the same fluxes
+                return shifted
         raise ParameterError(f"{self.source}: no d-axis shift gives psi_f = {psi_f:g} V·s")
 
     def check_covers(self, i_peak: float) -> None:
@@ -487,28 +527,19 @@ def tabulate(
 
 
 class MapMagnetics:
-    """A plant's magnetics from a flux map: ``currents`` of a flux warm-started from the
-    last solution (its currents moved by the inverse inductances there), ``fluxes`` of
-    currents read off the map. One per plant: the warm start is its own history, so a
-    run does not depend on another run's."""
+    """A plant's magnetics from a flux map: ``currents`` of a flux from the inverse map
+    (beyond the map's fluxes by Newton, warm-started from the last currents),
+    ``fluxes`` of currents read off the map. One per plant: the warm start is its own
+    history, so a run does not depend on another run's."""
 
     def __init__(self, flux_map: FluxMap) -> None:
         self.flux_map = flux_map
-        # (ψ_d, ψ_q, i_d, i_q, and ∂i/∂ψ there as Γ_dd, Γ_dq, Γ_qd, Γ_qq) of the last call
-        self._last: tuple[float, ...] | None = None
+        self._last: tuple[float, float] | None = None
 
     def currents(self, psi_d: float, psi_q: float) -> tuple[float, float]:
         """(i_d, i_q) (A) at the flux linkages (V·s)."""
-        guess = None
-        last = self._last
-        if last is not None:
-            p_d, p_q, i_d, i_q, g_dd, g_dq, g_qd, g_qq = last
-            e_d, e_q = psi_d - p_d, psi_q - p_q
-            guess = (i_d + g_dd * e_d + g_dq * e_q, i_q + g_qd * e_d + g_qq * e_q)
-        (i_d, i_q), ((a, b), (c, d)) = self.flux_map.currents_and_inductances(psi_d, psi_q, guess)
-        det = a * d - b * c
-        self._last = (psi_d, psi_q, i_d, i_q, d / det, -b / det, -c / det, a / det)
-        return i_d, i_q
+        self._last = self.flux_map.currents(psi_d, psi_q, self._last)
+        return self._last
 
     def fluxes(
         self, i_d: float, i_q: float, guess: tuple[float, float] | None = None
