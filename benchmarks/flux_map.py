@@ -16,9 +16,10 @@ resampled once on a flux grid, by accuracy and speed; and what a map costs a run
      ``INVERSE_POINTS`` per axis, Newton beyond it.
    Errors against the model (the map's interpolation error and the inverse's) and
    against Newton on the same map (the inverse's own).
-2. Wall time of case 1 (0.1 s) with the algebraic model and with the map
-   (``[plant.saturation]`` and ``flux_map``), averaged and switching model, medians of
-   ``--repeats`` runs.
+2. Case 1 and case 2 in closed loop with the algebraic model and with the map
+   (``[plant.saturation]`` and ``flux_map``), averaged and switching model: wall time
+   (median of ``--repeats`` runs), the largest difference of the recorded currents and
+   bus voltage between the two, and each event's dip and ±1 % settling.
 """
 
 from __future__ import annotations
@@ -125,29 +126,45 @@ def accuracy_and_speed() -> None:
 
 
 def runs(repeats: int) -> None:
-    from pmsg_nmpc import load_scenario, run_scenario
-
-    text = (files("pmsg_nmpc.sim") / "scenarios" / "case1.toml").read_text()
     import tempfile
     from pathlib import Path
 
+    from pmsg_nmpc import compute_metrics, load_scenario, run_scenario
+
+    print()
+    print(
+        "| case, model | wall: algebraic, map (s) | largest difference i_d, i_q (A), "
+        "v_dc (V) | dip (V), settling (ms): algebraic / map |"
+    )
+    print("| --- | ---: | ---: | ---: |")
     with tempfile.TemporaryDirectory() as folder:
-        algebraic, mapped = Path(folder) / "alg.toml", Path(folder) / "map.toml"
-        algebraic.write_text(text + "\n[plant.saturation]\n")
-        mapped.write_text(text + f'\n[plant.saturation]\nflux_map = "{MAP}"\n')
-        print("| case 1, 0.1 s | algebraic (s) | flux map (s) |")
-        print("| --- | ---: | ---: |")
-        for model in ("averaged", "switching"):
-            times = {}
-            for name, f in (("algebraic", algebraic), ("map", mapped)):
-                sc = load_scenario(f).with_options(model=model)
-                walls = []
-                for _ in range(repeats):
-                    t = time.perf_counter()
-                    run_scenario(sc)
-                    walls.append(time.perf_counter() - t)
-                times[name] = statistics.median(walls)
-            print(f"| {model} | {times['algebraic']:.2f} | {times['map']:.2f} |")
+        for case in ("case1", "case2"):
+            text = (files("pmsg_nmpc.sim") / "scenarios" / f"{case}.toml").read_text()
+            algebraic, mapped = Path(folder) / "alg.toml", Path(folder) / "map.toml"
+            algebraic.write_text(text + "\n[plant.saturation]\n")
+            mapped.write_text(text + f'\n[plant.saturation]\nflux_map = "{MAP}"\n')
+            for model in ("averaged", "switching"):
+                walls, results, events = {}, {}, {}
+                for name, f in (("algebraic", algebraic), ("map", mapped)):
+                    sc = load_scenario(f).with_options(model=model)
+                    times = []
+                    for _ in range(repeats):
+                        t = time.perf_counter()
+                        results[name] = run_scenario(sc)
+                        times.append(time.perf_counter() - t)
+                    walls[name] = statistics.median(times)
+                    m = compute_metrics(results[name], sc.plant_machine, sc.plant_bus)
+                    events[name] = " / ".join(
+                        f"{e['v_dc_dev_max_V']:.2f}, {e['settling_time_ms']:.2f}"
+                        for e in m["events"]
+                    )
+                a, b = results["algebraic"], results["map"]
+                diff = [float(np.abs(a[k] - b[k]).max()) for k in ("i_d", "i_q", "v_dc")]
+                print(
+                    f"| {case}, {model} | {walls['algebraic']:.2f}, {walls['map']:.2f} | "
+                    f"{diff[0]:.2g}, {diff[1]:.2g}, {diff[2]:.2g} | {events['algebraic']} "
+                    f"// {events['map']} |"
+                )
 
 
 if __name__ == "__main__":
