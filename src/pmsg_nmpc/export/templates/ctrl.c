@@ -559,7 +559,9 @@ static ctrl_real not_finite(const ctrl_real i_abc[3], ctrl_real v_dc) {
 }
 
 static int protection_update(ctrl_state_t* s, const ctrl_real i_abc[3], ctrl_real v_dc) {
-  int finite = finite_r(i_abc[0]) && finite_r(i_abc[1]) && finite_r(i_abc[2]) && finite_r(v_dc);
+  /* x - x is 0 for a number, NaN for an infinity or a NaN: one comparison for the four */
+  ctrl_real nan_or_0 = (i_abc[0] - i_abc[0]) + (i_abc[1] - i_abc[1]) + (i_abc[2] - i_abc[2]);
+  int finite = nan_or_0 + (v_dc - v_dc) == 0.0f;
   if (finite) { /* a sample that is not a number must not poison the filter */
     ctrl_real i_peak = CTRL_FABS(i_abc[0]);
     if (CTRL_FABS(i_abc[1]) > i_peak) i_peak = CTRL_FABS(i_abc[1]);
