@@ -1,10 +1,14 @@
 """Dead-time compensation in the current loop (``[current_loop] dead_time_comp_s``).
 
-The law adds the bridge's average dead-time error, (4/π)(t_d/T_s) v_dc along the
-predicted current (blended linearly to zero below ``dead_time_comp_band_A``). Checked
-here: the C law (current_law.h) against its Python reference with the compensation on,
-the compensation's size and blend, and the closed loop on the switching model, where it
-must remove the steady-state current error the dead time causes.
+The law adds the bridge's dead-time error per phase, t_d/T_s of v_dc against the sign of
+the phase current at each of its two PWM edges (blended linearly to zero within
+``dead_time_comp_band_A``; the current there predicted with the rotation and the PWM
+ripple), and the board samples t_d/2 after the carrier peak, where the ripple's mean
+lies with the dead time. Checked here: the C law (current_law.h) against its Python
+reference with the compensation on, the compensation's size and blend, the edge currents
+against the switching plant's, the sample against the period means, and the closed loop
+on the switching model, where it must remove the steady-state current error the dead
+time causes.
 """
 
 from __future__ import annotations
@@ -131,12 +135,12 @@ def _steady_error(
 @pytest.mark.parametrize("controller", ["nmpc", "pi-mtpa"])
 @pytest.mark.parametrize(
     ("t_d", "windows"),
-    [(1e-6, ((0.035, 0.04), (-5e-3, 0.0))), (2e-6, ((0.035, 0.04),))],
+    [(1e-6, ((0.035, 0.04), (-5e-3, 0.0))), (2e-6, ((0.035, 0.04), (-5e-3, 0.0)))],
 )
 def test_a_compensated_1_to_2us_dead_time_leaves_no_steady_error(controller, t_d, windows):
-    # case 1 on the switching model (43.5 kW before 40 ms, 62.25 kW at the end): 1 µs on
-    # both levels, 2 µs on the first (its 62.25 kW level: the next test). Uncompensated
-    # 1 µs leaves ≈ 11 A on d and 6 A on q, 2 µs twice that.
+    # case 1 on the switching model (43.5 kW before 40 ms, 62.25 kW at the end), both
+    # levels (2 µs at 62.25 kW: 0.96 A on d as measured, docs/current_loop.md).
+    # Uncompensated 1 µs leaves ≈ 11 A on d and 6 A on q, 2 µs twice that.
     name = "faults/dead_time_3us"
     before = _steady_error(name, controller, 0.0, dead_time=t_d)
     assert before[0] > 5.0e6 * t_d and before[1] > 3.0e6 * t_d
@@ -156,19 +160,80 @@ def test_a_compensated_4us_dead_time_leaves_no_steady_error(controller):
     assert abs(after[0]) < 1.0 and abs(after[1]) < 1.0
 
 
-@pytest.mark.parametrize("t_d", [2e-6, 3e-6])
-def test_at_high_modulation_the_compensation_leaves_1_to_2A_on_d(t_d):
-    # Not the goal: case 1's 62.25 kW level (|d| ≈ 0.63 compensated) keeps +1.08 A (2 µs)
-    # and +1.45 A (3 µs) on i_d, measured causes: the phase current's sign at each edge
-    # with its ripple, which the law's blend of the predicted current does not see, and
-    # the pulses t_d/2 late against the sampling (docs/current_loop.md); its first level
-    # (43.5 kW: +0.17 A, +0.53 A) is within 1 A. Held here so that a change that moves
-    # it is seen.
+def test_at_3us_and_high_modulation_the_compensation_leaves_1A_on_d():
+    # Not the goal: case 1's 62.25 kW level at 3 µs keeps +1.03 A on i_d (1.45 A with the
+    # sign at the modulation angle and the sample at the carrier peak); its first level
+    # (43.5 kW: +0.40 A) is within 1 A (docs/current_loop.md, what is left). Held here
+    # within ±0.15 A of the measured value, so that a change that moves it is seen.
     name = "faults/dead_time_3us"
-    low = _steady_error(name, "nmpc", t_d, (0.035, 0.04), dead_time=t_d)
-    high = _steady_error(name, "nmpc", t_d, dead_time=t_d)
+    low = _steady_error(name, "nmpc", 3e-6, (0.035, 0.04), dead_time=3e-6)
+    high = _steady_error(name, "nmpc", 3e-6, dead_time=3e-6)
     assert abs(low[0]) < 1.0 and abs(low[1]) < 1.0
-    assert 1.0 < high[0] < 2.0 and abs(high[1]) < 1.0
+    assert 0.88 < high[0] < 1.18 and abs(high[1]) < 1.0
+
+
+def test_the_sample_lies_at_the_ripple_centre():
+    # With dead_time_comp_s the board samples t_d/2 after the carrier peak: every pulse is
+    # centred t_d/2 late, and so is the ripple's mean. The carrier peak's samples were
+    # (2.3-2.5, 0.55-0.73) A above the carrier periods' mean currents at 3 µs; here
+    # within 0.5 A on d and q (measured 0.15-0.32 A; with no dead time 0.3 A: the
+    # rotation within a period), the mean of each period integrated over its switching
+    # intervals (straight lines between them) against the recorded sample.
+    sc = load_scenario("faults/dead_time_3us").with_options(duration=0.02)
+    sc = dataclasses.replace(
+        sc, current_loop=dataclasses.replace(sc.current_loop, dead_time_comp_s=3e-6)
+    )
+    r = run_scenario(sc, "nmpc")
+    wf, T = r.switching.waveform, sc.current_loop.T_s
+    starts = r["t"][(r["t"] >= wf.t[0]) & (r["t"] < wf.t[-1] - T)]
+    assert len(starts) > 100
+    for name in ("i_d", "i_q"):
+        y, offsets = getattr(wf, name), []
+        for t0 in starts:
+            w = (wf.t >= t0 - 1e-12) & (wf.t <= t0 + T + 1e-12)
+            mean = np.trapezoid(y[w], wf.t[w]) / T
+            offsets.append(float(r[name][np.searchsorted(r["t"], t0 - 1e-12)]) - mean)
+        assert abs(np.mean(offsets)) < 0.5, (name, np.mean(offsets))
+
+
+def test_the_law_predicts_the_phase_currents_at_the_edges():
+    # The compensation's sign per edge from the predicted current there (the rotation and
+    # the PWM ripple from L_d, L_q, ω), against the switching plant's current at the
+    # commanded edges (no dead time, one period from the operating point at 62.25 kW,
+    # 7000 rpm, at 360 angles): the law's compensation from its prediction is within
+    # 0.1 of a phase's duty loss of the one from the plant's true edge currents at every
+    # angle, where the sign at the modulation angle alone is up to 1 off near the zero
+    # crossings (the ripple there is ±17 A, the band 10 A).
+    from pmsg_nmpc.plant.machine import steady_state_voltage
+    from pmsg_nmpc.plant.switching import SwitchingPlant
+
+    machine = bmw_i3()
+    params = CurrentLoopParams(dead_time_comp_s=3e-6)
+    law = CurrentController(design_current_loop(machine, params))
+    per_phase, band = 2.0 * 3e-6 / 25e-6, 10.0
+    i_dq, omega, T = (-93.5, -174.9), machine.omega_r(7000.0), 25e-6
+    v = steady_state_voltage(*i_dq, omega, machine)
+    d = (2.0 * v[0] / 540.0, 2.0 * v[1] / 540.0)
+    plant = SwitchingPlant(machine, dataclasses.replace(load_scenario("case1").bus, C=10.0))
+    worst_new = worst_old = 0.0
+    for theta in np.linspace(0.0, 2.0 * math.pi, 360, endpoint=False):
+        plant.start_recording(0.0)
+        plant.advance(np.array([540.0, *i_dq]), d, theta, omega, lambda v: 0.0, T)
+        wf = plant.stop_recording().waveform
+        mid = theta + 0.5 * omega * T
+        true = np.zeros(2)
+        for x, i_x in enumerate((wf.i_a, wf.i_b, wf.i_c)):
+            a = mid - x * 2.0 * math.pi / 3.0
+            d_x = d[0] * math.cos(a) - d[1] * math.sin(a)
+            t_r = (1.0 - d_x) * T / 4.0
+            sig = [np.clip(np.interp(t, wf.t, i_x) / band, -1, 1) for t in (t_r, T - t_r)]
+            true += 0.5 * sum(sig) * np.array([math.cos(a), -math.sin(a)])
+        true *= 2.0 / 3.0 * per_phase
+        new = law._compensation_duty(i_dq, mid, 270.0, d, omega)
+        old = law._compensation_duty(i_dq, mid, 270.0)  # ω = 0, d = 0: no ripple
+        worst_new = max(worst_new, float(np.max(np.abs(np.subtract(new, true)))))
+        worst_old = max(worst_old, float(np.max(np.abs(np.subtract(old, true)))))
+    assert worst_new < 0.1 * per_phase < worst_old, (worst_new / per_phase, worst_old / per_phase)
 
 
 def test_compensating_on_the_averaged_model_is_refused():

@@ -468,6 +468,45 @@ def test_the_compiled_period_carries_edges_as_its_python_reference():
             np.testing.assert_array_equal(getattr(getattr(records[1], part), name), column)
 
 
+def test_the_sample_inside_the_period_is_the_state_there_in_both_kernels():
+    # sample_delay t_s: the state at t_s after the period's start (an event that switches
+    # nothing), the compiled kernel and the Python reference bit for bit, with carried
+    # edges (3 µs, |d| = 0.87); the record has no row for it. With t_s = 0 the sample is
+    # the state passed in.
+    i_d, i_q = CASE1_POINTS[1]
+    d = fixed_duties(i_d, i_q)
+    plants = [SwitchingPlant(MACHINE, BusParams(), dead_time=3e-6) for _ in range(2)]
+    plants[0]._advance_c = None
+    samples, ends = [], []
+    for plant in plants:
+        plant.sample_delay = 1.5e-6
+        x, theta, kept = np.array([540.0, i_d, i_q]), 0.3, []
+        plant.start_recording(0.0)
+        for _ in range(200):
+            x = plant.advance(x, d, theta, OMEGA, lambda v: v / 6.7, T_SW)
+            theta += OMEGA * T_SW
+            kept.append(plant.sample.copy())
+        record = plant.stop_recording()
+        samples.append(np.array(kept))
+        ends.append(x)
+    np.testing.assert_array_equal(samples[0], samples[1])
+    np.testing.assert_array_equal(ends[0], ends[1])
+    # the sample against the record: between the rows around t_s (straight to within the
+    # back-EMF's curvature and the rotation, ≈ 0.1 A over a switching interval)
+    wf = record.waveform
+    t_sample = np.arange(200) * T_SW + 1.5e-6
+    assert not np.isin(np.round(t_sample / 1e-12), np.round(wf.t / 1e-12)).any()
+    for name, column in (("i_d", 1), ("i_q", 2)):
+        between = np.interp(t_sample, wf.t, getattr(wf, name))
+        assert float(np.max(np.abs(between - samples[1][:, column]))) < 0.1
+    plant = SwitchingPlant(MACHINE, BusParams(), dead_time=3e-6)
+    x0 = np.array([540.0, i_d, i_q])
+    plant.advance(x0, d, 0.3, OMEGA, lambda v: v / 6.7, T_SW)
+    np.testing.assert_array_equal(plant.sample, x0)
+    with pytest.raises(ParameterError, match="sample_delay"):
+        plant.sample_delay = 10e-6
+
+
 def test_bad_arguments_are_parameter_errors():
     plant = SwitchingPlant(MACHINE, BusParams())
     x = np.array([540.0, 0.0, 0.0])

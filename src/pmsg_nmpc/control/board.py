@@ -169,7 +169,7 @@ class DriveController:
         "machine", "bus", "current_loop", "outer", "protection", "load_observer",
         "load_feedforward", "voltage_scale", "T_s", "T_s_outer", "ratio", "delay", "_k",
         "_protect", "_current_step", "_gates", "_i_ref", "_e_int", "_d_pending",
-        "_d_before", "_omega", "_adaptation",
+        "_d_before", "_omega", "_adaptation", "sample_delay",
     )  # fmt: skip
 
     def __init__(
@@ -194,6 +194,9 @@ class DriveController:
         self.T_s, self.T_s_outer = float(T_s), float(outer.T_s)
         self.ratio = outer_ratio(self.T_s_outer, self.T_s)
         self.delay = current_loop.delay
+        # s after the carrier peak at which its ADC samples: the current loop's choice
+        # (t_d/2 with a dead-time compensation, where the ripple's mean lies; else 0)
+        self.sample_delay = float(getattr(current_loop, "sample_delay", 0.0))
         self._k = 0
         self._adaptation = adaptation  # [nmpc] adapt: the flux estimator the NMPC reads
         # The per-sample calls, bound once (an attribute lookup less each, every 25 µs).
@@ -202,6 +205,13 @@ class DriveController:
     @property
     def trips(self) -> tuple[Trip, ...]:
         return tuple(self.protection.trips)
+
+    @property
+    def d_next(self) -> tuple[float, float]:
+        """The duty the PWM applies over the next interval as the last step left it (with
+        ``delay`` 1 the duty that step computed; zeros with the gates off): what a
+        simulator whose sample lies inside the period integrates that period with."""
+        return self._d_pending
 
     def preroll_outer(self) -> OuterController:
         self.outer.reset()

@@ -216,6 +216,8 @@ class CBoard:
         self.lib, self.state = lib, state
         self.T_s, self.T_s_outer = scenario.current_loop.T_s, scenario.nmpc.T_s
         self.delay = scenario.current_loop.delay
+        # the ADC's instant after the carrier peak, as the Python board's current loop
+        self.sample_delay = 0.5 * scenario.current_loop.dead_time_comp_s
         meas_t, out_t, start_t = _structs(real)
         self.meas, self.out, self._start = meas_t(), out_t(), start_t()
         self.meas_ref = ctypes.cast(ctypes.pointer(self.meas), ptr)
@@ -228,6 +230,12 @@ class CBoard:
     @property
     def trips(self) -> tuple[Trip, ...]:
         return tuple(self._trips)
+
+    @property
+    def d_next(self) -> tuple[float, float]:
+        """The duty the last ``ctrl_step`` left for the next interval (its d_dq: with
+        CTRL_DELAY 1 that of the next period; zeros with the gates off)."""
+        return float(self.out.d_dq[0]), float(self.out.d_dq[1])
 
     @property
     def flux_estimate(self) -> tuple[float, float]:

@@ -59,8 +59,9 @@ typedef struct {
    * i_govern the same with CURRENT_LAW_V_BEYOND in place of v_govern. */
   LAW_REAL i_govern; /* A */
   LAW_REAL v_govern; /* - */
-  /* Dead-time compensation (CurrentController._dead_time_duty): each phase's duty gains
-   * dt_comp clamp(i_x / dt_band, -1, 1) at the modulation angle; 0: none. */
+  /* Dead-time compensation (CurrentController._compensation_duty): each phase's duty
+   * gains dt_comp times the mean of clamp(i_x / dt_band, -1, 1) at its two PWM edges
+   * (current_law_phase_signs); 0: none. */
   LAW_REAL dt_comp; /* -: (2/3) 2 t_d / T_s, a phase's average duty error, Park's 2/3 */
   LAW_REAL dt_band; /* A: below it a phase's compensation falls linearly to zero */
   /* Device-drop compensation (CurrentController._compensation_duty): each phase's duty
@@ -70,9 +71,14 @@ typedef struct {
 } current_law_gains_t;
 
 /* The model at the current speed (design.coupled_zoh_model, design.decoupling_matrices):
- * i(k+1) = phi i(k) + gamma (v(k) + e), decoupling v = d_u u + d_x i_pred + v_0. */
+ * i(k+1) = phi i(k) + gamma (v(k) + e), decoupling v = d_u u + d_x i_pred + v_0; and what
+ * the bridge compensation predicts the phase currents at the PWM edges with: the speed
+ * omega (rad/s), ripple = (2/3)(T_s/4)/L_d, (2/3)(T_s/4)/L_q (A/V: the dq current a
+ * quarter period of a leg's volt-seconds against its average moves, per volt, Park's 2/3
+ * in it) and quarter_t = T_s/4 (s). */
 typedef struct {
   LAW_REAL phi[2][2], gamma[2][2], e[2], d_u[2][2], d_x[2][2], v_0[2];
+  LAW_REAL omega, ripple[2], quarter_t;
 } current_law_model_t;
 
 /* The law's state between samples. */
@@ -85,25 +91,64 @@ typedef struct {
   int saturated;         /* 1 if the last duty was limited */
 } current_law_state_t;
 
-/* The compensation's sums (dq, before its gain) for the currents i (A) at the modulation
- * angle theta (rad): per phase x, clamp(i_x / dt_band, -1, 1) along the phase's axis,
- * back to dq (amplitude-invariant Park; its 2/3 is in the gains). */
-static inline void current_law_phase_signs(const current_law_gains_t* g, const LAW_REAL i[2],
-                                           LAW_REAL theta, LAW_REAL sums[2]) {
+/* The compensation's sums (dq, before its gain) for the predicted currents i (A), the duty
+ * being applied d (dq; the next one's estimate) and the modulation angle theta (rad), at
+ * half the bus voltage half_vdc (V). A phase loses t_d/2 at each of its two edges against
+ * the sign of its current there (docs/current_loop.md), so per phase x the sum takes the
+ * mean of clamp(i_x / dt_band, -1, 1) at its commanded rising and falling edges, along the
+ * phase's axis, back to dq (amplitude-invariant Park; its 2/3 is in the gains). The
+ * current at an edge: the predicted current turned to the edge's angle (the rotor turns
+ * by omega (T_s/2 - t_rise) between the edge and the period's middle; cosine and sine to
+ * third order, the angle being below 0.1 rad at 11400 rpm), plus the PWM ripple there:
+ * each leg's volt-seconds against its average from the carrier peak to the edge, in dq
+ * over L_d and L_q. By the carrier's symmetry the ripple at the falling edge is minus the
+ * rising edge's. With omega = 0 and no ripple both edges see i_x. */
+static inline void current_law_phase_signs(const current_law_gains_t* g,
+                                           const current_law_model_t* m, const LAW_REAL i[2],
+                                           const LAW_REAL d[2], LAW_REAL theta,
+                                           LAW_REAL half_vdc, LAW_REAL sums[2]) {
   LAW_REAL co = LAW_COS(theta), si = LAW_SIN(theta), r3 = 0.5f * LAW_SQRT(3.0f);
-  LAW_REAL cs[3], sn[3], sum_c, sum_s;
-  int x;
+  LAW_REAL cs[3], sn[3], dx[3], sum_c, sum_s, k_d, k_q;
+  int x, y;
   cs[0] = co;
   sn[0] = si;
   cs[1] = -0.5f * co + r3 * si; /* cos(theta - 2 pi/3) */
   sn[1] = -0.5f * si - r3 * co; /* sin(theta - 2 pi/3) */
   cs[2] = -0.5f * co - r3 * si; /* cos(theta + 2 pi/3) */
   sn[2] = -0.5f * si + r3 * co; /* sin(theta + 2 pi/3) */
+  for (x = 0; x < 3; ++x) { /* the phase duties, within the carrier's range */
+    LAW_REAL dd = d[0] * cs[x] - d[1] * sn[x];
+    dx[x] = dd > 1.0f ? 1.0f : (dd < -1.0f ? -1.0f : dd);
+  }
+  k_d = m->ripple[0] * half_vdc;
+  k_q = m->ripple[1] * half_vdc;
   sum_c = 0.0f;
   sum_s = 0.0f;
   for (x = 0; x < 3; ++x) {
-    LAW_REAL sigma = (i[0] * cs[x] - i[1] * sn[x]) / g->dt_band;
-    sigma = sigma > 1.0f ? 1.0f : (sigma < -1.0f ? -1.0f : sigma);
+    /* the rising edge, u = 1 - d_x quarter periods after the carrier peak; a leg y is low
+     * until 1 - d_y: its volt-seconds against its average there (quarter periods of v_dc/2) */
+    LAW_REAL u = 1.0f - dx[x], lam_c = 0.0f, lam_s = 0.0f, rip_d, rip_q, rip, i_x, di_x;
+    LAW_REAL delta, c_delta, s_delta, rise, fall, s_rise, s_fall, sigma;
+    for (y = 0; y < 3; ++y) {
+      LAW_REAL lam = u <= 1.0f - dx[y] ? -((1.0f + dx[y]) * u) : (1.0f - dx[y]) * (u - 2.0f);
+      lam_c += lam * cs[y];
+      lam_s += lam * sn[y];
+    }
+    rip_d = k_d * lam_c;
+    rip_q = -(k_q * lam_s);
+    rip = rip_d * cs[x] - rip_q * sn[x];
+    i_x = i[0] * cs[x] - i[1] * sn[x];
+    di_x = -(i[0] * sn[x]) - i[1] * cs[x]; /* d i_x / d theta */
+    delta = m->omega * m->quarter_t * (1.0f + dx[x]);
+    c_delta = 1.0f - 0.5f * delta * delta;
+    s_delta = delta - delta * delta * delta / 6.0f;
+    rise = i_x * c_delta - di_x * s_delta + rip;
+    fall = i_x * c_delta + di_x * s_delta - rip;
+    s_rise = rise / g->dt_band;
+    s_rise = s_rise > 1.0f ? 1.0f : (s_rise < -1.0f ? -1.0f : s_rise);
+    s_fall = fall / g->dt_band;
+    s_fall = s_fall > 1.0f ? 1.0f : (s_fall < -1.0f ? -1.0f : s_fall);
+    sigma = 0.5f * (s_rise + s_fall);
     sum_c += cs[x] * sigma;
     sum_s += sn[x] * sigma;
   }
@@ -113,22 +158,26 @@ static inline void current_law_phase_signs(const current_law_gains_t* g, const L
 
 /* The dead-time compensation's duty (dq) into c: the sums times the duty 2 t_d/T_s the
  * dead time takes from a phase against its current's sign. */
-static inline void current_law_dead_time_duty(const current_law_gains_t* g, const LAW_REAL i[2],
-                                              LAW_REAL theta, LAW_REAL c[2]) {
+static inline void current_law_dead_time_duty(const current_law_gains_t* g,
+                                              const current_law_model_t* m, const LAW_REAL i[2],
+                                              const LAW_REAL d[2], LAW_REAL theta,
+                                              LAW_REAL half_vdc, LAW_REAL c[2]) {
   LAW_REAL sums[2];
-  current_law_phase_signs(g, i, theta, sums);
+  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums);
   c[0] = g->dt_comp * sums[0];
   c[1] = -(g->dt_comp * sums[1]);
 }
 
 /* The whole compensation's duty (dq): the dead time's and, with drop_comp, the devices'
  * conduction drop v_0 over half the bus voltage half_vdc (V), per phase along the same
- * clamp of its current. */
+ * blended signs. */
 static inline void current_law_compensation_duty(const current_law_gains_t* g,
-                                                 const LAW_REAL i[2], LAW_REAL theta,
-                                                 LAW_REAL half_vdc, LAW_REAL c[2]) {
+                                                 const current_law_model_t* m,
+                                                 const LAW_REAL i[2], const LAW_REAL d[2],
+                                                 LAW_REAL theta, LAW_REAL half_vdc,
+                                                 LAW_REAL c[2]) {
   LAW_REAL sums[2], k = g->dt_comp;
-  current_law_phase_signs(g, i, theta, sums);
+  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums);
   if (g->drop_comp != 0.0f) k += g->drop_comp / half_vdc;
   c[0] = k * sums[0];
   c[1] = -(k * sums[1]);
@@ -218,7 +267,8 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
   h1 = m->d_u[1][0] * u_hold[0] + m->d_u[1][1] * u_hold[1] + m->d_x[1][0] * i_pred[0];
   h1 += m->d_x[1][1] * i_pred[1] + m->v_0[1];
   if (dead) { /* the holding voltage includes the dead time's and the devices' error */
-    current_law_compensation_duty(g, i_pred, s->theta, half_vdc, comp);
+    current_law_compensation_duty(g, m, i_pred, s->d_applied, s->theta, half_vdc,
+                                  comp);
     h0 += comp[0] * half_vdc;
     h1 += comp[1] * half_vdc;
   }

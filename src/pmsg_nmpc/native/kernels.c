@@ -93,6 +93,7 @@ void pmsg_averaged_advance(const double *plant, double *x, double d_d, double d_
 #define SQRT3_2 0.8660254037844386 /* math.sqrt(3.0) / 2.0 */
 #define INV_SQRT3 0.5773502691896258 /* 1.0 / math.sqrt(3.0) */
 #define TWO_PI_3 2.0943951023931953 /* 2.0 * math.pi / 3.0 */
+#define SAMPLE 3 /* the sample event's leg (SwitchingPlant's SAMPLE) */
 
 /* The devices' conduction drop in dq at the electrical angle with cosine c and sine s
  * (plant/switching.py device_drop_dq): each phase loses v_0 tanh(i_x / DEVICE_KNEE_A)
@@ -110,7 +111,7 @@ static void device_drop_dq(double v_0, double i_d, double i_q, double c, double 
 }
 
 /* sw = (1/L_d, 1/L_q, r_s, L_q, L_d, lambda_m, 1/C, 1/R, period, dead_time, max_step,
- * device drop v_0); r_s includes the devices' on-resistance. */
+ * device drop v_0, sample delay t_s); r_s includes the devices' on-resistance. */
 static void switching_integrate(const double *sw, double *x, double theta0, double omega,
                                 double t0, double t1, double S_alpha, double S_beta,
                                 int kind, double value, double knee) {
@@ -221,10 +222,12 @@ static double phase_current(double i_d, double i_q, double angle, int leg) {
     return i_d * cos(shifted) - i_q * sin(shifted);
 }
 
-/* One carrier period under PWM; x = (v_dc, i_d, i_q, carried_a, carried_b, carried_c)
- * replaced by the state at its end: carried_x (SwitchingPlant.carried) is the time into
- * the period at which a falling edge the dead time delayed past the previous period's end
- * falls (-1: none), replaced by the one this period leaves to the next.
+/* One carrier period under PWM; x = (v_dc, i_d, i_q, carried_a, carried_b, carried_c,
+ * and the sample's v_dc, i_d, i_q) replaced by the state at its end: carried_x
+ * (SwitchingPlant.carried) is the time into the period at which a falling edge the dead
+ * time delayed past the previous period's end falls (-1: none), replaced by the one this
+ * period leaves to the next; the sample (SwitchingPlant.sample) is the state at t_s after
+ * the period's start (the start itself with t_s = 0).
  * events (rows of 8: t, theta, v, i_d, i_q, S_a, S_b, S_c; at most 10 rows) gets the
  * period's start and every change of the leg states, as SwitchingPlant records them;
  * returns the number of rows. */
@@ -238,7 +241,7 @@ int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
     double c_c = -0.5 * c - SQRT3_2 * s, s_c = -0.5 * s + SQRT3_2 * c;
     double duties[3] = {d_d * c - d_q * s, d_d * c_b - d_q * s_b, d_d * c_c - d_q * s_c};
     int legs[3] = {-1, -1, -1};
-    Edge edges[6], delayed[6];
+    Edge edges[7], delayed[6];
     int n_edges = 0, n_delayed = 0, n_events = 0;
     double quarter = 0.25 * T;
     for (int k = 0; k < 3; k++) {
@@ -251,7 +254,11 @@ int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
             edges[n_edges++] = (Edge){T - t_on, k, -1};
         }
     }
+    if (sw[12] > 0.0) edges[n_edges++] = (Edge){sw[12], SAMPLE, 0}; /* switches nothing */
     edge_sort(edges, n_edges);
+    x[6] = x[0];
+    x[7] = x[1];
+    x[8] = x[2];
     double carried[3] = {x[3], x[4], x[5]};
     for (int k = 0; k < 3; k++) {
         x[3 + k] = -1.0;
@@ -309,6 +316,13 @@ int pmsg_switching_advance(const double *sw, double *x, double d_d, double d_q,
             t = t_next;
         }
         if (leg < 0) break;
+        if (leg == SAMPLE) {
+            x[6] = x[0];
+            x[7] = x[1];
+            x[8] = x[2];
+            j++;
+            continue;
+        }
         if (from_delayed) {
             for (int k = 1; k < n_delayed; k++) delayed[k - 1] = delayed[k];
             n_delayed--;

@@ -80,10 +80,12 @@ class CurrentLawGains(ctypes.Structure):
 
 
 class CurrentLawModel(ctypes.Structure):
-    """``current_law_model_t``, the per-speed model: Φ, Γ (row-major), e, D_u, D_x, v_0."""
+    """``current_law_model_t``, the per-speed model: Φ, Γ (row-major), e, D_u, D_x, v_0;
+    the compensation's edge model: ω (rad/s), ripple (A/V, d and q), quarter_t (s)."""
 
     _fields_ = [("phi", _matrix), ("gamma", _matrix), ("e", _pair), ("d_u", _matrix),
-                ("d_x", _matrix), ("v_0", _pair)]  # fmt: skip
+                ("d_x", _matrix), ("v_0", _pair), ("omega", _double), ("ripple", _pair),
+                ("quarter_t", _double)]  # fmt: skip
 
 
 # The model's doubles in that order (CurrentController fills them as one array).

@@ -34,6 +34,13 @@ calls) and the leg starts that period high, unless a new command supersedes it (
 leg's rising edge comes first: the low pulse is lost whole). Current clamping at zero
 during the gap (discontinuous conduction) is not modelled.
 
+Sampling inside the period (``sample_delay`` t_s, default 0): the state at t_s after the
+carrier peak is kept in ``sample`` (an event in the period's edge list that switches
+nothing), for a board whose ADC is triggered there (with a dead time every pulse is
+centred t_d/2 late, and so is the ripple's mean: a board that compensates the dead time
+samples t_d/2 after the peak, docs/switching.md). With t_s = 0 ``sample`` is the state
+passed in.
+
 Optional device conduction drops (``device_drop``, ``device_resistance``): whichever of a
 leg's transistor and diode conducts, its pole voltage is S_x v_dc/2 − v_0 tanh(i_x/I_k)
 − r_on i_x (motor-convention i_x: a transistor conducting towards the machine, or a
@@ -63,6 +70,7 @@ from pmsg_nmpc.plant.diode_bridge import DiodeBridge, Mode
 _SQRT3_2 = math.sqrt(3.0) / 2.0
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
 DEVICE_KNEE_A = 1.0  # A, the current over which a device's drop rises to 76 % of v_0 (tanh)
+SAMPLE = 3  # the leg index of the sample event in a period's edge list (legs are 0, 1, 2)
 
 
 def device_drop_dq(v_0: float, i_d: float, i_q: float, c: float, s: float) -> tuple[float, float]:
@@ -190,6 +198,9 @@ class SwitchingPlant:
         Per leg, the time (s) into the next period at which a falling edge the dead time
         delayed past the last period's end falls, -1 for none: the plant's only state
         from one :meth:`advance` to the next (cleared with the gates off).
+    sample : ndarray
+        (v_dc, i_d, i_q) at ``sample_delay`` after the start of the last period
+        :meth:`advance` integrated (its start with the gates off or t_s = 0).
     """
 
     def __init__(
@@ -246,17 +257,33 @@ class SwitchingPlant:
         self._constants = np.array(
             [self._inv_L_d, self._inv_L_q, self._r_s, self._L_q, self._L_d, self._lambda_m,
              self._inv_C, self._inv_R, self.period, self.dead_time, self.max_step,
-             self.device_drop]
+             self.device_drop, 0.0]
         )  # fmt: skip
         # Per leg, the time into the next period at which a falling edge the dead time
         # delayed past this period's end falls (s; -1: none); x[3:6] of the kernel.
         self.carried = [-1.0, -1.0, -1.0]
-        self._x = np.zeros(6)
+        self.sample = np.zeros(3)
+        self._x = np.zeros(9)  # v_dc, i_d, i_q, carried (3), the sample (3)
         self._events = np.zeros((kernels.MAX_EVENTS, 8))
         self._addresses = tuple(
             kernels.double_pointer(a.ctypes.data) for a in (self._constants, self._x)
         )
         self._events_address = kernels.double_pointer(self._events.ctypes.data)
+
+    @property
+    def sample_delay(self) -> float:
+        """t_s (s): the instant after each period's start at which ``sample`` is taken,
+        0 ≤ t_s < T/4 (default 0: the carrier peak)."""
+        return float(self._constants[12])
+
+    @sample_delay.setter
+    def sample_delay(self, t_s: float) -> None:
+        if not (is_number(t_s) and 0.0 <= t_s < 0.25 * self.period):
+            raise ParameterError(
+                f"sample_delay = {t_s!r}: must be in [0, {0.25 * self.period:g}) s"
+                " (a quarter carrier period)"
+            )
+        self._constants[12] = float(t_s)
 
     # ----------------------------------------------------------------- recording
     @property
@@ -324,6 +351,7 @@ class SwitchingPlant:
         rec = self._period_recorder()
         if not gates_on:
             self.carried = [-1.0, -1.0, -1.0]  # every switch off: no edge to finish
+            self.sample = np.array(x[:3], dtype=float)
             return self._advance_gates_off(x, theta, omega_r, load_current, T, rec)
         compiled = self._advance_c
         load = kernels.kernel_load(load_current) if compiled is not None else None
@@ -334,6 +362,7 @@ class SwitchingPlant:
         v = float(x[0])
         i_d = float(x[1])
         i_q = float(x[2])
+        self.sample = np.array([v, i_d, i_q])
         d_d = float(d_dq[0])
         d_q = float(d_dq[1])
         theta = float(theta)
@@ -361,6 +390,9 @@ class SwitchingPlant:
                 t_on = (1.0 - dk) * quarter
                 edges.append((t_on, k, 1))
                 edges.append((T - t_on, k, -1))
+        t_sample = float(self._constants[12])
+        if t_sample > 0.0:
+            edges.append((t_sample, SAMPLE, 0))  # the sample: an event that switches nothing
         edges.sort()
 
         dead = self.dead_time
@@ -406,6 +438,10 @@ class SwitchingPlant:
                 t = t_next
             if leg < 0:
                 break
+            if leg == SAMPLE:
+                self.sample = np.array([v, i_d, i_q])
+                j += 1
+                continue
             if from_delayed:
                 delayed.pop(0)
                 legs[leg] = target
@@ -444,9 +480,10 @@ class SwitchingPlant:
         the recorder gets the same calls from the events the kernel reports."""
         constants, state = self._addresses
         self._x[:3] = x
-        self._x[3:] = self.carried
+        self._x[3:6] = self.carried
         n = compiled(constants, state, d_dq[0], d_dq[1], theta, omega, *load, self._events_address)
-        self.carried = self._x[3:].tolist()
+        self.carried = self._x[3:6].tolist()
+        self.sample = self._x[6:9].copy()
         if rec is not None:
             rows = self._events[:n].tolist()
             _, _, v, i_d, i_q, *legs = rows[0]

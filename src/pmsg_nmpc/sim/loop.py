@@ -21,6 +21,15 @@ voltage with the currents at the last references and the duty that holds them
 pre-rolls are discarded and the recorded run starts at t = 0. A run can instead start
 from an explicit ``StartState`` (a pre-charged bus, or a current-loop step test).
 
+Sampling inside the period: a board whose ``sample_delay`` t_s > 0 (its ADC triggered
+t_s after the carrier peak; a dead-time compensation's t_d/2) is given the plant's state
+at kT_s + t_s (``SwitchingPlant.sample``). Period k is then integrated before sample k
+with the duty the board left for it at sample k−1 (``board.d_next``: with the one-sample
+delay it is known then) and the gate state of that sample, so a trip takes effect from
+the next period. A row then records the state at the sample instant; the angle the
+sensors see is the rotor's at the period's start, from which the board's modulation
+angle is advanced as before.
+
 Regulation lost: when v_dc leaves [v_min, v_max] the time is recorded. The run goes on
 after that, and after a trip (the gates off: the diodes conduct while the back-EMF is
 above the bus, otherwise nothing flows) until its end, or until a stop named in
@@ -45,6 +54,7 @@ import numpy as np
 
 from pmsg_nmpc.control.board import Board, StartState, outer_ratio
 from pmsg_nmpc.control.outer import OuterController, OuterStats
+from pmsg_nmpc.errors import WiringError
 from pmsg_nmpc.native import kernels
 from pmsg_nmpc.params import BusParams, MachineParams, ParameterError
 from pmsg_nmpc.plant.bus import reduced_bus_derivative
@@ -98,6 +108,14 @@ class Plant(Protocol):
         dt: float,
         gates_on: bool = True,
     ) -> np.ndarray: ...
+
+
+class SamplingPlant(Plant, Protocol):
+    """A plant that can sample inside a period (the switching model): ``sample`` is the
+    state at ``sample_delay`` after the start of the last period it integrated."""
+
+    sample_delay: float
+    sample: np.ndarray
 
 
 class RecordingPlant(Plant, Protocol):
@@ -203,6 +221,15 @@ def simulate(
         x = np.array([start.v_dc, start.i_dq[0], start.i_dq[1]], dtype=float)
     sensors.reset()
     rotate = not sensors.params.angle.is_ideal
+    t_sample = float(getattr(board, "sample_delay", 0.0))
+    sampled = t_sample > 0.0
+    if sampled:  # the ADC inside the period: the plant samples there (module docstring)
+        if board.delay != 1 or not hasattr(board, "d_next"):
+            raise WiringError("a sample inside the period needs a board with delay 1 and d_next")
+        if not hasattr(plant, "sample_delay"):
+            raise WiringError(f"{type(plant).__name__} samples only at the carrier peak")
+        cast(SamplingPlant, plant).sample_delay = t_sample
+        d_period, gates_period = (start.d_dq if start is not None else d_start), True
 
     v_pre = np.full(n_pre, np.nan)  # v_dc over the full pre-roll: did it settle?
     data = np.full((-(-n_run // record_every), len(COLUMNS)), np.nan)
@@ -236,6 +263,10 @@ def simulate(
             scheduled = load.segments[j][1]
             next_start = starts[j + 1] if j + 1 < len(starts) else math.inf
         seg = scheduled
+        if sampled:  # period k with the duty, gates and bus devices sample k-1 left for it
+            on = seg if not lockouts else _devices(seg, load_on, chopper_on, brake)
+            x_end = plant.advance(x, d_period, theta, omega, on.current, T_s, gates_period)
+            x = cast(SamplingPlant, plant).sample
         v_dc, i_d, i_q = x.tolist()
         if k < 0:
             v_pre[k + n_pre] = v_dc
@@ -256,6 +287,9 @@ def simulate(
         i_load = seg.current(v_dc)  # the loads' current: what the load sensor measures
         m = sensors.measure_dq((i_d, i_q), v_dc, i_load, theta, omega)
         d_apply, gates, i_ref_now, i_load_used, e_int, outer_stats = board.step(m)
+        if sampled:  # this period's, and the duty the board leaves for the next one
+            d_next = board.d_next  # type: ignore[attr-defined]
+            d_apply, d_period, gates_period = d_period, d_next, gates
         # The run ends (after the board, its protection, has seen the sample, and with
         # the sample recorded) where the bus is gone.
         if v_low <= v_dc <= v_high:  # the common case: one test (False for NaN)
@@ -299,9 +333,14 @@ def simulate(
             break
         if k >= 0 and progress is not None and k % report_every == 0:
             progress(k / n_run)
-        if rotate:  # the modulator turns the duty into abc at the measured angle
-            d_apply = _rotate(d_apply, m.theta - theta)
-        x = plant.advance(x, d_apply, theta, omega, bus_load.current, T_s, gates_on=gates)
+        if sampled:
+            if rotate:
+                d_period = _rotate(d_period, m.theta - theta)
+            x = x_end
+        else:
+            if rotate:  # the modulator turns the duty into abc at the measured angle
+                d_apply = _rotate(d_apply, m.theta - theta)
+            x = plant.advance(x, d_apply, theta, omega, bus_load.current, T_s, gates_on=gates)
         theta = (theta + omega * T_s) % (2.0 * math.pi)
     if rows:
         data[n_rows : n_rows + len(rows)] = rows
@@ -337,6 +376,15 @@ def simulate(
         switching=record,
         record_every=record_every,
     )
+
+
+def _devices(
+    seg: Load, load_on: bool, chopper_on: bool, brake: Load | None
+) -> Load | ParallelLoads:
+    """What the bus carries with the loads' lockouts and the brake chopper as last found."""
+    if not load_on:
+        seg = NO_LOAD
+    return ParallelLoads((seg, brake)) if chopper_on and brake is not None else seg
 
 
 def _rotate(d: tuple[float, float], angle: float) -> tuple[float, float]:

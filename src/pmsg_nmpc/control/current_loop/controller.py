@@ -110,6 +110,10 @@ class CurrentController:
         self._drop_comp = device_drop_gain(design.params)
         # Whether the law compensates the bridge (it then needs the modulation angle).
         self.compensates = self._dt_comp != 0.0 or self._drop_comp != 0.0
+        # The ADC's instant after the carrier peak (s): with a dead time every pulse is
+        # centred t_d/2 late and so is the ripple's mean; the loop's designer, who knows
+        # t_d, triggers the sample there (docs/current_loop.md).
+        self.sample_delay = 0.5 * design.params.dead_time_comp_s
         # The compiled step (kernels.current_step: the law of native/current_law.h) reads
         # the gains and the per-speed model (filled by _model) from one struct and updates
         # the state struct in place.
@@ -165,16 +169,26 @@ class CurrentController:
             self._omega_cached = None  # the next step rebuilds the model (``_model``)
 
     def _model(self, omega_r: float):
-        """Φ, Γ, e and the decoupling matrices at ω_r, as nested lists (cached per speed)."""
+        """Φ, Γ, e and the decoupling matrices at ω_r, as nested lists, and the
+        compensation's edge model (ω_r, ripple_d, ripple_q, T_s/4), cached per speed."""
         if omega_r != self._omega_cached:
             m, design = self._decoupled, self.design
             if m is not design.machine:  # the learnt machine (use_machine)
                 design = replace(design, machine=m)
-            Phi, Gamma, e = coupled_zoh_model(m, omega_r, design.params.T_s)
+            T_s = design.params.T_s
+            Phi, Gamma, e = coupled_zoh_model(m, omega_r, T_s)
             D_u, D_x, v_0 = decoupling_matrices(design, omega_r)
-            self._cache = tuple(x.tolist() for x in (Phi, Gamma, e, D_u, D_x, v_0))
+            # the compensation's edge currents (current_law_model_t): ω, the dq ripple per
+            # volt of a quarter period's volt-seconds (Park's 2/3 in it), T_s/4
+            edges = (
+                float(omega_r),
+                (2.0 / 3.0) * (0.25 * T_s) / m.L_d,
+                (2.0 / 3.0) * (0.25 * T_s) / m.L_q,
+                0.25 * T_s,
+            )
+            self._cache = (*(x.tolist() for x in (Phi, Gamma, e, D_u, D_x, v_0)), edges)
             self._law_model[:] = np.concatenate(
-                [np.ravel(x) for x in (Phi, Gamma, e, D_u, D_x, v_0)]
+                [*(np.ravel(x) for x in (Phi, Gamma, e, D_u, D_x, v_0)), edges]
             )
             self._omega_cached = omega_r
         return self._cache
@@ -234,20 +248,56 @@ class CurrentController:
             return ref[0], ref[1] * ((-pq + math.sqrt(pq * pq + qq * (lim * lim - pp))) / qq)
         return ref[0], 0.0
 
-    def _compensation_duty(self, i, theta: float, half_vdc: float) -> tuple[float, float]:
+    def _compensation_duty(
+        self, i, theta: float, half_vdc: float, d=(0.0, 0.0), omega: float = 0.0
+    ) -> tuple[float, float]:
         """The duty (dq) the dead time and the devices' drop take from the bridge at
-        currents ``i`` (A), modulation angle ``theta`` (rad) and half the bus voltage
-        ``half_vdc`` (V): per phase, clamp(i_x / band, -1, 1) times 2 t_d/T_s plus
-        v_0/(v_dc/2), back to dq (current_law_compensation_duty in current_law.h)."""
+        predicted currents ``i`` (A), modulation angle ``theta`` (rad), half the bus
+        voltage ``half_vdc`` (V), with the duty ``d`` (dq) being applied and the speed
+        ``omega`` (rad/s): per phase, the mean of clamp(i_x / band, -1, 1) at its two
+        commanded PWM edges (the current there: ``i`` turned to the edge's angle, plus the
+        PWM ripple from the three legs' volt-seconds against their average, over L_d and
+        L_q) times 2 t_d/T_s plus v_0/(v_dc/2), back to dq (current_law_phase_signs and
+        current_law_compensation_duty in current_law.h, the same operations)."""
+        *_, (omega_m, ripple_d, ripple_q, quarter_t) = self._model(omega)
         co, si, r3 = math.cos(theta), math.sin(theta), 0.5 * math.sqrt(3.0)
         cs = (co, -0.5 * co + r3 * si, -0.5 * co - r3 * si)  # cos θ, θ ∓ 2π/3
         sn = (si, -0.5 * si - r3 * co, -0.5 * si + r3 * co)
+        dx = []  # the phase duties, within the carrier's range
+        for x in range(3):
+            dd = d[0] * cs[x] - d[1] * sn[x]
+            dx.append(1.0 if dd > 1.0 else (-1.0 if dd < -1.0 else dd))
+        k_d = ripple_d * half_vdc
+        k_q = ripple_q * half_vdc
         band = self._dt_band
         sum_c = 0.0
         sum_s = 0.0
         for x in range(3):
-            sigma = (i[0] * cs[x] - i[1] * sn[x]) / band
-            sigma = 1.0 if sigma > 1.0 else (-1.0 if sigma < -1.0 else sigma)
+            # The rising edge, u = 1 - d_x quarter periods after the carrier peak; leg y is
+            # low until 1 - d_y: its volt-seconds against its average there.
+            u = 1.0 - dx[x]
+            lam_c = 0.0
+            lam_s = 0.0
+            for y in range(3):
+                lam = -((1.0 + dx[y]) * u) if u <= 1.0 - dx[y] else (1.0 - dx[y]) * (u - 2.0)
+                lam_c += lam * cs[y]
+                lam_s += lam * sn[y]
+            rip_d = k_d * lam_c
+            rip_q = -(k_q * lam_s)
+            rip = rip_d * cs[x] - rip_q * sn[x]
+            i_x = i[0] * cs[x] - i[1] * sn[x]
+            di_x = -(i[0] * sn[x]) - i[1] * cs[x]  # d i_x / d θ
+            # the rotor turns by ω (T_s/2 - t_rise) from the edge to the period's middle
+            delta = omega_m * quarter_t * (1.0 + dx[x])
+            c_delta = 1.0 - 0.5 * delta * delta
+            s_delta = delta - delta * delta * delta / 6.0
+            rise = i_x * c_delta - di_x * s_delta + rip
+            fall = i_x * c_delta + di_x * s_delta - rip  # the ripple is odd about T_s/2
+            s_rise = rise / band
+            s_rise = 1.0 if s_rise > 1.0 else (-1.0 if s_rise < -1.0 else s_rise)
+            s_fall = fall / band
+            s_fall = 1.0 if s_fall > 1.0 else (-1.0 if s_fall < -1.0 else s_fall)
+            sigma = 0.5 * (s_rise + s_fall)
             sum_c += cs[x] * sigma
             sum_s += sn[x] * sigma
         k = self._dt_comp
@@ -257,7 +307,7 @@ class CurrentController:
 
     def _step_python(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref):
         """The reference of ``kernels.current_step``: ``step`` in Python on lists."""
-        Phi, Gamma, e, D_u, D_x, v_0 = self._model(omega_r)
+        Phi, Gamma, e, D_u, D_x, v_0, _ = self._model(omega_r)
         half_vdc = 0.5 * max(float(v_dc), 1.0)  # guard a dead bus: no division by ~0
         y = (float(i_dq_measured[0]), float(i_dq_measured[1]))
         ref = (float(i_dq_ref[0]), float(i_dq_ref[1]))
@@ -313,7 +363,7 @@ class CurrentController:
         h1 = D_u[1][0] * u_hold[0] + D_u[1][1] * u_hold[1] + D_x[1][0] * i_pred[0]
         h1 += D_x[1][1] * i_pred[1] + v_0[1]
         if dead:  # the holding voltage includes the dead time's and the devices' error
-            comp = self._compensation_duty(i_pred, self._theta, half_vdc)
+            comp = self._compensation_duty(i_pred, self._theta, half_vdc, self._d_applied, omega_r)
             h0 += comp[0] * half_vdc
             h1 += comp[1] * half_vdc
         g0 = D_u[0][0] * du[0] + D_u[0][1] * du[1]

@@ -153,6 +153,11 @@ static void current_model(ctrl_state_t* s, double omega) {
     mod->d_x[1][0] = (ctrl_real)(omega * CTRL_L_D);
     mod->d_x[1][1] = 0.0f;
   }
+  /* the bridge compensation's edge model (current_law_model_t: CurrentController._model) */
+  mod->omega = (ctrl_real)omega;
+  mod->ripple[0] = (ctrl_real)((2.0 / 3.0) * (0.25 * CTRL_T_S_FAST) / CTRL_L_D);
+  mod->ripple[1] = (ctrl_real)((2.0 / 3.0) * (0.25 * CTRL_T_S_FAST) / CTRL_CL_L_Q);
+  mod->quarter_t = (ctrl_real)(0.25 * CTRL_T_S_FAST);
   s->model_omega = (ctrl_real)omega;
   s->model_valid = 1;
 }
