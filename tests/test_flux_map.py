@@ -255,3 +255,37 @@ def test_the_capability_search_takes_a_map(shipped):
     mapped = max_deliverable_power_saturated(shipped, m.r_s, m.i_peak, w, 540.0)
     assert mapped[0] == pytest.approx(exact[0], abs=0.1)
     np.testing.assert_allclose(mapped[1:], exact[1:], atol=0.01)
+
+
+def test_the_current_jacobian_and_the_fluxes_beyond_the_inverse_map(shipped):
+    # ∂i/∂ψ against central differences of the plants' i(ψ) (steps of 1e-6 V·s: the
+    # inverse map's own error, 4e-6 A, is smooth; 1 % allows its derivative's error).
+    psi = fluxes(-93.59, -174.92, P)
+    jac = shipped.current_jacobian(*psi)
+    h = 1e-6
+    for k in range(2):
+        up, down = list(psi), list(psi)
+        up[k] += h
+        down[k] -= h
+        column = np.subtract(shipped.currents(*up), shipped.currents(*down)) / (2 * h)
+        np.testing.assert_allclose(column, jac[:, k], rtol=1e-2, atol=1e-2 * np.abs(jac).max())
+    # a flux beyond every flux of the grid: Newton on the map (its edge extended)
+    beyond = (0.0, 1.2 * float(shipped.psi_q.max()))
+    i = shipped.currents(*beyond)
+    assert i[1] > shipped.i_q[-1]
+    np.testing.assert_allclose(shipped.flux(*i), beyond, atol=1e-12)
+
+
+def test_a_scenario_with_a_map_pickles(tmp_path):
+    # Sweeps send scenarios to their workers by pickle.
+    import pickle
+
+    f = tmp_path / "s.toml"
+    f.write_text(CASE1 + f'\n[plant.saturation]\nflux_map = "{SHIPPED}"\n')
+    sc = load_scenario(f)
+    make_plant(sc).advance(np.array([540.0, -62.0, -135.3]), (0.1, 0.9), 0.0, 4398.0,
+                           lambda v: 80.0, 25e-6)  # fmt: skip
+    again = pickle.loads(pickle.dumps(sc))
+    assert isinstance(again.plant_saturation, FluxMap)
+    psi = fluxes(-62.0, -135.31, P)
+    assert again.plant_saturation.currents(*psi) == sc.plant_saturation.currents(*psi)
