@@ -489,3 +489,83 @@ def test_the_feed_forward_along_a_direction():
     assert math.hypot(*far) == pytest.approx(m.i_peak, rel=1e-12)
     along.use_direction((math.nan, 0.0))  # not finite: in q alone
     assert along.reference(ref, 90.0, v_dc) == plain.reference(ref, 90.0, v_dc)
+
+
+# --- the d weight with adapt: R_d scaled by the d current's stored energy per watt ---
+
+
+def test_the_d_weight_follows_the_stored_energy_per_watt():
+    # d_weight_share against the ratio computed here independently (the power's slopes
+    # by central differences of steady_power_to_bus, to 1e-7 relative): at case 1's
+    # 62.25 kW point (7000 rpm) a watt through i_d stores about a third of what it
+    # stores through i_q, so R_d is ρ³ ≈ 0.04 of R_q; at case 2's 81 kW point (8000 rpm,
+    # deep in flux weakening) about the same, so R_d stays R_q; at no load the floor.
+    from pmsg_nmpc.control.nmpc.formulation import D_WEIGHT_FLOOR, d_weight_share
+    from pmsg_nmpc.plant.bus import steady_power_to_bus
+
+    m = bmw_i3()
+
+    def rho(point, omega):
+        h = 1e-3
+        slope = [
+            (
+                steady_power_to_bus(*(point[i] + h * (i == k) for i in range(2)), omega, m)
+                - steady_power_to_bus(*(point[i] - h * (i == k) for i in range(2)), omega, m)
+            )
+            / (2 * h)
+            for k in range(2)
+        ]
+        return m.L_d * abs(point[0]) * abs(slope[1]) / (m.L_q * abs(point[1]) * abs(slope[0]))
+
+    def share(points, omega):
+        return float(ca.evalf(d_weight_share(points, omega, m)))
+
+    case1 = m.omega_r(7000.0)
+    u_rest, before = (-93.2, -177.2), (-59.8, -133.9)
+    expected = max(rho(u_rest, case1), rho(before, case1))
+    assert 0.2 < expected < 0.5  # the d current is the cheaper way to more power here
+    assert share((u_rest, before), case1) == pytest.approx(expected**3, rel=1e-6)
+    case2 = m.omega_r(8000.0)
+    assert rho((-170.0, -153.0), case2) > 0.9
+    assert share(((-26.0, -89.0), (-170.0, -153.0)), case2) == pytest.approx(
+        min(1.0, rho((-170.0, -153.0), case2)) ** 3, rel=1e-6
+    )
+    assert share(((0.0, 0.0), (0.0, 0.0)), case1) == D_WEIGHT_FLOOR
+    with pytest.raises(ParameterError, match="embedded"):
+        NmpcParams(input_reference="static_optimum_energy", backend="embedded")
+
+
+def test_with_adapt_the_first_step_takes_the_cheaper_d_current():
+    # Case 1 on a plant with L_d 20 % low (the L_d error is not learnt at one operating
+    # point): with R_d = R_q about u° the adaptive preset dipped 6.83 V against the best
+    # PI's 6.50 V (pi-mtpa, neither adaptation nor the current loop's integral action, the
+    # best of the four in benchmarks/adaptive_robustness.py; measured). With R_d scaled
+    # by the stored energy per watt the first step takes more i_d and less i_q and the
+    # adaptive preset is ahead on both (measured 6.42 V, 0.23 ms against 6.50 V,
+    # 0.68 ms). Asserted: a smaller dip and a faster settling than each of the four PIs,
+    # and a smaller dip than the same preset with R_d = R_q.
+    from pmsg_nmpc.control.nmpc import formulation
+
+    base = load_scenario("case1")
+    changes = (("L_d", "-20%"),)
+
+    def event(sc: Scenario, controller: str) -> dict:
+        result, _ = _run(sc, controller)
+        return compute_metrics(result, sc.plant_machine, sc.plant_bus)["events"][0]
+
+    adaptive = event(_adaptive(base, changes), "nmpc-tuned")
+    for pi_adapt in (False, True):
+        for integral in (False, True):
+            sc = _adaptive(base, changes, adapt=False, integral=integral)
+            sc = dataclasses.replace(sc, pi=dataclasses.replace(sc.pi, adapt=pi_adapt))
+            pi = event(sc, "pi-mtpa")
+            assert adaptive["v_dc_dev_max_V"] < pi["v_dc_dev_max_V"], (adaptive, pi)
+            assert adaptive["settling_time_ms"] < pi["settling_time_ms"], (adaptive, pi)
+    preset = dict(formulation.TUNED_ADAPT)
+    try:
+        formulation.TUNED_ADAPT["input_reference"] = "static_optimum"
+        constant = event(_adaptive(base, changes), "nmpc-tuned")
+    finally:
+        formulation.TUNED_ADAPT.clear()
+        formulation.TUNED_ADAPT.update(preset)
+    assert adaptive["v_dc_dev_max_V"] < constant["v_dc_dev_max_V"] - 0.2, (adaptive, constant)

@@ -161,7 +161,8 @@ class Nmpc:
         self.backend: SolverBackend = _backend_with_fallback(self.problem, self.params)
         self.backend_name = self.backend.name
         self._previous = self.params.warm_start == "previous"
-        self._rest_at_optimum = self.params.input_reference == "static_optimum"
+        # u° at the static optimum ("static_optimum", or "static_optimum_energy")
+        self._rest_at_optimum = self.params.input_reference != "zero"
         # u° rests this share of v_dc/2 inside the ellipse where it can (voltage_reserve)
         self._reserve = (self.params.voltage_reserve or 0.0) if self._rest_at_optimum else 0.0
         self._v_ref = bus.v_ref

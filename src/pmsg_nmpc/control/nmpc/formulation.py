@@ -12,7 +12,10 @@ Cost: Σ_{k<N} (x_k - x_ref)ᵀ Q (x_k - x_ref) + (u_k - u°)ᵀ R (u_k - u°)
 paper's (``input_reference = "zero"``: R asks for small currents, and the integral state
 has to make up for the bias that puts on the steady state); "static_optimum" puts u° at
 the static optimum of the measured load, the smallest currents that deliver it, so that R
-shapes the transient and no longer biases the steady state.
+shapes the transient and no longer biases the steady state. "static_optimum_energy" is
+that with R_d scaled by what a watt through the d current stores in the inductances
+against the q current (``d_weight_share``): where the d current is the cheaper way to
+the new power, the plan may take it there.
 
 The currents' transient (``current_lag`` > 0; the paper's model has none): when the
 references step from u_{k-1} to u_k (u_{-1}: the references the NMPC gave last period,
@@ -72,7 +75,14 @@ _NLP_FIELDS = (
     "current_lag", "input_reference",
 )  # fmt: skip
 WARM_STARTS = ("shift", "previous")
-INPUT_REFERENCES = ("zero", "static_optimum")
+INPUT_REFERENCES = ("zero", "static_optimum", "static_optimum_energy")
+# With input_reference "static_optimum_energy": R_d is scaled by min(1, ρ)^D_WEIGHT_POWER
+# (ρ: the energy a watt stores through i_d over through i_q, ``d_weight_share``), and by
+# no less than D_WEIGHT_FLOOR, so that the NLP keeps a curvature in i_d at no load.
+# The cube is the comparison's choice (benchmarks/adaptive_robustness.py: with the square,
+# case 1 lost its L_d -20 % and (L_d +15 %, lambda_m +15 %) plants on the dip).
+D_WEIGHT_POWER = 3
+D_WEIGHT_FLOOR = 0.01
 # Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
 # twenty times the paper's N = 10 and far beyond the 0.5 ms period).
 MAX_HORIZON = 100
@@ -150,9 +160,13 @@ class NmpcParams:
         loop's integral action it holds the bus with 20 % errors of λ_m, L_d or L_q where
         the voltage limit binds (docs/robustness.md).
     input_reference : str
-        What R weighs the inputs against: "zero" (the paper's: u_kᵀ R u_k) or
+        What R weighs the inputs against: "zero" (the paper's: u_kᵀ R u_k),
         "static_optimum" ((u_k - u°)ᵀ R (u_k - u°) with u° the static optimum of the
-        measured load, ``OptimumTable``; where it has none, u° = 0).
+        measured load, ``OptimumTable``; where it has none, u° = 0) or
+        "static_optimum_energy" (the same with R_d scaled by ``d_weight_share``: lower
+        where a watt through the d current stores less energy in the inductances than
+        through the q current; ``nmpc-tuned`` with ``adapt``, not the ``embedded``
+        backend).
     current_lag : float
         Lag τ of the current loop (s): the area between a unit reference step and the
         current's response. > 0 predicts the currents' transient between periods (the
@@ -172,7 +186,7 @@ class NmpcParams:
         reserve is where the steady state rests, so that on a load decrease the current
         loop has voltage to move the currents with. None: the preset's, 0 but for
         ``nmpc-tuned`` with ``adapt`` (``TUNED_ADAPT``); 0: none. Used only with
-        ``input_reference = "static_optimum"``.
+        ``input_reference`` at the static optimum.
     """
 
     T_s: float = 0.5e-3
@@ -236,6 +250,11 @@ class NmpcParams:
         reserve = self.voltage_reserve
         if reserve is not None and not (is_number(reserve) and 0.0 <= reserve < 0.5):
             raise bad("voltage_reserve", "None or in [0, 0.5)")
+        if self.input_reference == "static_optimum_energy" and self.backend == "embedded":
+            raise ParameterError(
+                'input_reference = "static_optimum_energy": the embedded backend weighs '
+                'the inputs with a constant R ("zero" or "static_optimum")'
+            )
         if self.adapt and self.backend == "embedded":
             raise ParameterError(
                 "adapt = true: the embedded backend solves the paper's NLP (nine "
@@ -321,6 +340,9 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     v_meas, e_meas, i_load, omega_r, kappa = p[0], p[1], p[2], p[3], p[4]
     u_before = ca.vertcat(p[5], p[6])
     u_rest = ca.vertcat(p[7], p[8])  # R weighs u - u_rest
+    r_d_rest: Any = r_d  # R_d about u_rest: constant but with "static_optimum_energy"
+    if params.input_reference == "static_optimum_energy":
+        r_d_rest = r_d * d_weight_share((u_rest, u_before), omega_r, m)
 
     w: list[ca.SX] = []
     lbw: list[float] = []
@@ -359,7 +381,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
         u = ca.SX.sym(f"u_{k}", 2)
         iu = add_var(u, -inf, inf)
         idx_u.append(iu)
-        cost += stage_cost(x) + r_d * (u[0] - u_rest[0]) ** 2 + r_q * (u[1] - u_rest[1]) ** 2
+        cost += stage_cost(x) + r_d_rest * (u[0] - u_rest[0]) ** 2 + r_q * (u[1] - u_rest[1]) ** 2
         circle = (u[0] ** 2 + u[1] ** 2) * circle_scale
         ellipse = (
             (kappa * omega_r * m.L_q * u[1]) ** 2
@@ -448,7 +470,19 @@ TUNED: dict[str, Any] = {
 # has only what is not learnt to make up (L_d, r_s): Q_e 1.5 times the fixed preset's
 # ends the levels nearer v* (within 0.05 V on both models, where 9·10⁴ left two of case
 # 2's L_d plants 0.06-0.07 V off on the switching model).
-TUNED_ADAPT: dict[str, Any] = {"voltage_reserve": 0.08, "Q_diag": (3.0, 1.35e5)}
+#
+# And R_d scaled by the d current's stored energy per watt against the q current's
+# ("static_optimum_energy", d_weight_share): on a load increase at 7000 rpm a watt
+# through i_d stores a third of what it stores through i_q, and the plan with R_d = R_q
+# stepped i_q past u° (case 1, L_d -20 %: (-94.9, -179.6) A for a point that settles at
+# (-93.2, -177.2) A), the energy the bus paid for in its dip; with R_d 0.12 it takes
+# (-108.9, -174.6) A: dip 6.83 -> 6.42 V, settled 0.38 -> 0.23 ms. At 8000 rpm's 81 kW,
+# deep in flux weakening, a watt costs about the same through either, and R_d stays R_q.
+TUNED_ADAPT: dict[str, Any] = {
+    "voltage_reserve": 0.08,
+    "Q_diag": (3.0, 1.35e5),
+    "input_reference": "static_optimum_energy",
+}
 
 
 def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
@@ -461,6 +495,34 @@ def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
         if params.voltage_reserve is not None:
             del preset["voltage_reserve"]
     return replace(params, current_lag=current_lag, **preset)
+
+
+def d_weight_share(points, omega_r, m: MachineParams):
+    """The share of R_d that weighs i_d about u° with "static_optimum_energy":
+    min(1, ρ)^D_WEIGHT_POWER, at least D_WEIGHT_FLOOR, ρ the largest over ``points``
+    (each (i_d, i_q) in A; the NLP's: u° and the references in force, so that a load
+    decrease from a point deep in flux weakening keeps the whole R_d) of
+
+        ρ = (∂E/∂i_d / ∂P/∂i_d) / (∂E/∂i_q / ∂P/∂i_q)
+          = L_d |i_d| |∂P/∂i_q| / (L_q |i_q| |∂P/∂i_d|),
+
+    the energy E = (3/4)(L_d i_d² + L_q i_q²) the inductances store per watt of power to
+    the bus P (``steady_power_to_bus``) through i_d over that through i_q. ρ < 1: the d
+    current reaches a new power for less stored energy, which the bus pays in its first
+    dip, so R (which only shapes the transient about u°) lets the plan take it there.
+    Any argument may be a CasADi symbol; pure."""
+    i_d, i_q = ca.SX.sym("i_d"), ca.SX.sym("i_q")
+    grad = ca.gradient(steady_power_to_bus(i_d, i_q, omega_r, m), ca.vertcat(i_d, i_q))
+    ratios = []
+    for point in points:
+        g = ca.substitute(grad, ca.vertcat(i_d, i_q), ca.vertcat(point[0], point[1]))
+        energy_d = m.L_d * ca.fabs(point[0]) * ca.fabs(g[1])
+        energy_q = m.L_q * ca.fabs(point[1]) * ca.fabs(g[0])
+        ratios.append(energy_d / (energy_q + 1e-12))  # 0 at no load: the floor
+    rho = ratios[0]
+    for r in ratios[1:]:
+        rho = ca.fmax(rho, r)
+    return ca.fmax(ca.fmin(rho, 1.0) ** D_WEIGHT_POWER, D_WEIGHT_FLOOR)
 
 
 def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):
