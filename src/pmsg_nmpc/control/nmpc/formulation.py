@@ -475,9 +475,9 @@ TUNED: dict[str, Any] = {
 # ("static_optimum_energy", d_weight_share): on a load increase at 7000 rpm a watt
 # through i_d stores a third of what it stores through i_q, and the plan with R_d = R_q
 # stepped i_q past u° (case 1, L_d -20 %: (-94.9, -179.6) A for a point that settles at
-# (-93.2, -177.2) A), the energy the bus paid for in its dip; with R_d 0.12 it takes
-# (-108.9, -174.6) A: dip 6.83 -> 6.42 V, settled 0.38 -> 0.23 ms. At 8000 rpm's 81 kW,
-# deep in flux weakening, a watt costs about the same through either, and R_d stays R_q.
+# (-93.2, -177.2) A), the energy the bus paid for in its dip; with R_d ≈ 0.12 it takes
+# (-115.6, -175.1) A: dip 6.83 -> 6.42 V, settled 0.38 -> 0.23 ms. At 8000 rpm's 81 kW,
+# deep in flux weakening, a watt stores more through i_d, and R_d stays R_q.
 TUNED_ADAPT: dict[str, Any] = {
     "voltage_reserve": 0.08,
     "Q_diag": (3.0, 1.35e5),
