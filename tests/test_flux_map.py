@@ -289,3 +289,18 @@ def test_a_scenario_with_a_map_pickles(tmp_path):
     assert isinstance(again.plant_saturation, FluxMap)
     psi = fluxes(-62.0, -135.31, P)
     assert again.plant_saturation.currents(*psi) == sc.plant_saturation.currents(*psi)
+
+
+def test_a_scenario_records_its_map_by_file_and_digest(shipped):
+    # The scenario's JSON (the sweeps' run key, the run files, the report) names the map
+    # and a digest of its table, not the table nor an object's address.
+    import json
+
+    from pmsg_nmpc.io.result_files import plain_json
+
+    sc = load_scenario("faults/saturated_flux_map")
+    text = json.dumps(plain_json(sc))
+    assert "bmw_i3_fit.csv" in text and "sha256" in text and " at 0x" not in text
+    scaled = shipped.psi_d * 1.001
+    changed = FluxMap(shipped.i_d, shipped.i_q, scaled, shipped.psi_q, shipped.source)
+    assert repr(changed) != repr(shipped) and repr(shipped) == repr(read_flux_map(SHIPPED))

@@ -32,10 +32,10 @@ it, an error above ``RECIPROCITY_ERROR``.
 from __future__ import annotations
 
 import csv
+import hashlib
 import logging
 import math
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -63,9 +63,12 @@ NEWTON_TOL_A = 1e-9
 INVERSE_POINTS = 120
 
 
-@dataclass(frozen=True, eq=False)
 class FluxMap:
-    """A flux map on a rectangular grid and its bicubic interpolation.
+    """A flux map on a rectangular grid and its bicubic interpolation (read-only).
+
+    Not a dataclass: its tables and splines are not parameters to list field by field;
+    a scenario's record of it (its ``repr``) names the file, the grid, a digest of the
+    table and the shift, so that a sweep's run key changes when the file does.
 
     Parameters
     ----------
@@ -85,19 +88,29 @@ class FluxMap:
     i_q: np.ndarray
     psi_d: np.ndarray
     psi_q: np.ndarray
-    source: str = "flux map"
-    i_d_shift: float = 0.0
-    _spline_d: RectBivariateSpline = field(init=False, repr=False)
-    _spline_q: RectBivariateSpline = field(init=False, repr=False)
+    source: str
+    i_d_shift: float
+    _spline_d: RectBivariateSpline
+    _spline_q: RectBivariateSpline
     # The inverse map, built on first use and shared with ``with_no_load_flux``'s copies
     # (the shift moves the currents, not the fluxes): [(flux box, i_d spline, i_q spline)].
-    _inverse: list = field(init=False, repr=False, compare=False)
+    _inverse: list
 
-    def __post_init__(self) -> None:
+    def __init__(
+        self,
+        i_d: np.ndarray,
+        i_q: np.ndarray,
+        psi_d: np.ndarray,
+        psi_q: np.ndarray,
+        source: str = "flux map",
+        i_d_shift: float = 0.0,
+    ) -> None:
+        self.source, self.i_d_shift = str(source), float(i_d_shift)
         where = self.source
+        given = {"i_d": i_d, "i_q": i_q, "psi_d": psi_d, "psi_q": psi_q}
         axes = {}
         for name in ("i_d", "i_q"):
-            a = np.asarray(getattr(self, name), dtype=float)
+            a = np.asarray(given[name], dtype=float)
             if a.ndim != 1 or a.size < MIN_POINTS:
                 raise ParameterError(
                     f"{where}: {name}: needs at least {MIN_POINTS} grid values (a cubic "
@@ -110,7 +123,7 @@ class FluxMap:
             axes[name] = a
         shape = (axes["i_d"].size, axes["i_q"].size)
         for name in ("psi_d", "psi_q"):
-            m = np.asarray(getattr(self, name), dtype=float)
+            m = np.array(given[name], dtype=float)
             if m.shape != shape:
                 hint = " (transpose it: rows follow i_d)" if m.shape == shape[::-1] else ""
                 raise ParameterError(
@@ -124,14 +137,26 @@ class FluxMap:
                     f"{where}: {name} at (i_d, i_q) = ({axes['i_d'][k]:g}, "
                     f"{axes['i_q'][j]:g}) A is not a finite number ({m[k, j]!r})"
                 )
-            object.__setattr__(self, name, m)
+            m.flags.writeable = False
+            setattr(self, name, m)
         if not math.isfinite(self.i_d_shift):
             raise ParameterError(f"{where}: i_d_shift must be finite")
-        object.__setattr__(self, "i_d", axes["i_d"])
-        object.__setattr__(self, "i_q", axes["i_q"])
-        for name, m in (("_spline_d", self.psi_d), ("_spline_q", self.psi_q)):
-            object.__setattr__(self, name, RectBivariateSpline(self.i_d, self.i_q, m, s=0))
-        object.__setattr__(self, "_inverse", [])
+        for name in ("i_d", "i_q"):
+            a = np.array(axes[name])
+            a.flags.writeable = False
+            setattr(self, name, a)
+        self._spline_d = RectBivariateSpline(self.i_d, self.i_q, self.psi_d, s=0)
+        self._spline_q = RectBivariateSpline(self.i_d, self.i_q, self.psi_q, s=0)
+        self._inverse = []
+
+    def __repr__(self) -> str:
+        digest = hashlib.sha256()
+        for a in (self.i_d, self.i_q, self.psi_d, self.psi_q):
+            digest.update(np.ascontiguousarray(a).tobytes())
+        return (
+            f"FluxMap({self.source!r}, {self.i_d.size} x {self.i_q.size}, sha256 "
+            f"{digest.hexdigest()[:16]}, i_d_shift={self.i_d_shift!r})"
+        )
 
     # --- the map: ψ(i) and ∂ψ/∂i -------------------------------------------------------
 
@@ -305,7 +330,7 @@ class FluxMap:
             shift += step
             if abs(step) <= NEWTON_TOL_A:
                 shifted = FluxMap(self.i_d, self.i_q, self.psi_d, self.psi_q, self.source, shift)
-                object.__setattr__(shifted, "_inverse", self._inverse)  # the same fluxes
+                shifted._inverse = self._inverse  # the same fluxes
                 return shifted
         raise ParameterError(f"{self.source}: no d-axis shift gives psi_f = {psi_f:g} V·s")
 
