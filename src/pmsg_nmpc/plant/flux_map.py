@@ -15,8 +15,11 @@ so ψ_d(0, 0) is the magnets' flux linkage λ_m. Two file layouts (docs/saturati
   Simulink 2-D lookup table (``meshgrid`` gives the transpose).
 
 The map is interpolated by bicubic splines (scipy's ``RectBivariateSpline``, through
-every point), so the incremental inductances ∂ψ/∂i are continuous; the currents of a
-flux are found by Newton's method on the splines, to 1e-9 A. Beyond the grid the map
+every point), so the incremental inductances ∂ψ/∂i are continuous. The currents of a
+flux come from an inverse map, solved once by Newton's method on the splines at the
+nodes of a flux grid and splined in turn (``FluxMap.inverse_map``; within 4e-6 A of
+Newton on the shipped map at a twelfth of its time, benchmarks/flux_map.py), and by
+Newton beyond that grid's fluxes. Beyond the grid the map
 continues with the value and incremental inductances of its nearest edge point (first
 order): the grid must cover the current circle |i| ≤ I_peak, and a transient beyond it
 (until the protection trips) sees the edge's inductances.
