@@ -266,3 +266,24 @@ def test_a_battery_on_a_lost_generators_node_stops_with_it():
     after = result.t > 0.15
     assert np.all(result.x[after, result.network.sl["i_o"]] == 0.0)
     assert abs(energy_balance(result)["relative"]) < ENERGY_REL
+
+
+def test_a_units_flux_map_is_read_from_the_grid_files_folder(tmp_path, monkeypatch):
+    """A unit's relative ``flux_map`` names a file beside the grid file, whatever the
+    working directory."""
+    from pmsg_nmpc.sim.scenario import resources
+
+    scenarios = resources.files("pmsg_nmpc.sim.scenarios")
+    (tmp_path / "maps").mkdir()
+    (tmp_path / "maps" / "g1.csv").write_text((scenarios / "maps" / "bmw_i3_fit.csv").read_text())
+    text = (scenarios / "microgrid" / "aircraft.toml").read_text()
+    first_machine = "[unit.machine]  # BMW i3, Table I"
+    assert first_machine in text
+    text = text.replace(
+        first_machine, f'[unit.plant.saturation]\nflux_map = "maps/g1.csv"\n{first_machine}', 1
+    )
+    (tmp_path / "grid.toml").write_text(text)
+    monkeypatch.chdir(tmp_path / "maps")
+    grid = load_grid(tmp_path / "grid.toml")
+    magnetics = [g.scenario.plant_saturation for g in grid.generators]
+    assert type(magnetics[0]).__name__ == "FluxMap" and magnetics[1] is None

@@ -380,3 +380,31 @@ def test_cli_sweep_and_report(cluster, tmp_path, capsys, monkeypatch):
     assert "pi-mtpa" in capsys.readouterr().out
     result = run_cli(["sweep-report", tmp_path], capsys, monkeypatch)
     assert_one_line_error(result, "not a sweep folder")
+
+
+def test_a_flux_map_is_read_from_its_scenario_files_folder(tmp_path, monkeypatch):
+    """A base's relative ``flux_map`` names a file beside the base, as loading the base
+    alone does, wherever the sweep file and the working directory are."""
+    from importlib import resources
+
+    maps = resources.files("pmsg_nmpc.sim.scenarios") / "maps" / "bmw_i3_fit.csv"
+    fault = resources.files("pmsg_nmpc.sim.scenarios") / "faults" / "saturated_flux_map.toml"
+    (tmp_path / "machine").mkdir()
+    (tmp_path / "machine" / "map.csv").write_text(maps.read_text())
+    base = fault.read_text().replace("../maps/bmw_i3_fit.csv", "map.csv")
+    assert 'flux_map = "map.csv"' in base
+    (tmp_path / "machine" / "base.toml").write_text(base)
+    (tmp_path / "studies").mkdir()
+    for name, base_name in (
+        ("own.toml", "../machine/base.toml"),
+        ("shipped.toml", "faults/saturated_flux_map"),
+    ):
+        (tmp_path / "studies" / name).write_text(
+            f'name = "m"\nbase = "{base_name}"\n[grid]\n"load.1.bus_power_kw" = [50.0, 60.0]\n'
+        )
+    monkeypatch.chdir(tmp_path)  # neither the sweep's nor the base's folder
+    for name in ("own.toml", "shipped.toml"):
+        points = expand(load_sweep(tmp_path / "studies" / name))
+        assert len(points) == 2
+        for point in points:
+            assert type(point.scenario.plant_saturation).__name__ == "FluxMap"

@@ -386,8 +386,8 @@ def load_grid(source: str | Path) -> Grid:
     if str(source) in shipped_grids():
         text_file = resources.files("pmsg_nmpc.sim.scenarios") / f"{source}.toml"
         with resources.as_file(text_file) as path:
-            return grid_from_table(read_toml(path), str(source))
-    return grid_from_table(read_toml(Path(source)), str(source))
+            return grid_from_table(read_toml(path), str(source), folder=path.parent)
+    return grid_from_table(read_toml(Path(source)), str(source), folder=Path(source).parent)
 
 
 def _table(value: Any, where: str) -> dict:
@@ -417,8 +417,9 @@ def _name(table: dict, where: str) -> str:
     return name
 
 
-def grid_from_table(data: dict, where: str) -> Grid:
-    """The grid of a parsed ``[[unit]]`` scenario file (``where`` names it in errors)."""
+def grid_from_table(data: dict, where: str, folder: Path | None = None) -> Grid:
+    """The grid of a parsed ``[[unit]]`` scenario file (``where`` names it in errors;
+    ``folder``, the file's, is where a unit's relative file names are taken from)."""
     unknown = sorted(set(data) - set(TOP_KEYS))
     if unknown:
         raise ParameterError(f"{where}: unknown key(s) {', '.join(unknown)}")
@@ -433,7 +434,7 @@ def grid_from_table(data: dict, where: str) -> Grid:
         w = f"{where} [[unit]] #{k + 1}"
         kind = entry.get("type")
         if kind == "generator":
-            generators.append(_generator(entry, params, duration, w))
+            generators.append(_generator(entry, params, duration, w, folder))
         elif kind == "battery":
             entry = dict(entry)
             name, node = _name(entry, w), entry.pop("node", None)
@@ -557,7 +558,9 @@ def _check_switching(scenario: Scenario, where: str) -> None:
         )
 
 
-def _generator(entry: dict, grid: GridParams, duration: float, where: str) -> Generator:
+def _generator(
+    entry: dict, grid: GridParams, duration: float, where: str, folder: Path | None
+) -> Generator:
     """A generator unit: its own keys, the rest a one-generator scenario (its loads come
     from the grid: a placeholder load of zero current satisfies the scenario parser)."""
     entry = dict(entry)
@@ -580,7 +583,7 @@ def _generator(entry: dict, grid: GridParams, duration: float, where: str) -> Ge
     entry["bus"] = bus
     entry["duration_s"] = duration
     entry["load"] = [{"t_s": 0.0, "type": "constant_current", "current_A": 0.0}]
-    scenario = _scenario_from({"name": name, **entry}, where)
+    scenario = _scenario_from({"name": name, **entry}, where, folder=folder)
     _check_switching(scenario, where)
     rating = 1e3 * _num({"r": rating_kw}, "r", where) if rating_kw is not None else None
     if rating is not None and rating <= 0:

@@ -408,7 +408,7 @@ def _base_data(base: str, spec: SweepSpec) -> tuple[dict, str]:
     if base in SHIPPED or base in shipped_faults():
         text_file = resources.files("pmsg_nmpc.sim.scenarios") / f"{base}.toml"
         with resources.as_file(text_file) as p:
-            return read_toml(p), base
+            return _files_from(read_toml(p), p.parent), base
     path = Path(base)
     if not path.is_absolute():
         path = spec.path.parent / path
@@ -417,7 +417,18 @@ def _base_data(base: str, spec: SweepSpec) -> tuple[dict, str]:
             f"{spec.where}: base {base!r}: not a shipped scenario ({', '.join(SHIPPED)}, "
             "faults/<name>) nor a .toml file"
         )
-    return read_toml(path), str(path)
+    return _files_from(read_toml(path), path.parent), str(path)
+
+
+def _files_from(data: dict, folder: Path) -> dict:
+    """The base's data with its relative file names (a flux map) taken from its own
+    folder, as loading it alone would: its points are loaded from the sweep file's."""
+    saturation = data.get("plant", {}).get("saturation")
+    if isinstance(saturation, dict) and isinstance(saturation.get("flux_map"), str):
+        name = Path(saturation["flux_map"]).expanduser()
+        if not name.is_absolute():
+            saturation["flux_map"] = str((folder / name).resolve())
+    return data
 
 
 def _parts(path: str) -> list[str | int]:
@@ -530,7 +541,7 @@ def build_point(
     extra: dict[str, Any] = {}
     fractions = _pop_fractions(data, label)
     if fractions:
-        first = _load(data, label, model)
+        first = _load(data, label, model, spec.path.parent)
         for k, fraction in fractions.items():
             t_s = first.load.segments[k][0]
             edge = capability_kw(first, t_s)
@@ -539,7 +550,7 @@ def build_point(
             segment["bus_power_kw"] = fraction * edge
             extra[f"capability_kw.{k}"] = edge
             params[f"load.{k}.bus_power_kw"] = fraction * edge
-    scenario = _load(data, label, model)
+    scenario = _load(data, label, model, spec.path.parent)
     return Point(index, params, scenario, run_key(scenario), extra)
 
 
@@ -563,9 +574,9 @@ def _pop_fractions(data: dict, where: str) -> dict[int, float]:
     return out
 
 
-def _load(data: dict, where: str, model: str | None) -> Scenario:
+def _load(data: dict, where: str, model: str | None, folder: Path) -> Scenario:
     try:
-        scenario = _scenario_from(data, where)
+        scenario = _scenario_from(data, where, folder=folder)
         return scenario.with_options(model=model)
     except ParameterError as exc:
         msg = str(exc)
@@ -590,7 +601,7 @@ def expand(spec: SweepSpec, model: str | None = None) -> list[Point]:
             base_edit["name"] = re.sub(r"[^A-Za-z0-9._-]", "_", Path(base_where).stem)
         plain = copy.deepcopy(base_edit)
         _pop_fractions(plain, f"{spec.where} [set]")
-        base_scenario = _load(plain, f"{spec.where} base {base}", model)
+        base_scenario = _load(plain, f"{spec.where} base {base}", model, spec.path.parent)
         for combo in itertools.product(*(a.values for a in spec.grid)):
             grid_params = {"base": base} if multi_base else {}
             grid_params |= {a.path: v for a, v in zip(spec.grid, combo, strict=True)}
