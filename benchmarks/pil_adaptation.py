@@ -6,8 +6,9 @@ low and L_q 15 % high, three ways on each target: without adaptation, with it as
 exported (the estimator in the slow period: ``CTRL_ADAPT_EVERY_SAMPLE`` 0) and with the
 estimator in every fast step (``-DCTRL_ADAPT_EVERY_SAMPLE=1``, the Python board's
 timing). Prints, per run, the instructions of a sample without the NMPC (the current
-loop's task) and of a sample with it (median, p99, max), and the largest duty difference
-from the same C compiled for the host (SIL; float against float on the M4F).
+loop's task: median, p99, max and how many samples reach that max) and of a sample with
+it (median, max), and the largest duty difference from the same C compiled for the host
+(SIL; float against float on the M4F).
 
     python benchmarks/pil_adaptation.py [--targets cortex-m7 cortex-m4f]
 """
@@ -53,6 +54,8 @@ def measure(sc: Scenario, target: pil.Target, extra: tuple[str, ...]) -> dict:
     finally:
         pil.OPT_FLAGS = flags
     summary = pil.instruction_summary(board.calls, board.instructions_per_tick)
+    ticks = [t for kind, t, _ in board.calls if kind == "sample"]
+    summary["sample"]["at_max"] = ticks.count(max(ticks))
     n = min(len(on_target.data), len(host.data))
     summary["pil_sil"] = max(
         float(np.max(np.abs(on_target[c][:n] - host[c][:n]))) for c in ("d_d", "d_q")
@@ -69,8 +72,11 @@ def main() -> None:
         ("adapt (slow period)", scenario(True), ()),
         ("adapt (every sample)", scenario(True), (EVERY_SAMPLE,)),
     )
-    print("| target | run | sample median | p99 | max | NMPC sample median | max | PIL − SIL |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print(
+        "| target | run | sample median | p99 | max | samples at max "
+        "| NMPC sample median | max | PIL − SIL |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for name in args.targets:
         target = pil.TARGETS[name]
         for label, sc, extra in runs:
@@ -78,7 +84,8 @@ def main() -> None:
             a, b = s["sample"], s["sample_nmpc"]
             print(
                 f"| {name} | {label} | {a['median']:.0f} | {a['p99']:.0f} | {a['max']:.0f} "
-                f"| {b['median']:.0f} | {b['max']:.0f} | {s['pil_sil']:.1e} |",
+                f"| {a['at_max']} of {a['calls']} | {b['median']:.0f} | {b['max']:.0f} "
+                f"| {s['pil_sil']:.1e} |",
                 flush=True,
             )
 
