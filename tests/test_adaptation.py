@@ -496,41 +496,51 @@ def test_the_feed_forward_along_a_direction():
 
 def test_the_d_weight_follows_the_stored_energy_per_watt():
     # d_weight_share against the ratio computed here independently (the power's slopes
-    # by central differences of steady_power_to_bus, to 1e-7 relative): at case 1's
-    # 62.25 kW point (7000 rpm) a watt through i_d stores about a third of what it
-    # stores through i_q, so R_d is ρ³ ≈ 0.04 of R_q; at case 2's 81 kW point (8000 rpm,
-    # deep in flux weakening) about the same, so R_d stays R_q; at no load the floor.
-    from pmsg_nmpc.control.nmpc.formulation import D_WEIGHT_FLOOR, d_weight_share
+    # by central differences of steady_power_to_bus, to 1e-7 relative): on case 1's load
+    # increase (7000 rpm, 43.5 -> 62.25 kW) a watt through i_d stores about a third of
+    # what it stores through i_q, so R_d is ρ³ ≈ 0.04 of R_q; at case 2's 81 kW point
+    # (8000 rpm, deep in flux weakening) a watt stores more through i_d: R_d stays R_q.
+    # On a load decrease, and at a steady state (u° where the references are), R_d
+    # itself; with i_d = 0 (ρ = 0) the floor.
+    from pmsg_nmpc.control.nmpc.formulation import (
+        D_WEIGHT_FLOOR,
+        D_WEIGHT_RISE,
+        d_weight_share,
+    )
     from pmsg_nmpc.plant.bus import steady_power_to_bus
 
     m = bmw_i3()
+
+    def power(point, omega):
+        return steady_power_to_bus(point[0], point[1], omega, m)
 
     def rho(point, omega):
         h = 1e-3
         slope = [
             (
-                steady_power_to_bus(*(point[i] + h * (i == k) for i in range(2)), omega, m)
-                - steady_power_to_bus(*(point[i] - h * (i == k) for i in range(2)), omega, m)
+                power([point[i] + h * (i == k) for i in range(2)], omega)
+                - power([point[i] - h * (i == k) for i in range(2)], omega)
             )
             / (2 * h)
             for k in range(2)
         ]
         return m.L_d * abs(point[0]) * abs(slope[1]) / (m.L_q * abs(point[1]) * abs(slope[0]))
 
-    def share(points, omega):
-        return float(ca.evalf(d_weight_share(points, omega, m)))
+    def share(u_rest, before, omega):
+        return float(ca.evalf(d_weight_share(u_rest, before, omega, m)))
 
     case1 = m.omega_r(7000.0)
     u_rest, before = (-93.2, -177.2), (-59.8, -133.9)
+    assert power(u_rest, case1) - power(before, case1) > 10 * D_WEIGHT_RISE  # an increase
     expected = max(rho(u_rest, case1), rho(before, case1))
     assert 0.2 < expected < 0.5  # the d current is the cheaper way to more power here
-    assert share((u_rest, before), case1) == pytest.approx(expected**3, rel=1e-6)
+    assert share(u_rest, before, case1) == pytest.approx(expected**3, rel=1e-6)
+    assert share(before, u_rest, case1) == 1.0  # the decrease back
+    assert share(u_rest, u_rest, case1) == 1.0  # steady
     case2 = m.omega_r(8000.0)
-    assert rho((-170.0, -153.0), case2) > 0.9
-    assert share(((-26.0, -89.0), (-170.0, -153.0)), case2) == pytest.approx(
-        min(1.0, rho((-170.0, -153.0), case2)) ** 3, rel=1e-6
-    )
-    assert share(((0.0, 0.0), (0.0, 0.0)), case1) == D_WEIGHT_FLOOR
+    assert rho((-170.0, -153.0), case2) > 1.0
+    assert share((-170.0, -153.0), (-26.0, -89.0), case2) == 1.0
+    assert share((0.0, -50.0), (0.0, 0.0), case1) == D_WEIGHT_FLOOR  # i_d = 0: ρ = 0
     with pytest.raises(ParameterError, match="embedded"):
         NmpcParams(input_reference="static_optimum_energy", backend="embedded")
 

@@ -83,6 +83,12 @@ INPUT_REFERENCES = ("zero", "static_optimum", "static_optimum_energy")
 # case 1 lost its L_d -20 % and (L_d +15 %, lambda_m +15 %) plants on the dip).
 D_WEIGHT_POWER = 3
 D_WEIGHT_FLOOR = 0.01
+# ... and only on a load increase: the share is whole while u° delivers D_WEIGHT_RISE (W)
+# more than the references in force, none (R_d itself) while it delivers no more, linear
+# in between. On a decrease a free i_d took the currents to field strengthening (i_d
+# +92 A on case 2's drop, a drawn plant of sweeps/adaptive_robustness.toml without the
+# current loop's integral action: the bus went to 723 V).
+D_WEIGHT_RISE = 1e3
 # Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
 # twenty times the paper's N = 10 and far beyond the 0.5 ms period).
 MAX_HORIZON = 100
@@ -342,7 +348,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     u_rest = ca.vertcat(p[7], p[8])  # R weighs u - u_rest
     r_d_rest: Any = r_d  # R_d about u_rest: constant but with "static_optimum_energy"
     if params.input_reference == "static_optimum_energy":
-        r_d_rest = r_d * d_weight_share((u_rest, u_before), omega_r, m)
+        r_d_rest = r_d * d_weight_share(u_rest, u_before, omega_r, m)
 
     w: list[ca.SX] = []
     lbw: list[float] = []
@@ -497,11 +503,10 @@ def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
     return replace(params, current_lag=current_lag, **preset)
 
 
-def d_weight_share(points, omega_r, m: MachineParams):
-    """The share of R_d that weighs i_d about u° with "static_optimum_energy":
-    min(1, ρ)^D_WEIGHT_POWER, at least D_WEIGHT_FLOOR, ρ the largest over ``points``
-    (each (i_d, i_q) in A; the NLP's: u° and the references in force, so that a load
-    decrease from a point deep in flux weakening keeps the whole R_d) of
+def d_weight_share(u_rest, u_before, omega_r, m: MachineParams):
+    """The share of R_d that weighs i_d about u° with "static_optimum_energy", for u°
+    ``u_rest`` and the references in force ``u_before`` (A, each (i_d, i_q)):
+    min(1, ρ)^D_WEIGHT_POWER, at least D_WEIGHT_FLOOR, ρ the larger at the two points of
 
         ρ = (∂E/∂i_d / ∂P/∂i_d) / (∂E/∂i_q / ∂P/∂i_q)
           = L_d |i_d| |∂P/∂i_q| / (L_q |i_q| |∂P/∂i_d|),
@@ -510,19 +515,25 @@ def d_weight_share(points, omega_r, m: MachineParams):
     the bus P (``steady_power_to_bus``) through i_d over that through i_q. ρ < 1: the d
     current reaches a new power for less stored energy, which the bus pays in its first
     dip, so R (which only shapes the transient about u°) lets the plan take it there.
-    Any argument may be a CasADi symbol; pure."""
+    The larger of the two points: a load decrease from a point deep in flux weakening
+    keeps the whole R_d. And the share applies to a load increase only: it fades to 1
+    (R_d itself) as the power u° delivers falls from D_WEIGHT_RISE above the references
+    in force to theirs. Any argument may be a CasADi symbol; pure."""
     i_d, i_q = ca.SX.sym("i_d"), ca.SX.sym("i_q")
-    grad = ca.gradient(steady_power_to_bus(i_d, i_q, omega_r, m), ca.vertcat(i_d, i_q))
+    power = steady_power_to_bus(i_d, i_q, omega_r, m)
+    grad = ca.gradient(power, ca.vertcat(i_d, i_q))
     ratios = []
-    for point in points:
+    for point in (u_rest, u_before):
         g = ca.substitute(grad, ca.vertcat(i_d, i_q), ca.vertcat(point[0], point[1]))
         energy_d = m.L_d * ca.fabs(point[0]) * ca.fabs(g[1])
         energy_q = m.L_q * ca.fabs(point[1]) * ca.fabs(g[0])
         ratios.append(energy_d / (energy_q + 1e-12))  # 0 at no load: the floor
-    rho = ratios[0]
-    for r in ratios[1:]:
-        rho = ca.fmax(rho, r)
-    return ca.fmax(ca.fmin(rho, 1.0) ** D_WEIGHT_POWER, D_WEIGHT_FLOOR)
+    share = ca.fmax(ca.fmin(ca.fmax(*ratios), 1.0) ** D_WEIGHT_POWER, D_WEIGHT_FLOOR)
+    rise = steady_power_to_bus(u_rest[0], u_rest[1], omega_r, m) - steady_power_to_bus(
+        u_before[0], u_before[1], omega_r, m
+    )
+    decrease = ca.fmin(ca.fmax(1.0 - rise / D_WEIGHT_RISE, 0.0), 1.0)
+    return share + (1.0 - share) * decrease
 
 
 def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):
