@@ -39,6 +39,9 @@ def test_the_compensation_is_the_average_error_of_the_dead_time():
     )
     per_phase = 2.0 * 3e-6 / 25e-6
     i = (-60.0, -160.0)
+    # Without the PWM ripple (it scales with the bus voltage: a bus of 2 nV here) and at
+    # standstill the law is the sign of each phase current, the same at both edges.
+    half_vdc = 1e-9
     # At one angle, far from every zero crossing: the dq transform of ±per_phase, the
     # signs of the phase currents i_x = i_d cos θ_x − i_q sin θ_x.
     theta = 0.3
@@ -48,12 +51,12 @@ def test_the_compensation_is_the_average_error_of_the_dead_time():
         2 / 3 * per_phase * sum(s * math.cos(a) for s, a in zip(signs, angles, strict=True)),
         -2 / 3 * per_phase * sum(s * math.sin(a) for s, a in zip(signs, angles, strict=True)),
     )
-    assert controller._compensation_duty(i, theta, 270.0) == pytest.approx(expected, rel=1e-12)
+    assert controller._compensation_duty(i, theta, half_vdc) == pytest.approx(expected, rel=1e-12)
     # Over a turn of the rotor its mean is the square waves' fundamental, 4/π of the
     # phase's error, along the current (the dq average error; the 6th harmonic averages
     # out): to 1e-3 with 3600 angles (the band's rounding of the corners, 10 A of 170 A).
     mean = np.mean(
-        [controller._compensation_duty(i, t, 270.0) for t in np.linspace(0, 2 * math.pi, 3600)],
+        [controller._compensation_duty(i, t, half_vdc) for t in np.linspace(0, 2 * math.pi, 3600)],
         axis=0,
     )
     unit = np.divide(i, math.hypot(*i))
@@ -61,9 +64,9 @@ def test_the_compensation_is_the_average_error_of_the_dead_time():
     assert abs(float(unit[0] * mean[1] - unit[1] * mean[0])) < 1e-3 * per_phase
     # Within the band in every phase: linear, per_phase · i / band at any angle.
     for t in (0.0, 1.0, 4.0):
-        c = controller._compensation_duty((3.0, -4.0), t, 270.0)
+        c = controller._compensation_duty((3.0, -4.0), t, half_vdc)
         assert c == pytest.approx((per_phase * 0.3, -per_phase * 0.4), rel=1e-12)
-    assert controller._compensation_duty((0.0, 0.0), 2.0, 270.0) == (0.0, 0.0)
+    assert controller._compensation_duty((0.0, 0.0), 2.0, half_vdc) == (0.0, 0.0)
 
 
 @pytest.mark.parametrize("bad", [-1e-6, 6.25e-6, math.nan])
@@ -135,12 +138,13 @@ def _steady_error(
 @pytest.mark.parametrize("controller", ["nmpc", "pi-mtpa"])
 @pytest.mark.parametrize(
     ("t_d", "windows"),
-    [(1e-6, ((0.035, 0.04), (-5e-3, 0.0))), (2e-6, ((0.035, 0.04), (-5e-3, 0.0)))],
+    [(t_d, ((0.035, 0.04), (-5e-3, 0.0))) for t_d in (1e-6, 2e-6, 3e-6)],
 )
-def test_a_compensated_1_to_2us_dead_time_leaves_no_steady_error(controller, t_d, windows):
+def test_a_compensated_1_to_3us_dead_time_leaves_no_steady_error(controller, t_d, windows):
     # case 1 on the switching model (43.5 kW before 40 ms, 62.25 kW at the end), both
-    # levels (2 µs at 62.25 kW: 0.96 A on d as measured, docs/current_loop.md).
-    # Uncompensated 1 µs leaves ≈ 11 A on d and 6 A on q, 2 µs twice that.
+    # levels (at 62.25 kW 2 µs and 3 µs leave 0.7 A on d as measured, docs/current_loop.md:
+    # the margin is 0.3 A). Uncompensated 1 µs leaves ≈ 11 A on d and 6 A on q, 3 µs
+    # three times that.
     name = "faults/dead_time_3us"
     before = _steady_error(name, controller, 0.0, dead_time=t_d)
     assert before[0] > 5.0e6 * t_d and before[1] > 3.0e6 * t_d
@@ -158,18 +162,6 @@ def test_a_compensated_4us_dead_time_leaves_no_steady_error(controller):
     after = _steady_error(name, controller, 4e-6)
     assert before[0] > 25.0 and before[1] > 20.0
     assert abs(after[0]) < 1.0 and abs(after[1]) < 1.0
-
-
-def test_at_3us_and_high_modulation_the_compensation_leaves_1A_on_d():
-    # Not the goal: case 1's 62.25 kW level at 3 µs keeps +1.03 A on i_d (1.45 A with the
-    # sign at the modulation angle and the sample at the carrier peak); its first level
-    # (43.5 kW: +0.40 A) is within 1 A (docs/current_loop.md, what is left). Held here
-    # within ±0.15 A of the measured value, so that a change that moves it is seen.
-    name = "faults/dead_time_3us"
-    low = _steady_error(name, "nmpc", 3e-6, (0.035, 0.04), dead_time=3e-6)
-    high = _steady_error(name, "nmpc", 3e-6, dead_time=3e-6)
-    assert abs(low[0]) < 1.0 and abs(low[1]) < 1.0
-    assert 0.88 < high[0] < 1.18 and abs(high[1]) < 1.0
 
 
 def test_the_sample_lies_at_the_ripple_centre():
@@ -196,44 +188,60 @@ def test_the_sample_lies_at_the_ripple_centre():
         assert abs(np.mean(offsets)) < 0.5, (name, np.mean(offsets))
 
 
-def test_the_law_predicts_the_phase_currents_at_the_edges():
-    # The compensation's sign per edge from the predicted current there (the rotation and
-    # the PWM ripple from L_d, L_q, ω), against the switching plant's current at the
-    # commanded edges (no dead time, one period from the operating point at 62.25 kW,
-    # 7000 rpm, at 360 angles): the law's compensation from its prediction is within
-    # 0.1 of a phase's duty loss of the one from the plant's true edge currents at every
-    # angle, where the sign at the modulation angle alone is up to 1 off near the zero
-    # crossings (the ripple there is ±17 A, the band 10 A).
+def test_the_law_predicts_what_the_dead_time_takes_at_the_edges():
+    # The compensation from the law's prediction of the phase currents at the commanded
+    # edges (the rotation, the PWM ripple from L_d, L_q, ω, the pulses t_d/2 late) against
+    # the one from the switching plant's true currents there, each edge weighted by what
+    # the bridge can lose (t_d, or a pulse shorter than t_d whole) and taken into dq at
+    # the rotor's angle where it is lost: one period of a 3 µs
+    # bridge from the 62.25 kW point at 7000 rpm and from one at |d| = 0.93, the law
+    # given the sample at t_d/2, at 180 angles each. Over the turn (what the loop's steady
+    # state sees) the mean is within 0.03 of a phase's duty loss on each axis (measured
+    # 0.015), where the sign at the modulation angle alone is 0.13-0.22 off; and the rms
+    # (0.04-0.10) is below half of the sign's (0.15-0.24): a single angle may still miss
+    # a sign near the band's edge (up to 0.47).
     from pmsg_nmpc.plant.machine import steady_state_voltage
     from pmsg_nmpc.plant.switching import SwitchingPlant
 
-    machine = bmw_i3()
-    params = CurrentLoopParams(dead_time_comp_s=3e-6)
-    law = CurrentController(design_current_loop(machine, params))
-    per_phase, band = 2.0 * 3e-6 / 25e-6, 10.0
-    i_dq, omega, T = (-93.5, -174.9), machine.omega_r(7000.0), 25e-6
-    v = steady_state_voltage(*i_dq, omega, machine)
-    d = (2.0 * v[0] / 540.0, 2.0 * v[1] / 540.0)
-    plant = SwitchingPlant(machine, dataclasses.replace(load_scenario("case1").bus, C=10.0))
-    worst_new = worst_old = 0.0
-    for theta in np.linspace(0.0, 2.0 * math.pi, 360, endpoint=False):
-        plant.start_recording(0.0)
-        plant.advance(np.array([540.0, *i_dq]), d, theta, omega, lambda v: 0.0, T)
-        wf = plant.stop_recording().waveform
-        mid = theta + 0.5 * omega * T
-        true = np.zeros(2)
-        for x, i_x in enumerate((wf.i_a, wf.i_b, wf.i_c)):
-            a = mid - x * 2.0 * math.pi / 3.0
-            d_x = d[0] * math.cos(a) - d[1] * math.sin(a)
-            t_r = (1.0 - d_x) * T / 4.0
-            sig = [np.clip(np.interp(t, wf.t, i_x) / band, -1, 1) for t in (t_r, T - t_r)]
-            true += 0.5 * sum(sig) * np.array([math.cos(a), -math.sin(a)])
-        true *= 2.0 / 3.0 * per_phase
-        new = law._compensation_duty(i_dq, mid, 270.0, d, omega)
-        old = law._compensation_duty(i_dq, mid, 270.0)  # ω = 0, d = 0: no ripple
-        worst_new = max(worst_new, float(np.max(np.abs(np.subtract(new, true)))))
-        worst_old = max(worst_old, float(np.max(np.abs(np.subtract(old, true)))))
-    assert worst_new < 0.1 * per_phase < worst_old, (worst_new / per_phase, worst_old / per_phase)
+    machine, t_d, T = bmw_i3(), 3e-6, 25e-6
+    law = CurrentController(design_current_loop(machine, CurrentLoopParams(dead_time_comp_s=t_d)))
+    per_phase, band, omega = 2.0 * t_d / T, 10.0, machine.omega_r(7000.0)
+    bus = dataclasses.replace(load_scenario("case1").bus, C=10.0)
+    for i_dq in ((-93.5, -174.9), (0.0, -160.0)):
+        v = steady_state_voltage(*i_dq, omega, machine)
+        d = (2.0 * v[0] / 540.0, 2.0 * v[1] / 540.0)
+        plant = SwitchingPlant(machine, bus, dead_time=t_d)
+        plant.sample_delay = 0.5 * t_d
+        errors: dict[str, list] = {"new": [], "old": []}
+        for theta in np.linspace(0.0, 2.0 * math.pi, 180, endpoint=False):
+            plant.carried = [-1.0, -1.0, -1.0]
+            plant.start_recording(0.0)
+            plant.advance(np.array([540.0, *i_dq]), d, theta, omega, lambda v: 0.0, T)
+            wf = plant.stop_recording().waveform
+            mid = theta + 0.5 * omega * T
+            true = np.zeros(2)
+            for x, i_x in enumerate((wf.i_a, wf.i_b, wf.i_c)):
+                a = mid - x * 2.0 * math.pi / 3.0
+                d_x = d[0] * math.cos(a) - d[1] * math.sin(a)
+                t_r = (1.0 - d_x) * T / 4.0
+                rise, fall = (np.interp(t, wf.t, i_x) / band for t in (t_r, T - t_r))
+                w_h, w_l = (min(1.0, (1.0 + s * d_x) * T / (2.0 * t_d)) for s in (1, -1))
+                lost_r = 0.5 * w_h * (1 + np.clip(rise, -1, 1))
+                lost_f = -0.5 * w_l * (1 - np.clip(fall, -1, 1))
+                # each in dq at the rotor's angle where it is lost, t_d/2 after its edge
+                for lost, t in ((lost_r, t_r), (lost_f, T - t_r)):
+                    b = a + omega * (t + 0.5 * t_d - 0.5 * T)
+                    true += lost * np.array([math.cos(b), -math.sin(b)])
+            true *= 2.0 / 3.0 * per_phase
+            new = law._compensation_duty(plant.sample[1:], mid + 0.5 * omega * t_d, 270.0, d, omega)
+            old = law._compensation_duty(i_dq, mid, 270.0)  # ω = 0, d = 0: no ripple
+            errors["new"].append(np.subtract(new, true) / per_phase)
+            errors["old"].append(np.subtract(old, true) / per_phase)
+        new_e, old_e = np.array(errors["new"]), np.array(errors["old"])
+        assert np.all(np.abs(new_e.mean(axis=0)) < 0.03), new_e.mean(axis=0)
+        assert np.max(np.abs(old_e.mean(axis=0))) > 0.1, old_e.mean(axis=0)
+        rms_new, rms_old = (np.sqrt(np.mean(e**2, axis=0)) for e in (new_e, old_e))
+        assert np.all(rms_new < 0.5 * rms_old), (rms_new, rms_old)
 
 
 def test_compensating_on_the_averaged_model_is_refused():

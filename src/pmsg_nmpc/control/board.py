@@ -283,8 +283,9 @@ class DriveController:
         if gates:
             if self.load_feedforward is not None:
                 i_ref = self.load_feedforward.reference(i_ref, i_load, v_dc)
-            # the duty is modulated in the middle of the interval it is applied over
-            theta = m.theta + ((self.delay + 0.5) * self.T_s) * omega
+            # the duty is modulated in the middle of the interval it is applied over (its
+            # pulses centred sample_delay late with a dead time: the angle there)
+            theta = m.theta + ((self.delay + 0.5) * self.T_s + self.sample_delay) * omega
             d = self._current_step(i_dq, v_dc, omega, i_ref, theta)
             if self.delay:
                 d_apply, self._d_pending = self._d_pending, d

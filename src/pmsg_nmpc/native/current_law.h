@@ -91,69 +91,141 @@ typedef struct {
   int saturated;         /* 1 if the last duty was limited */
 } current_law_state_t;
 
+/* The PWM ripple (dq, A) u quarter periods after the carrier peak (0 <= u <= 4): each leg
+ * y's volt-seconds against its average there, in quarter periods of v_dc/2, in dq over
+ * L_d and L_q (k_d, k_q: the ripple gains times v_dc/2). Leg y is high on [0, c_y) and
+ * [r_y, f_y) (leg[y] = c_y, r_y, f_y and its average switch state a_y), so its
+ * volt-seconds are 2 high_y(u) - u - a_y u. */
+static inline void current_law_ripple(const LAW_REAL leg[3][4], const LAW_REAL cs[3],
+                                      const LAW_REAL sn[3], LAW_REAL k_d, LAW_REAL k_q,
+                                      LAW_REAL u, LAW_REAL r[2]) {
+  LAW_REAL lam_c = 0.0f, lam_s = 0.0f;
+  int y;
+  for (y = 0; y < 3; ++y) {
+    LAW_REAL high = u < leg[y][0] ? u : leg[y][0];
+    LAW_REAL on = (u < leg[y][2] ? u : leg[y][2]) - leg[y][1];
+    LAW_REAL lam;
+    high += on > 0.0f ? on : 0.0f;
+    lam = 2.0f * high - u - leg[y][3] * u;
+    lam_c += lam * cs[y];
+    lam_s += lam * sn[y];
+  }
+  r[0] = k_d * lam_c;
+  r[1] = -(k_q * lam_s);
+}
+
 /* The compensation's sums (dq, before its gain) for the predicted currents i (A), the duty
  * being applied d (dq; the next one's estimate) and the modulation angle theta (rad), at
  * half the bus voltage half_vdc (V). A phase loses t_d/2 at each of its two edges against
- * the sign of its current there (docs/current_loop.md), so per phase x the sum takes the
- * mean of clamp(i_x / dt_band, -1, 1) at its commanded rising and falling edges, along the
- * phase's axis, back to dq (amplitude-invariant Park; its 2/3 is in the gains). The
- * current at an edge: the predicted current turned to the edge's angle (the rotor turns
- * by omega (T_s/2 - t_rise) between the edge and the period's middle; cosine and sine to
- * third order, the angle being below 0.1 rad at 11400 rpm), plus the PWM ripple there:
- * each leg's volt-seconds against its average from the carrier peak to the edge, in dq
- * over L_d and L_q. By the carrier's symmetry the ripple at the falling edge is minus the
- * rising edge's. With omega = 0 and no ripple both edges see i_x. */
+ * the sign of its current there (docs/current_loop.md), so per phase x the sums take
+ * clamp(i_x / dt_band, -1, 1) at its commanded rising and falling edges (t_r = (1 - d_x)
+ * T_s/4 and T_s - t_r), along the phase's axis, back to dq (amplitude-invariant Park;
+ * its 2/3 is in the gains). The current at an edge: the predicted current i (the sample's,
+ * t_s = t_d/2 after the carrier peak, t_d/2 = (3/4) dt_comp T_s/2) turned to the edge's
+ * angle (theta is the pulses' centre, T_s/2 + t_s after the peak; cosine and sine to
+ * third order, the angle being below 0.1 rad at 11400 rpm), plus the PWM ripple from the
+ * sample to the edge (current_law_ripple). For the ripple each leg switches as the bridge
+ * does with the sign of its predicted current: against a positive one its rising edge
+ * t_d late, against a negative one its falling edge, which past the period's end it
+ * carries into the next (the leg high from the peak for t_d - t_on, or the whole low
+ * pulse lost where the rising edge comes first: docs/switching.md). With omega = 0, no
+ * ripple and no dead time both edges see i_x.
+ * The dead time's sums (dead) weigh each edge by what the bridge can lose there: a rising
+ * edge delayed against a positive current shortens the high pulse by t_d, or takes it
+ * whole where it is shorter, (1 + d_x) T_s/2; a falling edge delayed against a negative
+ * one lengthens it by t_d, or by the low pulse at the carrier peak, (1 - d_x) T_s/2, which
+ * it then takes whole: the loss per t_d is w_h (1 + s_rise)/2 - w_l (1 - s_fall)/2,
+ * w = min(1, pulse/t_d) (with both pulses at least t_d long the mean of the two signs),
+ * each edge's part along the phase's axis at the rotor's angle when it is lost. The
+ * devices' drop (drop) takes the mean of the two signs unweighted, at theta. */
 static inline void current_law_phase_signs(const current_law_gains_t* g,
                                            const current_law_model_t* m, const LAW_REAL i[2],
                                            const LAW_REAL d[2], LAW_REAL theta,
-                                           LAW_REAL half_vdc, LAW_REAL sums[2]) {
+                                           LAW_REAL half_vdc, LAW_REAL dead[2],
+                                           LAW_REAL drop[2]) {
   LAW_REAL co = LAW_COS(theta), si = LAW_SIN(theta), r3 = 0.5f * LAW_SQRT(3.0f);
-  LAW_REAL cs[3], sn[3], dx[3], sum_c, sum_s, k_d, k_q;
-  int x, y;
+  LAW_REAL cs[3], sn[3], dx[3], ix[3], leg[3][4], base[2], sum_c, sum_s, drop_c, drop_s;
+  LAW_REAL k_d, k_q, per_t_d, u_s, u_d;
+  int x;
   cs[0] = co;
   sn[0] = si;
   cs[1] = -0.5f * co + r3 * si; /* cos(theta - 2 pi/3) */
   sn[1] = -0.5f * si - r3 * co; /* sin(theta - 2 pi/3) */
   cs[2] = -0.5f * co - r3 * si; /* cos(theta + 2 pi/3) */
   sn[2] = -0.5f * si + r3 * co; /* sin(theta + 2 pi/3) */
-  for (x = 0; x < 3; ++x) { /* the phase duties, within the carrier's range */
-    LAW_REAL dd = d[0] * cs[x] - d[1] * sn[x];
-    dx[x] = dd > 1.0f ? 1.0f : (dd < -1.0f ? -1.0f : dd);
-  }
   k_d = m->ripple[0] * half_vdc;
   k_q = m->ripple[1] * half_vdc;
+  /* (1 +- d_x) times this is a pulse over t_d: T_s/(2 t_d) = 2/(3 dt_comp) */
+  per_t_d = g->dt_comp != 0.0f ? 2.0f / (3.0f * g->dt_comp) : 0.0f;
+  u_s = 1.5f * g->dt_comp; /* t_s = t_d/2 in quarter periods, 2 t_d/T_s */
+  u_d = u_s + u_s;         /* t_d */
+  for (x = 0; x < 3; ++x) { /* the phase duties (within the carrier's range), each leg's edges */
+    LAW_REAL dd = d[0] * cs[x] - d[1] * sn[x], rise, fall, carried;
+    dx[x] = dd > 1.0f ? 1.0f : (dd < -1.0f ? -1.0f : dd);
+    ix[x] = i[0] * cs[x] - i[1] * sn[x];
+    rise = 1.0f - dx[x];
+    fall = 3.0f + dx[x];
+    carried = 0.0f;
+    if (ix[x] > 0.0f) {
+      rise += u_d;
+    } else {
+      carried = u_d - rise; /* the last period's falling edge, t_d late */
+      carried = carried > 0.0f ? carried : 0.0f;
+      fall += u_d;
+      fall = fall < 4.0f ? fall : 4.0f;
+      if (carried >= rise) { /* the low pulse at the carrier peak lost whole */
+        carried = 0.0f;
+        rise = 0.0f;
+      }
+    }
+    leg[x][0] = carried;
+    leg[x][1] = rise;
+    leg[x][2] = fall;
+    leg[x][3] = 0.5f * (carried + (fall > rise ? fall - rise : 0.0f)) - 1.0f;
+  }
+  current_law_ripple(leg, cs, sn, k_d, k_q, u_s, base); /* at the sample */
   sum_c = 0.0f;
   sum_s = 0.0f;
+  drop_c = 0.0f;
+  drop_s = 0.0f;
   for (x = 0; x < 3; ++x) {
-    /* the rising edge, u = 1 - d_x quarter periods after the carrier peak; a leg y is low
-     * until 1 - d_y: its volt-seconds against its average there (quarter periods of v_dc/2) */
-    LAW_REAL u = 1.0f - dx[x], lam_c = 0.0f, lam_s = 0.0f, rip_d, rip_q, rip, i_x, di_x;
-    LAW_REAL delta, c_delta, s_delta, rise, fall, s_rise, s_fall, sigma;
-    for (y = 0; y < 3; ++y) {
-      LAW_REAL lam = u <= 1.0f - dx[y] ? -((1.0f + dx[y]) * u) : (1.0f - dx[y]) * (u - 2.0f);
-      lam_c += lam * cs[y];
-      lam_s += lam * sn[y];
-    }
-    rip_d = k_d * lam_c;
-    rip_q = -(k_q * lam_s);
-    rip = rip_d * cs[x] - rip_q * sn[x];
-    i_x = i[0] * cs[x] - i[1] * sn[x];
+    LAW_REAL u = 1.0f - dx[x], di_x, d_r, d_f, rip[2], rise, fall, s_rise, s_fall, w_h, w_l;
+    LAW_REAL d_0, c_0, s_0, lost_r, lost_f, sigma;
     di_x = -(i[0] * sn[x]) - i[1] * cs[x]; /* d i_x / d theta */
-    delta = m->omega * m->quarter_t * (1.0f + dx[x]);
-    c_delta = 1.0f - 0.5f * delta * delta;
-    s_delta = delta - delta * delta * delta / 6.0f;
-    rise = i_x * c_delta - di_x * s_delta + rip;
-    fall = i_x * c_delta + di_x * s_delta - rip;
+    /* the rotor's turn from each edge to the pulses' centre */
+    d_r = m->omega * m->quarter_t * (1.0f + dx[x] + u_s);
+    d_f = m->omega * m->quarter_t * (1.0f + dx[x] - u_s);
+    current_law_ripple(leg, cs, sn, k_d, k_q, u, rip);
+    rise = ix[x] * (1.0f - 0.5f * d_r * d_r) - di_x * (d_r - d_r * d_r * d_r / 6.0f);
+    rise += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x];
+    current_law_ripple(leg, cs, sn, k_d, k_q, 4.0f - u, rip);
+    fall = ix[x] * (1.0f - 0.5f * d_f * d_f) + di_x * (d_f - d_f * d_f * d_f / 6.0f);
+    fall += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x];
     s_rise = rise / g->dt_band;
     s_rise = s_rise > 1.0f ? 1.0f : (s_rise < -1.0f ? -1.0f : s_rise);
     s_fall = fall / g->dt_band;
     s_fall = s_fall > 1.0f ? 1.0f : (s_fall < -1.0f ? -1.0f : s_fall);
+    w_h = (1.0f + dx[x]) * per_t_d;
+    w_h = w_h > 1.0f ? 1.0f : w_h;
+    w_l = (1.0f - dx[x]) * per_t_d;
+    w_l = w_l > 1.0f ? 1.0f : w_l;
+    /* what each edge loses, in dq at the rotor's angle when it is lost (t_d/2 after the
+     * commanded edge, omega (T_s/2 - t_r) before or after the pulses' centre) */
+    lost_r = 0.5f * (w_h * (1.0f + s_rise));
+    lost_f = -(0.5f * (w_l * (1.0f - s_fall)));
+    d_0 = m->omega * m->quarter_t * (1.0f + dx[x]);
+    c_0 = 1.0f - 0.5f * d_0 * d_0;
+    s_0 = d_0 - d_0 * d_0 * d_0 / 6.0f;
+    sum_c += lost_r * (cs[x] * c_0 + sn[x] * s_0) + lost_f * (cs[x] * c_0 - sn[x] * s_0);
+    sum_s += lost_r * (sn[x] * c_0 - cs[x] * s_0) + lost_f * (sn[x] * c_0 + cs[x] * s_0);
     sigma = 0.5f * (s_rise + s_fall);
-    sum_c += cs[x] * sigma;
-    sum_s += sn[x] * sigma;
+    drop_c += cs[x] * sigma;
+    drop_s += sn[x] * sigma;
   }
-  sums[0] = sum_c;
-  sums[1] = sum_s;
+  dead[0] = sum_c;
+  dead[1] = sum_s;
+  drop[0] = drop_c;
+  drop[1] = drop_s;
 }
 
 /* The dead-time compensation's duty (dq) into c: the sums times the duty 2 t_d/T_s the
@@ -162,25 +234,29 @@ static inline void current_law_dead_time_duty(const current_law_gains_t* g,
                                               const current_law_model_t* m, const LAW_REAL i[2],
                                               const LAW_REAL d[2], LAW_REAL theta,
                                               LAW_REAL half_vdc, LAW_REAL c[2]) {
-  LAW_REAL sums[2];
-  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums);
+  LAW_REAL sums[2], drop[2];
+  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums, drop);
   c[0] = g->dt_comp * sums[0];
   c[1] = -(g->dt_comp * sums[1]);
 }
 
 /* The whole compensation's duty (dq): the dead time's and, with drop_comp, the devices'
- * conduction drop v_0 over half the bus voltage half_vdc (V), per phase along the same
- * blended signs. */
+ * conduction drop v_0 over half the bus voltage half_vdc (V), per phase along the mean of
+ * the same blended signs. */
 static inline void current_law_compensation_duty(const current_law_gains_t* g,
                                                  const current_law_model_t* m,
                                                  const LAW_REAL i[2], const LAW_REAL d[2],
                                                  LAW_REAL theta, LAW_REAL half_vdc,
                                                  LAW_REAL c[2]) {
-  LAW_REAL sums[2], k = g->dt_comp;
-  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums);
-  if (g->drop_comp != 0.0f) k += g->drop_comp / half_vdc;
-  c[0] = k * sums[0];
-  c[1] = -(k * sums[1]);
+  LAW_REAL sums[2], drop[2];
+  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums, drop);
+  c[0] = g->dt_comp * sums[0];
+  c[1] = -(g->dt_comp * sums[1]);
+  if (g->drop_comp != 0.0f) {
+    LAW_REAL k = g->drop_comp / half_vdc;
+    c[0] += k * drop[0];
+    c[1] -= k * drop[1];
+  }
 }
 
 /* One step: measured currents y (A), bus voltage v_dc (V), references ref (A); the duty
@@ -266,14 +342,19 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
   h0 += m->d_x[0][1] * i_pred[1] + m->v_0[0];
   h1 = m->d_u[1][0] * u_hold[0] + m->d_u[1][1] * u_hold[1] + m->d_x[1][0] * i_pred[0];
   h1 += m->d_x[1][1] * i_pred[1] + m->v_0[1];
+  g0 = m->d_u[0][0] * du0 + m->d_u[0][1] * du1;
+  g1 = m->d_u[1][0] * du0 + m->d_u[1][1] * du1;
   if (dead) { /* the holding voltage includes the dead time's and the devices' error */
-    current_law_compensation_duty(g, m, i_pred, s->d_applied, s->theta, half_vdc,
-                                  comp);
+    /* its edges are those of the duty it goes into: estimated from the one being
+     * applied, then from the command with that compensation */
+    LAW_REAL d_est[2];
+    current_law_compensation_duty(g, m, i_pred, s->d_applied, s->theta, half_vdc, comp);
+    d_est[0] = (h0 + g0) / half_vdc + comp[0];
+    d_est[1] = (h1 + g1) / half_vdc + comp[1];
+    current_law_compensation_duty(g, m, i_pred, d_est, s->theta, half_vdc, comp);
     h0 += comp[0] * half_vdc;
     h1 += comp[1] * half_vdc;
   }
-  g0 = m->d_u[0][0] * du0 + m->d_u[0][1] * du1;
-  g1 = m->d_u[1][0] * du0 + m->d_u[1][1] * du1;
   v_limit = g->d_max * half_vdc;
   /* the largest alpha in [0, 1] with |h + alpha g| <= v_limit (0 if h is on or outside) */
   hh = h0 * h0 + h1 * h1;

@@ -264,6 +264,8 @@ def simulate(
             next_start = starts[j + 1] if j + 1 < len(starts) else math.inf
         seg = scheduled
         if sampled:  # period k with the duty, gates and bus devices sample k-1 left for it
+            if k == 0 and recording.switching:  # the record starts with period 0
+                cast(RecordingPlant, plant).start_recording(0.0, recording.windows)
             on = seg if not lockouts else _devices(seg, load_on, chopper_on, brake)
             x_end = plant.advance(x, d_period, theta, omega, on.current, T_s, gates_period)
             x = cast(SamplingPlant, plant).sample
@@ -316,7 +318,7 @@ def simulate(
                 break
         if k >= 0 and outer_stats is not None:
             stats.append(outer_stats)
-        if k == 0 and recording.switching:
+        if k == 0 and recording.switching and not sampled:
             cast(RecordingPlant, plant).start_recording(0.0, recording.windows)
         if k >= 0 and (k % record_every == 0 or ended_early):
             i_dq_m = m.i_dq
@@ -333,9 +335,9 @@ def simulate(
             break
         if k >= 0 and progress is not None and k % report_every == 0:
             progress(k / n_run)
-        if sampled:
-            if rotate:
-                d_period = _rotate(d_period, m.theta - theta)
+        if sampled:  # the board modulates at its angle advanced by t_s as well
+            angle = m.theta - theta if rotate else 0.0
+            d_period = _rotate(d_period, angle + omega * t_sample)
             x = x_end
         else:
             if rotate:  # the modulator turns the duty into abc at the measured angle

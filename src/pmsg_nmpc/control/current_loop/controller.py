@@ -254,56 +254,89 @@ class CurrentController:
         """The duty (dq) the dead time and the devices' drop take from the bridge at
         predicted currents ``i`` (A), modulation angle ``theta`` (rad), half the bus
         voltage ``half_vdc`` (V), with the duty ``d`` (dq) being applied and the speed
-        ``omega`` (rad/s): per phase, the mean of clamp(i_x / band, -1, 1) at its two
-        commanded PWM edges (the current there: ``i`` turned to the edge's angle, plus the
-        PWM ripple from the three legs' volt-seconds against their average, over L_d and
-        L_q) times 2 t_d/T_s plus v_0/(v_dc/2), back to dq (current_law_phase_signs and
-        current_law_compensation_duty in current_law.h, the same operations)."""
+        ``omega`` (rad/s): per phase, from clamp(i_x / band, -1, 1) at its two commanded
+        PWM edges (the current there: ``i`` turned to the edge's angle, plus the PWM ripple
+        from the three legs' volt-seconds against their average, over L_d and L_q), what
+        the dead time takes at each edge (t_d, or a pulse shorter than t_d whole) times
+        2 t_d/T_s, plus the two signs' mean times v_0/(v_dc/2), back to dq
+        (current_law_phase_signs and current_law_compensation_duty in current_law.h, the
+        same operations)."""
         *_, (omega_m, ripple_d, ripple_q, quarter_t) = self._model(omega)
         co, si, r3 = math.cos(theta), math.sin(theta), 0.5 * math.sqrt(3.0)
         cs = (co, -0.5 * co + r3 * si, -0.5 * co - r3 * si)  # cos θ, θ ∓ 2π/3
         sn = (si, -0.5 * si - r3 * co, -0.5 * si + r3 * co)
-        dx = []  # the phase duties, within the carrier's range
-        for x in range(3):
-            dd = d[0] * cs[x] - d[1] * sn[x]
-            dx.append(1.0 if dd > 1.0 else (-1.0 if dd < -1.0 else dd))
         k_d = ripple_d * half_vdc
         k_q = ripple_q * half_vdc
         band = self._dt_band
+        # (1 ± d_x) times this is a pulse over t_d: T_s/(2 t_d) = 2/(3 dt_comp)
+        per_t_d = 2.0 / (3.0 * self._dt_comp) if self._dt_comp != 0.0 else 0.0
+        u_s = 1.5 * self._dt_comp  # the sample's delay t_s = t_d/2 in quarter periods
+        u_d = u_s + u_s  # t_d
+        dx, ix, legs = [], [], []
+        for x in range(3):  # the phase duties (within the carrier's range), each leg's edges
+            dd = d[0] * cs[x] - d[1] * sn[x]
+            dx.append(1.0 if dd > 1.0 else (-1.0 if dd < -1.0 else dd))
+            ix.append(i[0] * cs[x] - i[1] * sn[x])
+            rise = 1.0 - dx[x]
+            fall = 3.0 + dx[x]
+            carried = 0.0
+            if ix[x] > 0.0:
+                rise += u_d
+            else:
+                carried = u_d - rise  # the last period's falling edge, t_d late
+                carried = carried if carried > 0.0 else 0.0
+                fall += u_d
+                fall = fall if fall < 4.0 else 4.0
+                if carried >= rise:  # the low pulse at the carrier peak lost whole
+                    carried = 0.0
+                    rise = 0.0
+            on = fall - rise if fall > rise else 0.0
+            legs.append((carried, rise, fall, 0.5 * (carried + on) - 1.0))
+        base = _ripple(legs, cs, sn, k_d, k_q, u_s)  # at the sample
         sum_c = 0.0
         sum_s = 0.0
+        drop_c = 0.0
+        drop_s = 0.0
         for x in range(3):
-            # The rising edge, u = 1 - d_x quarter periods after the carrier peak; leg y is
-            # low until 1 - d_y: its volt-seconds against its average there.
-            u = 1.0 - dx[x]
-            lam_c = 0.0
-            lam_s = 0.0
-            for y in range(3):
-                lam = -((1.0 + dx[y]) * u) if u <= 1.0 - dx[y] else (1.0 - dx[y]) * (u - 2.0)
-                lam_c += lam * cs[y]
-                lam_s += lam * sn[y]
-            rip_d = k_d * lam_c
-            rip_q = -(k_q * lam_s)
-            rip = rip_d * cs[x] - rip_q * sn[x]
-            i_x = i[0] * cs[x] - i[1] * sn[x]
+            u = 1.0 - dx[x]  # the rising edge, in quarter periods after the carrier peak
             di_x = -(i[0] * sn[x]) - i[1] * cs[x]  # d i_x / d θ
-            # the rotor turns by ω (T_s/2 - t_rise) from the edge to the period's middle
-            delta = omega_m * quarter_t * (1.0 + dx[x])
-            c_delta = 1.0 - 0.5 * delta * delta
-            s_delta = delta - delta * delta * delta / 6.0
-            rise = i_x * c_delta - di_x * s_delta + rip
-            fall = i_x * c_delta + di_x * s_delta - rip  # the ripple is odd about T_s/2
+            # the rotor's turn from each edge to the pulses' centre (θ, t_s late)
+            d_r = omega_m * quarter_t * (1.0 + dx[x] + u_s)
+            d_f = omega_m * quarter_t * (1.0 + dx[x] - u_s)
+            rip = _ripple(legs, cs, sn, k_d, k_q, u)
+            rise = ix[x] * (1.0 - 0.5 * d_r * d_r) - di_x * (d_r - d_r * d_r * d_r / 6.0)
+            rise += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x]
+            rip = _ripple(legs, cs, sn, k_d, k_q, 4.0 - u)
+            fall = ix[x] * (1.0 - 0.5 * d_f * d_f) + di_x * (d_f - d_f * d_f * d_f / 6.0)
+            fall += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x]
             s_rise = rise / band
             s_rise = 1.0 if s_rise > 1.0 else (-1.0 if s_rise < -1.0 else s_rise)
             s_fall = fall / band
             s_fall = 1.0 if s_fall > 1.0 else (-1.0 if s_fall < -1.0 else s_fall)
-            sigma = 0.5 * (s_rise + s_fall)
-            sum_c += cs[x] * sigma
-            sum_s += sn[x] * sigma
-        k = self._dt_comp
+            # what the bridge can lose at each edge: t_d, or a pulse shorter than t_d whole
+            w_h = (1.0 + dx[x]) * per_t_d
+            w_h = 1.0 if w_h > 1.0 else w_h
+            w_l = (1.0 - dx[x]) * per_t_d
+            w_l = 1.0 if w_l > 1.0 else w_l
+            # what each edge loses, in dq at the rotor's angle when it is lost (t_d/2 after
+            # the commanded edge, ω (T_s/2 - t_r) before or after the pulses' centre)
+            lost_r = 0.5 * (w_h * (1.0 + s_rise))
+            lost_f = -(0.5 * (w_l * (1.0 - s_fall)))
+            d_0 = omega_m * quarter_t * (1.0 + dx[x])
+            c_0 = 1.0 - 0.5 * d_0 * d_0
+            s_0 = d_0 - d_0 * d_0 * d_0 / 6.0
+            sum_c += lost_r * (cs[x] * c_0 + sn[x] * s_0) + lost_f * (cs[x] * c_0 - sn[x] * s_0)
+            sum_s += lost_r * (sn[x] * c_0 - cs[x] * s_0) + lost_f * (sn[x] * c_0 + cs[x] * s_0)
+            sigma = 0.5 * (s_rise + s_fall)  # the devices' drop: the two signs' mean
+            drop_c += cs[x] * sigma
+            drop_s += sn[x] * sigma
+        c_d = self._dt_comp * sum_c
+        c_q = -(self._dt_comp * sum_s)
         if self._drop_comp != 0.0:
-            k += self._drop_comp / half_vdc
-        return k * sum_c, -(k * sum_s)
+            k = self._drop_comp / half_vdc
+            c_d += k * drop_c
+            c_q -= k * drop_s
+        return c_d, c_q
 
     def _step_python(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref):
         """The reference of ``kernels.current_step``: ``step`` in Python on lists."""
@@ -362,12 +395,17 @@ class CurrentController:
         h0 += D_x[0][1] * i_pred[1] + v_0[0]
         h1 = D_u[1][0] * u_hold[0] + D_u[1][1] * u_hold[1] + D_x[1][0] * i_pred[0]
         h1 += D_x[1][1] * i_pred[1] + v_0[1]
-        if dead:  # the holding voltage includes the dead time's and the devices' error
-            comp = self._compensation_duty(i_pred, self._theta, half_vdc, self._d_applied, omega_r)
-            h0 += comp[0] * half_vdc
-            h1 += comp[1] * half_vdc
         g0 = D_u[0][0] * du[0] + D_u[0][1] * du[1]
         g1 = D_u[1][0] * du[0] + D_u[1][1] * du[1]
+        if dead:  # the holding voltage includes the dead time's and the devices' error
+            # its edges are those of the duty it goes into: estimated from the one being
+            # applied, then from the command with that compensation
+            theta = self._theta
+            comp = self._compensation_duty(i_pred, theta, half_vdc, self._d_applied, omega_r)
+            d_est = ((h0 + g0) / half_vdc + comp[0], (h1 + g1) / half_vdc + comp[1])
+            comp = self._compensation_duty(i_pred, theta, half_vdc, d_est, omega_r)
+            h0 += comp[0] * half_vdc
+            h1 += comp[1] * half_vdc
         v_limit = self._d_max * half_vdc
         alpha = _step_fraction_within_circle(h0, h1, g0, g1, v_limit)
         self.saturated = alpha < 1.0
@@ -398,6 +436,25 @@ class CurrentController:
         else:  # the machine receives the duty less the dead time's error
             self._prior = predict(x_f, [d_d - comp[0], d_q - comp[1]])
         return d_d, d_q
+
+
+def _ripple(legs, cs, sn, k_d: float, k_q: float, u: float) -> tuple[float, float]:
+    """The PWM ripple (dq, A) ``u`` quarter periods after the carrier peak (0 ≤ u ≤ 4):
+    each leg y, high on [0, c_y) and [r_y, f_y) with the average switch state a_y
+    (``legs[y]``), has 2 high_y(u) - u - a_y u of volt-seconds against its average there,
+    in quarter periods of v_dc/2; in dq over L_d and L_q (``k_d``, ``k_q``: the ripple
+    gains times v_dc/2). current_law_ripple in current_law.h."""
+    lam_c = 0.0
+    lam_s = 0.0
+    for y in range(3):
+        c, r, f, a = legs[y]
+        high = u if u < c else c
+        on = (u if u < f else f) - r
+        high += on if on > 0.0 else 0.0
+        lam = 2.0 * high - u - a * u
+        lam_c += lam * cs[y]
+        lam_s += lam * sn[y]
+    return k_d * lam_c, -(k_q * lam_s)
 
 
 def _step_fraction_within_circle(h0: float, h1: float, g0: float, g1: float, radius: float):

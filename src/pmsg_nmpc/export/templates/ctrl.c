@@ -190,6 +190,11 @@ static void current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_rea
 /* Whether the law compensates the bridge (the dead time, the devices' drops): its duty
  * then holds that compensation beyond the voltage the machine is meant to receive. */
 #define CTRL_COMPENSATES (CTRL_LAW_GAINS.dt_comp != 0.0f || CTRL_LAW_GAINS.drop_comp != 0.0f)
+/* With the dead time compensated the ADC is triggered t_d/2 after the carrier peak (the
+ * ripple's mean: every pulse is centred t_d/2 late) and the duty is modulated, and its
+ * compensation computed, at the angle of the pulses' centre, t_d/2 later too
+ * (DriveController.sample_delay; t_d/2 = (3/8) dt_comp T_s, dt_comp = (2/3) 2 t_d/T_s). */
+#define CTRL_SAMPLE_DELAY (0.375 * (double)CTRL_LAW_GAINS.dt_comp * CTRL_T_S_FAST)
 
 #if CTRL_ADAPT
 /* Whether the estimate (lam, l_q) has moved from what its user was last given by more
@@ -836,7 +841,8 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
     }
 #endif
     if (CTRL_COMPENSATES) /* the compensation's angle: the duty's */
-      s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
+      s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST + CTRL_SAMPLE_DELAY) *
+                                    s->omega_hold;
     current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, out->d_dq);
     if (!CTRL_DELAY) {
       d_now[0] = out->d_dq[0];
@@ -849,10 +855,12 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
 #endif
     }
     /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period,
-     * the angle advanced by (CTRL_DELAY + 1/2) T_s at the held speed (its cosine and
+     * the angle advanced by (CTRL_DELAY + 1/2) T_s (+ CTRL_SAMPLE_DELAY: the pulses'
+     * centre with a dead time) at the held speed (its cosine and
      * sine kept while the speed is held: one cos/sin pair per sample, not two) */
     if (!s->advance_valid || s->advance_omega != s->omega_hold) {
-      ctrl_real advance = (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST) * s->omega_hold;
+      ctrl_real advance =
+          (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST + CTRL_SAMPLE_DELAY) * s->omega_hold;
       s->advance_c = CTRL_COS(advance);
       s->advance_s = CTRL_SIN(advance);
       s->advance_omega = s->omega_hold;
