@@ -16,6 +16,7 @@ time on the switching model.
 
 from __future__ import annotations
 
+import ctypes
 import shutil
 import subprocess
 from dataclasses import replace
@@ -24,11 +25,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pmsg_nmpc.control.board import BoardOutput, StartState
 from pmsg_nmpc.control.nmpc.formulation import TUNED, TUNED_ADAPT
 from pmsg_nmpc.errors import ParameterError
 from pmsg_nmpc.export.board import CBoard, reference_board
 from pmsg_nmpc.export.c_library import STRICT_FLAGS, compile_shared, export_c
 from pmsg_nmpc.plant.loads import ConstantPowerLoad, LoadProfile
+from pmsg_nmpc.plant.sensors import Measurement
 from pmsg_nmpc.plant.temperature import magnet_flux
 from pmsg_nmpc.sim.build import current_loop_lag, make_board, run_with
 from pmsg_nmpc.sim.scenario import Scenario, SpeedProfile, load_scenario
@@ -214,6 +217,94 @@ def test_float_build_of_the_adaptive_export_stays_close_to_double(libraries, tmp
     for col in ("i_d", "i_q"):
         assert float(np.max(np.abs(a[col] - b[col]))) < 0.5
     assert single.flux_estimate == pytest.approx(double.flux_estimate, rel=1e-4)
+
+
+class SplitBoard(CBoard):
+    """The C board in the two-priority layout (docs/deployment.md): ``ctrl_step_fast``
+    every sample, ``ctrl_step_slow`` at every NMPC sample after it, as a lower-priority
+    task that finishes after the interrupt."""
+
+    def __init__(self, library: Path, scenario: Scenario) -> None:
+        super().__init__(library, scenario)
+        self.lib.ctrl_step_fast.argtypes = [ctypes.c_void_p] * 3
+        self.lib.ctrl_step_slow.argtypes = [ctypes.c_void_p] * 2
+        self.ratio = round(self.T_s_outer / self.T_s)
+
+    def start(self, state: StartState) -> None:
+        super().start(state)
+        self.n = round(state.t_s / self.T_s)
+
+    def step(self, m: Measurement) -> BoardOutput:
+        self.load(m)
+        slow = self.n % self.ratio == 0
+        self.n += 1
+        self.lib.ctrl_step_fast(self.state, self.meas_ref, self.out_ref)
+        if slow:
+            self.lib.ctrl_step_slow(self.state, self.meas_ref)
+        return self.output(slow, 0.0)
+
+
+def test_the_split_renews_the_current_loop_with_the_slow_tasks_model(libraries) -> None:
+    """Split, the slow task builds a renewed machine's model at the speed it holds and the
+    fast step takes it at the next period's start instead of rebuilding it there (on the
+    M4F the rebuild's emulated double is some 24 000 instructions in the interrupt). On
+    case 2 the split learns the plant's λ_m and L_q (asked 1e-4 relative; measured 2.3e-7:
+    the averaged plant at rest), never falls back and holds the bus within ±1 % of 540 V
+    (5.4 V; measured 0.03 V) over the last 10 ms before each load step and the end. That
+    the model it takes is the rebuild's, bit for bit, a run cannot tell (a model of the
+    machine before the renewal passes it too): the test below checks it."""
+    sc = adaptive_case2()
+    board = SplitBoard(libraries(sc), sc)
+    r = run_with(sc, board)
+    assert board.flux_estimate == pytest.approx(
+        (sc.plant_machine.lambda_m, sc.plant_machine.L_q), rel=1e-4
+    )
+    assert not any(s.fallback for s in r.outer_stats)
+    for t0, t1 in ((0.03, 0.04), (0.07, 0.08), (0.11, 0.12)):
+        window = (r["t"] > t0) & (r["t"] < t1)
+        assert float(np.max(np.abs(r["v_dc"][window] - 540.0))) <= 5.4
+
+
+RENEWAL_CHECK = r"""
+#include "ctrl.c"
+int main(void) {
+  static ctrl_state_t s;
+  ctrl_meas_t m = {{0.0f, 0.0f, 0.0f}, 0.0f, 837.0f, 540.0f, 0.0f};
+  ctrl_out_t out;
+  current_law_model_t taken;
+  ctrl_init(&s);
+  (void)ctrl_step_fast(&s, &m, &out); /* the speed held: 837 rad/s */
+  s.est_lambda_m = (ctrl_real)(0.85 * CTRL_LAMBDA_M); /* moved beyond CTRL_RELEARN */
+  s.est_L_q = (ctrl_real)(1.15 * CTRL_L_Q);
+  ctrl_step_slow(&s, &m);   /* renews the machine and builds its model */
+  if (!s.cl_pending) return 2;
+  s.phase = 0;              /* the next period's start: the fast step takes it */
+  (void)ctrl_step_fast(&s, &m, &out);
+  if (s.cl_pending || s.cl_L_q != s.est_L_q || !s.model_valid) return 3;
+  taken = s.model;
+  current_model(&s, (double)s.omega_hold); /* what the fast step would have rebuilt */
+  return memcmp(&taken, &s.model, sizeof taken) == 0 ? 0 : 1;
+}
+"""
+
+
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_the_model_the_split_takes_is_the_rebuild_bit_for_bit(libraries, tmp_path, precision):
+    """The model ``ctrl_step_slow`` builds for a renewed machine, which ``ctrl_step_fast``
+    takes at the next period's start, is the one the fast step's rebuild computes for the
+    same machine and speed, to the last bit (``ctrl.c``'s own functions, compiled with
+    it)."""
+    sc = adaptive_case2()
+    d = libraries(sc).parent
+    (tmp_path / "check.c").write_text(RENEWAL_CHECK)
+    exe = tmp_path / "check"
+    command = [CC or "cc", "-std=c99", "-O2", f"-DCTRL_FLOAT={precision}", "-I", str(d)]
+    build = subprocess.run(
+        [*command, str(tmp_path / "check.c"), str(d / "embedded_nmpc.c"), "-o", str(exe), "-lm"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert build.returncode == 0, build.stderr
+    assert subprocess.run([str(exe)], check=False).returncode == 0
 
 
 def compilers() -> list[tuple[str, list[str]]]:

@@ -100,26 +100,17 @@ static void zoh_model(const double a[2][2], const double b_t[2], double phi[2][2
   }
 }
 
-/* The machine of the current loop's per-speed model: the design's, or with CTRL_ADAPT
- * the one learnt (Adaptation.decouple: the estimates of lambda_m and L_q). */
-#if CTRL_ADAPT
-#define CTRL_CL_L_Q ((double)s->cl_L_q)
-#define CTRL_CL_LAMBDA_M ((double)s->cl_lambda_m)
-#else
-#define CTRL_CL_L_Q CTRL_L_Q
-#define CTRL_CL_LAMBDA_M CTRL_LAMBDA_M
-#endif
-
-static void current_model(ctrl_state_t* s, double omega) {
-  current_law_model_t* mod = &s->model;
+/* The current loop's per-speed model at omega into mod, for the machine's lambda_m and
+ * l_q: the design's, or with CTRL_ADAPT the one learnt (Adaptation.decouple). */
+static void model_for(current_law_model_t* mod, double omega, double lambda_m, double l_q) {
   double a[2][2], b_t[2], phi[2][2], gam[2][2], gi[2][2], det;
   int i, j;
   a[0][0] = -CTRL_R_S / CTRL_L_D * CTRL_T_S_FAST;
-  a[0][1] = omega * CTRL_CL_L_Q / CTRL_L_D * CTRL_T_S_FAST;
-  a[1][0] = -omega * CTRL_L_D / CTRL_CL_L_Q * CTRL_T_S_FAST;
-  a[1][1] = -CTRL_R_S / CTRL_CL_L_Q * CTRL_T_S_FAST;
+  a[0][1] = omega * l_q / CTRL_L_D * CTRL_T_S_FAST;
+  a[1][0] = -omega * CTRL_L_D / l_q * CTRL_T_S_FAST;
+  a[1][1] = -CTRL_R_S / l_q * CTRL_T_S_FAST;
   b_t[0] = 1.0 / CTRL_L_D * CTRL_T_S_FAST;
-  b_t[1] = 1.0 / CTRL_CL_L_Q * CTRL_T_S_FAST;
+  b_t[1] = 1.0 / l_q * CTRL_T_S_FAST;
   zoh_model(a, b_t, phi, gam);
   for (i = 0; i < 2; ++i)
     for (j = 0; j < 2; ++j) {
@@ -127,9 +118,9 @@ static void current_model(ctrl_state_t* s, double omega) {
       mod->gamma[i][j] = (ctrl_real)gam[i][j];
     }
   mod->e[0] = 0.0f;
-  mod->e[1] = (ctrl_real)(-omega * CTRL_CL_LAMBDA_M);
+  mod->e[1] = (ctrl_real)(-omega * lambda_m);
   mod->v_0[0] = 0.0f;
-  mod->v_0[1] = (ctrl_real)(omega * CTRL_CL_LAMBDA_M);
+  mod->v_0[1] = (ctrl_real)(omega * lambda_m);
   if (CTRL_DECOUPLING_DISCRETE) {
     const double* a0 = CTRL_MODEL_A0;
     const double* b0 = CTRL_MODEL_B0;
@@ -149,15 +140,24 @@ static void current_model(ctrl_state_t* s, double omega) {
     mod->d_u[1][0] = 0.0f;
     mod->d_u[1][1] = 1.0f;
     mod->d_x[0][0] = 0.0f;
-    mod->d_x[0][1] = (ctrl_real)(-omega * CTRL_CL_L_Q);
+    mod->d_x[0][1] = (ctrl_real)(-omega * l_q);
     mod->d_x[1][0] = (ctrl_real)(omega * CTRL_L_D);
     mod->d_x[1][1] = 0.0f;
   }
   /* the bridge compensation's edge model (current_law_model_t: CurrentController._model) */
   mod->omega = (ctrl_real)omega;
   mod->ripple[0] = (ctrl_real)((2.0 / 3.0) * (0.25 * CTRL_T_S_FAST) / CTRL_L_D);
-  mod->ripple[1] = (ctrl_real)((2.0 / 3.0) * (0.25 * CTRL_T_S_FAST) / CTRL_CL_L_Q);
+  mod->ripple[1] = (ctrl_real)((2.0 / 3.0) * (0.25 * CTRL_T_S_FAST) / l_q);
   mod->quarter_t = (ctrl_real)(0.25 * CTRL_T_S_FAST);
+}
+
+/* The current loop's model at omega, for its machine. */
+static void current_model(ctrl_state_t* s, double omega) {
+#if CTRL_ADAPT
+  model_for(&s->model, omega, (double)s->cl_lambda_m, (double)s->cl_L_q);
+#else
+  model_for(&s->model, omega, CTRL_LAMBDA_M, CTRL_L_Q);
+#endif
   s->model_omega = (ctrl_real)omega;
   s->model_valid = 1;
 }
@@ -265,13 +265,20 @@ static int estimator_update(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real 
   return 1;
 }
 
-/* The current loop's machine: the one the slow task renewed (its model rebuilt at the
- * next current step). */
-static void renew_current_loop(ctrl_state_t* s) {
+/* The current loop's machine: the one the slow task renewed, with the model the slow task
+ * built for it (built) if the speed is still the one it was built at; else the model is
+ * rebuilt at the next current step. */
+static void renew_current_loop(ctrl_state_t* s, int built) {
   s->cl_lambda_m = s->cl_next[0];
   s->cl_L_q = s->cl_next[1];
   s->cl_pending = 0;
-  s->model_valid = 0;
+  if (built && s->cl_model_omega == s->omega_hold) {
+    s->model = s->cl_model;
+    s->model_omega = s->omega_hold;
+    s->model_valid = 1;
+  } else {
+    s->model_valid = 0;
+  }
 }
 
 /* The fast step's part (while the gates are on), with the duty applied over the interval
@@ -313,7 +320,7 @@ static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v
     s->est_fill = 1 - s->est_fill;
     s->est_at = s->est_fill * CTRL_SLOW_RATIO;
     s->est_restart_at[s->est_fill] = -1;
-    if (s->cl_pending) renew_current_loop(s); /* what the slow task renewed last period */
+    if (s->cl_pending) renew_current_loop(s, 1); /* what the slow task renewed last period */
   }
 }
 
@@ -321,8 +328,10 @@ static void estimator_fast(ctrl_state_t* s, const ctrl_real i_dq[2], ctrl_real v
  * the samples the fast step handed over, in their order (the same arithmetic as at every
  * sample: the NMPC reads the estimates Python's reads), then the current loop's machine
  * renewed if the estimate has moved by more than CTRL_RELEARN: at once when the caller is
- * ctrl_step (now, the first sample of a period), else by the fast step at the first
- * sample of the next period. */
+ * ctrl_step (now, the first sample of a period; its model rebuilt in this sample, the
+ * NMPC's), else by the fast step at the first sample of the next period, with its model
+ * built here at the speed held now: on a single-precision FPU the rebuild's emulated
+ * double would take the fast step some 24 000 instructions, the copy a few dozen. */
 static void estimator_slow(ctrl_state_t* s, int now) {
   int b = 1 - s->est_fill, n = s->est_count[b], k;
   if (CTRL_ADAPT_EVERY_SAMPLE) return;
@@ -335,8 +344,14 @@ static void estimator_slow(ctrl_state_t* s, int now) {
   if (relearnt(s->est_lambda_m, s->est_L_q, s->cl_lambda_m, s->cl_L_q)) {
     s->cl_next[0] = s->est_lambda_m;
     s->cl_next[1] = s->est_L_q;
-    s->cl_pending = 1;
-    if (now) renew_current_loop(s);
+    if (now) {
+      renew_current_loop(s, 0);
+    } else {
+      model_for(&s->cl_model, (double)s->omega_hold, (double)s->cl_next[0],
+                (double)s->cl_next[1]);
+      s->cl_model_omega = s->omega_hold;
+      s->cl_pending = 1; /* last: the fast step reads the model once this is set */
+    }
   }
 }
 #endif

@@ -193,6 +193,8 @@ typedef struct {
   int est_restart_at[2];             /* the first sample after a restart (-1: none) */
   ctrl_real est_comp_before[2];      /* -: the compensation in the duty vs_d_before */
   ctrl_real cl_next[2];              /* V s, H: the current loop's next machine ... */
+  current_law_model_t cl_model;      /* ... its model, built by ctrl_step_slow ... */
+  ctrl_real cl_model_omega;          /* ... at this held speed (rad/s) ... */
   volatile int cl_pending;           /* ... to apply at the next slow period's start */
 #endif
   /* protection */
