@@ -500,13 +500,9 @@ def test_the_d_weight_follows_the_stored_energy_per_watt():
     # increase (7000 rpm, 43.5 -> 62.25 kW) a watt through i_d stores about a third of
     # what it stores through i_q, so R_d is ρ³ ≈ 0.04 of R_q; at case 2's 81 kW point
     # (8000 rpm, deep in flux weakening) a watt stores more through i_d: R_d stays R_q.
-    # On a load decrease, and at a steady state (u° where the references are), R_d
-    # itself; with i_d = 0 (ρ = 0) the floor.
-    from pmsg_nmpc.control.nmpc.formulation import (
-        D_WEIGHT_FLOOR,
-        D_WEIGHT_RISE,
-        d_weight_share,
-    )
+    # With the bus 1 % above v* (a surplus) R_d itself, half way at 0.5 %; with i_d = 0
+    # (ρ = 0) the floor.
+    from pmsg_nmpc.control.nmpc.formulation import D_WEIGHT_FLOOR, d_weight_share
     from pmsg_nmpc.plant.bus import steady_power_to_bus
 
     m = bmw_i3()
@@ -526,17 +522,18 @@ def test_the_d_weight_follows_the_stored_energy_per_watt():
         ]
         return m.L_d * abs(point[0]) * abs(slope[1]) / (m.L_q * abs(point[1]) * abs(slope[0]))
 
-    def share(u_rest, before, omega):
-        return float(ca.evalf(d_weight_share(u_rest, before, omega, m)))
+    def share(u_rest, before, omega, v_dc=540.0):
+        return float(ca.evalf(d_weight_share(u_rest, before, omega, m, v_dc, 540.0)))
 
     case1 = m.omega_r(7000.0)
     u_rest, before = (-93.2, -177.2), (-59.8, -133.9)
-    assert power(u_rest, case1) - power(before, case1) > 10 * D_WEIGHT_RISE  # an increase
+    assert power(u_rest, case1) > power(before, case1) + 1e4  # a load increase
     expected = max(rho(u_rest, case1), rho(before, case1))
     assert 0.2 < expected < 0.5  # the d current is the cheaper way to more power here
     assert share(u_rest, before, case1) == pytest.approx(expected**3, rel=1e-6)
-    assert share(before, u_rest, case1) == 1.0  # the decrease back
-    assert share(u_rest, u_rest, case1) == 1.0  # steady
+    assert share(u_rest, before, case1, 546.0) == 1.0
+    half = share(u_rest, before, case1, 542.7)
+    assert half == pytest.approx(0.5 * (1.0 + expected**3), rel=1e-6)
     case2 = m.omega_r(8000.0)
     assert rho((-170.0, -153.0), case2) > 1.0
     assert share((-170.0, -153.0), (-26.0, -89.0), case2) == 1.0

@@ -83,12 +83,15 @@ INPUT_REFERENCES = ("zero", "static_optimum", "static_optimum_energy")
 # case 1 lost its L_d -20 % and (L_d +15 %, lambda_m +15 %) plants on the dip).
 D_WEIGHT_POWER = 3
 D_WEIGHT_FLOOR = 0.01
-# ... and only on a load increase: the share is whole while u° delivers D_WEIGHT_RISE (W)
-# more than the references in force, none (R_d itself) while it delivers no more, linear
-# in between. On a decrease a free i_d took the currents to field strengthening (i_d
-# +92 A on case 2's drop, a drawn plant of sweeps/adaptive_robustness.toml without the
-# current loop's integral action: the bus went to 723 V).
-D_WEIGHT_RISE = 1e3
+# ... and only while the bus is short of energy: the share is whole at v_dc ≤ v*, none
+# (R_d itself) from v_dc ≥ (1 + D_WEIGHT_SURPLUS) v*, linear in between. With a surplus
+# a free i_d took the currents to field strengthening to cut the power (i_d +92 A after
+# case 2's load drop, a drawn plant of sweeps/adaptive_robustness.toml run without the
+# current loop's integral action: the bus went to 723 V). Not "u° delivers more than the
+# references in force": without a load sensor the feed-forward has moved them to the
+# estimate's power by the next step, and the share was lost there (27 of 40 plants won
+# instead of 30 in benchmarks/adaptive_robustness.py --load-unmeasured).
+D_WEIGHT_SURPLUS = 0.01
 # Longest horizon: the NLP grows with N (N = 100 already takes milliseconds per solve,
 # twenty times the paper's N = 10 and far beyond the 0.5 ms period).
 MAX_HORIZON = 100
@@ -348,7 +351,7 @@ def build_problem(machine: MachineParams, bus: BusParams, params: NmpcParams) ->
     u_rest = ca.vertcat(p[7], p[8])  # R weighs u - u_rest
     r_d_rest: Any = r_d  # R_d about u_rest: constant but with "static_optimum_energy"
     if params.input_reference == "static_optimum_energy":
-        r_d_rest = r_d * d_weight_share(u_rest, u_before, omega_r, m)
+        r_d_rest = r_d * d_weight_share(u_rest, u_before, omega_r, m, v_meas, bus.v_ref)
 
     w: list[ca.SX] = []
     lbw: list[float] = []
@@ -503,7 +506,7 @@ def tuned_params(params: NmpcParams, current_lag: float) -> NmpcParams:
     return replace(params, current_lag=current_lag, **preset)
 
 
-def d_weight_share(u_rest, u_before, omega_r, m: MachineParams):
+def d_weight_share(u_rest, u_before, omega_r, m: MachineParams, v_dc, v_ref: float):
     """The share of R_d that weighs i_d about u° with "static_optimum_energy", for u°
     ``u_rest`` and the references in force ``u_before`` (A, each (i_d, i_q)):
     min(1, ρ)^D_WEIGHT_POWER, at least D_WEIGHT_FLOOR, ρ the larger at the two points of
@@ -516,9 +519,10 @@ def d_weight_share(u_rest, u_before, omega_r, m: MachineParams):
     current reaches a new power for less stored energy, which the bus pays in its first
     dip, so R (which only shapes the transient about u°) lets the plan take it there.
     The larger of the two points: a load decrease from a point deep in flux weakening
-    keeps the whole R_d. And the share applies to a load increase only: it fades to 1
-    (R_d itself) as the power u° delivers falls from D_WEIGHT_RISE above the references
-    in force to theirs. Any argument may be a CasADi symbol; pure."""
+    keeps the whole R_d. And the share applies while the bus, measured v_dc (V), is
+    short of energy: it fades to 1 (R_d itself) as v_dc rises from v_ref to
+    (1 + D_WEIGHT_SURPLUS) v_ref (V). Any argument but v_ref may be a CasADi symbol;
+    pure."""
     i_d, i_q = ca.SX.sym("i_d"), ca.SX.sym("i_q")
     power = steady_power_to_bus(i_d, i_q, omega_r, m)
     grad = ca.gradient(power, ca.vertcat(i_d, i_q))
@@ -529,11 +533,8 @@ def d_weight_share(u_rest, u_before, omega_r, m: MachineParams):
         energy_q = m.L_q * ca.fabs(point[1]) * ca.fabs(g[0])
         ratios.append(energy_d / (energy_q + 1e-12))  # 0 at no load: the floor
     share = ca.fmax(ca.fmin(ca.fmax(*ratios), 1.0) ** D_WEIGHT_POWER, D_WEIGHT_FLOOR)
-    rise = steady_power_to_bus(u_rest[0], u_rest[1], omega_r, m) - steady_power_to_bus(
-        u_before[0], u_before[1], omega_r, m
-    )
-    decrease = ca.fmin(ca.fmax(1.0 - rise / D_WEIGHT_RISE, 0.0), 1.0)
-    return share + (1.0 - share) * decrease
+    surplus = ca.fmin(ca.fmax((v_dc - v_ref) / (D_WEIGHT_SURPLUS * v_ref), 0.0), 1.0)
+    return share + (1.0 - share) * surplus
 
 
 def current_step_energy(u_before, u, omega_r, m: MachineParams, lag: float):
