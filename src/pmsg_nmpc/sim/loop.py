@@ -25,10 +25,10 @@ Sampling inside the period: a board whose ``sample_delay`` t_s > 0 (its ADC trig
 t_s after the carrier peak; a dead-time compensation's t_d/2) is given the plant's state
 at kT_s + t_s (``SwitchingPlant.sample``). Period k is then integrated before sample k
 with the duty the board left for it at sample k−1 (``board.d_next``: with the one-sample
-delay it is known then) and the gate state of that sample, so a trip takes effect from
-the next period. A row then records the state at the sample instant; the angle the
-sensors see is the rotor's at the period's start, from which the board's modulation
-angle is advanced as before.
+delay it is known then) and the gate state of that sample, so a trip and a restart
+take effect from the next period. A row then records the state at the sample instant;
+the angle the sensors see is the rotor's at the period's start, from which the board's
+modulation angle is advanced as before.
 
 Regulation lost: when v_dc leaves [v_min, v_max] the time is recorded. The run goes on
 after that, and after a trip (the gates off: the diodes conduct while the back-EMF is
