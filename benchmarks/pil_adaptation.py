@@ -8,7 +8,13 @@ estimator in every fast step (``-DCTRL_ADAPT_EVERY_SAMPLE=1``, the Python board'
 timing). Prints, per run, the instructions of a sample without the NMPC (the current
 loop's task: median, p99, max and how many samples reach that max) and of a sample with
 it (median, max), and the largest duty difference from the same C compiled for the host
-(SIL; float against float on the M4F).
+(SIL; float against float on the M4F). Then the adaptive export split as on a board whose
+NMPC does not fit in a PWM period (docs/deployment.md): ``ctrl_step_fast`` timed alone,
+``ctrl_step_slow`` after it at a period's first sample, outside the count (the firmware's
+message loop changed for this run only): the fast step at the other samples, at a
+period's first sample (the hand-over, and a renewal of the current loop's machine with
+the model the slow task built), and the very first one after ``ctrl_start``, which
+builds the current loop's model.
 
     python benchmarks/pil_adaptation.py [--targets cortex-m7 cortex-m4f]
 """
@@ -16,6 +22,7 @@ it (median, max), and the largest duty difference from the same C compiled for t
 from __future__ import annotations
 
 import argparse
+import subprocess
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -24,11 +31,29 @@ import numpy as np
 
 from pmsg_nmpc.export import pil
 from pmsg_nmpc.export.board import CBoard
-from pmsg_nmpc.export.c_library import compile_shared
+from pmsg_nmpc.export.c_library import C_FILES, STRICT_FLAGS, compile_shared
 from pmsg_nmpc.sim.build import run_with
 from pmsg_nmpc.sim.scenario import Scenario, load_scenario
 
 EVERY_SAMPLE = "-DCTRL_ADAPT_EVERY_SAMPLE=1"
+# The split in pil_main.c's message loop: the fast step inside the SysTick reads, the slow
+# step after them (reported as the NMPC's sample, with its result).
+SPLIT = (
+    (
+        "        (void)ctrl_step(&pil_state, &pil_meas, &pil_out);",
+        "        split_slow = pil_state.phase == 0;\n"
+        "        (void)ctrl_step_fast(&pil_state, &pil_meas, &pil_out);",
+    ),
+    (
+        "    after = SYST_CVR;\n",
+        "    after = SYST_CVR;\n"
+        "    if (cmd == PIL_STEP && split_slow) {\n"
+        "      ctrl_step_slow(&pil_state, &pil_meas);\n"
+        "      pil_out.outer_ran = 1;\n"
+        "    }\n",
+    ),
+    ("static int pil_fd_in, pil_fd_out;", "static int pil_fd_in, pil_fd_out, split_slow;"),
+)
 
 
 def scenario(adapt: bool) -> Scenario:
@@ -63,6 +88,46 @@ def measure(sc: Scenario, target: pil.Target, extra: tuple[str, ...]) -> dict:
     return summary
 
 
+def split_firmware(sc: Scenario, target: pil.Target, d: Path) -> Path:
+    """The firmware with the split message loop (SPLIT), built as pil.build_firmware
+    builds it."""
+    pil.build_firmware(sc, target, d)
+    text = (d / "pil_main.c").read_text()
+    for old, new in SPLIT:
+        assert text.count(old) == 1, f"pil_main.c no longer has {old!r}"
+        text = text.replace(old, new)
+    (d / "pil_main.c").write_text(text)
+    gcc, _ = pil.tools()
+    flags = [*STRICT_FLAGS, *pil.OPT_FLAGS, *target.cflags, f"-DCTRL_FLOAT={target.precision}"]
+    subprocess.run([gcc, *flags, "-c", str(d / "pil_main.c"), "-o", str(d / "pil_main.o")],
+                   check=True)  # fmt: skip
+    objects = [str(d / f"{Path(n).stem}.o") for n in (*C_FILES, "pil_main.c", "pil_startup.c")]
+    elf = d / "pil_split.elf"
+    subprocess.run(
+        [gcc, *target.cflags, "-nostartfiles", "--specs=nosys.specs",
+         "-T", str(d / "pil_link.ld"), *objects, "-lm", "-o", str(elf)],
+        check=True,
+    )  # fmt: skip
+    return elf
+
+
+def measure_split(sc: Scenario, target: pil.Target) -> dict:
+    """The split's fast steps (instructions): at the other samples, at a period's first
+    sample after the first, and the first after ctrl_start."""
+    with tempfile.TemporaryDirectory() as tmp:
+        elf = split_firmware(sc, target, Path(tmp))
+        board = pil.PilBoard(elf, sc, target)
+        try:
+            run_with(sc, board)
+        finally:
+            board.close()
+    steps = [(kind, ticks * pil.INSTRUCTIONS_PER_TICK) for kind, ticks, _ in board.calls
+             if kind != "preroll_nmpc"]  # fmt: skip
+    other = np.array([n for kind, n in steps if kind == "sample"], dtype=float)
+    start = np.array([n for kind, n in steps[1:] if kind == "sample_nmpc"], dtype=float)
+    return {"other": other, "start": start, "first": steps[0][1]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--targets", nargs="+", default=["cortex-m7", "cortex-m4f"])
@@ -88,6 +153,20 @@ def main() -> None:
                 f"| {s['pil_sil']:.1e} |",
                 flush=True,
             )
+    print()
+    print(
+        "| target | split, fast step: other samples median | max "
+        "| period's first sample median | p99 | max | the first after ctrl_start |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name in args.targets:
+        s = measure_split(scenario(True), pil.TARGETS[name])
+        o, f = s["other"], s["start"]
+        print(
+            f"| {name} | {np.median(o):.0f} | {o.max():.0f} | {np.median(f):.0f} "
+            f"| {np.percentile(f, 99):.0f} | {f.max():.0f} | {s['first']:.0f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":
