@@ -72,6 +72,33 @@ def test_pil_closed_loop_is_the_host_c_library(firmware, target) -> None:
     assert samples.count("sample_nmpc") * ratio == len(samples) >= len(on_target.data)
 
 
+@pytest.mark.parametrize("target", list(pil.TARGETS))
+def test_a_compensated_pil_loop_samples_as_the_host(tmp_path, target) -> None:
+    """With the dead time compensated the board samples t_d/2 after the carrier peak and
+    the simulator integrates each period with the duty the firmware left for it (its
+    d_next): the firmware's duties are the host's C (SIL) on the 4 µs ramp down, to 1e-9
+    in double and 1e-3 in float as above. Sampled at the carrier peak they had differed
+    by 0.12."""
+    sc = load_scenario("faults/dead_time_4us_ramp_down").with_options(duration=0.02)
+    assert sc.current_loop.dead_time_comp_s == 4e-6
+    t = pil.TARGETS[target]
+    elf = pil.build_firmware(sc, t, tmp_path)
+    board = pil.PilBoard(elf, sc, t)
+    assert board.sample_delay == 2e-6
+    try:
+        on_target = run_with(sc, board)
+    finally:
+        board.close()
+    host = run_with(
+        sc, CBoard(compile_shared(tmp_path, tmp_path / "libctrl.so", precision=t.precision), sc)
+    )
+    assert len(on_target.data) == len(host.data) > 0
+    tol = 1e-9 if t.precision == "double" else 1e-3
+    for col in ("d_d", "d_q"):
+        assert np.max(np.abs(on_target[col] - host[col])) <= tol
+    assert on_target.trips == host.trips == ()
+
+
 def test_pil_command_writes_the_simulate_files_and_the_counts(tmp_path, monkeypatch) -> None:
     import sys
 

@@ -60,7 +60,7 @@ OPT_FLAGS = ("-O3", "-funroll-loops")
 # The MPS2 boards' core clock (QEMU's SYSCLK) and -icount shift=0 (1 ns per instruction).
 CORE_CLOCK_HZ = 25e6
 INSTRUCTIONS_PER_TICK = 40
-N_IN, N_OUT = 11, 16  # doubles per message (pil_main.c PIL_IN, PIL_OUT)
+N_IN, N_OUT = 11, 18  # doubles per message (pil_main.c PIL_IN, PIL_OUT)
 QUIT, START, STEP, RESET_OUTER, OUTER_STEP, CALIBRATE = range(6)
 
 
@@ -239,6 +239,9 @@ class PilBoard:
         self.T_s = scenario.current_loop.T_s
         self.T_s_outer = scenario.nmpc.T_s
         self.delay = scenario.current_loop.delay
+        # the ADC's instant after the carrier peak, as the C board's (CBoard.sample_delay)
+        self.sample_delay = 0.5 * scenario.current_loop.dead_time_comp_s
+        self._d_next = (0.0, 0.0)
         self._outer = _PilOuter(self, self.T_s_outer)
         self._trips: list[Trip] = []
         self._k = 0
@@ -265,6 +268,12 @@ class PilBoard:
     def trips(self) -> tuple[Trip, ...]:
         return tuple(self._trips)
 
+    @property
+    def d_next(self) -> tuple[float, float]:
+        """The duty the last ``ctrl_step`` on the target left for the next interval (its
+        d_dq, as ``CBoard.d_next``; zeros with the gates off)."""
+        return self._d_next
+
     def preroll_outer(self) -> _PilOuter:
         self._outer.reset()
         self._last_u = (0.0, 0.0)
@@ -285,6 +294,7 @@ class PilBoard:
         r = self.firmware.call(STEP, *m.i_abc, m.theta, m.omega_r, m.v_dc, m.i_load)
         us = (time.perf_counter_ns() - t0) * 1e-3
         outer_ran = bool(r[7])
+        self._d_next = (r[16], r[17])
         self.record("sample_nmpc" if outer_ran else "sample", r)
         k = self._k
         self._k = k + 1

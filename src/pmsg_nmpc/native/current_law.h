@@ -91,82 +91,108 @@ typedef struct {
   int saturated;         /* 1 if the last duty was limited */
 } current_law_state_t;
 
-/* The PWM ripple (dq, A) u quarter periods after the carrier peak (0 <= u <= 4): each leg
- * y's volt-seconds against its average there, in quarter periods of v_dc/2, in dq over
- * L_d and L_q (k_d, k_q: the ripple gains times v_dc/2). Leg y is high on [0, c_y) and
- * [r_y, f_y) (leg[y] = c_y, r_y, f_y and its average switch state a_y), so its
- * volt-seconds are 2 high_y(u) - u - a_y u. */
-static inline void current_law_ripple(const LAW_REAL leg[3][4], const LAW_REAL cs[3],
-                                      const LAW_REAL sn[3], LAW_REAL k_d, LAW_REAL k_q,
-                                      LAW_REAL u, LAW_REAL r[2]) {
-  LAW_REAL lam_c = 0.0f, lam_s = 0.0f;
-  int y;
-  for (y = 0; y < 3; ++y) {
-    LAW_REAL high = u < leg[y][0] ? u : leg[y][0];
-    LAW_REAL on = (u < leg[y][2] ? u : leg[y][2]) - leg[y][1];
-    LAW_REAL lam;
-    high += on > 0.0f ? on : 0.0f;
-    lam = 2.0f * high - u - leg[y][3] * u;
-    lam_c += lam * cs[y];
-    lam_s += lam * sn[y];
-  }
-  r[0] = k_d * lam_c;
-  r[1] = -(k_q * lam_s);
+/* What both passes of the compensation share at one sample (current_law_edges): the
+ * phases' axes at the modulation angle theta, the predicted currents along them and their
+ * turn with the rotor, the PWM ripple's coupling from each leg into each phase's current
+ * and the rotor's turn in a quarter period. */
+typedef struct {
+  LAW_REAL cs[3], sn[3]; /* -: cos and sin of theta, theta - 2 pi/3, theta + 2 pi/3 */
+  LAW_REAL ix[3];        /* A: the predicted current along each phase's axis */
+  LAW_REAL di[3];        /* A/rad: its derivative in the angle */
+  /* A: phase x's current ripple per quarter period leg y is high beyond its average,
+   * 2 (k_d cs_x cs_y + k_q sn_x sn_y) with k = the ripple gain times v_dc/2 (symmetric) */
+  LAW_REAL ripple[3][3];
+  LAW_REAL turn; /* rad: omega T_s/4 */
+} current_law_edges_t;
+
+/* How long (quarter periods) a leg high on [0, c) and [r, f) (leg = c, r, f) has been
+ * high u quarter periods after the carrier peak, for u in [0, 2] (a rising edge, the
+ * sample: f >= 2, the falling edge at 3 + d_y or later) and for v in [2, 4] (a falling
+ * edge: c <= t_d < 2). */
+static inline LAW_REAL current_law_high_early(const LAW_REAL leg[3], LAW_REAL u) {
+  LAW_REAL high = u < leg[0] ? u : leg[0], on = u - leg[1];
+  return on > 0.0f ? high + on : high;
 }
 
-/* The compensation's sums (dq, before its gain) for the predicted currents i (A), the duty
- * being applied d (dq; the next one's estimate) and the modulation angle theta (rad), at
- * half the bus voltage half_vdc (V). A phase loses t_d/2 at each of its two edges against
- * the sign of its current there (docs/current_loop.md), so per phase x the sums take
- * clamp(i_x / dt_band, -1, 1) at its commanded rising and falling edges (t_r = (1 - d_x)
- * T_s/4 and T_s - t_r), along the phase's axis, back to dq (amplitude-invariant Park;
- * its 2/3 is in the gains). The current at an edge: the predicted current i (the sample's,
- * t_s = t_d/2 after the carrier peak, t_d/2 = (3/4) dt_comp T_s/2) turned to the edge's
- * angle (theta is the pulses' centre, T_s/2 + t_s after the peak; cosine and sine to
- * third order, the angle being below 0.1 rad at 11400 rpm), plus the PWM ripple from the
- * sample to the edge (current_law_ripple). For the ripple each leg switches as the bridge
- * does with the sign of its predicted current: against a positive one its rising edge
- * t_d late, against a negative one its falling edge, which past the period's end it
- * carries into the next (the leg high from the peak for t_d - t_on, or the whole low
- * pulse lost where the rising edge comes first: docs/switching.md). With omega = 0, no
- * ripple and no dead time both edges see i_x.
- * The dead time's sums (dead) weigh each edge by what the bridge can lose there: a rising
- * edge delayed against a positive current shortens the high pulse by t_d, or takes it
- * whole where it is shorter, (1 + d_x) T_s/2; a falling edge delayed against a negative
- * one lengthens it by t_d, or by the low pulse at the carrier peak, (1 - d_x) T_s/2, which
- * it then takes whole: the loss per t_d is w_h (1 + s_rise)/2 - w_l (1 - s_fall)/2,
- * w = min(1, pulse/t_d) (with both pulses at least t_d long the mean of the two signs),
- * each edge's part along the phase's axis at the rotor's angle when it is lost. The
- * devices' drop (drop) takes the mean of the two signs unweighted, at theta. */
-static inline void current_law_phase_signs(const current_law_gains_t* g,
-                                           const current_law_model_t* m, const LAW_REAL i[2],
-                                           const LAW_REAL d[2], LAW_REAL theta,
-                                           LAW_REAL half_vdc, LAW_REAL dead[2],
-                                           LAW_REAL drop[2]) {
+static inline LAW_REAL current_law_high_late(const LAW_REAL leg[3], LAW_REAL v) {
+  LAW_REAL on = (v < leg[2] ? v : leg[2]) - leg[1];
+  return on > 0.0f ? leg[0] + on : leg[0];
+}
+
+/* The compensation's shared part at the predicted currents i (A), the modulation angle
+ * theta (rad) and half the bus voltage half_vdc (V): one cosine and sine per sample. The
+ * ripple's coupling: a leg's volt-seconds against its average, 2 (high(u) - p u) quarter
+ * periods of v_dc/2 (p its share of the period high), move the dq current by k_d and k_q
+ * per unit along the leg's axis (amplitude-invariant Park, its 2/3 in the gains); phase
+ * x sees that along its own axis. */
+static inline void current_law_edges(const current_law_model_t* m, const LAW_REAL i[2],
+                                     LAW_REAL theta, LAW_REAL half_vdc, current_law_edges_t* e) {
   LAW_REAL co = LAW_COS(theta), si = LAW_SIN(theta), r3 = 0.5f * LAW_SQRT(3.0f);
-  LAW_REAL cs[3], sn[3], dx[3], ix[3], leg[3][4], base[2], sum_c, sum_s, drop_c, drop_s;
-  LAW_REAL k_d, k_q, per_t_d, u_s, u_d;
-  int x;
-  cs[0] = co;
-  sn[0] = si;
-  cs[1] = -0.5f * co + r3 * si; /* cos(theta - 2 pi/3) */
-  sn[1] = -0.5f * si - r3 * co; /* sin(theta - 2 pi/3) */
-  cs[2] = -0.5f * co - r3 * si; /* cos(theta + 2 pi/3) */
-  sn[2] = -0.5f * si + r3 * co; /* sin(theta + 2 pi/3) */
-  k_d = m->ripple[0] * half_vdc;
-  k_q = m->ripple[1] * half_vdc;
+  LAW_REAL k_d = 2.0f * (m->ripple[0] * half_vdc), k_q = 2.0f * (m->ripple[1] * half_vdc);
+  LAW_REAL kc[3], ks[3];
+  int x, y;
+  e->cs[0] = co;
+  e->sn[0] = si;
+  e->cs[1] = -0.5f * co + r3 * si; /* cos(theta - 2 pi/3) */
+  e->sn[1] = -0.5f * si - r3 * co; /* sin(theta - 2 pi/3) */
+  e->cs[2] = -0.5f * co - r3 * si; /* cos(theta + 2 pi/3) */
+  e->sn[2] = -0.5f * si + r3 * co; /* sin(theta + 2 pi/3) */
+  for (x = 0; x < 3; ++x) {
+    e->ix[x] = i[0] * e->cs[x] - i[1] * e->sn[x];
+    e->di[x] = -(i[0] * e->sn[x]) - i[1] * e->cs[x]; /* d i_x / d theta */
+    kc[x] = k_d * e->cs[x];
+    ks[x] = k_q * e->sn[x];
+  }
+  for (x = 0; x < 3; ++x)
+    for (y = x; y < 3; ++y) {
+      e->ripple[x][y] = kc[x] * e->cs[y] + ks[x] * e->sn[y];
+      e->ripple[y][x] = e->ripple[x][y];
+    }
+  e->turn = m->omega * m->quarter_t;
+}
+
+/* The compensation's sums (dq, before its gain) with the duty d (dq) the compensation goes
+ * into (its estimate), from the shared part e. A phase loses t_d/2 at each of its two
+ * edges against the sign of its current there (docs/current_loop.md), so per phase x the
+ * sums take clamp(i_x / dt_band, -1, 1) at its commanded rising and falling edges (t_r =
+ * (1 - d_x) T_s/4 and T_s - t_r), along the phase's axis, back to dq. The current at an
+ * edge: the predicted current (the sample's, t_s = t_d/2 after the carrier peak, t_d/2 =
+ * (3/4) dt_comp T_s/2) turned to the edge's angle (theta is the pulses' centre, T_s/2 +
+ * t_s after the peak; cosine and sine to third order, the angle being below 0.1 rad at
+ * 11400 rpm), plus the PWM ripple from the sample to the edge: each leg y's volt-seconds
+ * against its average, 2 (high_y(u) - p_y u), through e->ripple. For the ripple each leg
+ * switches as the bridge does with the sign of its predicted current: against a positive
+ * one its rising edge t_d late, against a negative one its falling edge, which past the
+ * period's end it carries into the next (the leg high from the peak for t_d - t_on, or
+ * the whole low pulse lost where the rising edge comes first: docs/switching.md). With
+ * omega = 0, no ripple and no dead time both edges see i_x.
+ * The dead time's sums (dead, twice their value: the caller halves the gain) weigh each
+ * edge by what the bridge can lose there: a rising edge delayed against a positive
+ * current shortens the high pulse by t_d, or takes it whole where it is shorter, (1 +
+ * d_x) T_s/2; a falling edge delayed against a negative one lengthens it by t_d, or by the
+ * low pulse at the carrier peak, (1 - d_x) T_s/2, which it then takes whole: the loss per
+ * t_d is w_h (1 + s_rise)/2 - w_l (1 - s_fall)/2, w = min(1, pulse/t_d) (with both pulses
+ * at least t_d long the mean of the two signs), each edge's part along the phase's axis
+ * at the rotor's angle when it is lost. The devices' drop (drop) takes the mean of the
+ * two signs unweighted, at theta. */
+static inline void current_law_phase_signs(const current_law_gains_t* g,
+                                           const current_law_edges_t* e, const LAW_REAL d[2],
+                                           LAW_REAL dead[2], LAW_REAL drop[2]) {
+  LAW_REAL dx[3], leg[3][3], share[3], at_s[3], lin[3], off[3];
+  LAW_REAL sum_c = 0.0f, sum_s = 0.0f, drop_c = 0.0f, drop_s = 0.0f;
   /* (1 +- d_x) times this is a pulse over t_d: T_s/(2 t_d) = 2/(3 dt_comp) */
-  per_t_d = g->dt_comp != 0.0f ? 2.0f / (3.0f * g->dt_comp) : 0.0f;
-  u_s = 1.5f * g->dt_comp; /* t_s = t_d/2 in quarter periods, 2 t_d/T_s */
-  u_d = u_s + u_s;         /* t_d */
+  LAW_REAL per_t_d = g->dt_comp != 0.0f ? 2.0f / (3.0f * g->dt_comp) : 0.0f;
+  LAW_REAL u_s = 1.5f * g->dt_comp; /* t_s = t_d/2 in quarter periods, 2 t_d/T_s */
+  LAW_REAL u_d = u_s + u_s;         /* t_d */
+  LAW_REAL per_band = 1.0f / g->dt_band, turn_s = e->turn * u_s;
+  int x;
   for (x = 0; x < 3; ++x) { /* the phase duties (within the carrier's range), each leg's edges */
-    LAW_REAL dd = d[0] * cs[x] - d[1] * sn[x], rise, fall, carried;
+    LAW_REAL dd = d[0] * e->cs[x] - d[1] * e->sn[x], rise, fall, carried;
     dx[x] = dd > 1.0f ? 1.0f : (dd < -1.0f ? -1.0f : dd);
-    ix[x] = i[0] * cs[x] - i[1] * sn[x];
     rise = 1.0f - dx[x];
     fall = 3.0f + dx[x];
     carried = 0.0f;
-    if (ix[x] > 0.0f) {
+    if (e->ix[x] > 0.0f) {
       rise += u_d;
     } else {
       carried = u_d - rise; /* the last period's falling edge, t_d late */
@@ -181,46 +207,47 @@ static inline void current_law_phase_signs(const current_law_gains_t* g,
     leg[x][0] = carried;
     leg[x][1] = rise;
     leg[x][2] = fall;
-    leg[x][3] = 0.5f * (carried + (fall > rise ? fall - rise : 0.0f)) - 1.0f;
+    share[x] = 0.25f * (fall > rise ? carried + (fall - rise) : carried);
   }
-  current_law_ripple(leg, cs, sn, k_d, k_q, u_s, base); /* at the sample */
-  sum_c = 0.0f;
-  sum_s = 0.0f;
-  drop_c = 0.0f;
-  drop_s = 0.0f;
+  for (x = 0; x < 3; ++x) at_s[x] = current_law_high_early(leg[x], u_s); /* at the sample */
+  for (x = 0; x < 3; ++x) { /* phase x's ripple at u: sum_y M_xy high_y(u) - u lin_x - off_x */
+    const LAW_REAL* r = e->ripple[x];
+    lin[x] = r[0] * share[0] + r[1] * share[1] + r[2] * share[2];
+    off[x] = r[0] * at_s[0] + r[1] * at_s[1] + r[2] * at_s[2] - u_s * lin[x];
+  }
   for (x = 0; x < 3; ++x) {
-    LAW_REAL u = 1.0f - dx[x], di_x, d_r, d_f, rip[2], rise, fall, s_rise, s_fall, w_h, w_l;
-    LAW_REAL d_0, c_0, s_0, lost_r, lost_f, sigma;
-    di_x = -(i[0] * sn[x]) - i[1] * cs[x]; /* d i_x / d theta */
-    /* the rotor's turn from each edge to the pulses' centre */
-    d_r = m->omega * m->quarter_t * (1.0f + dx[x] + u_s);
-    d_f = m->omega * m->quarter_t * (1.0f + dx[x] - u_s);
-    current_law_ripple(leg, cs, sn, k_d, k_q, u, rip);
-    rise = ix[x] * (1.0f - 0.5f * d_r * d_r) - di_x * (d_r - d_r * d_r * d_r / 6.0f);
-    rise += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x];
-    current_law_ripple(leg, cs, sn, k_d, k_q, 4.0f - u, rip);
-    fall = ix[x] * (1.0f - 0.5f * d_f * d_f) + di_x * (d_f - d_f * d_f * d_f / 6.0f);
-    fall += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x];
-    s_rise = rise / g->dt_band;
+    const LAW_REAL* r = e->ripple[x];
+    LAW_REAL u = 1.0f - dx[x], v = 4.0f - u; /* the edges, quarter periods after the peak */
+    LAW_REAL rise, fall, s_rise, s_fall, w_h, w_l, d_0, d_r, d_f, lost_r, lost_f, a, b;
+    /* the rotor's turn from each edge to the pulses' centre, and from where each is lost */
+    d_0 = e->turn * (1.0f + dx[x]);
+    d_r = d_0 + turn_s;
+    d_f = d_0 - turn_s;
+    rise = e->ix[x] * (1.0f - 0.5f * d_r * d_r) - e->di[x] * (d_r - d_r * d_r * d_r / 6.0f);
+    rise += r[0] * current_law_high_early(leg[0], u) + r[1] * current_law_high_early(leg[1], u) +
+            r[2] * current_law_high_early(leg[2], u) - u * lin[x] - off[x];
+    fall = e->ix[x] * (1.0f - 0.5f * d_f * d_f) + e->di[x] * (d_f - d_f * d_f * d_f / 6.0f);
+    fall += r[0] * current_law_high_late(leg[0], v) + r[1] * current_law_high_late(leg[1], v) +
+            r[2] * current_law_high_late(leg[2], v) - v * lin[x] - off[x];
+    s_rise = rise * per_band;
     s_rise = s_rise > 1.0f ? 1.0f : (s_rise < -1.0f ? -1.0f : s_rise);
-    s_fall = fall / g->dt_band;
+    s_fall = fall * per_band;
     s_fall = s_fall > 1.0f ? 1.0f : (s_fall < -1.0f ? -1.0f : s_fall);
     w_h = (1.0f + dx[x]) * per_t_d;
     w_h = w_h > 1.0f ? 1.0f : w_h;
     w_l = (1.0f - dx[x]) * per_t_d;
     w_l = w_l > 1.0f ? 1.0f : w_l;
-    /* what each edge loses, in dq at the rotor's angle when it is lost (t_d/2 after the
-     * commanded edge, omega (T_s/2 - t_r) before or after the pulses' centre) */
-    lost_r = 0.5f * (w_h * (1.0f + s_rise));
-    lost_f = -(0.5f * (w_l * (1.0f - s_fall)));
-    d_0 = m->omega * m->quarter_t * (1.0f + dx[x]);
-    c_0 = 1.0f - 0.5f * d_0 * d_0;
-    s_0 = d_0 - d_0 * d_0 * d_0 / 6.0f;
-    sum_c += lost_r * (cs[x] * c_0 + sn[x] * s_0) + lost_f * (cs[x] * c_0 - sn[x] * s_0);
-    sum_s += lost_r * (sn[x] * c_0 - cs[x] * s_0) + lost_f * (sn[x] * c_0 + cs[x] * s_0);
-    sigma = 0.5f * (s_rise + s_fall);
-    drop_c += cs[x] * sigma;
-    drop_s += sn[x] * sigma;
+    /* what each edge loses (twice), in dq at the rotor's angle when it is lost (t_d/2
+     * after the commanded edge, omega (T_s/2 - t_r) before or after the pulses' centre):
+     * lost_r at theta - d_0 and -lost_f at theta + d_0 */
+    lost_r = w_h * (1.0f + s_rise);
+    lost_f = w_l * (1.0f - s_fall);
+    a = (lost_r - lost_f) * (1.0f - 0.5f * d_0 * d_0);
+    b = (lost_r + lost_f) * (d_0 - d_0 * d_0 * d_0 / 6.0f);
+    sum_c += a * e->cs[x] + b * e->sn[x];
+    sum_s += a * e->sn[x] - b * e->cs[x];
+    drop_c += e->cs[x] * (s_rise + s_fall); /* twice, as dead */
+    drop_s += e->sn[x] * (s_rise + s_fall);
   }
   dead[0] = sum_c;
   dead[1] = sum_s;
@@ -228,32 +255,21 @@ static inline void current_law_phase_signs(const current_law_gains_t* g,
   drop[1] = drop_s;
 }
 
-/* The dead-time compensation's duty (dq) into c: the sums times the duty 2 t_d/T_s the
- * dead time takes from a phase against its current's sign. */
-static inline void current_law_dead_time_duty(const current_law_gains_t* g,
-                                              const current_law_model_t* m, const LAW_REAL i[2],
-                                              const LAW_REAL d[2], LAW_REAL theta,
-                                              LAW_REAL half_vdc, LAW_REAL c[2]) {
-  LAW_REAL sums[2], drop[2];
-  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums, drop);
-  c[0] = g->dt_comp * sums[0];
-  c[1] = -(g->dt_comp * sums[1]);
-}
-
-/* The whole compensation's duty (dq): the dead time's and, with drop_comp, the devices'
- * conduction drop v_0 over half the bus voltage half_vdc (V), per phase along the mean of
- * the same blended signs. */
+/* The whole compensation's duty (dq) into c with the duty d (dq) it goes into, from the
+ * shared part e: the dead time's sums times the duty 2 t_d/T_s the dead time takes from a
+ * phase against its current's sign and, with drop_comp, the devices' conduction drop v_0
+ * over half the bus voltage half_vdc (V), per phase along the mean of the same blended
+ * signs (the sums are twice their value: the gains halved). */
 static inline void current_law_compensation_duty(const current_law_gains_t* g,
-                                                 const current_law_model_t* m,
-                                                 const LAW_REAL i[2], const LAW_REAL d[2],
-                                                 LAW_REAL theta, LAW_REAL half_vdc,
+                                                 const current_law_edges_t* e,
+                                                 const LAW_REAL d[2], LAW_REAL half_vdc,
                                                  LAW_REAL c[2]) {
-  LAW_REAL sums[2], drop[2];
-  current_law_phase_signs(g, m, i, d, theta, half_vdc, sums, drop);
-  c[0] = g->dt_comp * sums[0];
-  c[1] = -(g->dt_comp * sums[1]);
+  LAW_REAL sums[2], drop[2], k = 0.5f * g->dt_comp;
+  current_law_phase_signs(g, e, d, sums, drop);
+  c[0] = k * sums[0];
+  c[1] = -(k * sums[1]);
   if (g->drop_comp != 0.0f) {
-    LAW_REAL k = g->drop_comp / half_vdc;
+    k = 0.5f * (g->drop_comp / half_vdc);
     c[0] += k * drop[0];
     c[1] -= k * drop[1];
   }
@@ -348,10 +364,12 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
     /* its edges are those of the duty it goes into: estimated from the one being
      * applied, then from the command with that compensation */
     LAW_REAL d_est[2];
-    current_law_compensation_duty(g, m, i_pred, s->d_applied, s->theta, half_vdc, comp);
+    current_law_edges_t e;
+    current_law_edges(m, i_pred, s->theta, half_vdc, &e);
+    current_law_compensation_duty(g, &e, s->d_applied, half_vdc, comp);
     d_est[0] = (h0 + g0) / half_vdc + comp[0];
     d_est[1] = (h1 + g1) / half_vdc + comp[1];
-    current_law_compensation_duty(g, m, i_pred, d_est, s->theta, half_vdc, comp);
+    current_law_compensation_duty(g, &e, d_est, half_vdc, comp);
     h0 += comp[0] * half_vdc;
     h1 += comp[1] * half_vdc;
   }

@@ -253,30 +253,54 @@ class CurrentController:
     ) -> tuple[float, float]:
         """The duty (dq) the dead time and the devices' drop take from the bridge at
         predicted currents ``i`` (A), modulation angle ``theta`` (rad), half the bus
-        voltage ``half_vdc`` (V), with the duty ``d`` (dq) being applied and the speed
-        ``omega`` (rad/s): per phase, from clamp(i_x / band, -1, 1) at its two commanded
-        PWM edges (the current there: ``i`` turned to the edge's angle, plus the PWM ripple
-        from the three legs' volt-seconds against their average, over L_d and L_q), what
-        the dead time takes at each edge (t_d, or a pulse shorter than t_d whole) times
-        2 t_d/T_s, plus the two signs' mean times v_0/(v_dc/2), back to dq
-        (current_law_phase_signs and current_law_compensation_duty in current_law.h, the
-        same operations)."""
+        voltage ``half_vdc`` (V), with the duty ``d`` (dq) the compensation goes into and
+        the speed ``omega`` (rad/s): per phase, from clamp(i_x / band, -1, 1) at its two
+        commanded PWM edges (the current there: ``i`` turned to the edge's angle, plus the
+        PWM ripple from the three legs' volt-seconds against their average, over L_d and
+        L_q), what the dead time takes at each edge (t_d, or a pulse shorter than t_d
+        whole) times 2 t_d/T_s, plus the two signs' mean times v_0/(v_dc/2), back to dq
+        (current_law_edges and current_law_compensation_duty in current_law.h, the same
+        operations)."""
+        return self._compensation(self._edges(i, theta, half_vdc, omega), d, half_vdc)
+
+    def _edges(self, i, theta: float, half_vdc: float, omega: float):
+        """What both passes of the compensation share at one sample (current_law_edges):
+        the phases' axes (cos, sin), the predicted currents along them and their
+        derivatives in the angle, the ripple's coupling from each leg y into each phase
+        x's current (A per quarter period of v_dc/2 beyond the leg's average) and ω T_s/4."""
         *_, (omega_m, ripple_d, ripple_q, quarter_t) = self._model(omega)
         co, si, r3 = math.cos(theta), math.sin(theta), 0.5 * math.sqrt(3.0)
+        k_d = 2.0 * (ripple_d * half_vdc)
+        k_q = 2.0 * (ripple_q * half_vdc)
         cs = (co, -0.5 * co + r3 * si, -0.5 * co - r3 * si)  # cos θ, θ ∓ 2π/3
         sn = (si, -0.5 * si - r3 * co, -0.5 * si + r3 * co)
-        k_d = ripple_d * half_vdc
-        k_q = ripple_q * half_vdc
+        ix = tuple(i[0] * cs[x] - i[1] * sn[x] for x in range(3))
+        di = tuple(-(i[0] * sn[x]) - i[1] * cs[x] for x in range(3))  # d i_x / d θ
+        kc = [k_d * c for c in cs]
+        ks = [k_q * c for c in sn]
+        ripple = [[0.0] * 3 for _ in range(3)]
+        for x in range(3):
+            for y in range(x, 3):
+                ripple[x][y] = kc[x] * cs[y] + ks[x] * sn[y]
+                ripple[y][x] = ripple[x][y]
+        return cs, sn, ix, di, ripple, omega_m * quarter_t
+
+    def _compensation(self, edges, d, half_vdc: float) -> tuple[float, float]:
+        """One pass of the compensation (current_law_compensation_duty with
+        current_law_phase_signs) with the duty ``d`` (dq) it goes into, from ``edges``
+        (``_edges``); its sums are twice their value and the gains halved, as in C."""
+        cs, sn, ix, di, ripple, turn = edges
         band = self._dt_band
         # (1 ± d_x) times this is a pulse over t_d: T_s/(2 t_d) = 2/(3 dt_comp)
         per_t_d = 2.0 / (3.0 * self._dt_comp) if self._dt_comp != 0.0 else 0.0
         u_s = 1.5 * self._dt_comp  # the sample's delay t_s = t_d/2 in quarter periods
         u_d = u_s + u_s  # t_d
-        dx, ix, legs = [], [], []
+        per_band = 1.0 / band
+        turn_s = turn * u_s
+        dx, legs, share = [], [], []
         for x in range(3):  # the phase duties (within the carrier's range), each leg's edges
             dd = d[0] * cs[x] - d[1] * sn[x]
             dx.append(1.0 if dd > 1.0 else (-1.0 if dd < -1.0 else dd))
-            ix.append(i[0] * cs[x] - i[1] * sn[x])
             rise = 1.0 - dx[x]
             fall = 3.0 + dx[x]
             carried = 0.0
@@ -290,50 +314,67 @@ class CurrentController:
                 if carried >= rise:  # the low pulse at the carrier peak lost whole
                     carried = 0.0
                     rise = 0.0
-            on = fall - rise if fall > rise else 0.0
-            legs.append((carried, rise, fall, 0.5 * (carried + on) - 1.0))
-        base = _ripple(legs, cs, sn, k_d, k_q, u_s)  # at the sample
+            legs.append((carried, rise, fall))
+            share.append(0.25 * (carried + (fall - rise) if fall > rise else carried))
+        at_s = [_high_early(leg, u_s) for leg in legs]  # at the sample
+        lin, off = [], []
+        for x in range(3):  # phase x's ripple at u: Σ_y M_xy high_y(u) - u lin_x - off_x
+            r = ripple[x]
+            lin.append(r[0] * share[0] + r[1] * share[1] + r[2] * share[2])
+            off.append(r[0] * at_s[0] + r[1] * at_s[1] + r[2] * at_s[2] - u_s * lin[x])
         sum_c = 0.0
         sum_s = 0.0
         drop_c = 0.0
         drop_s = 0.0
         for x in range(3):
+            r = ripple[x]
             u = 1.0 - dx[x]  # the rising edge, in quarter periods after the carrier peak
-            di_x = -(i[0] * sn[x]) - i[1] * cs[x]  # d i_x / d θ
-            # the rotor's turn from each edge to the pulses' centre (θ, t_s late)
-            d_r = omega_m * quarter_t * (1.0 + dx[x] + u_s)
-            d_f = omega_m * quarter_t * (1.0 + dx[x] - u_s)
-            rip = _ripple(legs, cs, sn, k_d, k_q, u)
-            rise = ix[x] * (1.0 - 0.5 * d_r * d_r) - di_x * (d_r - d_r * d_r * d_r / 6.0)
-            rise += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x]
-            rip = _ripple(legs, cs, sn, k_d, k_q, 4.0 - u)
-            fall = ix[x] * (1.0 - 0.5 * d_f * d_f) + di_x * (d_f - d_f * d_f * d_f / 6.0)
-            fall += (rip[0] - base[0]) * cs[x] - (rip[1] - base[1]) * sn[x]
-            s_rise = rise / band
+            v = 4.0 - u  # the falling edge
+            # the rotor's turn from each edge to the pulses' centre (θ, t_s late), and
+            # from where each edge's loss is made
+            d_0 = turn * (1.0 + dx[x])
+            d_r = d_0 + turn_s
+            d_f = d_0 - turn_s
+            rise = ix[x] * (1.0 - 0.5 * d_r * d_r) - di[x] * (d_r - d_r * d_r * d_r / 6.0)
+            rise += (
+                r[0] * _high_early(legs[0], u)
+                + r[1] * _high_early(legs[1], u)
+                + r[2] * _high_early(legs[2], u)
+                - u * lin[x]
+                - off[x]
+            )
+            fall = ix[x] * (1.0 - 0.5 * d_f * d_f) + di[x] * (d_f - d_f * d_f * d_f / 6.0)
+            fall += (
+                r[0] * _high_late(legs[0], v)
+                + r[1] * _high_late(legs[1], v)
+                + r[2] * _high_late(legs[2], v)
+                - v * lin[x]
+                - off[x]
+            )
+            s_rise = rise * per_band
             s_rise = 1.0 if s_rise > 1.0 else (-1.0 if s_rise < -1.0 else s_rise)
-            s_fall = fall / band
+            s_fall = fall * per_band
             s_fall = 1.0 if s_fall > 1.0 else (-1.0 if s_fall < -1.0 else s_fall)
             # what the bridge can lose at each edge: t_d, or a pulse shorter than t_d whole
             w_h = (1.0 + dx[x]) * per_t_d
             w_h = 1.0 if w_h > 1.0 else w_h
             w_l = (1.0 - dx[x]) * per_t_d
             w_l = 1.0 if w_l > 1.0 else w_l
-            # what each edge loses, in dq at the rotor's angle when it is lost (t_d/2 after
-            # the commanded edge, ω (T_s/2 - t_r) before or after the pulses' centre)
-            lost_r = 0.5 * (w_h * (1.0 + s_rise))
-            lost_f = -(0.5 * (w_l * (1.0 - s_fall)))
-            d_0 = omega_m * quarter_t * (1.0 + dx[x])
-            c_0 = 1.0 - 0.5 * d_0 * d_0
-            s_0 = d_0 - d_0 * d_0 * d_0 / 6.0
-            sum_c += lost_r * (cs[x] * c_0 + sn[x] * s_0) + lost_f * (cs[x] * c_0 - sn[x] * s_0)
-            sum_s += lost_r * (sn[x] * c_0 - cs[x] * s_0) + lost_f * (sn[x] * c_0 + cs[x] * s_0)
-            sigma = 0.5 * (s_rise + s_fall)  # the devices' drop: the two signs' mean
-            drop_c += cs[x] * sigma
-            drop_s += sn[x] * sigma
-        c_d = self._dt_comp * sum_c
-        c_q = -(self._dt_comp * sum_s)
+            # what each edge loses (twice), in dq at the rotor's angle when it is lost (t_d/2
+            # after the commanded edge, ω (T_s/2 - t_r) before or after the pulses' centre)
+            lost_r = w_h * (1.0 + s_rise)
+            lost_f = w_l * (1.0 - s_fall)
+            a = (lost_r - lost_f) * (1.0 - 0.5 * d_0 * d_0)
+            b = (lost_r + lost_f) * (d_0 - d_0 * d_0 * d_0 / 6.0)
+            sum_c += a * cs[x] + b * sn[x]
+            sum_s += a * sn[x] - b * cs[x]
+            drop_c += cs[x] * (s_rise + s_fall)  # the devices' drop: the two signs (twice)
+            drop_s += sn[x] * (s_rise + s_fall)
+        k = 0.5 * self._dt_comp
+        c_d = k * sum_c
+        c_q = -(k * sum_s)
         if self._drop_comp != 0.0:
-            k = self._drop_comp / half_vdc
+            k = 0.5 * (self._drop_comp / half_vdc)
             c_d += k * drop_c
             c_q -= k * drop_s
         return c_d, c_q
@@ -400,10 +441,10 @@ class CurrentController:
         if dead:  # the holding voltage includes the dead time's and the devices' error
             # its edges are those of the duty it goes into: estimated from the one being
             # applied, then from the command with that compensation
-            theta = self._theta
-            comp = self._compensation_duty(i_pred, theta, half_vdc, self._d_applied, omega_r)
+            edges = self._edges(i_pred, self._theta, half_vdc, omega_r)
+            comp = self._compensation(edges, self._d_applied, half_vdc)
             d_est = ((h0 + g0) / half_vdc + comp[0], (h1 + g1) / half_vdc + comp[1])
-            comp = self._compensation_duty(i_pred, theta, half_vdc, d_est, omega_r)
+            comp = self._compensation(edges, d_est, half_vdc)
             h0 += comp[0] * half_vdc
             h1 += comp[1] * half_vdc
         v_limit = self._d_max * half_vdc
@@ -438,23 +479,21 @@ class CurrentController:
         return d_d, d_q
 
 
-def _ripple(legs, cs, sn, k_d: float, k_q: float, u: float) -> tuple[float, float]:
-    """The PWM ripple (dq, A) ``u`` quarter periods after the carrier peak (0 ≤ u ≤ 4):
-    each leg y, high on [0, c_y) and [r_y, f_y) with the average switch state a_y
-    (``legs[y]``), has 2 high_y(u) - u - a_y u of volt-seconds against its average there,
-    in quarter periods of v_dc/2; in dq over L_d and L_q (``k_d``, ``k_q``: the ripple
-    gains times v_dc/2). current_law_ripple in current_law.h."""
-    lam_c = 0.0
-    lam_s = 0.0
-    for y in range(3):
-        c, r, f, a = legs[y]
-        high = u if u < c else c
-        on = (u if u < f else f) - r
-        high += on if on > 0.0 else 0.0
-        lam = 2.0 * high - u - a * u
-        lam_c += lam * cs[y]
-        lam_s += lam * sn[y]
-    return k_d * lam_c, -(k_q * lam_s)
+def _high_early(leg, u: float) -> float:
+    """How long (quarter periods) a leg high on [0, c) and [r, f) (``leg`` = c, r, f) has
+    been high ``u`` quarter periods after the carrier peak, for u in [0, 2] (f ≥ 2 there):
+    current_law_high_early in current_law.h."""
+    c, r, _ = leg
+    high = u if u < c else c
+    on = u - r
+    return high + on if on > 0.0 else high
+
+
+def _high_late(leg, v: float) -> float:
+    """The same for v in [2, 4] (c ≤ t_d < 2 there): current_law_high_late."""
+    c, r, f = leg
+    on = (v if v < f else f) - r
+    return c + on if on > 0.0 else c
 
 
 def _step_fraction_within_circle(h0: float, h1: float, g0: float, g1: float, radius: float):

@@ -10,7 +10,7 @@
 #include "ctrl.h"
 
 #define PIL_IN 11
-#define PIL_OUT 16
+#define PIL_OUT 18
 #define PIL_QUIT 0
 #define PIL_START 1
 #define PIL_STEP 2
@@ -146,6 +146,10 @@ int main(void) {
       pil_reply[7] = (double)pil_out.outer_ran;
       pil_reply[14] = (double)ctrl_trip_cause(&pil_state);
       pil_reply[15] = ctrl_trip_value(&pil_state);
+      /* the duty left for the next period (the C board's d_next): a host sampling t_d/2
+       * after the carrier peak integrates the period before the next sample with it */
+      pil_reply[16] = (double)pil_out.d_dq[0];
+      pil_reply[17] = (double)pil_out.d_dq[1];
     }
     if (cmd == PIL_STEP || cmd == PIL_OUTER_STEP) pil_outer_reply();
     pil_write(pil_reply, sizeof pil_reply);
