@@ -78,7 +78,7 @@ def test_a_reference_far_beyond_the_voltage_limit_is_lowered_to_1_2_of_the_circl
     machine = bmw_i3()
     ctrl = CurrentController(design_current_loop(machine, CurrentLoopParams()))
     omega = machine.omega_r(8000.0)
-    _, _, _, D_u, D_x, v_0 = ctrl._model(omega)
+    _, _, _, D_u, D_x, v_0, _ = ctrl._model(omega)
     half_vdc = 270.0
     circle = ctrl._d_max * half_vdc
     x_f, delta = (0.0, -117.5), (0.0, 0.0)  # far below the current limit
