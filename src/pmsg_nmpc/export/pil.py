@@ -520,7 +520,8 @@ def pil_command(
             s = summary[kind]
             table.add_row(
                 label, str(s["calls"]), f"{s['median']:.0f}", f"{s['p99']:.0f}",
-                f"{s['max']:.0f}", str(s["iterations_max"]),
+                f"{s['max']:.0f}",
+                str(s["iterations_max"]) if s["iterations_max"] >= 0 else "—",  # no solver
             )  # fmt: skip
     console = Console()
     console.print(table)
