@@ -120,14 +120,15 @@ static inline LAW_REAL current_law_high_late(const LAW_REAL leg[3], LAW_REAL v) 
 }
 
 /* The compensation's shared part at the predicted currents i (A), the modulation angle
- * theta (rad) and half the bus voltage half_vdc (V): one cosine and sine per sample. The
+ * theta (its cosine co and sine si) and half the bus voltage half_vdc (V). The
  * ripple's coupling: a leg's volt-seconds against its average, 2 (high(u) - p u) quarter
  * periods of v_dc/2 (p its share of the period high), move the dq current by k_d and k_q
  * per unit along the leg's axis (amplitude-invariant Park, its 2/3 in the gains); phase
  * x sees that along its own axis. */
 static inline void current_law_edges(const current_law_model_t* m, const LAW_REAL i[2],
-                                     LAW_REAL theta, LAW_REAL half_vdc, current_law_edges_t* e) {
-  LAW_REAL co = LAW_COS(theta), si = LAW_SIN(theta), r3 = 0.5f * LAW_SQRT(3.0f);
+                                     LAW_REAL co, LAW_REAL si, LAW_REAL half_vdc,
+                                     current_law_edges_t* e) {
+  LAW_REAL r3 = 0.5f * LAW_SQRT(3.0f);
   LAW_REAL k_d = 2.0f * (m->ripple[0] * half_vdc), k_q = 2.0f * (m->ripple[1] * half_vdc);
   LAW_REAL kc[3], ks[3];
   int x, y;
@@ -255,19 +256,17 @@ static inline void current_law_phase_signs(const current_law_gains_t* g,
   drop[1] = drop_s;
 }
 
-/* The whole compensation's duty (dq) into c with the duty d (dq) it goes into, from the
- * shared part e: the dead time's sums times the duty 2 t_d/T_s the dead time takes from a
- * phase against its current's sign and, with drop_comp, the devices' conduction drop v_0
- * over half the bus voltage half_vdc (V), per phase along the mean of the same blended
- * signs (the sums are twice their value: the gains halved). */
-static inline void current_law_compensation_duty(const current_law_gains_t* g,
-                                                 const current_law_edges_t* e,
-                                                 const LAW_REAL d[2], LAW_REAL half_vdc,
-                                                 LAW_REAL c[2]) {
-  LAW_REAL sums[2], drop[2], k = 0.5f * g->dt_comp;
-  current_law_phase_signs(g, e, d, sums, drop);
-  c[0] = k * sums[0];
-  c[1] = -(k * sums[1]);
+/* The compensation's duty (dq) into c from its sums (twice their value, as
+ * current_law_phase_signs gives them): the dead time's sums times the duty 2 t_d/T_s the
+ * dead time takes from a phase against its current's sign and, with drop_comp, the
+ * devices' conduction drop v_0 over half the bus voltage half_vdc (V), per phase along the
+ * mean of the same blended signs. */
+static inline void current_law_compensation_of(const current_law_gains_t* g,
+                                               const LAW_REAL dead[2], const LAW_REAL drop[2],
+                                               LAW_REAL half_vdc, LAW_REAL c[2]) {
+  LAW_REAL k = 0.5f * g->dt_comp;
+  c[0] = k * dead[0];
+  c[1] = -(k * dead[1]);
   if (g->drop_comp != 0.0f) {
     k = 0.5f * (g->drop_comp / half_vdc);
     c[0] += k * drop[0];
@@ -275,12 +274,57 @@ static inline void current_law_compensation_duty(const current_law_gains_t* g,
   }
 }
 
-/* One step: measured currents y (A), bus voltage v_dc (V), references ref (A); the duty
- * into d_dq (also s->d_applied) and s updated. */
-static inline void current_law_step(const current_law_gains_t* g, const current_law_model_t* m,
-                                    current_law_state_t* s, LAW_REAL y_d, LAW_REAL y_q,
-                                    LAW_REAL v_dc, LAW_REAL ref_d, LAW_REAL ref_q,
-                                    LAW_REAL d_dq[2]) {
+/* The first pass (dq duty into c): the compensation with the duty d being applied, which
+ * gives the second pass the estimate of the duty it goes into. What that estimate needs
+ * is each edge's weight (a phase duty 0.02 off moves a short pulse's loss by 0.25 us), so
+ * the sign is taken once per phase, at the predicted current along its axis (no ripple,
+ * no turn: within 0.17 A of the full pass in the docs' table), the edges weighted as in
+ * current_law_phase_signs. */
+static inline void current_law_compensation_estimate(const current_law_gains_t* g,
+                                                     const current_law_edges_t* e,
+                                                     const LAW_REAL d[2], LAW_REAL half_vdc,
+                                                     LAW_REAL c[2]) {
+  LAW_REAL per_t_d = g->dt_comp != 0.0f ? 2.0f / (3.0f * g->dt_comp) : 0.0f;
+  LAW_REAL per_band = 1.0f / g->dt_band, dead[2] = {0.0f, 0.0f}, drop[2] = {0.0f, 0.0f};
+  int x;
+  for (x = 0; x < 3; ++x) {
+    LAW_REAL dd = d[0] * e->cs[x] - d[1] * e->sn[x], dx, sign, w_h, w_l, lost;
+    dx = dd > 1.0f ? 1.0f : (dd < -1.0f ? -1.0f : dd);
+    sign = e->ix[x] * per_band;
+    sign = sign > 1.0f ? 1.0f : (sign < -1.0f ? -1.0f : sign);
+    w_h = (1.0f + dx) * per_t_d;
+    w_h = w_h > 1.0f ? 1.0f : w_h;
+    w_l = (1.0f - dx) * per_t_d;
+    w_l = w_l > 1.0f ? 1.0f : w_l;
+    lost = w_h * (1.0f + sign) - w_l * (1.0f - sign);
+    dead[0] += lost * e->cs[x];
+    dead[1] += lost * e->sn[x];
+    drop[0] += e->cs[x] * (sign + sign);
+    drop[1] += e->sn[x] * (sign + sign);
+  }
+  current_law_compensation_of(g, dead, drop, half_vdc, c);
+}
+
+/* The second pass (dq duty into c): the whole compensation with the duty d (dq) it goes
+ * into, from the shared part e. */
+static inline void current_law_compensation_duty(const current_law_gains_t* g,
+                                                 const current_law_edges_t* e,
+                                                 const LAW_REAL d[2], LAW_REAL half_vdc,
+                                                 LAW_REAL c[2]) {
+  LAW_REAL dead[2], drop[2];
+  current_law_phase_signs(g, e, d, dead, drop);
+  current_law_compensation_of(g, dead, drop, half_vdc, c);
+}
+
+/* One step: measured currents y (A), bus voltage v_dc (V), references ref (A), and for
+ * the compensation the cosine co and sine si of the modulation angle (s->theta is not
+ * read: a caller that has them, as the exported controller's modulation does, saves a
+ * cosine and a sine per sample); the duty into d_dq (also s->d_applied) and s updated. */
+static inline void current_law_step_at(const current_law_gains_t* g,
+                                       const current_law_model_t* m, current_law_state_t* s,
+                                       LAW_REAL co, LAW_REAL si, LAW_REAL y_d, LAW_REAL y_q,
+                                       LAW_REAL v_dc, LAW_REAL ref_d, LAW_REAL ref_q,
+                                       LAW_REAL d_dq[2]) {
   /* max(v_dc, 1.0) as Python's (a NaN passes): guard a dead bus */
   LAW_REAL half_vdc = 0.5f * (1.0f > v_dc ? 1.0f : v_dc);
   LAW_REAL y[2], ref[2], x_f[2], delta[2], i_pred[2], u_eff[2], u_cmd[2], u_hold[2], w[2];
@@ -365,8 +409,8 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
      * applied, then from the command with that compensation */
     LAW_REAL d_est[2];
     current_law_edges_t e;
-    current_law_edges(m, i_pred, s->theta, half_vdc, &e);
-    current_law_compensation_duty(g, &e, s->d_applied, half_vdc, comp);
+    current_law_edges(m, i_pred, co, si, half_vdc, &e);
+    current_law_compensation_estimate(g, &e, s->d_applied, half_vdc, comp);
     d_est[0] = (h0 + g0) / half_vdc + comp[0];
     d_est[1] = (h1 + g1) / half_vdc + comp[1];
     current_law_compensation_duty(g, &e, d_est, half_vdc, comp);
@@ -421,6 +465,19 @@ static inline void current_law_step(const current_law_gains_t* g, const current_
       s->prior[j] = m->phi[j][0] * x_f[0] + m->phi[j][1] * x_f[1] + m->gamma[j][0] * w[0] +
                     m->gamma[j][1] * w[1] + delta[j];
   }
+}
+
+/* One step with the compensation at the angle s->theta (the caller sets it). */
+static inline void current_law_step(const current_law_gains_t* g, const current_law_model_t* m,
+                                    current_law_state_t* s, LAW_REAL y_d, LAW_REAL y_q,
+                                    LAW_REAL v_dc, LAW_REAL ref_d, LAW_REAL ref_q,
+                                    LAW_REAL d_dq[2]) {
+  LAW_REAL co = 0.0f, si = 0.0f;
+  if (g->dt_comp != 0.0f || g->drop_comp != 0.0f) {
+    co = LAW_COS(s->theta);
+    si = LAW_SIN(s->theta);
+  }
+  current_law_step_at(g, m, s, co, si, y_d, y_q, v_dc, ref_d, ref_q, d_dq);
 }
 
 #endif /* CURRENT_LAW_H */

@@ -370,6 +370,11 @@ class CurrentController:
             sum_s += a * sn[x] - b * cs[x]
             drop_c += cs[x] * (s_rise + s_fall)  # the devices' drop: the two signs (twice)
             drop_s += sn[x] * (s_rise + s_fall)
+        return self._compensation_of(sum_c, sum_s, drop_c, drop_s, half_vdc)
+
+    def _compensation_of(self, sum_c, sum_s, drop_c, drop_s, half_vdc) -> tuple[float, float]:
+        """The compensation's duty (dq) from its sums (twice their value):
+        current_law_compensation_of."""
         k = 0.5 * self._dt_comp
         c_d = k * sum_c
         c_q = -(k * sum_s)
@@ -378,6 +383,31 @@ class CurrentController:
             c_d += k * drop_c
             c_q -= k * drop_s
         return c_d, c_q
+
+    def _estimate(self, edges, d, half_vdc: float) -> tuple[float, float]:
+        """The first pass (current_law_compensation_estimate): the compensation with the
+        duty ``d`` being applied, for the second pass's estimate of the duty it goes
+        into; each phase's sign once, at the predicted current along its axis (no ripple,
+        no turn), each edge weighted by what it can lose."""
+        cs, sn, ix, *_ = edges
+        per_t_d = 2.0 / (3.0 * self._dt_comp) if self._dt_comp != 0.0 else 0.0
+        per_band = 1.0 / self._dt_band
+        dead_c = dead_s = drop_c = drop_s = 0.0
+        for x in range(3):
+            dd = d[0] * cs[x] - d[1] * sn[x]
+            dx = 1.0 if dd > 1.0 else (-1.0 if dd < -1.0 else dd)
+            sign = ix[x] * per_band
+            sign = 1.0 if sign > 1.0 else (-1.0 if sign < -1.0 else sign)
+            w_h = (1.0 + dx) * per_t_d
+            w_h = 1.0 if w_h > 1.0 else w_h
+            w_l = (1.0 - dx) * per_t_d
+            w_l = 1.0 if w_l > 1.0 else w_l
+            lost = w_h * (1.0 + sign) - w_l * (1.0 - sign)
+            dead_c += lost * cs[x]
+            dead_s += lost * sn[x]
+            drop_c += cs[x] * (sign + sign)
+            drop_s += sn[x] * (sign + sign)
+        return self._compensation_of(dead_c, dead_s, drop_c, drop_s, half_vdc)
 
     def _step_python(self, i_dq_measured, v_dc: float, omega_r: float, i_dq_ref):
         """The reference of ``kernels.current_step``: ``step`` in Python on lists."""
@@ -442,7 +472,7 @@ class CurrentController:
             # its edges are those of the duty it goes into: estimated from the one being
             # applied, then from the command with that compensation
             edges = self._edges(i_pred, self._theta, half_vdc, omega_r)
-            comp = self._compensation(edges, self._d_applied, half_vdc)
+            comp = self._estimate(edges, self._d_applied, half_vdc)
             d_est = ((h0 + g0) / half_vdc + comp[0], (h1 + g1) / half_vdc + comp[1])
             comp = self._compensation(edges, d_est, half_vdc)
             h0 += comp[0] * half_vdc

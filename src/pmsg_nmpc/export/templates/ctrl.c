@@ -176,13 +176,16 @@ static void reset_current(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_re
 }
 
 /* The law with the baked gains (ctrl_params.h CTRL_LAW_GAINS), the model at omega_r and
- * the references of this sample (current_reference, computed once by the caller). The
+ * the references of this sample (current_reference, computed once by the caller); co, si:
+ * the cosine and sine of the modulation angle, which the compensation reads. The
  * speed is compared in ctrl_real: on a single-precision FPU a double comparison is a
  * library call at every sample. */
 static void current_step(ctrl_state_t* s, ctrl_real i_d, ctrl_real i_q, ctrl_real v_dc,
-                         ctrl_real omega_r, const ctrl_real ref[2], ctrl_real d_dq[2]) {
+                         ctrl_real omega_r, const ctrl_real ref[2], ctrl_real co, ctrl_real si,
+                         ctrl_real d_dq[2]) {
   if (!s->model_valid || omega_r != s->model_omega) current_model(s, (double)omega_r);
-  current_law_step(&CTRL_LAW_GAINS, &s->model, &s->law, i_d, i_q, v_dc, ref[0], ref[1], d_dq);
+  current_law_step_at(&CTRL_LAW_GAINS, &s->model, &s->law, co, si, i_d, i_q, v_dc, ref[0],
+                      ref[1], d_dq);
 }
 
 /* ---- flux estimator (FluxEstimator.update, Adaptation; with CTRL_ADAPT) ---- */
@@ -841,6 +844,7 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
   ctrl_real comp_now[2] = {0.0f, 0.0f};
 #endif
   const ctrl_real c = f->c, sn = f->sn;
+  ctrl_real mod_c, mod_s; /* the modulation angle's cosine and sine */
   i_dq[0] = f->i_dq[0];
   i_dq[1] = f->i_dq[1];
   current_reference(s, m->v_dc, ref); /* the references in use at this sample */
@@ -855,10 +859,22 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
       comp_now[1] = s->law.comp[1];
     }
 #endif
-    if (CTRL_COMPENSATES) /* the compensation's angle: the duty's */
-      s->law.theta = m->theta + (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST + CTRL_SAMPLE_DELAY) *
-                                    s->omega_hold;
-    current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, out->d_dq);
+    /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period,
+     * the angle advanced by (CTRL_DELAY + 1/2) T_s (+ CTRL_SAMPLE_DELAY: the pulses'
+     * centre with a dead time) at the held speed (its cosine and
+     * sine kept while the speed is held: one cos/sin pair per sample, not two); the
+     * compensation is computed at that angle too (its cosine and sine, not theta) */
+    if (!s->advance_valid || s->advance_omega != s->omega_hold) {
+      ctrl_real advance =
+          (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST + CTRL_SAMPLE_DELAY) * s->omega_hold;
+      s->advance_c = CTRL_COS(advance);
+      s->advance_s = CTRL_SIN(advance);
+      s->advance_omega = s->omega_hold;
+      s->advance_valid = 1;
+    }
+    mod_c = c * s->advance_c - sn * s->advance_s;
+    mod_s = sn * s->advance_c + c * s->advance_s;
+    current_step(s, i_dq[0], i_dq[1], m->v_dc, s->omega_hold, ref, mod_c, mod_s, out->d_dq);
     if (!CTRL_DELAY) {
       d_now[0] = out->d_dq[0];
       d_now[1] = out->d_dq[1];
@@ -869,20 +885,7 @@ static int fast_end(ctrl_state_t* s, const ctrl_meas_t* m, const frame_t* f, int
       }
 #endif
     }
-    /* the duty acts CTRL_DELAY periods later; modulate at the middle of that period,
-     * the angle advanced by (CTRL_DELAY + 1/2) T_s (+ CTRL_SAMPLE_DELAY: the pulses'
-     * centre with a dead time) at the held speed (its cosine and
-     * sine kept while the speed is held: one cos/sin pair per sample, not two) */
-    if (!s->advance_valid || s->advance_omega != s->omega_hold) {
-      ctrl_real advance =
-          (ctrl_real)((CTRL_DELAY + 0.5) * CTRL_T_S_FAST + CTRL_SAMPLE_DELAY) * s->omega_hold;
-      s->advance_c = CTRL_COS(advance);
-      s->advance_s = CTRL_SIN(advance);
-      s->advance_omega = s->omega_hold;
-      s->advance_valid = 1;
-    }
-    dq_to_abc_cs(out->d_dq, c * s->advance_c - sn * s->advance_s,
-                 sn * s->advance_c + c * s->advance_s, out->d_abc);
+    dq_to_abc_cs(out->d_dq, mod_c, mod_s, out->d_abc);
   } else { /* zeros, not a rotation of them: the angle may be what tripped */
     out->d_dq[0] = out->d_dq[1] = 0.0f;
     out->d_abc[0] = out->d_abc[1] = out->d_abc[2] = 0.0f;
