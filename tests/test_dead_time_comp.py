@@ -142,9 +142,9 @@ def _steady_error(
 )
 def test_a_compensated_1_to_3us_dead_time_leaves_no_steady_error(controller, t_d, windows):
     # case 1 on the switching model (43.5 kW before 40 ms, 62.25 kW at the end), both
-    # levels (at 62.25 kW 2 µs and 3 µs leave 0.7 A on d as measured, docs/current_loop.md:
-    # the margin is 0.3 A). Uncompensated 1 µs leaves ≈ 11 A on d and 6 A on q, 3 µs
-    # three times that.
+    # levels (at 62.25 kW 2 µs and 3 µs leave 0.41 and 0.37 A on d as measured,
+    # docs/current_loop.md: the margin is 0.59 A). Uncompensated 1 µs leaves ≈ 11 A on d
+    # and 6 A on q, 3 µs three times that.
     name = "faults/dead_time_3us"
     before = _steady_error(name, controller, 0.0, dead_time=t_d)
     assert before[0] > 5.0e6 * t_d and before[1] > 3.0e6 * t_d

@@ -394,7 +394,7 @@ def learnt_flux_error(sc: Scenario) -> tuple[float, float]:
 def test_the_learnt_flux_stays_within_2_percent_with_a_3us_dead_time() -> None:
     """Case 2 on the switching model with a 3 µs dead time (compensated by the current
     loop) and the mismatched plant: the learnt ψ_d and ψ_q within 2 % of the plant's
-    (measured +0.4 % and −0.9 %; the target of docs/saturation.md). Without the
+    (measured −0.37 % and −0.26 %; the target of docs/saturation.md). Without the
     correction the duty's voltage holds the dead time's 43 V and ψ_d comes out half the
     plant's (measured −51 %)."""
     sc = adaptive_case2("switching", dead_time=3e-6)
