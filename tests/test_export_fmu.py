@@ -112,6 +112,37 @@ def test_fmu_trips_as_the_c_library(case1_fmu, tmp_path) -> None:
     assert np.all(fmu["d_q"][fmu["t"] >= fmu.trips[0].t_s] == 0.0)
 
 
+def test_a_compensated_fmu_samples_as_the_c_board(tmp_path) -> None:
+    """With the dead time compensated (the 4 µs ramp down, cut to 10 ms) the FMU board
+    samples t_d/2 after the carrier peak and the simulator integrates each period with
+    the duty the FMU left for it (its outputs d_d, d_q: ``FmuBoard.d_next``), as with the
+    C board: the same C compiled with the same flags, so the duties to 1e-9 (measured:
+    equal). The model description tells a master where to sample. Sampled at the carrier
+    peak instead, the FMU's duties leave the C board's by far more than that."""
+    sc = load_scenario("faults/dead_time_4us_ramp_down").with_options(duration=0.01)
+    assert sc.current_loop.dead_time_comp_s == 4e-6
+    fmu_path = export_fmu(sc, tmp_path / "comp.fmu")
+    assert validate_fmu(str(fmu_path)) == []
+    about = {v.name: v.description for v in read_model_description(str(fmu_path)).modelVariables}
+    assert "sampled t_d/2 = 2 us after the PWM carrier's peak" in about["i_a"]
+    assert "next carrier period" in about["d_q"]
+    export_c(sc, tmp_path / "lib", example=False)
+    c = run_with(sc, CBoard(compile_shared(tmp_path / "lib", tmp_path / "libctrl.so"), sc))
+    board = FmuBoard(fmu_path, sc)
+    assert board.sample_delay == 2e-6
+    try:
+        fmu = run_with(sc, board)
+        board.sample_delay = 0.0  # the FMU board as it was: sampled at the carrier peak
+        at_peak = run_with(sc, board)
+    finally:
+        board.close()
+    assert fmu.data.shape == c.data.shape and len(fmu.data) == 400 and not fmu.ended_early
+    for col in ("d_d", "d_q"):
+        assert np.max(np.abs(fmu[col] - c[col])) <= 1e-9, col
+    assert fmu.trips == c.trips == ()
+    assert np.max(np.abs(at_peak["d_d"] - c["d_d"])) > 0.05
+
+
 def run_cli(args, capsys, monkeypatch) -> tuple[int, str]:
     monkeypatch.setattr(sys, "argv", ["pmsg-nmpc", *map(str, args)])
     with pytest.raises(SystemExit) as end:

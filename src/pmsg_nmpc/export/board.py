@@ -313,6 +313,10 @@ class FmuBoard:
     The pre-roll drives the instance's controller state before initialisation through the
     FMU binary's ``pmsg_nmpc_fmu_controller`` (not part of FMI); ``start`` then sets
     ``nmpc_warm``. Needs FMPy (the ``test`` extra); ``close()`` frees the instance.
+
+    With the dead time compensated it samples as ``CBoard``: ``sample_delay`` t_d/2 after
+    the carrier peak, the next period integrated with ``d_next`` (the FMU's ``d_d``,
+    ``d_q`` after the step), which is what an FMI master must do too.
     """
 
     def __init__(self, fmu_path: Path, scenario: Scenario) -> None:
@@ -342,13 +346,17 @@ class FmuBoard:
         )
         self._start_integers = refs("nmpc_warm", "steady")
         self._reals = refs(
-            "d_d_applied", "d_q_applied", "i_d_ref", "i_q_ref", "i_load_used", "e_int", "trip_value"
-        )
+            "d_d_applied", "d_q_applied", "i_d_ref", "i_q_ref", "i_load_used", "e_int",
+            "trip_value", "d_d", "d_q",
+        )  # fmt: skip
         self._integers = refs(
             "gates_on", "nmpc_ran", "nmpc_iterations", "nmpc_status", "nmpc_applied", "trip_cause"
         )
         self.T_s, self.T_s_outer = scenario.current_loop.T_s, scenario.nmpc.T_s
         self.delay = 1
+        # the ADC's instant after the carrier peak, as the C board's (CBoard.sample_delay)
+        self.sample_delay = 0.5 * scenario.current_loop.dead_time_comp_s
+        self._d_next = (0.0, 0.0)
         self.fmu.instantiate()
         self._initialized = False
         lib = self.fmu.dll
@@ -363,6 +371,12 @@ class FmuBoard:
     @property
     def trips(self) -> tuple[Trip, ...]:
         return tuple(self._trips)
+
+    @property
+    def d_next(self) -> tuple[float, float]:
+        """The duty the last ``doStep`` left for the next period (the outputs ``d_d``,
+        ``d_q``: ctrl_out_t.d_dq, as ``CBoard.d_next``; zeros with the gates off)."""
+        return self._d_next
 
     def preroll_outer(self) -> PrerollOuter:
         self._uninitialize()
@@ -394,7 +408,10 @@ class FmuBoard:
         t0 = time.perf_counter_ns()
         f.doStep(currentCommunicationPoint=k * self.T_s, communicationStepSize=self.T_s)
         us = (time.perf_counter_ns() - t0) * 1e-3
-        d_d, d_q, i_d_ref, i_q_ref, i_load, e_int, trip_value = f.getReal(self._reals)
+        d_d, d_q, i_d_ref, i_q_ref, i_load, e_int, trip_value, d_d_next, d_q_next = f.getReal(
+            self._reals
+        )
+        self._d_next = (d_d_next, d_q_next)
         gates, ran, iterations, status, applied, cause = f.getInteger(self._integers)
         stats = None
         if ran:

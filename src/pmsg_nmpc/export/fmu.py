@@ -98,6 +98,22 @@ VARIABLES = (
 )
 
 
+def compensated_timing(name: str, t_d: float) -> str:
+    """What the description of variable ``name`` adds with the dead time ``t_d`` (s)
+    compensated: the law assumes what ``sim.loop`` does (docs/deployment.md, "The FMU"),
+    the currents and the bus sampled t_d/2 after the carrier peak, the angle at the peak,
+    and the duty applied over the next carrier period, whose pulses the dead time centres
+    t_d/2 late (the law's modulation angle allows for it)."""
+    half = f"t_d/2 = {0.5 * t_d * 1e6:g} us"
+    if name in ("i_a", "i_b", "i_c", "v_dc", "i_load"):
+        return f", sampled {half} after the PWM carrier's peak"
+    if name == "theta":
+        return ", at the PWM carrier's peak"
+    if name in ("d_a", "d_b", "d_c", "d_d", "d_q"):
+        return f": apply it over the next carrier period (its angle allows for the {half} shift)"
+    return ""
+
+
 def export_fmu(scenario: Scenario, out: Path) -> Path:
     """Write the FMU of ``scenario``'s controller to the file ``out`` (.fmu)."""
     check_exportable(scenario)
@@ -178,9 +194,12 @@ def _compile(sources: Path, binary: Path) -> None:
 def model_description(scenario: Scenario, guid: str) -> str:
     """modelDescription.xml of the FMU (FMI 2.0, co-simulation, fixed step)."""
     T_s = scenario.current_loop.T_s
+    t_d = scenario.current_loop.dead_time_comp_s
     units = sorted({v.unit for v in VARIABLES if v.unit})
     rows = []
     for v in VARIABLES:
+        if t_d > 0.0:  # where a master samples, and the pulses it then modulates
+            v = replace(v, description=v.description + compensated_timing(v.name, t_d))
         if v.name == "i_load" and not scenario.load_measured:
             v = replace(v, description="DC load current: not used, the load observer estimates it")
         # fmu.c's defaults: 0, and the bus at v_ref

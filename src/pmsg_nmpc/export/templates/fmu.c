@@ -3,7 +3,10 @@
  * One communication step of CTRL_T_S_FAST (or a whole multiple of it: the inputs are
  * then held) runs ctrl_step with the inputs set at its start; the outputs d_* at its end
  * are the duties to apply from then on, which is the controller's one-sample delay, and
- * d_d_applied, d_q_applied the duty applied over the step just taken. The parameters
+ * d_d_applied, d_q_applied the duty applied over the step just taken. With the dead time
+ * compensated a master sets the currents and the bus from the ADC t_d/2 after the PWM
+ * carrier's peak, the angle at the peak, and applies d_* over the next carrier period
+ * (docs/deployment.md, "The FMU"; the descriptions in modelDescription.xml). The parameters
  * set the state the controller starts from (ctrl_start, at exitInitializationMode; the
  * first sample's time is the experiment's start time). One instance per process at a
  * time: the generated solver keeps one static memory. */
