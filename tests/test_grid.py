@@ -175,16 +175,6 @@ def test_ship_bus_tie_fault_splits_the_bus():
         (lambda d: d["grid"].update({"sharing": "vote"}), "sharing"),
         (lambda d: d["unit"][0].update({"load": []}), "belongs to the grid"),
         (
-            lambda d: d["unit"][0].update(
-                {
-                    "model": "switching",
-                    "dead_time_s": 3e-6,
-                    "current_loop": {"dead_time_comp_s": 3e-6},
-                }
-            ),
-            "sampled at the carrier peak",
-        ),
-        (
             lambda d: (d["unit"][0].update({"model": "switching"}), d["unit"][2].update(node="g1")),
             "battery on the DC link of a switching generator",
         ),

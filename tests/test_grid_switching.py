@@ -162,3 +162,122 @@ def test_a_load_on_a_switching_dc_link_beside_its_cable():
     assert balance["loads_J"] == pytest.approx(66e3 * 0.05 + 96e3 * (end - 0.05), rel=1e-12)
     assert abs(balance["relative"]) < 1e-8, balance
     assert 0 < abs(balance["coupling_relative"]) < 1e-4, balance
+
+
+def test_a_compensated_dead_time_samples_inside_the_period_as_the_one_generator_run():
+    """With ``dead_time_comp_s`` the board samples t_d/2 after the carrier peak: the
+    one-generator grid of faults/dead_time_4us_ramp_down (cut to 20 ms: the ramp starts
+    at 10 ms) runs sim.loop's operations in the same order, so every recorded column is
+    within 1e-12 of its scale, the uncompensated case's tolerance (0 measured, the
+    same numbers). Sampled at the peak instead, the currents are 29 % of their scale
+    apart (measured): the sample instant is what this checks."""
+    sc = load_scenario("faults/dead_time_4us_ramp_down").with_options(duration=0.02)
+    assert sc.current_loop.dead_time_comp_s == 4e-6
+    ref = run_scenario(sc)
+    res = simulate_grid(grid_from_scenario(sc))
+    unit = res.units[0]
+    assert unit.data.shape == ref.data.shape
+    scale = np.maximum(np.nanmax(np.abs(ref.data), axis=0), 1.0)
+    diff = np.nanmax(np.abs(unit.data - ref.data), axis=0) / scale
+    assert np.all(diff <= 1e-12), diff
+    assert len(unit.outer_stats) == len(ref.outer_stats)
+    balance = energy_balance(res)
+    assert abs(balance["relative"]) < SWITCHING_ENERGY_REL, balance
+
+
+def _compensated_aircraft(comp_s: float = 4e-6) -> Grid:
+    """The aircraft bus with g1 switching, a 4 µs dead time, compensated by ``comp_s``."""
+    grid = _aircraft("switching")
+    g1 = grid.generators[0]
+    loop = replace(g1.scenario.current_loop, dead_time_comp_s=comp_s)
+    g1 = replace(g1, scenario=replace(g1.scenario, dead_time=4e-6, current_loop=loop))
+    return replace(grid, generators=(g1, *grid.generators[1:]))
+
+
+def test_aircraft_with_a_compensated_switching_generator():
+    """g1 sampled inside the period on its feeder: the energy balance closes as with g1
+    sampled at the peak (2e-10 measured, 1e-8 allowed: the integrators' errors), the
+    bus holds, and the coupling's hold is the uncompensated run's (the grid's state stays
+    at the periods' starts, so the hold is the same one): 0.4 % apart measured, 5 %
+    allowed for the duties that differ with the sample instant. (With the 4 µs dead
+    time that hold is ≈ 5 times the boundary term ½T (p(0) - p(end)), compensated or
+    not, measured: the dead time's ripple, not the sampling.)"""
+    res = simulate_grid(_compensated_aircraft())
+    ref = simulate_grid(_compensated_aircraft(comp_s=0.0))
+    assert not res.ended_early and res.left_at == (None, None)
+    balance, balance_ref = energy_balance(res), energy_balance(ref)
+    assert abs(balance["relative"]) < 1e-8, balance
+    coupling, coupling_ref = balance["coupling_J"], balance_ref["coupling_J"]
+    assert abs(coupling - coupling_ref) < 0.05 * abs(coupling_ref), (coupling, coupling_ref)
+    v = node_voltages(res)
+    assert np.nanmin(v) > 420.0 and np.nanmax(v) < 670.0
+
+
+class _TripsAt:
+    """A board whose gates go off from its ``n``-th step on (its protection's trip)."""
+
+    def __init__(self, board, n: int) -> None:
+        self._board, self._n = board, n
+
+    def __getattr__(self, name):
+        return getattr(self._board, name)
+
+    def step(self, m):
+        out = self._board.step(m)
+        self._n -= 1
+        return out._replace(gates_on=False) if self._n < 0 else out
+
+
+@pytest.mark.parametrize("compensated", [False, True])
+def test_a_switching_unit_tripped_by_its_protection_leaves_the_grid(compensated):
+    """g1's gates off at t = 30 ms: sampled at the peak it leaves at that sample; sampled
+    inside the period its period after that sample was integrated with the gates on (as
+    sim.loop does), so it leaves at the next sample. The balance closes either way
+    (the energy it held departs with it)."""
+    from pmsg_nmpc.grid.simulate import _boards
+
+    grid = _compensated_aircraft() if compensated else _aircraft("switching")
+    T_s, n_pre = grid.T_s, round(grid.params.preroll_s / grid.T_s)
+    boards = _boards(grid, None)
+    boards[0] = _TripsAt(boards[0], n_pre + 1200)
+    res = simulate_grid(grid, boards=boards)
+    left = res.left_at[0]
+    assert left is not None and "protection tripped" in left[1]
+    assert left[0] == pytest.approx((1200 + compensated) * T_s, abs=1e-12)
+    assert res.left_at[1] is None
+    balance = energy_balance(res)
+    assert balance["departed_J"] > 0
+    assert abs(balance["relative"]) < 1e-8, balance
+
+
+def test_a_grid_file_takes_a_compensated_switching_unit():
+    """``[unit.current_loop] dead_time_comp_s`` on a switching unit (refused while the
+    grid sampled its units at the carrier peak only): the unit's board samples t_d/2
+    after the peak and so does its plant in the run."""
+    from pmsg_nmpc.grid.model import grid_from_table
+    from pmsg_nmpc.grid.simulate import _boards
+    from pmsg_nmpc.params import read_toml
+    from pmsg_nmpc.sim.scenario import resources
+
+    path = resources.files("pmsg_nmpc.sim.scenarios") / "microgrid" / "aircraft.toml"
+    with resources.as_file(path) as p:
+        data = read_toml(p)
+    data["unit"][0].update(
+        {"model": "switching", "dead_time_s": 3e-6, "current_loop": {"dead_time_comp_s": 3e-6}}
+    )
+    grid = grid_from_table(data, "aircraft.toml")
+    assert grid.generators[0].scenario.current_loop.dead_time_comp_s == 3e-6
+    boards = _boards(grid, None)
+    assert boards[0].sample_delay == 1.5e-6 and boards[1].sample_delay == 0.0
+    seen = []
+    make = grid_switching.SwitchingUnits.sample_inside
+
+    def spy(self, g, t_s, d_start):
+        make(self, g, t_s, d_start)
+        seen.append((g, self.plants[g].sample_delay))
+
+    grid = replace(grid, duration=0.002, params=replace(grid.params, preroll_s=0.002))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(grid_switching.SwitchingUnits, "sample_inside", spy)
+        assert not simulate_grid(grid).ended_early
+    assert seen == [(0, 1.5e-6)]

@@ -548,21 +548,15 @@ def _requirements(data: dict) -> dict:
 def _check_switching(scenario: Scenario, where: str) -> None:
     """A generator's rectifier model: averaged, or the switching plant without the
     saturated machine (the grid's energy integrals of a switching unit are those of
-    constant inductances) and without a dead-time compensation (sampled at the peak)."""
+    constant inductances). A dead-time compensation is the switching model's (the
+    scenario parser refuses it on the averaged one); its unit samples inside the period
+    (grid.switching)."""
     if scenario.model not in ("averaged", "switching"):
         raise ParameterError(f'{where}: model = "{scenario.model}": averaged or switching')
     if scenario.model == "switching" and scenario.plant_saturation is not None:
         raise ParameterError(
             f'{where}: model = "switching" with [plant.saturation]: not coupled to a grid '
             "(its energy integrals take constant inductances)"
-        )
-    if scenario.current_loop.dead_time_comp_s:
-        # The compensated board samples t_d/2 after the carrier peak (docs/current_loop.md);
-        # the grid's switching units are sampled at the carrier peak.
-        raise ParameterError(
-            f"{where}: [current_loop] dead_time_comp_s = "
-            f"{scenario.current_loop.dead_time_comp_s:g}: not on a grid (its units are "
-            "sampled at the carrier peak, the compensation samples t_d/2 after it)"
         )
 
 

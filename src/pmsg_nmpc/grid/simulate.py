@@ -31,7 +31,10 @@ nodes' and their dampers'.
 
 A unit whose board trips (gates off) or that an event trips leaves the grid: its breaker
 opens, the cables at its node open, and the energy it and they held leaves the balance
-as "departed" (an open cable's ½ L i² is taken by its breaker).
+as "departed" (an open cable's ½ L i² is taken by its breaker). A switching unit whose
+board samples inside the period (``grid.switching``) has integrated the period after a
+trip's sample with the gates on before that sample (as ``sim.loop`` does), so its
+protection's trip opens its breaker at the next sample.
 
 Start-up: each generator's outer controller is pre-rolled on the reduced model with its
 share of the first loads and of the grid's capacitance (``sim.loop.run_reduced_loop``),
@@ -52,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from pmsg_nmpc.control.board import DriveController, StartState, outer_ratio
+from pmsg_nmpc.errors import WiringError
 from pmsg_nmpc.grid.coupler import CompiledSamples, eligible
 from pmsg_nmpc.grid.model import Grid
 from pmsg_nmpc.grid.network import SUBSTEPS, Network, load_args
@@ -185,6 +189,7 @@ def simulate_grid(
     ext = SwitchingUnits(net) if net.external.any() else None
     omega = np.zeros(G)
     rpm = [0.0] * G
+    t_sample = [float(getattr(b, "sample_delay", 0.0)) for b in boards]
     for k, (unit, board) in enumerate(zip(gens, boards, strict=True)):
         omega[k] = machines[k].omega_r(speeds[k](0.0))
         share = share_load(unit.rating / total_rating, first, bleed_w, P.v_ref)
@@ -196,6 +201,12 @@ def simulate_grid(
         i_ref = (float(pre.i_d_ref[-1]), float(pre.i_q_ref[-1]))
         d_start = steady_state_duty(i_ref[0], i_ref[1], float(omega[k]), v_dc, machines[k])
         board.start(StartState(-n_pre * T_s, v_dc, i_ref, d_start, i_ref, True, True))
+        if t_sample[k] > 0.0:  # the ADC inside the period (grid.switching, sim.loop)
+            if ext is None or k not in ext.plants:
+                raise WiringError(f"unit {unit.name}: only a switching plant samples there")
+            if board.delay != 1 or not hasattr(board, "d_next"):
+                raise WiringError(f"unit {unit.name}: a sample there needs delay 1 and d_next")
+            ext.sample_inside(k, t_sample[k], d_start)
         x[sl["v"].start + k] = v_dc
         x[sl["i_d"].start + k] = i_ref[0]
         x[sl["i_q"].start + k] = i_ref[1]
@@ -274,6 +285,10 @@ def simulate_grid(
     next_change = -math.inf  # the first recorded sample sets every load
 
     left_any = False  # has a unit left the grid (then only the nodes in service count)
+    sampled = ext is not None and bool(ext.held)
+    # units sampled inside the period whose protection tripped at the last sample: the
+    # period after it was integrated with the gates on, so they leave at this sample
+    tripped_before: list[int] = []
 
     def isolate(k: int, t: float, why: str) -> None:
         nonlocal departed, left_any
@@ -379,6 +394,10 @@ def simulate_grid(
                 break
             k = k_python = k_stop  # this sample in the loop below
         t = k * T_s
+        for g in tripped_before:
+            cause = boards[g].trips[-1].cause if boards[g].trips else "gates off"
+            isolate(g, t, f"its protection tripped ({cause})")
+        tripped_before = []
         for g in range(G):
             if k % ratios[g] == 0:
                 rpm[g] = speeds[g](max(t, 0.0))
@@ -407,7 +426,16 @@ def simulate_grid(
                 c = cable_names.index(ev.target)
                 if u.cable_on[c]:
                     open_cable(c)
-        v_all = x[sl["v"]]
+        if ext is not None and k == 0:
+            ext.start()
+        x_seen = x  # what the boards measure: the state at t, or at t + t_s
+        if sampled:  # their periods first, with the duty their boards left for them
+            assert ext is not None
+            samples = ext.advance_sampled(x, u, seg_now, theta, T_s, t)
+            x_seen = x.copy()
+            for g, x_g in samples.items():
+                x_seen[g], x_seen[sl["i_d"].start + g], x_seen[sl["i_q"].start + g] = x_g
+        v_all = x_seen[sl["v"]]
         rec = k >= 0 and k % record_every == 0
         trip_now = []
         if coordinated:  # the whole load, measured at the loads
@@ -417,14 +445,14 @@ def simulate_grid(
             if not u.gen_on[g]:
                 continue
             v_dc = float(v_all[g])
-            i_d, i_q = float(x[sl["i_d"].start + g]), float(x[sl["i_q"].start + g])
+            i_d, i_q = float(x_seen[sl["i_d"].start + g]), float(x_seen[sl["i_q"].start + g])
             if k < 0:
                 v_pre[g, k + n_pre] = v_dc
             inside = P.v_min <= v_dc <= P.v_max
             in_band[g] = in_band[g] or inside
             if k >= 0 and lost_at[g] is None and in_band[g] and not inside:
                 lost_at[g] = t
-            i_out = delivered(g, x)
+            i_out = delivered(g, x_seen)
             m = sensors[g].measure_dq((i_d, i_q), v_dc, i_out, theta[g], float(u.omega[g]))
             mb = m
             if use_offset or coordinated:  # what the board sees (tuple.__new__: fast)
@@ -434,6 +462,13 @@ def simulate_grid(
                 mb = _new(Measurement, (m.i_dq, v_seen, i_seen, m.theta, m.omega_r, m.i_abc))
             out = boards[g].step(mb)
             d_apply, gates = out.d_dq, out.gates_on
+            if t_sample[g] > 0.0:  # this period's; the board's d_next acts over the next
+                assert ext is not None
+                d_apply = ext.held[g]
+                d_next = boards[g].d_next  # type: ignore[attr-defined]
+                # modulated at the measured angle advanced by t_s, as in sim.loop
+                angle = m.theta - theta[g] if rotate[g] else 0.0
+                ext.set_duty(g, _rotate(d_next, angle + float(u.omega[g]) * t_sample[g]))
             if k >= 0 and out.outer is not None:
                 stats[g].append(out.outer)
             if rec:
@@ -444,11 +479,17 @@ def simulate_grid(
                     d_apply[1], theta[g], i_out, rpm[g], m.v_dc, i_dq_m[0], i_dq_m[1],
                     out.i_load, float(gates),
                 ))  # fmt: skip
-            if rotate[g]:
-                d_apply = _rotate(d_apply, m.theta - theta[g])
-            u.d_d[g], u.d_q[g] = d_apply
+            if t_sample[g] > 0.0:  # its plant takes the held duty (grid.switching)
+                assert ext is not None
+                u.d_d[g], u.d_q[g] = ext.held[g]
+            else:
+                if rotate[g]:
+                    d_apply = _rotate(d_apply, m.theta - theta[g])
+                u.d_d[g], u.d_q[g] = d_apply
             p_f[g] += (m.v_dc * m.i_load - p_f[g]) * a_droop
-            if not gates:
+            if not gates and t_sample[g] > 0.0:
+                tripped_before.append(g)
+            elif not gates:
                 trip_now.append(g)
         on = v_all[u.node_on != 0] if left_any else v_all
         # (a NaN makes min and max NaN, and both comparisons false)
@@ -494,8 +535,6 @@ def simulate_grid(
         if progress is not None and k >= 0 and k % report_every == 0:
             progress(k / n_run)
         if ext is not None:  # the switching units first, then the network (staggered)
-            if k == 0:
-                ext.start()
             x = ext.advance(x, u, seg_now, theta, T_s, t)
         x = net.advance(x, u, T_s)
         for g in range(G):

@@ -31,6 +31,16 @@ Hermite rule on the record's states was 2e-8 of the mechanical energy off on cas
 whatever the plant's step: the currents' curvature from the rotating switch vector
 times their steep ripple.)
 
+Sampling inside the period (a board whose ``sample_delay`` t_s > 0: its dead-time
+compensation samples t_d/2 after the carrier peak), as ``sim.loop`` does: the unit's
+period k is integrated at the start of sample k (``advance_sampled``: from its state at
+t, with the cable current at t, the loads of sample k and the duty its board left for
+it at sample k−1, ``set_duty``), its board sees the plant's state at t + t_s
+(``SwitchingPlant.sample``), and step 1 above then writes the state at t + T it already
+has. The grid's state (the network's, its records and energy) stays at the periods'
+starts. (A cable another unit's trip opens at sample k has then already carried its
+held current into such a unit over period k: that period's energy is in ``coupling``.)
+
 Loads a node's plant sees: one load of ``plant.loads`` (or, with cables and no load, the
 held cable current) runs in the compiled kernel; several on one node, or a load beside
 cables, run the plant's Python reference (the same numbers, slower).
@@ -78,6 +88,34 @@ class SwitchingUnits:
         }
         self.done: dict[int, list[np.ndarray]] = {g: [] for g in self.units}  # flows per chunk
         self.recording = False
+        # units sampled inside the period: the duty held for the next period, the state
+        # at the end of the period integrated before the sample
+        self.held: dict[int, tuple[float, float]] = {}
+        self.x_end: dict[int, np.ndarray] = {}
+
+    def sample_inside(self, g: int, t_s: float, d_start: tuple[float, float]) -> None:
+        """Unit ``g``'s board samples ``t_s`` (s) after the carrier peak; its first
+        period is integrated with the duty ``d_start``."""
+        self.plants[g].sample_delay = t_s
+        self.held[g] = d_start
+
+    def set_duty(self, g: int, d_dq: tuple[float, float]) -> None:
+        """The duty a unit sampled inside the period applies over its next period."""
+        self.held[g] = d_dq
+
+    def advance_sampled(
+        self, x: np.ndarray, u: Any, seg_now: list[Load | None], theta: list[float], T: float,
+        t: float,
+    ) -> dict[int, np.ndarray]:  # fmt: skip
+        """Every unit in service sampled inside the period over [t, t + T] from ``x``
+        (the grid's state at t) with its held duty; each one's (v_dc, i_d, i_q) at its
+        sample instant."""
+        samples = {}
+        for g in self.held:
+            if u.gen_on[g]:
+                self.x_end[g] = self._advance(g, x, self.held[g], u, seg_now, theta, T, t)
+                samples[g] = self.plants[g].sample
+        return samples
 
     def start(self) -> None:
         """From now on (t = 0) every plant keeps its switching intervals."""
@@ -107,38 +145,50 @@ class SwitchingUnits:
         ``x`` (the grid's state at t, s); a copy of ``x`` with their states at t + T."""
         x = x.copy()
         sl = self.net.sl
-        i_c0 = sl["i_c"].start
         for g in self.units:
             if not u.gen_on[g]:
                 continue
-            segs = [seg_now[j] for j in self.loads_at[g]]
-            cabled = bool(self.out_c[g] or self.in_c[g])
-            i_h = 0.0
-            for c in self.out_c[g]:
-                i_h += float(x[i_c0 + c])
-            for c in self.in_c[g]:
-                i_h -= float(x[i_c0 + c])
-            load: Any
-            if not cabled:  # a one-generator run's load: its own object, the kernel's
-                if len(segs) == 1:
-                    load = segs[0]
-                else:
-                    load = ParallelLoads(tuple(segs)) if segs else NO_LOAD  # type: ignore[arg-type]
-            elif not segs:
-                load = ConstantCurrentLoad(i_h)
+            if g in self.held:  # integrated before its sample
+                new = self.x_end.pop(g)
             else:
-                load = ParallelLoads((*segs, ConstantCurrentLoad(i_h)))  # type: ignore[arg-type]
-            state = np.array([x[g], x[sl["i_d"].start + g], x[sl["i_q"].start + g]])
-            d = (float(u.d_d[g]), float(u.d_q[g]))
-            omega = float(u.omega[g])
-            new = self.plants[g].advance(state, d, theta[g], omega, load.current, T)
+                d = (float(u.d_d[g]), float(u.d_q[g]))
+                new = self._advance(g, x, d, u, seg_now, theta, T, t)
             x[g], x[sl["i_d"].start + g], x[sl["i_q"].start + g] = new
-            if self.recording:
-                kinds = tuple(load_args(s) for s in segs)  # type: ignore[arg-type]
-                self.log[g].append((omega, i_h, kinds))
-                if len(self.log[g]) == CHUNK_PERIODS:
-                    self._flush(g, t + T)
         return x
+
+    def _advance(
+        self, g: int, x: np.ndarray, d: tuple[float, float], u: Any, seg_now: list[Load | None],
+        theta: list[float], T: float, t: float,
+    ) -> np.ndarray:  # fmt: skip
+        """Unit ``g``'s plant over [t, t + T] from ``x`` with the duty ``d``: its state
+        at t + T."""
+        sl = self.net.sl
+        i_c0 = sl["i_c"].start
+        segs = [seg_now[j] for j in self.loads_at[g]]
+        cabled = bool(self.out_c[g] or self.in_c[g])
+        i_h = 0.0
+        for c in self.out_c[g]:
+            i_h += float(x[i_c0 + c])
+        for c in self.in_c[g]:
+            i_h -= float(x[i_c0 + c])
+        load: Any
+        if not cabled and len(segs) == 1:  # a one-generator run's load: its own object
+            load = segs[0]
+        elif not cabled:
+            load = ParallelLoads(tuple(segs)) if segs else NO_LOAD  # type: ignore[arg-type]
+        elif not segs:
+            load = ConstantCurrentLoad(i_h)
+        else:
+            load = ParallelLoads((*segs, ConstantCurrentLoad(i_h)))  # type: ignore[arg-type]
+        state = np.array([x[g], x[sl["i_d"].start + g], x[sl["i_q"].start + g]])
+        omega = float(u.omega[g])
+        new = self.plants[g].advance(state, d, theta[g], omega, load.current, T)
+        if self.recording:
+            kinds = tuple(load_args(s) for s in segs)  # type: ignore[arg-type]
+            self.log[g].append((omega, i_h, kinds))
+            if len(self.log[g]) == CHUNK_PERIODS:
+                self._flush(g, t + T)
+        return new
 
     def finish(self, grid_x: np.ndarray, k_rec: np.ndarray) -> None:
         """After the run: each unit's flows, integrated over its switching intervals,
