@@ -26,11 +26,17 @@ from pmsg_nmpc.sim.scenario import load_scenario
 SWITCHING_ENERGY_REL = 3e-8
 
 
-@pytest.mark.parametrize("name", ["case1", "case2"])
-def test_one_generator_switching_grid_is_todays_switching_run(name):
+# faults/dead_time_4us_ramp_down (cut to 20 ms: its ramp starts at 10 ms) compensates its
+# dead time, so its board samples t_d/2 after the carrier peak, and so must the grid:
+# sampled at the peak instead, the currents were 29 % of their scale apart (measured).
+@pytest.mark.parametrize(
+    "name, duration", [("case1", None), ("case2", None), ("faults/dead_time_4us_ramp_down", 0.02)]
+)
+def test_one_generator_switching_grid_is_todays_switching_run(name, duration):
     """The coupler with a switching unit and no cable runs sim.loop's operations on
-    the same plant: every recorded column within 1e-12 of its scale (0 today)."""
-    sc = load_scenario(name).with_options(model="switching")
+    the same plant, sampled where its board samples: every recorded column within
+    1e-12 of its scale (0 today)."""
+    sc = load_scenario(name).with_options(model="switching", duration=duration)
     ref = run_scenario(sc)
     res = simulate_grid(grid_from_scenario(sc))
     unit = res.units[0]
@@ -162,27 +168,6 @@ def test_a_load_on_a_switching_dc_link_beside_its_cable():
     assert balance["loads_J"] == pytest.approx(66e3 * 0.05 + 96e3 * (end - 0.05), rel=1e-12)
     assert abs(balance["relative"]) < 1e-8, balance
     assert 0 < abs(balance["coupling_relative"]) < 1e-4, balance
-
-
-def test_a_compensated_dead_time_samples_inside_the_period_as_the_one_generator_run():
-    """With ``dead_time_comp_s`` the board samples t_d/2 after the carrier peak: the
-    one-generator grid of faults/dead_time_4us_ramp_down (cut to 20 ms: the ramp starts
-    at 10 ms) runs sim.loop's operations in the same order, so every recorded column is
-    within 1e-12 of its scale, the uncompensated case's tolerance (0 measured, the
-    same numbers). Sampled at the peak instead, the currents are 29 % of their scale
-    apart (measured): the sample instant is what this checks."""
-    sc = load_scenario("faults/dead_time_4us_ramp_down").with_options(duration=0.02)
-    assert sc.current_loop.dead_time_comp_s == 4e-6
-    ref = run_scenario(sc)
-    res = simulate_grid(grid_from_scenario(sc))
-    unit = res.units[0]
-    assert unit.data.shape == ref.data.shape
-    scale = np.maximum(np.nanmax(np.abs(ref.data), axis=0), 1.0)
-    diff = np.nanmax(np.abs(unit.data - ref.data), axis=0) / scale
-    assert np.all(diff <= 1e-12), diff
-    assert len(unit.outer_stats) == len(ref.outer_stats)
-    balance = energy_balance(res)
-    assert abs(balance["relative"]) < SWITCHING_ENERGY_REL, balance
 
 
 def _compensated_aircraft(comp_s: float = 4e-6) -> Grid:
