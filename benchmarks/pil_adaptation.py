@@ -68,12 +68,7 @@ def measure(sc: Scenario, target: pil.Target, extra: tuple[str, ...]) -> dict:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             d = Path(tmp)
-            elf = pil.build_firmware(sc, target, d)
-            board = pil.PilBoard(elf, sc, target)
-            try:
-                on_target = run_with(sc, board)
-            finally:
-                board.close()
+            on_target, board, _ = pil.run_on_target(sc, target, d)
             library = compile_shared(d, d / "libctrl.so", target.precision, extra)
             host = run_with(sc, CBoard(library, sc))
     finally:

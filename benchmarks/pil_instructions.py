@@ -39,12 +39,7 @@ def measure(name: str, target: pil.Target) -> dict:
     sc = load_scenario(name)
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        elf = pil.build_firmware(sc, target, d)
-        board = pil.PilBoard(elf, sc, target)
-        try:
-            on_target = run_with(sc, board)
-        finally:
-            board.close()
+        on_target, board, _ = pil.run_on_target(sc, target, d)
         library = compile_shared(d, d / "libctrl.so", precision=target.precision)
         host = run_with(sc, CBoard(library, sc))
     summary = pil.instruction_summary(board.calls, board.instructions_per_tick)

@@ -343,12 +343,7 @@ def test_the_adaptive_firmware_on_a_cortex_m7_is_the_host_c(tmp_path) -> None:
 
     sc = replace(adaptive_case2(), duration=0.05)
     target = pil.TARGETS["cortex-m7"]
-    elf = pil.build_firmware(sc, target, tmp_path)
-    board = pil.PilBoard(elf, sc, target)
-    try:
-        on_target = run_with(sc, board)
-    finally:
-        board.close()
+    on_target, _, _ = pil.run_on_target(sc, target, tmp_path)
     host_board = CBoard(compile_shared(tmp_path, tmp_path / "libctrl.so"), sc)
     host = run_with(sc, host_board)
     for col in ("d_d", "d_q"):

@@ -82,13 +82,8 @@ def test_a_compensated_pil_loop_samples_as_the_host(tmp_path, target) -> None:
     sc = load_scenario("faults/dead_time_4us_ramp_down").with_options(duration=0.02)
     assert sc.current_loop.dead_time_comp_s == 4e-6
     t = pil.TARGETS[target]
-    elf = pil.build_firmware(sc, t, tmp_path)
-    board = pil.PilBoard(elf, sc, t)
+    on_target, board, _ = pil.run_on_target(sc, t, tmp_path)
     assert board.sample_delay == 2e-6
-    try:
-        on_target = run_with(sc, board)
-    finally:
-        board.close()
     host = run_with(
         sc, CBoard(compile_shared(tmp_path, tmp_path / "libctrl.so", precision=t.precision), sc)
     )

@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +46,9 @@ from pmsg_nmpc.export.c_library import (
 )
 from pmsg_nmpc.plant.sensors import Measurement
 from pmsg_nmpc.sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from pmsg_nmpc.sim.result import SimResult
 
 INSTALL_HINT = (
     "install the ARM toolchain and QEMU (Debian/Ubuntu: apt-get install gcc-arm-none-eabi "
@@ -440,6 +443,23 @@ def instruction_writers(calls: list[tuple[str, int, int]], summary: dict, title:
     }
 
 
+def run_on_target(
+    scenario: Scenario, target: Target, directory: Path
+) -> tuple[SimResult, PilBoard, float]:
+    """``scenario`` in closed loop with its firmware, built in ``directory`` for
+    ``target``: the result, the board (closed; its calls kept) and the loop's wall time
+    (s, the build left out)."""
+    from pmsg_nmpc.sim.build import run_with
+
+    board = PilBoard(build_firmware(scenario, target, directory), scenario, target)
+    try:
+        wall0 = time.perf_counter()
+        result = run_with(scenario, board)  # type: ignore[arg-type]
+        return result, board, time.perf_counter() - wall0
+    finally:
+        board.close()
+
+
 def run_pil(
     scenario: Scenario, target: Target, out_dir: Path, plots: bool = True
 ) -> tuple[dict, dict]:
@@ -452,20 +472,12 @@ def run_pil(
         write_atomically,
     )
     from pmsg_nmpc.io.run_folder import figure_writers, result_metrics
-    from pmsg_nmpc.sim.build import run_with
     from pmsg_nmpc.sim.requirements import evaluate, verdict
 
     tools()
     check_target(out_dir)
     with tempfile.TemporaryDirectory(prefix="pmsg-nmpc-pil-") as tmp:
-        elf = build_firmware(scenario, target, Path(tmp))
-        board = PilBoard(elf, scenario, target)
-        try:
-            wall0 = time.perf_counter()
-            result = run_with(scenario, board)  # type: ignore[arg-type]
-            wall = time.perf_counter() - wall0
-        finally:
-            board.close()
+        result, board, wall = run_on_target(scenario, target, Path(tmp))
     metrics = result_metrics(result, scenario, wall_time_s=wall)
     checks = evaluate(
         result, metrics, scenario.requirements, scenario.plant_machine, scenario.plant_bus
